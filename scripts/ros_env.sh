@@ -1,0 +1,11 @@
+# Source this before starting anything that creates an rclpy context: DDS traffic stays on
+# this machine (loopback + shared memory) and on this project's own domain.
+_ccnext_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")/.." && pwd)"
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export FASTDDS_DEFAULT_PROFILES_FILE="$_ccnext_root/config/fastdds_localhost.xml"
+export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
+export ROS_DOMAIN_ID="${CCNEXT_ROS_DOMAIN_ID:-57}"
+if [ -d "$_ccnext_root/.venv" ]; then
+    export AMENT_PREFIX_PATH="$_ccnext_root/.venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+fi
+unset _ccnext_root
