@@ -1,0 +1,363 @@
+"""`ccnext-eval`: evaluate any disparity backend against ground truth.
+
+Ground truth: KITTI-style uint16 PNG (value / 256; 0 = no data) holding disparity px or depth m
+(``--gt-kind``), PFM (FlyingThings3D: disparity px, rows stored bottom-up), NPY (float, NaN or 0 =
+no data), or a depth topic in a bag. Predictions: a CCNeXt checkpoint (``--weights``) or SGBM.
+Writes ``metrics.csv`` (one row per image), ``summary.json`` (means and medians) and, per image, an
+error-map picture in the style of the paper's Figure 1: input, predicted depth, AbsRel map stacked.
+
+``ccnext-eval --compare A.csv B.csv`` runs the paper's statistics on two such CSV files instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ccnext_core.errors import CCNeXtError
+from ccnext_core.metrics import (
+    DEPTH_METRICS,
+    DISPARITY_METRICS,
+    PROTOCOLS,
+    DepthProtocol,
+    abs_rel_map,
+    depth_valid_mask,
+    evaluate_depth,
+    evaluate_disparity,
+)
+
+GT_KINDS = ("disparity", "depth")
+
+
+class EvaluationError(CCNeXtError, ValueError):
+    """Inputs to an evaluation are missing, unreadable or inconsistent (a user mistake)."""
+
+
+def read_pfm(path: str | Path) -> np.ndarray:
+    """A PFM file as float32, rows top-down: (H, W) for ``Pf``, (H, W, 3) for ``PF``."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as err:
+        raise EvaluationError(f"cannot read {path}: {err.strerror}") from err
+    # Header: type, "W H", scale (negative = little endian), each on its own whitespace-separated token.
+    tokens = raw.split(maxsplit=4)
+    if len(tokens) < 5 or tokens[0] not in (b"PF", b"Pf"):
+        raise EvaluationError(f"{path}: not a PFM file")
+    try:
+        width, height, scale = int(tokens[1]), int(tokens[2]), float(tokens[3])
+    except ValueError as err:
+        raise EvaluationError(f"{path}: malformed PFM header") from err
+    channels = 3 if tokens[0] == b"PF" else 1
+    header_end = raw.index(tokens[3]) + len(tokens[3]) + 1
+    count = width * height * channels
+    data = np.frombuffer(raw, dtype="<f4" if scale < 0 else ">f4", count=-1, offset=header_end)
+    if data.size < count:
+        raise EvaluationError(f"{path}: PFM holds {data.size} values, header says "
+                              f"{width}x{height}x{channels}")
+    image = data[:count].reshape((height, width, channels) if channels == 3 else (height, width))
+    return np.ascontiguousarray(image[::-1]).astype(np.float32)
+
+
+def read_ground_truth(path: str | Path) -> np.ndarray:
+    """(H, W) float32 ground truth from PNG (uint16 / 256), PFM or NPY; NaN where there is no data."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".pfm":
+        values = read_pfm(path)
+    elif suffix == ".npy":
+        try:
+            values = np.load(path).astype(np.float32)
+        except (OSError, ValueError) as err:
+            raise EvaluationError(f"cannot read {path}: {err}") from err
+    else:
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise EvaluationError(f"cannot read ground-truth image {path}")
+        if raw.dtype != np.uint16 or raw.ndim != 2:
+            raise EvaluationError(f"{path}: expected a single-channel uint16 PNG (value/256), got "
+                                  f"{raw.dtype} with shape {raw.shape}")
+        values = raw.astype(np.float32) / 256.0
+    if values.ndim != 2:
+        raise EvaluationError(f"{path}: ground truth must be one channel, got shape {values.shape}")
+    values = values.astype(np.float32)
+    values[~np.isfinite(values) | (values <= 0)] = np.nan
+    return values
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an image file (grey images are repeated to three channels)."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise EvaluationError(f"cannot read image {path}")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+@dataclass(frozen=True)
+class EvalSample:
+    """One pair with ground truth: left/right (H,W,3) uint8 RGB, gt (H',W') float32, NaN = none."""
+
+    name: str
+    left: np.ndarray
+    right: np.ndarray
+    gt: np.ndarray
+    gt_kind: str
+
+
+@dataclass(frozen=True)
+class Camera:
+    """What depth <-> disparity needs at the evaluated image size: fx px, baseline m, doffs px."""
+
+    fx: float
+    baseline: float
+    doffs: float = 0.0
+
+
+def disparity_to_depth(disparity: np.ndarray, camera: Camera) -> np.ndarray:
+    """depth = fx * B / (d + doffs), NaN where the disparity is not positive or not finite."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shifted = disparity + camera.doffs
+        return np.where(np.isfinite(shifted) & (shifted > 0), camera.fx * camera.baseline / shifted, np.nan)
+
+
+def evaluate_prediction(
+    sample: EvalSample, disparity: np.ndarray, camera: Camera | None, protocol: DepthProtocol
+) -> tuple[dict[str, float], np.ndarray | None, np.ndarray | None]:
+    """Metrics of one predicted (H,W) disparity px against ``sample.gt``.
+
+    The prediction is resized to the ground truth's size first (values scaled by the width ratio).
+    Returns (metrics, predicted depth or None, AbsRel map or None); depth metrics need ``camera``,
+    disparity metrics need disparity ground truth or a camera to convert depth ground truth.
+    """
+    gh, gw = sample.gt.shape
+    if disparity.shape != (gh, gw):
+        scale = gw / disparity.shape[1]
+        disparity = cv2.resize(disparity.astype(np.float32), (gw, gh), interpolation=cv2.INTER_LINEAR) * scale
+    metrics: dict[str, float] = {}
+    if sample.gt_kind == "disparity":
+        gt_disparity = sample.gt
+        gt_depth = disparity_to_depth(sample.gt, camera) if camera else None
+    else:
+        gt_depth = sample.gt
+        gt_disparity = None
+        if camera:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                gt_disparity = camera.fx * camera.baseline / gt_depth - camera.doffs
+    if gt_disparity is not None:
+        metrics.update(evaluate_disparity(gt_disparity, disparity))
+    if gt_depth is None:
+        return metrics, None, None
+    pred_depth = disparity_to_depth(disparity, camera)
+    metrics.update(evaluate_depth(gt_depth, pred_depth, protocol))
+    mask = depth_valid_mask(gt_depth, protocol) & np.isfinite(pred_depth)
+    clamped = np.clip(pred_depth, protocol.min_depth, protocol.max_depth)
+    return metrics, pred_depth, abs_rel_map(gt_depth, clamped, mask)
+
+
+def colourise(values: np.ndarray, vmin: float, vmax: float, colormap: int) -> np.ndarray:
+    """(H,W) float -> (H,W,3) uint8 BGR through a cv2 colormap; NaN pixels are black."""
+    scaled = np.clip((np.nan_to_num(values, nan=vmin) - vmin) / max(vmax - vmin, 1e-9), 0, 1)
+    image = cv2.applyColorMap((scaled * 255).astype(np.uint8), colormap)
+    image[~np.isfinite(values)] = 0
+    return image
+
+
+def error_map_picture(left: np.ndarray, pred_depth: np.ndarray, abs_rel: np.ndarray,
+                      max_abs_rel: float = 0.3) -> np.ndarray:
+    """(3H, W, 3) uint8 BGR: input, predicted inverse depth (magma), AbsRel map (jet, blue = low).
+
+    Sparse ground truth (KITTI) is dilated so the error points are visible.
+    """
+    h, w = abs_rel.shape
+    rgb = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
+    inverse = 1.0 / pred_depth
+    finite = inverse[np.isfinite(inverse)]
+    hi = float(np.percentile(finite, 95)) if finite.size else 1.0
+    depth_picture = colourise(inverse, 0.0, hi, cv2.COLORMAP_MAGMA)
+    error_picture = colourise(abs_rel, 0.0, max_abs_rel, cv2.COLORMAP_JET)
+    has_error = np.isfinite(abs_rel)
+    if has_error.mean() < 0.5:
+        kernel = np.ones((3, 3), np.uint8)
+        grown = cv2.dilate(error_picture, kernel)
+        error_picture = np.where(cv2.dilate(has_error.astype(np.uint8), kernel)[..., None] > 0,
+                                 np.where(has_error[..., None], error_picture, grown), 0).astype(np.uint8)
+    return np.vstack([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), depth_picture, error_picture])
+
+
+def make_backend(name: str, weights: str | None = None, device: str = "cpu",
+                 size: tuple[int, int] = (640, 192), precision: str = "fp32") -> Any:
+    """'sgbm' or 'ccnext' (needs ``weights``; network input ``size`` = (W, H)) backend."""
+    from ccnext_core.inference import BackendConfig
+    from ccnext_core.inference import make_backend as build
+
+    return build(BackendConfig(name=name, weights=weights or "", device=device, precision=precision,
+                               input_width=size[0], input_height=size[1]))
+
+
+def file_samples(lefts: Sequence[str], rights: Sequence[str], gts: Sequence[str],
+                 gt_kind: str) -> Iterator[EvalSample]:
+    """Samples from lists of image and ground-truth files (same lengths, same order), read lazily."""
+    if not (len(lefts) == len(rights) == len(gts)):
+        raise EvaluationError(f"need as many --left, --right and --gt files, got {len(lefts)}, "
+                              f"{len(rights)}, {len(gts)}")
+    for path in (*lefts, *rights, *gts):
+        if not Path(path).is_file():
+            raise EvaluationError(f"cannot read {path}: no such file")
+    return (EvalSample(Path(left).stem, read_rgb(left), read_rgb(right), read_ground_truth(gt), gt_kind)
+            for left, right, gt in zip(lefts, rights, gts, strict=True))
+
+
+def _camera_info_topic(image_topic: str) -> str:
+    return image_topic.rsplit("/", 1)[0] + "/camera_info"
+
+
+def bag_samples(bag: str, left_topic: str | None = None, right_topic: str | None = None,
+                gt_topic: str | None = None) -> tuple[Iterator[EvalSample], Camera]:
+    """Samples (read lazily) from a bag's stereo pairs with a ground-truth depth image (metres), and
+    the rig's camera from the first pair's CameraInfo messages.
+
+    Topics left as None are auto-detected (``bagio.detect_stereo_topics``); camera_info topics sit
+    beside the image topics. Pairs without a depth image are skipped.
+    """
+    from ccnext_core import bagio
+    from ccnext_core.geometry import StereoCamera
+
+    if (left_topic is None) != (right_topic is None):
+        raise EvaluationError("--left-topic and --right-topic go together")
+    rig = bagio.detect_stereo_topics(bag)
+    if left_topic is not None:
+        rig = bagio.StereoTopics(left_topic, right_topic, _camera_info_topic(left_topic),
+                                 _camera_info_topic(right_topic), rig.depth)
+    depth = gt_topic or rig.depth
+    if depth is None:
+        raise EvaluationError(f"{bag}: no ground-truth depth topic found; name one with --gt-topic")
+    frames = (f for f in bagio.iter_stereo_frames(bag, rig.left_image, rig.right_image, rig.left_info,
+                                                  rig.right_info, depth) if f.depth is not None)
+    first = next(frames, None)
+    if first is None:
+        raise EvaluationError(f"{bag}: no stereo pair with a ground-truth depth image on {depth}")
+    stereo = StereoCamera.from_camera_infos(first.left_info, first.right_info)
+
+    def samples() -> Iterator[EvalSample]:
+        for f in itertools.chain([first], frames):
+            yield EvalSample(str(f.stamp_ns), f.left, f.right, f.depth, "depth")
+
+    return samples(), Camera(stereo.fx, stereo.baseline, stereo.doffs)
+
+
+SUMMARY_KEYS = DISPARITY_METRICS + ("disparity_density",) + DEPTH_METRICS + ("density",)
+
+
+def run_evaluation(samples: Iterator[EvalSample], backend: Any, camera: Camera | None,
+                   protocol: DepthProtocol, out_dir: Path, pictures: bool = True) -> dict[str, Any]:
+    """Evaluate every sample, write metrics.csv, summary.json and pictures; return the summary."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for sample in samples:
+        disparity = backend.compute(sample.left, sample.right)
+        metrics, pred_depth, abs_rel = evaluate_prediction(sample, disparity, camera, protocol)
+        rows.append({"image": sample.name, **metrics})
+        if pictures and pred_depth is not None:
+            cv2.imwrite(str(out_dir / f"{sample.name}_error.png"),
+                        error_map_picture(sample.left, pred_depth, abs_rel))
+    if not rows:
+        raise EvaluationError("no samples to evaluate")
+    columns = ["image"] + [k for k in SUMMARY_KEYS if k in rows[0]]
+    with open(out_dir / "metrics.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    summary: dict[str, Any] = {"backend": getattr(backend, "name", "?"), "protocol": protocol.name,
+                               "images": len(rows), "mean": {}, "median": {}}
+    for key in columns[1:]:
+        values = np.array([r[key] for r in rows], dtype=np.float64)
+        values = values[np.isfinite(values)]
+        summary["mean"][key] = float(values.mean()) if values.size else None
+        summary["median"][key] = float(np.median(values)) if values.size else None
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ccnext-eval", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--backend", default="ccnext", choices=("ccnext", "sgbm"))
+    parser.add_argument("--weights", help="CCNeXt checkpoint (project file or authors' release dir)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--size", default="640x192", help="network input WxH, multiples of 32")
+    parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+    parser.add_argument("--left", nargs="+", default=[], help="left image files")
+    parser.add_argument("--right", nargs="+", default=[], help="right image files")
+    parser.add_argument("--gt", nargs="+", default=[], help="ground truth (.png uint16/256, .pfm, .npy)")
+    parser.add_argument("--gt-kind", default="disparity", choices=GT_KINDS)
+    parser.add_argument("--bag", help="bag with stereo topics and a ground-truth depth topic")
+    parser.add_argument("--left-topic")
+    parser.add_argument("--right-topic")
+    parser.add_argument("--gt-topic")
+    parser.add_argument("--fx", type=float, help="focal length px at the image size")
+    parser.add_argument("--baseline", type=float, help="baseline m")
+    parser.add_argument("--doffs", type=float, default=0.0, help="cx_right - cx_left px")
+    parser.add_argument("--protocol", default="kitti", choices=sorted(PROTOCOLS))
+    parser.add_argument("--out", default="eval_out", help="output folder")
+    parser.add_argument("--no-pictures", dest="pictures", action="store_false")
+    parser.add_argument("--compare", nargs=2, metavar=("A_CSV", "B_CSV"),
+                        help="Wilcoxon/Bonferroni comparison of two metrics.csv files instead")
+    return parser
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError as err:
+        raise EvaluationError(f"--size must look like 640x192, got {text!r}") from err
+    if width % 32 or height % 32 or width <= 0 or height <= 0:
+        raise EvaluationError(f"--size sides must be positive multiples of 32, got {text}")
+    return width, height
+
+
+def _compare(paths: Sequence[str]) -> None:
+    from ccnext_core.stats import compare, format_comparison, read_results
+
+    a, b = (read_results(p) for p in paths)
+    print(format_comparison(compare(a, b), Path(paths[0]).stem, Path(paths[1]).stem))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.compare:
+            _compare(args.compare)
+            return 0
+        camera = None
+        if args.fx is not None or args.baseline is not None:
+            if args.fx is None or args.baseline is None or args.fx <= 0 or args.baseline <= 0:
+                raise EvaluationError("--fx and --baseline go together and must be positive")
+            camera = Camera(args.fx, args.baseline, args.doffs)
+        if args.bag:
+            samples, bag_camera = bag_samples(args.bag, args.left_topic, args.right_topic, args.gt_topic)
+            camera = camera or bag_camera
+        elif args.left:
+            samples = file_samples(args.left, args.right, args.gt, args.gt_kind)
+        else:
+            raise EvaluationError("give --left/--right/--gt files or --bag")
+        backend = make_backend(args.backend, args.weights, args.device, _parse_size(args.size),
+                               args.precision)
+        summary = run_evaluation(samples, backend, camera, PROTOCOLS[args.protocol], Path(args.out),
+                                 args.pictures)
+    except (CCNeXtError, ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

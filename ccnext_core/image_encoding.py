@@ -1,0 +1,162 @@
+"""sensor_msgs/Image buffers <-> numpy arrays, without ROS.
+
+The functions take the message fields (height, width, encoding, step, data, is_bigendian), so
+rclpy messages, rosbags messages and plain bytes all work; ``decode_image_message`` and
+``image_message_to_rgb8`` read those fields from any object that has them.
+
+Row layout: row ``v`` starts at byte ``v * step``; ``step`` may exceed
+``width * channels * bytes_per_channel`` (padding at the end of each row is skipped).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from .errors import ImageEncodingError
+
+
+class _Layout(NamedTuple):
+    dtype: str  # numpy kind + size without byte order, e.g. "u2"
+    channels: int
+
+
+_LAYOUTS = {
+    "mono8": _Layout("u1", 1),
+    "mono16": _Layout("u2", 1),
+    "rgb8": _Layout("u1", 3),
+    "bgr8": _Layout("u1", 3),
+    "rgba8": _Layout("u1", 4),
+    "bgra8": _Layout("u1", 4),
+    "32FC1": _Layout("f4", 1),
+    "16UC1": _Layout("u2", 1),
+    "8UC1": _Layout("u1", 1),
+    "8UC3": _Layout("u1", 3),
+}
+
+SUPPORTED_ENCODINGS = tuple(_LAYOUTS)
+
+# ROS spells these case-sensitively; a driver that upper-cases "MONO8" still means mono8.
+_BY_LOWER = {name.lower(): name for name in _LAYOUTS}
+
+
+def _layout(encoding: str) -> tuple[str, _Layout]:
+    name = _BY_LOWER.get(str(encoding).lower())
+    if name is None:
+        raise ImageEncodingError(
+            f"unsupported image encoding {encoding!r}; supported: {', '.join(SUPPORTED_ENCODINGS)}"
+        )
+    return name, _LAYOUTS[name]
+
+
+def _kind(dtype: np.dtype) -> str:
+    """dtype without byte order, in the _Layout spelling ("u2", "f4")."""
+    return f"{dtype.kind}{dtype.itemsize}"
+
+
+def _as_bytes(data: Any) -> np.ndarray:
+    """A flat uint8 view of a message's data (bytes, bytearray, array.array, numpy array or list of ints)."""
+    if isinstance(data, np.ndarray):
+        return np.ascontiguousarray(data).reshape(-1).view(np.uint8)
+    try:
+        return np.frombuffer(memoryview(data).cast("B"), dtype=np.uint8)
+    except TypeError:
+        return np.asarray(data, dtype=np.uint8).reshape(-1)
+
+
+def decode_image(height: int, width: int, encoding: str, step: int, data: Any,
+                 is_bigendian: bool = False) -> np.ndarray:
+    """Image buffer -> (height, width) or (height, width, channels) array in native byte order.
+
+    dtype: uint8 (mono8, 8UC1, rgb8, bgr8, rgba8, bgra8, 8UC3), uint16 (mono16, 16UC1),
+    float32 (32FC1). Channels keep the encoding's order (bgr8 stays BGR; see ``to_rgb8``).
+    Returns a view of ``data`` where possible (read-only if ``data`` is), else a copy.
+    Raises ImageEncodingError for an unsupported encoding, zero size, a step shorter than a row,
+    or data shorter than ``step * height``.
+    """
+    name, layout = _layout(encoding)
+    height, width, step = int(height), int(width), int(step)
+    if height <= 0 or width <= 0:
+        raise ImageEncodingError(f"{name} image has zero size: {width}x{height}")
+    dtype = np.dtype(("<" if not is_bigendian else ">") + layout.dtype)
+    row_bytes = width * layout.channels * dtype.itemsize
+    if step < row_bytes:
+        raise ImageEncodingError(
+            f"{name} image step {step} is shorter than one row: width {width} x {layout.channels} channel(s) "
+            f"x {dtype.itemsize} byte(s) = {row_bytes}"
+        )
+    flat = _as_bytes(data)
+    if flat.size < step * height:
+        raise ImageEncodingError(
+            f"{name} image data has {flat.size} bytes, expected step {step} x height {height} "
+            f"= {step * height}"
+        )
+    rows = flat[: step * height].reshape(height, step)[:, :row_bytes]
+    shape = (height, width, layout.channels) if layout.channels > 1 else (height, width)
+    image = rows.view(dtype).reshape(shape)
+    if not dtype.isnative:
+        image = image.astype(dtype.newbyteorder("="))
+    return image
+
+
+def encode_image(array: np.ndarray, encoding: str) -> tuple[int, bytes]:
+    """(H, W) or (H, W, C) array -> (step, data): tightly packed rows, little-endian (is_bigendian = 0).
+
+    The array must already have the encoding's dtype and channel count (32FC1 accepts any float
+    array and stores float32); nothing is scaled or reordered.
+    """
+    name, layout = _layout(encoding)
+    array = np.asarray(array)
+    if layout.dtype == "f4" and np.issubdtype(array.dtype, np.floating):
+        array = array.astype(np.float32, copy=False)
+    if array.ndim == 3 and array.shape[2] == 1 and layout.channels == 1:
+        array = array[:, :, 0]
+    expected_ndim = 2 if layout.channels == 1 else 3
+    if array.ndim != expected_ndim or (expected_ndim == 3 and array.shape[2] != layout.channels):
+        shape = "(H, W)" if layout.channels == 1 else f"(H, W, {layout.channels})"
+        raise ImageEncodingError(f"{name} needs a {shape} array, got shape {array.shape}")
+    if _kind(array.dtype) != layout.dtype:
+        raise ImageEncodingError(f"{name} needs dtype {np.dtype(layout.dtype)}, got {array.dtype}")
+    if array.shape[0] == 0 or array.shape[1] == 0:
+        raise ImageEncodingError(f"{name} image has zero size: shape {array.shape}")
+    little = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+    return array.shape[1] * layout.channels * array.dtype.itemsize, little.tobytes()
+
+
+def to_rgb8(array: np.ndarray, encoding: str) -> np.ndarray:
+    """A decoded image -> (H, W, 3) uint8 RGB, a new array.
+
+    Grey is replicated to three channels, 16-bit grey is scaled to 8 bit by ``>> 8``, alpha is
+    dropped, BGR is swapped. 8UC3 is taken as BGR (what OpenCV produces). 32FC1 has no defined
+    intensity range and is rejected.
+    """
+    name, layout = _layout(encoding)
+    array = np.asarray(array)
+    if name == "32FC1":
+        raise ImageEncodingError("32FC1 has no defined intensity range; cannot convert it to rgb8")
+    if layout.channels == 1 and array.ndim == 3 and array.shape[2] == 1:
+        array = array[:, :, 0]
+    expected = 2 if layout.channels == 1 else 3
+    if array.ndim != expected or (expected == 3 and array.shape[2] != layout.channels):
+        raise ImageEncodingError(
+            f"{name} image must have {layout.channels} channel(s), got shape {array.shape}"
+        )
+    if _kind(array.dtype) != layout.dtype:
+        raise ImageEncodingError(f"{name} image must be {np.dtype(layout.dtype)}, got {array.dtype}")
+    if layout.channels == 1:
+        grey = (array >> 8).astype(np.uint8) if array.dtype.itemsize == 2 else array
+        return np.repeat(grey[:, :, None], 3, axis=2)
+    if name in ("bgr8", "bgra8", "8UC3"):
+        return array[:, :, 2::-1].copy()
+    return array[:, :, :3].copy()
+
+
+def decode_image_message(msg: Any) -> np.ndarray:
+    """``decode_image`` on the fields of a sensor_msgs/Image-like object (rclpy or rosbags)."""
+    return decode_image(msg.height, msg.width, msg.encoding, msg.step, msg.data, bool(msg.is_bigendian))
+
+
+def image_message_to_rgb8(msg: Any) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from a sensor_msgs/Image-like object."""
+    return to_rgb8(decode_image_message(msg), msg.encoding)

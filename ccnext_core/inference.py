@@ -1,0 +1,165 @@
+"""Disparity backends behind one interface: images of any size in, disparity px at image size out.
+
+`CCNeXtBackend` wraps a loaded CCNeXt network: it resizes the pair to the network input size with a
+plain (non aspect-preserving) resize, runs the network, converts the full-resolution sigmoid to
+disparity at the network width with the model's training convention, and resizes the disparity
+back to the image size. Because the resize is plain, a disparity of d px at network width w is
+d * W / w px at image width W (ccnext_core.geometry.resize_disparity applies that factor); rows
+need no factor since disparity is horizontal. Plain resize keeps every network pixel on image
+content (no padding the network never saw in training) at the cost of a small aspect change
+for sizes like KITTI's 1242x375 -> 640x192.
+
+`make_backend(BackendConfig)` builds either backend; the classical `SgbmMatcher` lives in sgbm.py.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .errors import CCNeXtError, ModelInputError
+from .sgbm import SgbmConfig, SgbmMatcher
+
+BACKENDS = ("ccnext", "sgbm")
+DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("fp32", "bf16", "fp16")
+
+
+class BackendError(CCNeXtError, ValueError):
+    """A backend cannot be built as configured (device, precision, input size)."""
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Which backend to build and how.
+
+    name: "ccnext" or "sgbm". weights: checkpoint file or release directory (ccnext).
+    device: "auto" | "cpu" | "cuda". precision: "fp32" | "bf16" | "fp16" (fp16 on CUDA only).
+    input_width, input_height: network input size px, positive multiples of 32.
+    num_threads: CPU threads for torch / OpenCV, 0 leaves the library default.
+    """
+
+    name: str = "sgbm"
+    weights: str = ""
+    device: str = "auto"
+    precision: str = "fp32"
+    input_width: int = 640
+    input_height: int = 192
+    num_threads: int = 0
+    sgbm: SgbmConfig = field(default_factory=SgbmConfig)
+
+
+def resolve_device(device: str) -> str:
+    """"auto" -> "cuda" when available else "cpu"; raises BackendError for unknown or absent devices."""
+    import torch
+
+    if device not in DEVICES:
+        raise BackendError(f"device must be one of {', '.join(DEVICES)}, got {device!r}")
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise BackendError("device 'cuda' was requested but torch sees no CUDA device")
+    return device
+
+
+def _resize_rgb(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    # INTER_AREA averages when shrinking (no aliasing on textured scenes); bilinear when enlarging.
+    if (image.shape[1], image.shape[0]) == (width, height):
+        return image
+    shrinking = width < image.shape[1] or height < image.shape[0]
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
+
+
+class CCNeXtBackend:
+    """CCNeXt network as a disparity backend.
+
+    model: a CCNeXt in eval mode with a `convention` attribute (ccnext_core.convention.DisparityConvention);
+    model(left, right) with (B,3,h,w) float in [0,1] returns {0: sigma_0 (B,1,h,w), ...}.
+    input_width, input_height: network size px (multiples of 32). device: "cpu" | "cuda" | "auto".
+    precision: "fp32" | "bf16" (autocast) | "fp16" (autocast, CUDA only).
+    """
+
+    name = "ccnext"
+    # Smallest disparity step reported in stereo_msgs/DisparityImage: the output is continuous,
+    # so this is the KITTI disparity-PNG quantum, a harmless positive value for consumers dividing by it.
+    delta_d = 1.0 / 256.0
+
+    def __init__(self, model: Any, input_width: int = 640, input_height: int = 192, device: str = "auto",
+                 precision: str = "fp32") -> None:
+        import torch
+
+        for name, value in (("input_width", input_width), ("input_height", input_height)):
+            if int(value) <= 0 or int(value) % 32:
+                raise BackendError(f"{name} must be a positive multiple of 32, got {value}")
+        if precision not in PRECISIONS:
+            raise BackendError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        self.device = resolve_device(device)
+        if precision == "fp16" and self.device != "cuda":
+            raise BackendError("precision fp16 needs a CUDA device; use bf16 or fp32 on the CPU")
+        if not hasattr(model, "convention"):
+            raise BackendError("the model has no `convention` attribute (load it with ccnext_core.checkpoint)")
+        self.input_width, self.input_height = int(input_width), int(input_height)
+        self.precision = precision
+        self.model = model.to(self.device).eval()
+        self._torch = torch
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        torch = self._torch
+        if self.precision == "fp32":
+            return contextlib.nullcontext()
+        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
+        return torch.autocast(device_type=self.device, dtype=dtype)
+
+    def _to_tensor(self, image: np.ndarray) -> Any:
+        torch = self._torch
+        small = _resize_rgb(image, self.input_width, self.input_height)
+        tensor = torch.from_numpy(np.ascontiguousarray(small)).permute(2, 0, 1)[None]
+        return tensor.to(self.device, non_blocking=True).float().div_(255.0)
+
+    def compute(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB pair -> (H, W) float32 disparity px of the left view at (H, W), > 0."""
+        from .convention import sigmoid_to_disparity
+        from .geometry import resize_disparity
+
+        for side, image in (("left", left), ("right", right)):
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                raise ModelInputError(f"{side} image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+        if left.shape != right.shape:
+            raise ModelInputError(f"left and right images differ in size: {left.shape} vs {right.shape}")
+        torch = self._torch
+        with torch.inference_mode():
+            left_t, right_t = self._to_tensor(left), self._to_tensor(right)
+            with self._autocast():
+                sigma = self.model(left_t, right_t)[0]
+            disparity = sigmoid_to_disparity(sigma.float(), self.input_width, self.model.convention)
+            small = disparity[0, 0].cpu().numpy().astype(np.float32)
+        return resize_disparity(small, left.shape[1], left.shape[0])
+
+
+def set_num_threads(num_threads: int) -> None:
+    """CPU threads for torch and OpenCV; 0 leaves both at their defaults."""
+    if num_threads > 0:
+        cv2.setNumThreads(int(num_threads))
+        import torch
+
+        torch.set_num_threads(int(num_threads))
+
+
+def make_backend(config: BackendConfig) -> CCNeXtBackend | SgbmMatcher:
+    """Build the configured backend; raises BackendError or CheckpointError (bad weights)."""
+    if config.name not in BACKENDS:
+        raise BackendError(f"backend must be one of {', '.join(BACKENDS)}, got {config.name!r}")
+    set_num_threads(config.num_threads)
+    if config.name == "sgbm":
+        return SgbmMatcher(config.sgbm)
+    if not config.weights:
+        raise BackendError("backend ccnext needs weights (a checkpoint file or the authors' release directory)")
+    from .checkpoint import load_model
+
+    device = resolve_device(config.device)
+    model = load_model(config.weights, device=device)
+    return CCNeXtBackend(model, config.input_width, config.input_height, device, config.precision)

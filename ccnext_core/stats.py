@@ -1,0 +1,98 @@
+"""The paper's statistics over per-image results: medians, Shapiro-Wilk normality, and a paired
+Wilcoxon signed-rank comparison of two methods with Bonferroni correction (scipy)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+IMAGE_COLUMN = "image"
+
+
+def read_results(path: str | Path) -> dict[str, dict[str, float]]:
+    """Per-image metrics CSV (column ``image`` + numeric metric columns) -> {image: {metric: value}}."""
+    try:
+        with open(path, newline="") as handle:
+            rows = list(csv.DictReader(handle))
+    except OSError as err:
+        raise ValueError(f"cannot read results file {path}: {err.strerror}") from err
+    if not rows or IMAGE_COLUMN not in rows[0]:
+        raise ValueError(f"{path} has no '{IMAGE_COLUMN}' column or no rows")
+    results = {}
+    for row in rows:
+        values = {}
+        for key, text in row.items():
+            if key == IMAGE_COLUMN:
+                continue
+            try:
+                values[key] = float(text)
+            except (TypeError, ValueError):
+                continue
+        results[row[IMAGE_COLUMN]] = values
+    return results
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One metric of two methods on the same images."""
+
+    metric: str
+    n: int
+    median_a: float
+    median_b: float
+    shapiro_p_a: float
+    shapiro_p_b: float
+    wilcoxon_p: float
+    corrected_p: float          # Bonferroni: wilcoxon_p x number of metrics compared, at most 1
+    significant: bool           # corrected_p < alpha
+
+
+def _shapiro(values: np.ndarray) -> float:
+    return float(stats.shapiro(values).pvalue) if values.size >= 3 else float("nan")
+
+
+def compare(
+    a: dict[str, dict[str, float]],
+    b: dict[str, dict[str, float]],
+    metrics: list[str] | None = None,
+    alpha: float = 0.05,
+) -> list[Comparison]:
+    """Paired comparison of two result sets on the images they share, one row per metric."""
+    images = sorted(set(a) & set(b))
+    if len(images) < 2:
+        raise ValueError(f"the two result files share {len(images)} image(s); need at least 2")
+    if metrics is None:
+        metrics = [m for m in a[images[0]] if m in b[images[0]]]
+    rows = []
+    for metric in metrics:
+        pairs = np.array([(a[i].get(metric, math.nan), b[i].get(metric, math.nan)) for i in images])
+        pairs = pairs[np.isfinite(pairs).all(axis=1)]
+        if len(pairs) < 2:
+            continue
+        diff = pairs[:, 0] - pairs[:, 1]
+        p = float(stats.wilcoxon(pairs[:, 0], pairs[:, 1]).pvalue) if np.any(diff != 0) else 1.0
+        rows.append((metric, pairs, p))
+    comparisons = []
+    for metric, pairs, p in rows:
+        corrected = min(1.0, p * len(rows))
+        comparisons.append(Comparison(
+            metric, len(pairs), float(np.median(pairs[:, 0])), float(np.median(pairs[:, 1])),
+            _shapiro(pairs[:, 0]), _shapiro(pairs[:, 1]), p, corrected, corrected < alpha))
+    return comparisons
+
+
+def format_comparison(comparisons: list[Comparison], name_a: str = "A", name_b: str = "B") -> str:
+    """A fixed-width table of :func:`compare` results."""
+    lines = [f"{'metric':<10} {'n':>5} {'median ' + name_a:>14} {'median ' + name_b:>14} "
+             f"{'shapiro A':>10} {'shapiro B':>10} {'wilcoxon':>10} {'bonferroni':>10}"]
+    for c in comparisons:
+        mark = " *" if c.significant else ""
+        lines.append(f"{c.metric:<10} {c.n:>5} {c.median_a:>14.4f} {c.median_b:>14.4f} "
+                     f"{c.shapiro_p_a:>10.3g} {c.shapiro_p_b:>10.3g} {c.wilcoxon_p:>10.3g} "
+                     f"{c.corrected_p:>10.3g}{mark}")
+    return "\n".join(lines)

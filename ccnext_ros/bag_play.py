@@ -1,0 +1,126 @@
+"""`ccnext-bag play`: publish a bag's messages with their recorded timing, like `ros2 bag play`.
+
+Messages go out serialized (no deserialization) in log-time order; the gap between two messages
+is their log-time gap divided by ``rate``. Publishers are reliable + volatile: a best-effort
+subscriber (depth_node's sensor-data default) accepts a reliable publisher and a reliable one
+(a recorder) gets every message, whereas a best-effort publisher would match only best-effort
+subscribers. ``clock`` publishes /clock (bag time) before every message and at 40 Hz in between,
+for nodes running with use_sim_time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ccnext_core.bagio import BagReader
+from ccnext_core.errors import BagError
+
+from .bag_process import message_class
+
+PUBLISH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+_CLOCK_PERIOD_S = 0.025
+
+
+@dataclass(frozen=True)
+class PlayOptions:
+    rate: float = 1.0
+    loop: bool = False
+    topics: tuple[str, ...] = ()               # empty: all
+    remaps: tuple[tuple[str, str], ...] = ()   # (from, to)
+    clock: bool = False
+    start_offset_s: float = 0.0
+    wait_for_subscribers_s: float = 0.0        # > 0: wait up to this long for every topic to be subscribed
+
+
+def parse_remap(text: str) -> tuple[str, str]:
+    """``FROM:=TO`` -> (FROM, TO); raises ValueError."""
+    source, sep, target = text.partition(":=")
+    if not sep or not source or not target:
+        raise ValueError(f"remap must look like FROM:=TO, got {text!r}")
+    return source, target
+
+
+def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | None = None) -> int:
+    """Publish the bag (once, or until interrupted with ``loop``); returns messages published.
+
+    Needs an initialised rclpy ``context`` (default: the global one). Raises BagError for a
+    missing bag / topic; a damaged bag is played up to the damage, then BagError is raised.
+    """
+    if not options.rate > 0:
+        raise ValueError(f"--rate must be > 0, got {options.rate}")
+    with BagReader(bag_path) as reader:
+        if options.topics:
+            missing = [t for t in options.topics if reader.topic_type(t) is None]
+            if missing:
+                raise BagError(f"{bag_path}: topic {', '.join(missing)} not in the bag; bag topics: "
+                               f"{', '.join(t.topic for t in reader.topics)}")
+        infos = [t for t in reader.topics if not options.topics or t.topic in options.topics]
+        remap = dict(options.remaps)
+        unknown = [source for source in remap if reader.topic_type(source) is None]
+        if unknown:
+            raise BagError(f"{bag_path}: remapped topic {', '.join(unknown)} not in the bag")
+        node = Node("ccnext_bag_player", context=context, start_parameter_services=False)
+        try:
+            publishers = {t.topic: node.create_publisher(message_class(t.msgtype), remap.get(t.topic, t.topic),
+                                                         PUBLISH_QOS) for t in infos}
+            clock_pub = None
+            if options.clock:
+                from rosgraph_msgs.msg import Clock
+
+                clock_pub = node.create_publisher(Clock, "/clock", 10)
+            if options.wait_for_subscribers_s > 0:
+                _wait_for_subscribers(node, publishers, options.wait_for_subscribers_s)
+            published = 0
+            while True:
+                published += _play_once(reader, node, publishers, clock_pub, options)
+                if not options.loop or not rclpy.ok(context=context):
+                    return published
+        finally:
+            node.destroy_node()
+
+
+def _wait_for_subscribers(node: Node, publishers: dict, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if all(p.get_subscription_count() > 0 for p in publishers.values()):
+            return
+        time.sleep(0.05)
+    lonely = [p.topic_name for p in publishers.values() if p.get_subscription_count() == 0]
+    node.get_logger().warning(f"no subscriber after {timeout_s:.1f} s on: {', '.join(lonely)}; playing anyway")
+
+
+def _publish_clock(clock_pub, bag_time_ns: int) -> None:
+    from rosgraph_msgs.msg import Clock
+
+    msg = Clock()
+    msg.clock.sec, msg.clock.nanosec = divmod(int(bag_time_ns), 1_000_000_000)
+    clock_pub.publish(msg)
+
+
+def _play_once(reader: BagReader, node: Node, publishers: dict, clock_pub, options: PlayOptions) -> int:
+    first = reader.start_ns + round(options.start_offset_s * 1e9)
+    wall_start = time.monotonic()
+    published = 0
+    for message in reader.messages(list(publishers)):
+        if message.log_time_ns < first:
+            continue
+        target = wall_start + (message.log_time_ns - first) / 1e9 / options.rate
+        while True:
+            remaining = target - time.monotonic()
+            if remaining <= 0:
+                break
+            if clock_pub is not None:
+                elapsed_bag_ns = (time.monotonic() - wall_start) * options.rate * 1e9
+                _publish_clock(clock_pub, first + round(elapsed_bag_ns))
+            time.sleep(min(remaining, _CLOCK_PERIOD_S))
+        if clock_pub is not None:
+            _publish_clock(clock_pub, message.log_time_ns)
+        publishers[message.topic].publish(message.data)
+        published += 1
+    return published

@@ -1,0 +1,101 @@
+"""`ccnext-bag record`: live topics -> a rosbag2 MCAP bag, like `ros2 bag record`.
+
+Each topic is subscribed (serialized, no deserialization) as soon as it is discovered, with a
+QoS matching its publishers: reliable when every publisher offers reliable (so nothing is lost),
+best-effort otherwise (a reliable subscription would not match a best-effort publisher). Log time
+is the receive time on the system clock. Recording stops on SIGINT/SIGTERM, after ``duration_s``
+or ``max_messages``; the bag is closed (MCAP summary + metadata.yaml written) in every case.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ccnext_core.bagio import BagWriter
+
+from .bag_process import message_class
+
+_DISCOVERY_PERIOD_S = 0.1
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    duration_s: float = 0.0      # 0: until interrupted
+    max_messages: int = 0        # 0: unlimited
+    compress: bool = True
+
+
+def _subscription_qos(node: Node, topic: str) -> QoSProfile:
+    infos = node.get_publishers_info_by_topic(topic)
+    reliable = bool(infos) and all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, durability=DurabilityPolicy.VOLATILE,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
+
+
+def record(out: str | Path, topics: list[str], options: RecordOptions,
+           context: rclpy.context.Context | None = None) -> dict[str, int]:
+    """Record ``topics`` into the new bag ``out``; returns messages recorded per topic.
+
+    Needs an initialised rclpy ``context`` (default: the global one). Raises BagError when the
+    output cannot be created.
+    """
+    stop = {"requested": False}
+    previous = {}
+
+    def request_stop(signum: int, frame: object) -> None:
+        stop["requested"] = True
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, request_stop)
+    counts = dict.fromkeys(topics, 0)
+    node = Node("ccnext_bag_recorder", context=context, start_parameter_services=False)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    writer = BagWriter(out, compress=options.compress)
+    subscriptions = {}
+    total = {"n": 0}
+    try:
+        def make_callback(topic: str):
+            def on_message(data: bytes) -> None:
+                if stop["requested"]:
+                    return
+                writer.write(topic, time.time_ns(), data)
+                counts[topic] += 1
+                total["n"] += 1
+                if options.max_messages and total["n"] >= options.max_messages:
+                    stop["requested"] = True
+            return on_message
+
+        start = time.monotonic()
+        next_discovery = 0.0
+        while not stop["requested"] and rclpy.ok(context=context):
+            now = time.monotonic()
+            if options.duration_s and now - start >= options.duration_s:
+                break
+            if len(subscriptions) < len(topics) and now >= next_discovery:
+                next_discovery = now + _DISCOVERY_PERIOD_S
+                known = dict(node.get_topic_names_and_types())
+                for topic in topics:
+                    if topic in subscriptions or topic not in known or not known[topic]:
+                        continue
+                    msgtype = known[topic][0]
+                    writer.add_topic(topic, msgtype)
+                    subscriptions[topic] = node.create_subscription(
+                        message_class(msgtype), topic, make_callback(topic), _subscription_qos(node, topic),
+                        raw=True)
+                    node.get_logger().info(f"recording {topic} ({msgtype})")
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        writer.close()
+        executor.shutdown()
+        node.destroy_node()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return counts

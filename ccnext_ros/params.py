@@ -1,0 +1,292 @@
+"""Every depth_node parameter, defined once: declared on the rclpy node and read from YAML files.
+
+`PARAMETERS` is the single table (name, default, description, range or choices). The node
+declares it with ParameterDescriptors (`declare_parameters`); offline tools read the same names
+from a ROS 2 params file (`load_params_file`). Both paths end in `build_config`, which validates
+everything at once and returns the frozen `DepthNodeConfig` or raises `ParameterError` with one
+line naming the parameter and the problem.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ccnext_core.inference import BackendConfig
+from ccnext_core.sgbm import SgbmConfig
+
+_SGBM_DEFAULTS = SgbmConfig()
+
+
+class ParameterError(ValueError):
+    """A node parameter (or params file) is unusable; the message is one line for the user."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: its type is the type of `default` (bool, int, float or str)."""
+
+    name: str
+    default: bool | int | float | str
+    description: str
+    choices: tuple[str, ...] = ()
+    min: float | None = None          # inclusive
+    max: float | None = None          # inclusive
+    multiple_of: int = 1              # ints only
+
+    @property
+    def type(self) -> type:
+        return type(self.default)
+
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    # backend
+    ParamSpec("backend", "auto", "disparity backend: ccnext (network, needs weights), sgbm (OpenCV "
+              "StereoSGBM) or auto (ccnext when weights is set, else sgbm)", choices=("auto", "ccnext", "sgbm")),
+    ParamSpec("weights", "", "CCNeXt weights: a project checkpoint file or a directory with the authors' "
+              "release files (encoder.pth + decoder_reduced.pt / decoder.pth)"),
+    ParamSpec("device", "auto", "torch device for ccnext: cpu, cuda or auto (cuda when available)",
+              choices=("auto", "cpu", "cuda")),
+    ParamSpec("precision", "fp32", "ccnext arithmetic: fp32, bf16 (autocast, CPU or CUDA) or fp16 (CUDA only)",
+              choices=("fp32", "bf16", "fp16")),
+    ParamSpec("input_width", 640, "network input width px (images are resized to it; multiple of 32)",
+              min=32, max=4096, multiple_of=32),
+    ParamSpec("input_height", 192, "network input height px (images are resized to it; multiple of 32)",
+              min=32, max=4096, multiple_of=32),
+    ParamSpec("num_threads", 0, "CPU threads for torch / OpenCV; 0 leaves the library default", min=0, max=256),
+    # pairing
+    ParamSpec("approximate_sync", False, "pair left/right images by nearest stamp within sync_slop instead "
+              "of exactly equal stamps"),
+    ParamSpec("sync_slop", 0.02, "approximate sync: largest left/right stamp difference in seconds",
+              min=0.0, max=10.0),
+    ParamSpec("queue_size", 5, "images kept per camera while waiting for the other camera", min=1, max=1000),
+    # depth
+    ParamSpec("min_depth", 0.1, "depths below this (metres) are published as invalid", min=1e-6, max=1e6),
+    ParamSpec("max_depth", 100.0, "depths above this (metres) are published as invalid", min=1e-6, max=1e6),
+    ParamSpec("baseline", 0.0, "stereo baseline in metres; 0 computes it from the camera_info P matrices",
+              min=0.0, max=1e3),
+    ParamSpec("depth_encoding", "32FC1", "depth image encoding: 32FC1 metres, NaN invalid (REP 118) or "
+              "16UC1 millimetres, 0 invalid", choices=("32FC1", "16UC1")),
+    ParamSpec("publish_colour_cloud", True, "add the packed rgb field (left image colours) to points2"),
+    ParamSpec("point_stride", 1, "points2 keeps every point_stride-th pixel in each direction", min=1, max=64),
+    # QoS and status
+    ParamSpec("image_qos_reliability", "best_effort", "reliability of the image and camera_info "
+              "subscriptions: best_effort (sensor data, accepts every publisher) or reliable",
+              choices=("best_effort", "reliable")),
+    ParamSpec("image_qos_depth", 5, "history depth of the image and camera_info subscriptions", min=1, max=1000),
+    ParamSpec("status_period_s", 5.0, "seconds between status lines; 0 turns them off", min=0.0, max=3600.0),
+    ParamSpec("warning_throttle_s", 5.0, "a repeated input warning is logged at most once per this many seconds",
+              min=0.0, max=3600.0),
+    # sgbm (stereo_image_proc names)
+    ParamSpec("min_disparity", int(_SGBM_DEFAULTS.min_disparity), "sgbm: smallest disparity searched, px",
+              min=-2048, max=2048),
+    ParamSpec("disparity_range", int(_SGBM_DEFAULTS.disparity_range), "sgbm: number of disparities "
+              "searched, px (multiple of 16)", min=16, max=2048, multiple_of=16),
+    ParamSpec("correlation_window_size", int(_SGBM_DEFAULTS.correlation_window_size),
+              "sgbm: matching block size, px (odd)", min=1, max=255),
+    ParamSpec("uniqueness_ratio", float(_SGBM_DEFAULTS.uniqueness_ratio),
+              "sgbm: margin in % by which the best cost must beat the second best", min=0.0, max=100.0),
+    ParamSpec("speckle_size", int(_SGBM_DEFAULTS.speckle_size),
+              "sgbm: largest disparity blob treated as speckle and removed, px; 0 off", min=0, max=100000),
+    ParamSpec("speckle_range", int(_SGBM_DEFAULTS.speckle_range),
+              "sgbm: largest disparity variation within one connected blob, px", min=0, max=1000),
+    ParamSpec("disp12_max_diff", int(_SGBM_DEFAULTS.disp12_max_diff),
+              "sgbm: largest left-right check difference, px; 0 turns the check off", min=0, max=1000),
+    ParamSpec("P1", float(_SGBM_DEFAULTS.p1), "sgbm: penalty for a disparity change of 1 between neighbours",
+              min=0.0, max=1e8),
+    ParamSpec("P2", float(_SGBM_DEFAULTS.p2), "sgbm: penalty for larger disparity changes (>= P1)",
+              min=0.0, max=1e8),
+    ParamSpec("full_dp", bool(_SGBM_DEFAULTS.full_dp), "sgbm: full 8-direction dynamic programming (slower)"),
+    ParamSpec("prefilter_cap", int(_SGBM_DEFAULTS.prefilter_cap), "sgbm: clip of the prefiltered image "
+              "derivatives", min=1, max=63),
+)
+
+SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
+# Names the ROS tooling itself puts into params files; accepted and ignored.
+_ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
+_SGBM_FIELDS = {"min_disparity": "min_disparity", "disparity_range": "disparity_range",
+                "correlation_window_size": "correlation_window_size", "uniqueness_ratio": "uniqueness_ratio",
+                "speckle_size": "speckle_size", "speckle_range": "speckle_range",
+                "disp12_max_diff": "disp12_max_diff", "P1": "p1", "P2": "p2", "full_dp": "full_dp",
+                "prefilter_cap": "prefilter_cap"}
+
+
+@dataclass(frozen=True)
+class DepthNodeConfig:
+    """Validated node configuration; `backend` is what ccnext_core.inference.make_backend takes."""
+
+    backend: BackendConfig
+    backend_auto_selected: bool = False   # backend was "auto" and resolved to sgbm: tell how to load weights
+    approximate_sync: bool = False
+    sync_slop: float = 0.02
+    queue_size: int = 5
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    baseline: float = 0.0
+    depth_encoding: str = "32FC1"
+    publish_colour_cloud: bool = True
+    point_stride: int = 1
+    image_qos_reliability: str = "best_effort"
+    image_qos_depth: int = 5
+    status_period_s: float = 5.0
+    warning_throttle_s: float = 5.0
+    values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
+
+
+def default_values() -> dict[str, Any]:
+    """{name: default} of every parameter."""
+    return {spec.name: spec.default for spec in PARAMETERS}
+
+
+def _check_value(spec: ParamSpec, value: Any) -> Any:
+    """Type, choice and range check of one value; returns it unchanged or raises ParameterError."""
+    expected = spec.type
+    # bool is an int subclass in Python, and an int is not a double for ROS: both stay errors here.
+    if type(value) is not expected:
+        hint = f" (write {float(value)!r})" if expected is float and type(value) is int else ""
+        raise ParameterError(f"parameter '{spec.name}' must be {expected.__name__}, got "
+                             f"{type(value).__name__} {value!r}{hint}")
+    if spec.choices and value not in spec.choices:
+        raise ParameterError(f"parameter '{spec.name}' must be one of {', '.join(spec.choices)}; got {value!r}")
+    if expected is float and not math.isfinite(value):
+        raise ParameterError(f"parameter '{spec.name}' must be finite, got {value!r}")
+    if spec.min is not None and value < spec.min or spec.max is not None and value > spec.max:
+        raise ParameterError(f"parameter '{spec.name}' = {value!r} is outside [{spec.min}, {spec.max}]")
+    if expected is int and spec.multiple_of > 1 and value % spec.multiple_of:
+        raise ParameterError(f"parameter '{spec.name}' = {value} must be a positive multiple of {spec.multiple_of}")
+    return value
+
+
+def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
+    """Validate `values` (missing names take their defaults) -> DepthNodeConfig; raises ParameterError."""
+    unknown = sorted(set(values) - set(SPECS) - set(_ROS_OWN))
+    if unknown:
+        raise ParameterError(f"unknown parameter(s): {', '.join(unknown)}")
+    v = default_values()
+    for name, value in values.items():
+        if name in SPECS:
+            v[name] = _check_value(SPECS[name], value)
+
+    backend = v["backend"]
+    weights = v["weights"].strip()
+    auto = backend == "auto"
+    if auto:
+        backend = "ccnext" if weights else "sgbm"
+    if backend == "ccnext":
+        if not weights:
+            raise ParameterError("backend 'ccnext' needs the 'weights' parameter (a checkpoint file or the "
+                                 "directory of the authors' release files)")
+        if not Path(weights).expanduser().exists():
+            raise ParameterError(f"parameter 'weights': {weights} does not exist")
+        if v["precision"] == "fp16" and v["device"] == "cpu":
+            raise ParameterError("precision fp16 needs device cuda; use bf16 or fp32 on the CPU")
+    if v["min_depth"] >= v["max_depth"]:
+        raise ParameterError(f"min_depth ({v['min_depth']}) must be < max_depth ({v['max_depth']})")
+    if v["correlation_window_size"] % 2 == 0:
+        raise ParameterError(f"parameter 'correlation_window_size' must be odd, got {v['correlation_window_size']}")
+    if v["P2"] < v["P1"]:
+        raise ParameterError(f"sgbm needs P2 >= P1, got P1={v['P1']} P2={v['P2']}")
+
+    try:
+        sgbm = SgbmConfig(**{field_name: v[param] for param, field_name in _SGBM_FIELDS.items()})
+    except (TypeError, ValueError) as err:
+        raise ParameterError(f"sgbm parameters: {err}") from err
+    backend_config = BackendConfig(
+        name=backend, weights=str(Path(weights).expanduser()) if weights else "", device=v["device"],
+        precision=v["precision"], input_width=v["input_width"], input_height=v["input_height"],
+        num_threads=v["num_threads"], sgbm=sgbm)
+    return DepthNodeConfig(
+        backend=backend_config, backend_auto_selected=auto and backend == "sgbm",
+        approximate_sync=v["approximate_sync"], sync_slop=v["sync_slop"], queue_size=v["queue_size"],
+        min_depth=v["min_depth"], max_depth=v["max_depth"], baseline=v["baseline"],
+        depth_encoding=v["depth_encoding"], publish_colour_cloud=v["publish_colour_cloud"],
+        point_stride=v["point_stride"], image_qos_reliability=v["image_qos_reliability"],
+        image_qos_depth=v["image_qos_depth"], status_period_s=v["status_period_s"],
+        warning_throttle_s=v["warning_throttle_s"], values=dict(v))
+
+
+def _node_sections(document: Mapping[str, Any], node_name: str) -> list[Mapping[str, Any]]:
+    """The ros__parameters blocks of a params file that apply to `node_name`, wildcards first."""
+    wildcard, specific = [], []
+    for key, section in document.items():
+        if not isinstance(section, Mapping) or "ros__parameters" not in section:
+            continue
+        name = str(key).strip("/")
+        block = section["ros__parameters"] or {}
+        if not isinstance(block, Mapping):
+            raise ParameterError(f"'{key}: ros__parameters' must be a mapping")
+        if name in ("**", "*"):
+            wildcard.append(block)
+        elif name == node_name or name.split("/")[-1] == node_name:
+            specific.append(block)
+    return wildcard + specific
+
+
+def _flatten(block: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    # Nested mappings are ROS's dotted names (`a: {b: 1}` is parameter a.b).
+    flat = {}
+    for key, value in block.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping) and name not in _ROS_OWN:
+            flat.update(_flatten(value, f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNodeConfig:
+    """Read a ROS 2 params file (`depth_node:` / `/**:` -> `ros__parameters:`) -> DepthNodeConfig.
+
+    Later sections override earlier ones, node-specific ones override wildcards, as with
+    `--ros-args --params-file`. Raises ParameterError (missing file, bad YAML, bad values).
+    """
+    path = Path(path)
+    try:
+        document = yaml.safe_load(path.read_text())
+    except OSError as err:
+        raise ParameterError(f"cannot read params file {path}: {err.strerror}") from err
+    except yaml.YAMLError as err:
+        raise ParameterError(f"params file {path} is not valid YAML: {err}".replace("\n", " ")) from err
+    if not isinstance(document, Mapping):
+        raise ParameterError(f"params file {path} must hold a mapping of node names")
+    sections = _node_sections(document, node_name)
+    if not sections:
+        raise ParameterError(f"params file {path} has no '{node_name}:' or '/**:' section with ros__parameters")
+    values: dict[str, Any] = {}
+    for block in sections:
+        values.update(_flatten(block))
+    try:
+        return build_config(values)
+    except ParameterError as err:
+        raise ParameterError(f"{path}: {err}") from err
+
+
+def declare_parameters(node) -> DepthNodeConfig:
+    """Declare every parameter on the rclpy `node` (descriptions, ranges) and build the config.
+
+    Raises ParameterError for any value rclpy or build_config rejects.
+    """
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+    from rclpy.exceptions import ParameterException
+
+    values = {}
+    for spec in PARAMETERS:
+        descriptor = ParameterDescriptor(description=spec.description, read_only=True)
+        if spec.choices:
+            descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
+        if spec.type is float and spec.min is not None:
+            descriptor.floating_point_range = [FloatingPointRange(
+                from_value=float(spec.min), to_value=float(spec.max), step=0.0)]
+        elif spec.type is int and spec.min is not None:
+            step = spec.multiple_of if spec.multiple_of > 1 else 0
+            descriptor.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=step)]
+        try:
+            values[spec.name] = node.declare_parameter(spec.name, spec.default, descriptor).value
+        except ParameterException as err:
+            raise ParameterError(f"parameter '{spec.name}': {err}") from err
+    return build_config(values)

@@ -1,0 +1,43 @@
+# depth_node defaults (the same values the node declares; test_params checks they agree).
+#   ros2 run ccnext_ros depth_node --ros-args --params-file config/depth_node.yaml
+# Topics (remap with -r): left/image_rect, right/image_rect, left/camera_info, right/camera_info
+# in; depth, depth/camera_info, disparity, points2 out.
+depth_node:
+  ros__parameters:
+    # Backend: auto runs ccnext when weights is set (a project checkpoint or the directory of the
+    # authors' release files), else the classical sgbm.
+    backend: auto
+    weights: ""
+    device: auto            # cpu | cuda | auto
+    precision: fp32         # fp32 | bf16 | fp16 (cuda only)
+    input_width: 640        # network input size, multiples of 32
+    input_height: 192
+    num_threads: 0          # 0: library default
+    # Pairing: exact stamps by default.
+    approximate_sync: false
+    sync_slop: 0.02         # seconds
+    queue_size: 5
+    # Depth: NaN (32FC1) / 0 (16UC1) outside [min_depth, max_depth] metres.
+    min_depth: 0.1
+    max_depth: 100.0
+    baseline: 0.0           # metres; 0 = from the camera_info P matrices
+    depth_encoding: 32FC1   # 32FC1 metres | 16UC1 millimetres
+    publish_colour_cloud: true
+    point_stride: 1
+    # Input QoS: best_effort (sensor data) also connects to reliable publishers.
+    image_qos_reliability: best_effort
+    image_qos_depth: 5
+    status_period_s: 5.0    # 0 = no status line
+    warning_throttle_s: 5.0
+    # sgbm, stereo_image_proc names and defaults.
+    min_disparity: 0
+    disparity_range: 64
+    correlation_window_size: 15
+    uniqueness_ratio: 15.0
+    speckle_size: 100
+    speckle_range: 4
+    disp12_max_diff: 0
+    P1: 200.0
+    P2: 400.0
+    full_dp: false
+    prefilter_cap: 31

@@ -1,0 +1,167 @@
+"""depth_node parameters: one table, validation, params files, declaration on a node, CLI errors."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from ccnext_ros.params import (
+    PARAMETERS,
+    SPECS,
+    ParameterError,
+    build_config,
+    declare_parameters,
+    default_values,
+    load_params_file,
+)
+
+CONFIG = Path(__file__).resolve().parents[1] / "config"
+
+
+def test_defaults_pick_sgbm_and_say_so():
+    config = build_config({})
+    assert config.backend.name == "sgbm" and config.backend_auto_selected
+    assert (config.backend.input_width, config.backend.input_height) == (640, 192)
+    assert not config.approximate_sync and config.sync_slop == 0.02 and config.queue_size == 5
+    assert config.image_qos_reliability == "best_effort" and config.depth_encoding == "32FC1"
+    assert config.backend.sgbm.disparity_range == SPECS["disparity_range"].default
+
+
+def test_weights_select_ccnext(tmp_path):
+    weights = tmp_path / "model.pt"
+    weights.write_bytes(b"")
+    config = build_config({"weights": str(weights), "precision": "bf16", "device": "cpu"})
+    assert config.backend.name == "ccnext" and not config.backend_auto_selected
+    assert config.backend.weights == str(weights) and config.backend.precision == "bf16"
+    assert build_config({"weights": str(weights), "backend": "sgbm"}).backend.name == "sgbm"
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"backend": "magic"}, "'backend' must be one of auto, ccnext, sgbm"),
+    ({"backend": "ccnext"}, "needs the 'weights' parameter"),
+    ({"weights": "/nonexistent/ccnext.pt"}, "does not exist"),
+    ({"input_width": 100}, "'input_width' = 100 must be a positive multiple of 32"),
+    ({"input_height": 0}, "'input_height' = 0 is outside"),
+    ({"input_height": -64}, "outside"),
+    ({"image_qos_reliability": "sometimes"}, "must be one of best_effort, reliable"),
+    ({"sync_slop": 1}, r"must be float, got int 1 \(write 1.0\)"),
+    ({"approximate_sync": "yes"}, "must be bool"),
+    ({"min_depth": 5.0, "max_depth": 2.0}, "min_depth"),
+    ({"sync_slop": float("nan")}, "finite"),
+    ({"correlation_window_size": 4}, "odd"),
+    ({"disparity_range": 40}, "multiple of 16"),
+    ({"depth_encoding": "8UC1"}, "32FC1, 16UC1"),
+    ({"precision": "fp16", "device": "cpu", "backend": "ccnext", "weights": __file__}, "fp16 needs device cuda"),
+    ({"sync_sloop": 0.1}, "unknown parameter"),
+])
+def test_validation_errors_are_one_clear_line(values, message):
+    with pytest.raises(ParameterError, match=message) as info:
+        build_config(values)
+    assert "\n" not in str(info.value)
+
+
+def test_every_spec_default_is_valid_and_described():
+    for spec in PARAMETERS:
+        assert spec.description and spec.type in (bool, int, float, str)
+        if spec.choices:
+            assert spec.default in spec.choices
+    assert build_config(default_values()).values == default_values()
+
+
+def test_default_params_file_lists_every_default():
+    document = yaml.safe_load((CONFIG / "depth_node.yaml").read_text())
+    assert document["depth_node"]["ros__parameters"] == default_values()
+    assert load_params_file(CONFIG / "depth_node.yaml") == build_config({})
+
+
+def test_kitti_params_file():
+    config = load_params_file(CONFIG / "kitti.yaml")
+    assert config.approximate_sync and 0.005 < config.sync_slop < 0.05  # < half the 10 Hz frame period
+    assert config.backend.input_width % 32 == 0 and config.backend.input_height % 32 == 0
+    assert config.max_depth == 80.0
+
+
+def test_wildcard_and_node_sections(tmp_path):
+    path = tmp_path / "params.yaml"
+    path.write_text(
+        "/**:\n  ros__parameters:\n    use_sim_time: true\n    queue_size: 9\n    point_stride: 3\n"
+        "/robot/depth_node:\n  ros__parameters:\n    point_stride: 4\n"
+        "other_node:\n  ros__parameters:\n    point_stride: 7\n")
+    config = load_params_file(path)
+    assert (config.queue_size, config.point_stride) == (9, 4)
+    assert load_params_file(path, node_name="other_node").point_stride == 7
+
+
+@pytest.mark.parametrize("text, message", [
+    ("depth_node:\n  ros__parameters:\n    backend: magic\n", "params.yaml: parameter 'backend'"),
+    ("some_node:\n  ros__parameters:\n    queue_size: 3\n", "no 'depth_node:' or '/\\*\\*:' section"),
+    ("depth_node: [unclosed\n", "not valid YAML"),
+])
+def test_params_file_errors(tmp_path, text, message):
+    path = tmp_path / "params.yaml"
+    path.write_text(text)
+    with pytest.raises(ParameterError, match=message):
+        load_params_file(path)
+
+
+def test_missing_params_file():
+    with pytest.raises(ParameterError, match="cannot read params file"):
+        load_params_file("/nonexistent/params.yaml")
+
+
+@pytest.mark.ros
+def test_declared_on_a_node_with_descriptions_and_ranges(ros_context):
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    node = Node("depth_node", context=ros_context,
+                parameter_overrides=[Parameter("approximate_sync", value=True),
+                                     Parameter("sync_slop", value=0.05)])
+    try:
+        config = declare_parameters(node)
+        assert config.approximate_sync and config.sync_slop == 0.05
+        descriptor = node.describe_parameter("sync_slop")
+        assert "seconds" in descriptor.description and descriptor.read_only
+        assert descriptor.floating_point_range[0].to_value == SPECS["sync_slop"].max
+        assert node.describe_parameter("input_width").integer_range[0].step == 32
+        assert "best_effort" in node.describe_parameter("image_qos_reliability").additional_constraints
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("override, message", [
+    ("sync_slop:=1", "parameter 'sync_slop'"),          # an int where a double is declared
+    ("queue_size:=0", "parameter 'queue_size'"),         # outside the declared range
+])
+def test_rclpy_rejections_become_parameter_errors(ros_context, override, message):
+    from rclpy.node import Node
+
+    name, value = override.split(":=")
+    from rclpy.parameter import Parameter
+
+    node = Node("depth_node", context=ros_context, parameter_overrides=[Parameter(name, value=int(value))])
+    try:
+        with pytest.raises(ParameterError, match=message):
+            declare_parameters(node)
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("ros_args, message", [
+    (["-p", "backend:=magic"], "error: parameter 'backend' must be one of auto, ccnext, sgbm"),
+    (["-p", "input_width:=100"], "error: parameter 'input_width'"),
+    (["-p", "backend:=ccnext", "-p", "weights:=/nonexistent.pt"], "error: parameter 'weights'"),
+    (["--params-file", "/nonexistent/params.yaml"], "error: cannot start ROS"),
+])
+def test_node_exits_with_one_error_line(ros_args, message):
+    result = subprocess.run([sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args", *ros_args],
+                            capture_output=True, text=True, timeout=50)
+    assert result.returncode == 1, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert "Traceback" not in result.stderr
+    assert any(line.startswith(message) for line in lines), result.stderr
