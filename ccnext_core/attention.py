@@ -32,19 +32,15 @@ def band_mask(width: int, radius: int, device: torch.device) -> torch.Tensor:
 
 
 @lru_cache(maxsize=64)
-def _tile_mask(width: int, radius: int, tile: int, device: torch.device) -> torch.Tensor:
-    """(tiles, tile, tile + 2 radius) bool, True where a score must be DROPPED.
-
-    Tile t holds queries t*tile + i and keys t*tile - radius + m (zero padding outside [0, width)).
-    Padded query rows (beyond width) keep every real key so that their (discarded) softmax stays finite.
-    """
-    tiles = -(-width // tile)
-    query = torch.arange(tiles * tile, device=device).reshape(tiles, tile, 1)
-    key = (torch.arange(tiles, device=device).reshape(tiles, 1, 1) * tile - radius
-           + torch.arange(tile + 2 * radius, device=device).reshape(1, 1, -1))
-    inside = (key >= 0) & (key < width)
-    in_band = (key - query).abs() <= radius
-    return ~(inside & (in_band | (query >= width)))
+def _tile_masks(width: int, radius: int, tile: int, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """Per query tile [t0, t1): (t1 - t0, k1 - k0) bool, True where a score must be DROPPED, for the
+    keys [k0, k1) = [t0 - radius, t1 + radius) clipped to the row."""
+    masks = []
+    for t0 in range(0, width, tile):
+        t1, k0, k1 = min(t0 + tile, width), max(0, t0 - radius), min(width, t0 + tile + radius)
+        offset = torch.arange(k0, k1, device=device)[None, :] - torch.arange(t0, t1, device=device)[:, None]
+        masks.append(offset.abs() > radius)
+    return tuple(masks)
 
 
 def _check(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, radius: int) -> None:
@@ -63,41 +59,25 @@ def dense_band_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, radi
     return torch.matmul(torch.softmax(scores, dim=-1), v)
 
 
-# Rows are processed in groups whose score block holds about this many elements (4 MB in fp32), so
-# that scores, softmax and the second product stay in cache: memory traffic, not FLOPs, dominates.
-_SCORE_BLOCK = 1 << 20
-
-
 def banded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, radius: int,
                      tile: int = 32) -> torch.Tensor:
     """Same result as ``dense_band_attention`` computing only tile x (tile + 2 radius) score blocks.
 
-    (N, w, C) rows -> (N, w, C). Queries are cut into tiles of ``tile`` columns; each tile meets the
-    keys it can reach, an overlapping window taken with ``unfold`` of the zero-padded keys.
+    (N, w, C) rows -> (N, w, C) contiguous. Queries are cut into tiles of ``tile`` columns; each tile
+    meets only the keys it can reach, a slice of the key rows (a view: no key window is copied, and
+    inputs may be strided views such as channel slices of a fused QKV projection).
     """
     _check(q, k, v, radius)
-    n, width, _ = q.shape
+    width = q.shape[1]
     radius = min(radius, width - 1)
-    tile = min(tile, width)
-    rows = max(1, _SCORE_BLOCK // (width * (tile + 2 * radius)))
-    if rows >= n:
-        return _banded_rows(q, k, v, radius, tile)
-    return torch.cat([_banded_rows(q[i:i + rows], k[i:i + rows], v[i:i + rows], radius, tile)
-                      for i in range(0, n, rows)])
-
-
-def _banded_rows(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, radius: int, tile: int) -> torch.Tensor:
-    n, width, channels = q.shape
-    tiles = -(-width // tile)
-    extra = tiles * tile - width
-    span = tile + 2 * radius
-    q_tiles = F.pad(q, (0, 0, 0, extra)).reshape(n, tiles, tile, channels)
-    k_win = F.pad(k, (0, 0, radius, radius + extra)).unfold(1, span, tile)  # (n, tiles, C, span)
-    v_win = F.pad(v, (0, 0, radius, radius + extra)).unfold(1, span, tile)
-    scores = torch.matmul(q_tiles, k_win)  # (n, tiles, tile, span)
-    scores = scores.masked_fill(_tile_mask(width, radius, tile, q.device), float("-inf"))
-    out = torch.matmul(torch.softmax(scores, dim=-1), v_win.transpose(2, 3))  # (n, tiles, tile, C)
-    return out.reshape(n, tiles * tile, channels)[:, :width]
+    masks = _tile_masks(width, radius, tile, q.device)
+    outputs = []
+    for index, t0 in enumerate(range(0, width, tile)):
+        t1, k0, k1 = min(t0 + tile, width), max(0, t0 - radius), min(width, t0 + tile + radius)
+        scores = torch.matmul(q[:, t0:t1], k[:, k0:k1].transpose(1, 2))
+        scores = scores.masked_fill(masks[index], float("-inf"))
+        outputs.append(torch.matmul(torch.softmax(scores, dim=-1), v[:, k0:k1]))
+    return torch.cat(outputs, dim=1)
 
 
 def _rows(x: torch.Tensor) -> torch.Tensor:
@@ -107,7 +87,7 @@ def _rows(x: torch.Tensor) -> torch.Tensor:
 
 
 def _unrows(rows: torch.Tensor, batch: int, height: int) -> torch.Tensor:
-    """(B*H, W, C) -> (B, C, H, W) as a channels_last-strided view."""
+    """(B*H, W, C) -> (B, C, H, W) as a channels_last-strided view (contiguous rows)."""
     _, w, c = rows.shape
     return rows.reshape(batch, height, w, c).permute(0, 3, 1, 2)
 
@@ -149,6 +129,13 @@ class CrossAttention(nn.Module):
         if x1.shape != x2.shape or x1.dim() != 4:
             raise ModelInputError(f"cross-attention needs two equal (B, C, H, W) maps, got "
                                   f"{tuple(x1.shape)} and {tuple(x2.shape)}")
+        if x1.dtype != self.query.weight.dtype or torch.is_autocast_enabled(x1.device.type):
+            # Unscaled dot products make the softmax sharp: low-precision scores would change which
+            # keys win, so attention runs in its parameters' precision (fp32) whatever surrounds it.
+            with torch.autocast(x1.device.type, enabled=False):
+                dtype = self.query.weight.dtype
+                z1, z2 = self.forward(x1.to(dtype), x2.to(dtype), radius)
+            return z1.to(x1.dtype), z2.to(x2.dtype)
         if self.banded and not self.training:
             return self._fused_forward(x1, x2, radius)
         b, _, h, _ = x1.shape
@@ -156,21 +143,23 @@ class CrossAttention(nn.Module):
         q1, q2 = self.query(x1), self.query(x2)
         k1, k2 = self.key(x1), self.key(x2)
         v1, v2 = self.value(x1), self.value(x2)
-        o1 = _unrows(self._attend(_rows(q1), _rows(k2), _rows(v2), radius), b, h)
-        o2 = _unrows(self._attend(_rows(q2), _rows(k1), _rows(v1), radius), b, h)
+        o1 = _unrows(self._attend(_rows(q1), _rows(k2), _rows(v2), radius), b, h).contiguous()
+        o2 = _unrows(self._attend(_rows(q2), _rows(k1), _rows(v1), radius), b, h).contiguous()
         return x1 + self.out(o1), x2 + self.out(o2)
 
     def _fused_forward(self, x1: torch.Tensor, x2: torch.Tensor,
                        radius: int) -> tuple[torch.Tensor, torch.Tensor]:
-        b, c, h, _ = x1.shape
+        b, c, h, w = x1.shape
         v_weight, v_bias = _fold_bn(self.value[0], self.value[1])
-        weight = torch.cat([self.query.weight, self.key.weight, v_weight])
+        weight = torch.cat([self.query.weight, self.key.weight, v_weight]).reshape(3 * c, c)
         bias = torch.cat([self.query.bias, self.key.bias, v_bias])
-        x = torch.cat([x1, x2])
-        q, k, v = F.conv2d(x, weight, bias).split(c, dim=1)
-        # Both directions in one call: view-1 queries meet view-2 keys and vice versa.
-        swap = torch.cat([torch.arange(b, 2 * b), torch.arange(b)]).to(x.device)
-        o = self._attend(_rows(q), _rows(k[swap]), _rows(v[swap]), radius)
+        # Channels-last rows throughout: 1x1 convs become one matmul each, with no layout copies.
+        x = torch.cat([x1, x2]).permute(0, 2, 3, 1)  # (2B, H, W, C)
+        qkv = F.linear(x, weight, bias)
+        q, k, v = (t.reshape(2 * b * h, w, c) for t in qkv.split(c, dim=-1))
+        rows = b * h  # view-1 queries meet view-2 keys and vice versa
+        o = torch.cat([self._attend(q[:rows], k[rows:], v[rows:], radius),
+                       self._attend(q[rows:], k[:rows], v[:rows], radius)])
         out_weight, out_bias = _fold_bn(self.out[0], self.out[1])
-        z = x + F.conv2d(_unrows(o, 2 * b, h), out_weight, out_bias)
+        z = (x + F.linear(o.reshape(2 * b, h, w, c), out_weight.reshape(c, c), out_bias)).permute(0, 3, 1, 2)
         return z[:b], z[b:]

@@ -631,9 +631,15 @@ def header_stamp_ns(message: RawMessage) -> int:
     return sec * 1_000_000_000 + nanosec
 
 
-__all__ = [
-    "BagError", "BagReader", "BagStereoFrame", "BagWriter", "RawMessage", "StereoTopics",
-    "TopicInfo", "camera_info_from_msg", "camera_info_msg", "deserialize", "detect_stereo_topics",
-    "header_stamp_ns", "image_from_msg", "image_msg", "iter_stereo_frames", "open_bag", "rgb_from_msg",
-    "serialize", "stamp_to_ns", "stereo_rigs",
-]
+def read_images(bag: BagReader | str | Path, topic: str) -> dict[int, np.ndarray]:
+    """Every image of ``topic`` decoded, keyed by header stamp (int ns); 32FC1 keeps NaN invalid.
+
+    For small bags (tests, evaluation of a drive's depth); raises ``BagError`` like ``messages``.
+    """
+    reader = bag if isinstance(bag, BagReader) else BagReader(bag)
+    try:
+        reader.require_topics([topic])
+        return {header_stamp_ns(m): image_from_msg(deserialize(m)).copy() for m in reader.messages([topic])}
+    finally:
+        if reader is not bag:
+            reader.close()

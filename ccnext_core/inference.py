@@ -101,7 +101,8 @@ class CCNeXtBackend:
         if precision == "fp16" and self.device != "cuda":
             raise BackendError("precision fp16 needs a CUDA device; use bf16 or fp32 on the CPU")
         if not hasattr(model, "convention"):
-            raise BackendError("the model has no `convention` attribute (load it with ccnext_core.checkpoint)")
+            raise BackendError("the model has no `convention` attribute (load it with "
+                               "ccnext_core.checkpoint.load_model)")
         self.input_width, self.input_height = int(input_width), int(input_height)
         self.precision = precision
         self.model = model.to(self.device).eval()
@@ -127,7 +128,8 @@ class CCNeXtBackend:
 
         for side, image in (("left", left), ("right", right)):
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-                raise ModelInputError(f"{side} image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+                raise ModelInputError(
+                    f"{side} image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
         if left.shape != right.shape:
             raise ModelInputError(f"left and right images differ in size: {left.shape} vs {right.shape}")
         torch = self._torch
@@ -157,7 +159,8 @@ def make_backend(config: BackendConfig) -> CCNeXtBackend | SgbmMatcher:
     if config.name == "sgbm":
         return SgbmMatcher(config.sgbm)
     if not config.weights:
-        raise BackendError("backend ccnext needs weights (a checkpoint file or the authors' release directory)")
+        raise BackendError("backend ccnext needs weights (a checkpoint file or the authors' "
+                           "release directory)")
     from .checkpoint import load_model
 
     device = resolve_device(config.device)

@@ -66,6 +66,7 @@ class StereoEncoder(nn.Module):
                 right: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         batch, input_width = left.shape[0], left.shape[-1]
         x = (torch.cat([left, right]) - IMAGE_MEAN) / IMAGE_STD
+        x = x.to(self.backbone.stem.conv.weight.dtype)
         stem, x = self.backbone.stem(x)
         features = [stem]
         x = self.backbone.stem_norm(x)
@@ -96,7 +97,8 @@ class CCNeXt(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict:
         check_stereo_input(left, right)
-        outputs = self.decoder(*self.encoder(left, right))
+        outputs = [{s: sigma.float() for s, sigma in branch.items()}
+                   for branch in self.decoder(*self.encoder(left, right))]
         if self.config.decoder == "dual":
             return {"left": outputs[0], "right": outputs[1]}
         return outputs[0]
@@ -119,3 +121,20 @@ def to_single_view(model: CCNeXt) -> CCNeXt:
     single.load_state_dict(state, strict=True)
     param = next(model.parameters())
     return single.to(param.device).train(model.training)
+
+
+def fast_inference_copy(model: CCNeXt, dtype: torch.dtype = torch.bfloat16) -> CCNeXt:
+    """An eval-mode copy for CPU inference: banded attention, channels_last, backbone and decoder
+    weights in ``dtype`` (bf16 uses AMX / AVX512-BF16 where present), attention kept in fp32.
+
+    Same inputs and outputs as ``model`` (outputs fp32); sigmoid differences against the fp32 model
+    are bf16 rounding (measured by ``ccnext-bench model``). ``dtype=torch.float32`` keeps full precision.
+    """
+    config = dataclasses.replace(model.config, banded_attention=True)
+    fast = CCNeXt(config, model.convention)
+    fast.load_state_dict(model.state_dict())
+    param = next(model.parameters())
+    fast = fast.to(param.device, memory_format=torch.channels_last).eval()
+    fast.encoder.backbone.to(dtype)
+    fast.decoder.to(dtype)
+    return fast

@@ -60,7 +60,8 @@ def _read_image(path: Path, colour: bool) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if colour else image
 
 
-def _kitti_camera_files(drive_dir: Path, camera: KittiCamera, frames: int | None) -> tuple[list[Path], list[int]]:
+def _kitti_camera_files(drive_dir: Path, camera: KittiCamera,
+                        frames: int | None) -> tuple[list[Path], list[int]]:
     folder = drive_dir / f"image_{camera.index:02d}"
     images = sorted((folder / "data").glob("*.png"))
     if not images:
@@ -89,7 +90,8 @@ def convert_kitti(kitti_dir: str | Path, date: str, drive: str, out: str | Path,
     date_dir = Path(kitti_dir) / date
     drive_dir = date_dir / f"{date}_drive_{int(drive):04d}_sync" if drive.isdigit() else date_dir / drive
     if not drive_dir.is_dir():
-        raise DatasetError(f"{drive_dir}: no such drive folder (expected <kitti-dir>/<date>/<date>_drive_<drive>_sync)")
+        raise DatasetError(f"{drive_dir}: no such drive folder "
+                           "(expected <kitti-dir>/<date>/<date>_drive_<drive>_sync)")
     calib = date_dir / "calib_cam_to_cam.txt"
     if not calib.is_file():
         raise DatasetError(f"{calib}: calibration file missing")
@@ -111,7 +113,8 @@ def convert_kitti(kitti_dir: str | Path, date: str, drive: str, out: str | Path,
         for stamp, _, camera, path in events:
             base = f"/kitti/{camera.name}"
             image = _read_image(path, camera.colour)
-            bag.write_msg(f"{base}/camera_info", stamp, camera_info_msg(infos[camera.index], stamp, camera.name))
+            info = camera_info_msg(infos[camera.index], stamp, camera.name)
+            bag.write_msg(f"{base}/camera_info", stamp, info)
             bag.write_msg(f"{base}/image_raw", stamp,
                           image_msg(image, "rgb8" if camera.colour else "mono8", stamp, camera.name))
             for topic in (f"{base}/camera_info", f"{base}/image_raw"):
@@ -232,8 +235,8 @@ def convert_pairs(folder: str | Path, calib: str | Path, out: str | Path, rate_h
     with BagWriter(out) as bag:
         for index, (left, right) in enumerate(_pair_images(pairs)):
             if left.shape[:2] != (left_info.height, left_info.width):
-                raise DatasetError(f"{pairs[index][0]}: {left.shape[1]}x{left.shape[0]} image, calibration is "
-                                   f"for {left_info.width}x{left_info.height}")
+                raise DatasetError(f"{pairs[index][0]}: {left.shape[1]}x{left.shape[0]} image, "
+                                   f"calibration is for {left_info.width}x{left_info.height}")
             stamp = PAIRS_START_NS + round(index * 1e9 / rate_hz)
             for side, image, info in (("left", left, left_info), ("right", right, right_info)):
                 frame = f"{side}_camera"

@@ -25,6 +25,7 @@ from .bag_process import message_class
 PUBLISH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 _CLOCK_PERIOD_S = 0.025
+_SETTLE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -67,8 +68,9 @@ def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | N
             raise BagError(f"{bag_path}: remapped topic {', '.join(unknown)} not in the bag")
         node = Node("ccnext_bag_player", context=context, start_parameter_services=False)
         try:
-            publishers = {t.topic: node.create_publisher(message_class(t.msgtype), remap.get(t.topic, t.topic),
-                                                         PUBLISH_QOS) for t in infos}
+            publishers = {t.topic: node.create_publisher(message_class(t.msgtype),
+                                                         remap.get(t.topic, t.topic), PUBLISH_QOS)
+                          for t in infos}
             clock_pub = None
             if options.clock:
                 from rosgraph_msgs.msg import Clock
@@ -89,10 +91,14 @@ def _wait_for_subscribers(node: Node, publishers: dict, timeout_s: float) -> Non
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if all(p.get_subscription_count() > 0 for p in publishers.values()):
+            # The publisher can see a subscriber before that subscriber has matched the publisher;
+            # a short settle keeps the first messages from going nowhere.
+            time.sleep(_SETTLE_S)
             return
         time.sleep(0.05)
     lonely = [p.topic_name for p in publishers.values() if p.get_subscription_count() == 0]
-    node.get_logger().warning(f"no subscriber after {timeout_s:.1f} s on: {', '.join(lonely)}; playing anyway")
+    node.get_logger().warning(
+        f"no subscriber after {timeout_s:.1f} s on: {', '.join(lonely)}; playing anyway")
 
 
 def _publish_clock(clock_pub, bag_time_ns: int) -> None:

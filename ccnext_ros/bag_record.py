@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import rclpy
+import rclpy.executors
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -83,7 +84,9 @@ def record(out: str | Path, topics: list[str], options: RecordOptions,
                 next_discovery = now + _DISCOVERY_PERIOD_S
                 known = dict(node.get_topic_names_and_types())
                 for topic in topics:
-                    if topic in subscriptions or topic not in known or not known[topic]:
+                    # Wait for a publisher: the topic may be known from subscribers only, and its
+                    # publishers' QoS decides ours.
+                    if topic in subscriptions or not known.get(topic) or not node.count_publishers(topic):
                         continue
                     msgtype = known[topic][0]
                     writer.add_topic(topic, msgtype)

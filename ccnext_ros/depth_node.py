@@ -35,6 +35,7 @@ from .processor import SIDES, DepthProcessor, InputError, OutputSelection
 
 _NS_PER_S = 1e9
 _WORKER_JOIN_S = 10.0
+_LATENCIES_KEPT = 1000   # per status period; bounded even with the status line off
 
 
 class LatestMailbox:
@@ -81,17 +82,19 @@ class _Stats:
         self.images = dict.fromkeys(SIDES, 0)
         self.pairs = 0
         self.outputs = 0
-        self.latencies_s: list[float] = []
+        self.latencies_s: collections.deque[float] = collections.deque(maxlen=_LATENCIES_KEPT)
         self.total_outputs = 0
         self.period_start = time.monotonic()
 
-    def take(self) -> tuple[float, dict[str, int], int, int, list[float]]:
+    def take(self) -> tuple[float, dict[str, int], int, int, collections.deque[float]]:
         """(seconds, images per side, pairs, outputs, latencies) since the last take; resets them."""
         with self.lock:
             now = time.monotonic()
-            snapshot = (now - self.period_start, dict(self.images), self.pairs, self.outputs, self.latencies_s)
+            snapshot = (now - self.period_start, dict(self.images), self.pairs, self.outputs,
+                        self.latencies_s)
             self.images, self.pairs, self.outputs = dict.fromkeys(SIDES, 0), 0, 0
-            self.latencies_s, self.period_start = [], now
+            self.latencies_s = collections.deque(maxlen=_LATENCIES_KEPT)
+            self.period_start = now
         return snapshot
 
 
@@ -114,7 +117,8 @@ class DepthNode(Node):
             history=HistoryPolicy.KEEP_LAST, depth=cfg.image_qos_depth, durability=DurabilityPolicy.VOLATILE,
             reliability=(ReliabilityPolicy.BEST_EFFORT if cfg.image_qos_reliability == "best_effort"
                          else ReliabilityPolicy.RELIABLE))
-        output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+        output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                                reliability=ReliabilityPolicy.RELIABLE)
         self._pub_depth = self.create_publisher(Image, "depth", output_qos)
         self._pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", output_qos)
         self._pub_disparity = self.create_publisher(DisparityImage, "disparity", output_qos)
@@ -147,7 +151,8 @@ class DepthNode(Node):
 
         backend_line = f"backend {self.processor.backend.name}"
         if cfg.backend.name == "ccnext":
-            backend_line += (f" ({cfg.backend.weights}, {cfg.backend.input_width}x{cfg.backend.input_height}, "
+            size = f"{cfg.backend.input_width}x{cfg.backend.input_height}"
+            backend_line += (f" ({cfg.backend.weights}, {size}, "
                              f"{getattr(self.processor.backend, 'device', cfg.backend.device)}, "
                              f"{cfg.backend.precision})")
         self.get_logger().info(f"{backend_line}; sync {'approximate' if cfg.approximate_sync else 'exact'}; "
@@ -196,7 +201,8 @@ class DepthNode(Node):
         idle = "" if self._selection().any else " (idle: no subscribers)"
         self.get_logger().info(
             f"status: input {images['left'] / seconds:.1f}/{images['right'] / seconds:.1f} img/s (L/R), "
-            f"{pairs / seconds:.1f} pairs/s; output {outputs / seconds:.1f}/s; dropped {self._mailbox.dropped} "
+            f"{pairs / seconds:.1f} pairs/s; output {outputs / seconds:.1f}/s; "
+            f"dropped {self._mailbox.dropped} "
             f"pairs (newer arrived) + {self.processor.dropped_unpaired} unpaired images; median latency "
             f"{latency}; backend {self.processor.backend.name}{idle}")
 
@@ -233,8 +239,9 @@ class DepthNode(Node):
             except InputError as err:
                 self._warn(err)
                 continue
-            except (CCNeXtError, RuntimeError, ValueError) as err:
-                self._warn(InputError(self.processor.backend.name, f"backend failed: {err}", "backend"))
+            except Exception as err:  # the worker must outlive any backend failure (e.g. out of memory)
+                problem = f"backend failed: {type(err).__name__}: {err}"
+                self._warn(InputError(self.processor.backend.name, problem, "backend"))
                 continue
             if out.depth is not None:
                 self._pub_depth.publish(out.depth)

@@ -47,18 +47,21 @@ class ParamSpec:
 PARAMETERS: tuple[ParamSpec, ...] = (
     # backend
     ParamSpec("backend", "auto", "disparity backend: ccnext (network, needs weights), sgbm (OpenCV "
-              "StereoSGBM) or auto (ccnext when weights is set, else sgbm)", choices=("auto", "ccnext", "sgbm")),
+              "StereoSGBM) or auto (ccnext when weights is set, else sgbm)",
+              choices=("auto", "ccnext", "sgbm")),
     ParamSpec("weights", "", "CCNeXt weights: a project checkpoint file or a directory with the authors' "
               "release files (encoder.pth + decoder_reduced.pt / decoder.pth)"),
     ParamSpec("device", "auto", "torch device for ccnext: cpu, cuda or auto (cuda when available)",
               choices=("auto", "cpu", "cuda")),
-    ParamSpec("precision", "fp32", "ccnext arithmetic: fp32, bf16 (autocast, CPU or CUDA) or fp16 (CUDA only)",
+    ParamSpec("precision", "fp32",
+              "ccnext arithmetic: fp32, bf16 (autocast, CPU or CUDA) or fp16 (CUDA only)",
               choices=("fp32", "bf16", "fp16")),
     ParamSpec("input_width", 640, "network input width px (images are resized to it; multiple of 32)",
               min=32, max=4096, multiple_of=32),
     ParamSpec("input_height", 192, "network input height px (images are resized to it; multiple of 32)",
               min=32, max=4096, multiple_of=32),
-    ParamSpec("num_threads", 0, "CPU threads for torch / OpenCV; 0 leaves the library default", min=0, max=256),
+    ParamSpec("num_threads", 0, "CPU threads for torch / OpenCV; 0 leaves the library default",
+              min=0, max=256),
     # pairing
     ParamSpec("approximate_sync", False, "pair left/right images by nearest stamp within sync_slop instead "
               "of exactly equal stamps"),
@@ -73,14 +76,17 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("depth_encoding", "32FC1", "depth image encoding: 32FC1 metres, NaN invalid (REP 118) or "
               "16UC1 millimetres, 0 invalid", choices=("32FC1", "16UC1")),
     ParamSpec("publish_colour_cloud", True, "add the packed rgb field (left image colours) to points2"),
-    ParamSpec("point_stride", 1, "points2 keeps every point_stride-th pixel in each direction", min=1, max=64),
+    ParamSpec("point_stride", 1, "points2 keeps every point_stride-th pixel in each direction",
+              min=1, max=64),
     # QoS and status
     ParamSpec("image_qos_reliability", "best_effort", "reliability of the image and camera_info "
               "subscriptions: best_effort (sensor data, accepts every publisher) or reliable",
               choices=("best_effort", "reliable")),
-    ParamSpec("image_qos_depth", 5, "history depth of the image and camera_info subscriptions", min=1, max=1000),
+    ParamSpec("image_qos_depth", 5, "history depth of the image and camera_info subscriptions",
+              min=1, max=1000),
     ParamSpec("status_period_s", 5.0, "seconds between status lines; 0 turns them off", min=0.0, max=3600.0),
-    ParamSpec("warning_throttle_s", 5.0, "a repeated input warning is logged at most once per this many seconds",
+    ParamSpec("warning_throttle_s", 5.0,
+              "a repeated input warning is logged at most once per this many seconds",
               min=0.0, max=3600.0),
     # sgbm (stereo_image_proc names)
     ParamSpec("min_disparity", int(_SGBM_DEFAULTS.min_disparity), "sgbm: smallest disparity searched, px",
@@ -152,13 +158,15 @@ def _check_value(spec: ParamSpec, value: Any) -> Any:
         raise ParameterError(f"parameter '{spec.name}' must be {expected.__name__}, got "
                              f"{type(value).__name__} {value!r}{hint}")
     if spec.choices and value not in spec.choices:
-        raise ParameterError(f"parameter '{spec.name}' must be one of {', '.join(spec.choices)}; got {value!r}")
+        raise ParameterError(
+            f"parameter '{spec.name}' must be one of {', '.join(spec.choices)}; got {value!r}")
     if expected is float and not math.isfinite(value):
         raise ParameterError(f"parameter '{spec.name}' must be finite, got {value!r}")
     if spec.min is not None and value < spec.min or spec.max is not None and value > spec.max:
         raise ParameterError(f"parameter '{spec.name}' = {value!r} is outside [{spec.min}, {spec.max}]")
     if expected is int and spec.multiple_of > 1 and value % spec.multiple_of:
-        raise ParameterError(f"parameter '{spec.name}' = {value} must be a positive multiple of {spec.multiple_of}")
+        raise ParameterError(
+            f"parameter '{spec.name}' = {value} must be a positive multiple of {spec.multiple_of}")
     return value
 
 
@@ -188,7 +196,8 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
     if v["min_depth"] >= v["max_depth"]:
         raise ParameterError(f"min_depth ({v['min_depth']}) must be < max_depth ({v['max_depth']})")
     if v["correlation_window_size"] % 2 == 0:
-        raise ParameterError(f"parameter 'correlation_window_size' must be odd, got {v['correlation_window_size']}")
+        raise ParameterError(
+            f"parameter 'correlation_window_size' must be odd, got {v['correlation_window_size']}")
     if v["P2"] < v["P1"]:
         raise ParameterError(f"sgbm needs P2 >= P1, got P1={v['P1']} P2={v['P2']}")
 
@@ -256,7 +265,8 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
         raise ParameterError(f"params file {path} must hold a mapping of node names")
     sections = _node_sections(document, node_name)
     if not sections:
-        raise ParameterError(f"params file {path} has no '{node_name}:' or '/**:' section with ros__parameters")
+        raise ParameterError(
+            f"params file {path} has no '{node_name}:' or '/**:' section with ros__parameters")
     values: dict[str, Any] = {}
     for block in sections:
         values.update(_flatten(block))
@@ -272,7 +282,7 @@ def declare_parameters(node) -> DepthNodeConfig:
     Raises ParameterError for any value rclpy or build_config rejects.
     """
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-    from rclpy.exceptions import ParameterException
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterException
 
     values = {}
     for spec in PARAMETERS:
@@ -284,9 +294,14 @@ def declare_parameters(node) -> DepthNodeConfig:
                 from_value=float(spec.min), to_value=float(spec.max), step=0.0)]
         elif spec.type is int and spec.min is not None:
             step = spec.multiple_of if spec.multiple_of > 1 else 0
-            descriptor.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=step)]
+            descriptor.integer_range = [
+                IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=step)]
         try:
             values[spec.name] = node.declare_parameter(spec.name, spec.default, descriptor).value
+        except InvalidParameterTypeException as err:
+            hint = " (write a decimal point, e.g. 1.0)" if spec.type is float else ""
+            expected = spec.type.__name__
+            raise ParameterError(f"parameter '{spec.name}' must be {expected}{hint}: {err}") from err
         except ParameterException as err:
             raise ParameterError(f"parameter '{spec.name}': {err}") from err
     return build_config(values)

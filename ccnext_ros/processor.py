@@ -172,7 +172,8 @@ class DepthProcessor:
         if cached is None or cached[0] is not left[0] or cached[1] is not right[0]:
             baseline = self.config.baseline if self.config.baseline > 0 else None
             try:
-                result: StereoCamera | CalibrationError = StereoCamera.from_camera_infos(left[1], right[1], baseline)
+                result: StereoCamera | CalibrationError = StereoCamera.from_camera_infos(
+                    left[1], right[1], baseline)
             except CalibrationError as err:
                 result = err
             cached = self._camera = (left[0], right[0], result)
@@ -202,7 +203,8 @@ class DepthProcessor:
         disparity = np.asarray(self.backend.compute(left.rgb, right.rgb), dtype=np.float32)
         compute_s = time.perf_counter() - start
         if disparity.shape != (height, width):
-            raise RuntimeError(f"backend {self.backend.name} returned {disparity.shape}, expected {(height, width)}")
+            raise RuntimeError(
+                f"backend {self.backend.name} returned {disparity.shape}, expected {(height, width)}")
         cfg = self.config
         depth = camera.disparity_to_depth(disparity, cfg.min_depth, cfg.max_depth).astype(np.float32)
         header = left.header

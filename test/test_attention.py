@@ -51,9 +51,11 @@ def test_banded_equals_dense_rows(width, radius, tile):
     assert (banded[:, [0, -1]] - dense[:, [0, -1]]).abs().max() <= 1e-5
 
 
-def test_banded_attention_processes_rows_in_groups_consistently():
-    # Wide rows exceed the score budget, so rows are processed in several groups.
-    q, k, v = _rows(40, 320, 4, seed=3)
+def test_banded_equals_dense_on_reference_sized_rows():
+    # ca_1 at 1280x384: rows 320 wide, |k - j| <= 82; strided inputs (channel slices of a fused QKV).
+    gen = torch.Generator().manual_seed(3)
+    qkv = torch.randn(12, 320, 24, generator=gen)
+    q, k, v = qkv.split(8, dim=-1)
     assert (banded_attention(q, k, v, 82, 32) - dense_band_attention(q, k, v, 82)).abs().max() <= 1e-5
 
 
@@ -135,3 +137,16 @@ def test_invalid_window_configs():
         CCNeXtConfig(window_fraction=0.0)
     with pytest.raises(ValueError):
         GeometricWindow(baseline=0.5, fx_normalised=0.58, min_depth=0.0)
+
+
+def test_attention_runs_in_fp32_under_bf16_autocast():
+    _, banded = _module_pair(16)
+    banded.eval()
+    x1, x2 = torch.randn(1, 16, 2, 24).bfloat16(), torch.randn(1, 16, 2, 24).bfloat16()
+    want = banded(x1.float(), x2.float(), 6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = banded(x1, x2, 6)
+    # The same fp32 computation, only its result rounded to the caller's bf16.
+    for a, b in zip(got, want, strict=True):
+        assert a.dtype == torch.bfloat16
+        assert torch.equal(a, b.bfloat16())

@@ -98,7 +98,8 @@ def test_camera_info_to_data_and_back():
     msg = _camera_info()
     data = conv.camera_info_to_data(msg)
     assert isinstance(data, CameraInfoData)
-    assert (data.width, data.height, data.frame_id, data.distortion_model) == (640, 192, "left_optical", "plumb_bob")
+    assert (data.width, data.height, data.frame_id) == (640, 192, "left_optical")
+    assert data.distortion_model == "plumb_bob"
     assert data.k[1, 1] == 510.0 and data.p[0, 3] == -50.0 and data.p[1, 2] == 97.0
     assert data.d == (0.1, 0.0, 0.0, 0.0, 0.0)
     np.testing.assert_array_equal(data.r, np.eye(3))

@@ -24,9 +24,11 @@ from ccnext_ros.depth_node import DepthNode, LatestMailbox  # noqa: E402
 
 pytestmark = [pytest.mark.ros]
 SECOND = 1_000_000_000
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NODE_PARAMS = {"disparity_range": scene.SGBM_RANGE, "correlation_window_size": 5, "status_period_s": 0.0,
                "warning_throttle_s": 0.0, "image_qos_depth": 10}
-OUTPUTS = {"depth": Image, "depth/camera_info": CameraInfo, "disparity": DisparityImage, "points2": PointCloud2}
+OUTPUTS = {"depth": Image, "depth/camera_info": CameraInfo, "disparity": DisparityImage,
+           "points2": PointCloud2}
 
 
 class CountingSgbm(SgbmMatcher):
@@ -94,12 +96,13 @@ class Harness:
             return bool(found)
 
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and not arrived():
+        while time.monotonic() < deadline:
             self.publish_infos(stamp_ns)
             self.publish_pair(stamp_ns)
-            self.spin_until(arrived, timeout=1.0)
+            if self.spin_until(arrived, timeout=1.0):
+                return found[0]
             stamp_ns += 1  # a lost message is retried with a fresh stamp
-        return found[0] if found else None
+        return None
 
     def close(self):
         self.executor.shutdown()
@@ -308,7 +311,7 @@ def test_installed_executable_with_params_file(ros_context, tmp_path):
                       "    status_period_s: 0.5\n    image_qos_reliability: reliable\n")
     process = subprocess.Popen([_executable(), "--ros-args", "--params-file", str(params),
                                 "-r", "__node:=depth_node_under_test"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
     io = Node("depth_node_process_test_io", context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(io)
@@ -351,7 +354,7 @@ def test_installed_executable_with_params_file(ros_context, tmp_path):
 @pytest.mark.timeout(60)
 def test_sigterm_exits_cleanly(ros_context):
     process = subprocess.Popen([_executable(), "--ros-args", "-r", "__node:=depth_node_sigterm"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
     io = Node("depth_node_sigterm_watcher", context=ros_context)
     try:
         deadline = time.monotonic() + 30
@@ -368,3 +371,21 @@ def test_sigterm_exits_cleanly(ros_context):
             process.kill()
             process.communicate()
         io.destroy_node()
+
+
+class FailingOnce(CountingSgbm):
+    def compute(self, left, right):
+        self.calls += 1
+        if self.calls == 1:
+            raise RuntimeError("simulated out of memory")
+        return SgbmMatcher.compute(self, left, right)
+
+
+@pytest.mark.timeout(60)
+def test_backend_failure_is_a_warning_not_a_dead_worker(harness_factory):
+    harness = harness_factory(backend=FailingOnce())
+    harness.publish_infos(SECOND)
+    harness.publish_pair(SECOND)
+    assert harness.spin_until(lambda: harness.node.warning_counts["backend"] == 1)
+    assert "RuntimeError: simulated out of memory" in harness.node.warnings[-1]
+    assert harness.depth_for(2 * SECOND) is not None

@@ -7,7 +7,7 @@ import torch
 
 from ccnext_core.config import CCNeXtConfig, GeometricWindow
 from ccnext_core.errors import ModelInputError
-from ccnext_core.network import CCNeXt, to_single_view
+from ccnext_core.network import CCNeXt, fast_inference_copy, to_single_view
 
 H, W = 64, 128
 
@@ -158,3 +158,20 @@ def test_channels_last_input_gives_same_result():
         a = model(left, right)[0]
         b = model(left.to(memory_format=torch.channels_last), right.to(memory_format=torch.channels_last))[0]
     assert (a - b).abs().max() <= 1e-5
+
+
+def test_fast_inference_copy_matches_faithful_model():
+    faithful = _randomise(CCNeXt(CCNeXtConfig(banded_attention=False))).eval()
+    pair = _pair(batch=1, width=256)
+    with torch.no_grad():
+        want = faithful(*pair)
+        fp32 = fast_inference_copy(faithful, torch.float32)(*pair)
+        bf16_model = fast_inference_copy(faithful)
+        bf16 = bf16_model(*pair)
+    assert bf16_model.config.banded_attention and not bf16_model.training
+    assert next(bf16_model.decoder.parameters()).dtype == torch.bfloat16
+    assert next(bf16_model.encoder.attention.parameters()).dtype == torch.float32
+    assert next(faithful.decoder.parameters()).dtype == torch.float32  # the original is untouched
+    assert max((fp32[s] - want[s]).abs().max().item() for s in range(4)) <= 1e-5
+    assert all(bf16[s].dtype == torch.float32 and torch.isfinite(bf16[s]).all() for s in range(4))
+    assert max((bf16[s] - want[s]).abs().max().item() for s in range(4)) <= 5e-2

@@ -53,7 +53,8 @@ def test_weights_select_ccnext(tmp_path):
     ({"correlation_window_size": 4}, "odd"),
     ({"disparity_range": 40}, "multiple of 16"),
     ({"depth_encoding": "8UC1"}, "32FC1, 16UC1"),
-    ({"precision": "fp16", "device": "cpu", "backend": "ccnext", "weights": __file__}, "fp16 needs device cuda"),
+    ({"precision": "fp16", "device": "cpu", "backend": "ccnext", "weights": __file__},
+     "fp16 needs device cuda"),
     ({"sync_sloop": 0.1}, "unknown parameter"),
 ])
 def test_validation_errors_are_one_clear_line(values, message):
@@ -133,7 +134,7 @@ def test_declared_on_a_node_with_descriptions_and_ranges(ros_context):
 
 @pytest.mark.ros
 @pytest.mark.parametrize("override, message", [
-    ("sync_slop:=1", "parameter 'sync_slop'"),          # an int where a double is declared
+    ("sync_slop:=1", r"parameter 'sync_slop' must be float \(write a decimal point"),  # int for a double
     ("queue_size:=0", "parameter 'queue_size'"),         # outside the declared range
 ])
 def test_rclpy_rejections_become_parameter_errors(ros_context, override, message):
@@ -160,7 +161,7 @@ def test_rclpy_rejections_become_parameter_errors(ros_context, override, message
 ])
 def test_node_exits_with_one_error_line(ros_args, message):
     result = subprocess.run([sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args", *ros_args],
-                            capture_output=True, text=True, timeout=50)
+                            capture_output=True, text=True, timeout=50, cwd=CONFIG.parent)
     assert result.returncode == 1, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert "Traceback" not in result.stderr

@@ -83,8 +83,8 @@ def test_outputs_from_known_disparity():
     assert np.isnan(z[:, :4]).all() and np.isnan(cloud["x"][:, :4]).all()  # columns 0, 3, 6, 9
     np.testing.assert_allclose(z[:, 4:], scene.DEPTH, rtol=1e-6)
     cx = (scene.WIDTH - 1) / 2
-    np.testing.assert_allclose(cloud["x"][0, 4:], (np.arange(12, scene.WIDTH, 3) - cx) / scene.FX * scene.DEPTH,
-                               rtol=1e-5)
+    expected_x = (np.arange(12, scene.WIDTH, 3) - cx) / scene.FX * scene.DEPTH
+    np.testing.assert_allclose(cloud["x"][0, 4:], expected_x, rtol=1e-5)
     left, _ = scene.stereo_arrays()
     np.testing.assert_array_equal(unpack_rgb(cloud["rgb"]), left[::3, ::3])
 
@@ -129,8 +129,10 @@ def test_other_encodings(encoding):
     processor = _processor()
     for side, info in zip(("left", "right"), scene.camera_info_msgs(), strict=True):
         processor.add_info(side, info)
-    processor.add_image("left", scene.image_msg(np.ascontiguousarray(convert(rgb_left)), SECOND, encoding))
-    pair = processor.add_image("right", scene.image_msg(np.ascontiguousarray(convert(rgb_right)), SECOND, encoding))
+    left, right = (scene.image_msg(np.ascontiguousarray(convert(a)), SECOND, encoding)
+                   for a in (rgb_left, rgb_right))
+    processor.add_image("left", left)
+    pair = processor.add_image("right", right)
     out = processor.process(pair)
     assert scene.depth_accuracy(image_to_array(out.depth)) >= 0.9
 
@@ -243,3 +245,22 @@ def test_non_monotonic_stamps():
     assert info.value.kind == "stamp"
     # The new timeline pairs from the next image on (a bag played again from its start).
     _good_pair_still_works(processor, 4 * SECOND)
+
+
+def test_ccnext_backend_through_the_processor(tmp_path):
+    """Untrained random weights: checks the wiring (sizes, finiteness, limits), not accuracy."""
+    torch = pytest.importorskip("torch")
+    from ccnext_core.checkpoint import save_model
+    from ccnext_core.network import CCNeXt
+
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    weights = tmp_path / "random_untrained.pt"
+    save_model(CCNeXt(), weights, note="randomly initialised, untrained (test only)")
+    processor = DepthProcessor(build_config({"weights": str(weights), "device": "cpu", "input_width": 128,
+                                             "input_height": 64, "max_depth": 1000.0}))
+    assert processor.backend.name == "ccnext"
+    out = processor.process(_feed(processor, SECOND))
+    depth = image_to_array(out.depth)
+    assert depth.shape == (scene.HEIGHT, scene.WIDTH) and np.isfinite(depth).all() and (depth > 0).all()
+    assert out.points.width * out.points.height == scene.HEIGHT * scene.WIDTH

@@ -1,0 +1,293 @@
+"""``ccnext-bench``: CPU latency and memory of the network and of its cross-attention.
+
+    ccnext-bench model [--sizes 640x192,1280x384] [--runs 10] [--checkpoint PATH] [--profile]
+    ccnext-bench attention [--runs 10] [--widths 160,320,640] [--fraction 0.26]
+
+``model`` times, at batch 1 and ``--threads`` (default 2) intra-op threads, the reference-faithful path
+(dense masked attention, fp32, contiguous) and the fast path (``fast_inference_copy``: banded attention,
+channels_last, bf16 backbone/decoder where the CPU has bf16, attention fp32) *interleaved* in one process,
+so that load from other processes hits both alike; it prints median/min latency, their ratio, the max
+|sigma difference| between the paths, and OpenCV StereoSGBM on the same size. Peak memory is the
+high-water resident set (``resource.getrusage`` ru_maxrss) of a fresh child process that builds one path
+and runs two forwards. Without ``--checkpoint`` the weights are random with every parameter and BN
+statistic randomised (fresh init makes the attention and skip blocks identities, hiding their cost in
+the sigma comparison).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import multiprocessing
+import resource
+import statistics
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from .config import CCNeXtConfig
+from .errors import CCNeXtError
+from .network import CCNeXt, fast_inference_copy
+
+SGBM_DISPARITIES = 128
+SGBM_BLOCK = 5
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """"640x192,1280x384" -> [(640, 192), (1280, 384)] as (width, height)."""
+    sizes = []
+    for item in text.split(","):
+        try:
+            width, height = (int(v) for v in item.lower().split("x"))
+        except ValueError as err:
+            raise ValueError(f"size {item!r} is not WIDTHxHEIGHT") from err
+        sizes.append((width, height))
+    return sizes
+
+
+def randomise_parameters(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
+    """Give every parameter and BatchNorm statistic well-conditioned random values (in place)."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if p.dim() == 1:
+                centre = 1.0 if name.endswith("weight") else 0.0
+                p.copy_(centre + 0.2 * torch.randn(p.shape, generator=gen))
+            else:
+                p.copy_(torch.randn(p.shape, generator=gen) / p[0].numel() ** 0.5)
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.copy_(0.1 * torch.randn(m.running_mean.shape, generator=gen))
+                m.running_var.copy_(0.5 + torch.rand(m.running_var.shape, generator=gen))
+    return model
+
+
+def stereo_pair(width: int, height: int, shift: int = 16, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A textured (H, W, 3) uint8 pair, the right view the left one shifted ``shift`` px leftwards."""
+    rng = np.random.default_rng(seed)
+    coarse = rng.integers(0, 256, (height // 4 + 1, (width + shift) // 4 + 1, 3)).astype(np.uint8)
+    texture = np.repeat(np.repeat(coarse, 4, axis=0), 4, axis=1)[:height, : width + shift]
+    noise = rng.integers(0, 32, texture.shape)
+    texture = np.clip(texture.astype(np.int32) + noise, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(texture[:, shift:]), np.ascontiguousarray(texture[:, :width])
+
+
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (1, 3, H, W) float in [0, 1]."""
+    return torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
+
+
+def time_call(fn: Callable[..., object], *args: object) -> float:
+    """Seconds one ``fn(*args)`` takes."""
+    start = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - start
+
+
+def summary(times: list[float]) -> str:
+    return f"{statistics.median(times) * 1e3:8.1f} / {min(times) * 1e3:8.1f} ms"
+
+
+def bf16_supported() -> bool:
+    capability = torch.backends.cpu.get_cpu_capability()
+    return torch.backends.mkldnn.is_available() and capability in ("AVX512", "AVX512_BF16", "AMX")
+
+
+def build_paths(checkpoint: str | None, seed: int = 0) -> tuple[CCNeXt, CCNeXt]:
+    """(faithful, fast) models with the same weights."""
+    if checkpoint:
+        from .checkpoint import load_model
+
+        loaded = load_model(checkpoint)
+        faithful = CCNeXt(dataclasses.replace(loaded.config, banded_attention=False), loaded.convention)
+        faithful.load_state_dict(loaded.state_dict())
+        faithful.eval()
+    else:
+        faithful = randomise_parameters(CCNeXt(CCNeXtConfig(banded_attention=False)), seed).eval()
+    dtype = torch.bfloat16 if bf16_supported() else torch.float32
+    return faithful, fast_inference_copy(faithful, dtype)
+
+
+def _peak_rss_child(queue: multiprocessing.Queue, path: str, width: int, height: int, threads: int,
+                    checkpoint: str | None) -> None:
+    torch.set_num_threads(threads)
+    faithful, fast = build_paths(checkpoint)
+    model = fast if path == "fast" else faithful
+    del faithful, fast
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    left, right = (to_tensor(v) for v in stereo_pair(width, height))
+    with torch.inference_mode():
+        for _ in range(2):
+            model(left, right)
+    queue.put((before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+
+
+def peak_rss_mib(path: str, width: int, height: int, threads: int,
+                 checkpoint: str | None = None) -> tuple[float, float]:
+    """(RSS high-water after building both paths, after two forwards of ``path``) in MiB, fresh process."""
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    child = context.Process(target=_peak_rss_child, args=(queue, path, width, height, threads, checkpoint))
+    child.start()
+    before, after = queue.get(timeout=600)
+    child.join()
+    return before / 1024, after / 1024  # Linux reports ru_maxrss in KiB
+
+
+def sgbm_timer(left: np.ndarray, right: np.ndarray, threads: int) -> tuple[str, Callable[[], object]]:
+    """(description, call) for OpenCV StereoSGBM on the pair."""
+    try:
+        from .sgbm import SgbmConfig, SgbmMatcher
+
+        matcher = SgbmMatcher(SgbmConfig())
+        return "ccnext_core.sgbm.SgbmMatcher (default SgbmConfig)", lambda: matcher.compute(left, right)
+    except ImportError:
+        import cv2
+
+        cv2.setNumThreads(threads)
+        sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=SGBM_DISPARITIES, blockSize=SGBM_BLOCK,
+                                     P1=8 * 3 * SGBM_BLOCK**2, P2=32 * 3 * SGBM_BLOCK**2,
+                                     mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+        left_bgr, right_bgr = left[..., ::-1].copy(), right[..., ::-1].copy()
+        return (f"cv2.StereoSGBM 3WAY, {SGBM_DISPARITIES} disparities, block {SGBM_BLOCK}",
+                lambda: sgbm.compute(left_bgr, right_bgr))
+
+
+def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoint: str | None = None,
+                warmup: int = 2, memory: bool = True, profile: bool = False) -> list[dict]:
+    """Print and return one record per size (latencies in seconds, memory in MiB)."""
+    torch.set_num_threads(threads)
+    faithful, fast = build_paths(checkpoint)
+    fast_dtype = next(fast.decoder.parameters()).dtype
+    print(f"threads {threads}, batch 1, weights {'from ' + checkpoint if checkpoint else 'random'}, "
+          f"fast path dtype {fast_dtype}, cpu capability {torch.backends.cpu.get_cpu_capability()}")
+    records = []
+    for width, height in sizes:
+        left_np, right_np = stereo_pair(width, height)
+        left, right = to_tensor(left_np), to_tensor(right_np)
+        sgbm_name, sgbm_call = sgbm_timer(left_np, right_np, threads)
+        with torch.inference_mode():
+            for _ in range(warmup):
+                faithful(left, right)
+                fast(left, right)
+                sgbm_call()
+            times: dict[str, list[float]] = {"faithful": [], "fast": [], "sgbm": []}
+            for _ in range(runs):  # interleaved: a load spike from elsewhere hits all three alike
+                times["faithful"].append(time_call(faithful, left, right))
+                times["fast"].append(time_call(fast, left, right))
+                times["sgbm"].append(time_call(sgbm_call))
+            want, got = faithful(left, right), fast(left, right)
+        diff = max((want[s] - got[s]).abs().max().item() for s in want)
+        record = {"size": f"{width}x{height}", "runs": runs, "sigma_max_abs_diff": diff,
+                  **{f"{k}_median_s": statistics.median(v) for k, v in times.items()},
+                  **{f"{k}_min_s": min(v) for k, v in times.items()}}
+        record["speedup_median"] = record["faithful_median_s"] / record["fast_median_s"]
+        print(f"\n{width}x{height}, {runs} interleaved runs, median / min")
+        print(f"  faithful (dense attn, fp32, contiguous) {summary(times['faithful'])}")
+        print(f"  fast (banded, channels_last, {str(fast_dtype).replace('torch.', '')})"
+              f"{' ' * max(0, 12 - len(str(fast_dtype)))}{summary(times['fast'])}")
+        print(f"  speedup (median faithful / median fast)   {record['speedup_median']:8.2f} x")
+        print(f"  max |sigma_fast - sigma_faithful|        {diff:10.2e} (all 4 scales)")
+        print(f"  SGBM: {sgbm_name}  {summary(times['sgbm'])}")
+        if memory:
+            for path in ("faithful", "fast"):
+                built, peak = peak_rss_mib(path, width, height, threads, checkpoint)
+                record[f"{path}_peak_rss_mib"] = peak
+                print(f"  peak RSS {path:8s} {peak:7.0f} MiB (fresh process; {built:.0f} MiB before the "
+                      "first forward)")
+        records.append(record)
+    if profile:
+        width, height = sizes[0]
+        left, right = (to_tensor(v) for v in stereo_pair(width, height))
+        print_profile(fast, left, right, f"fast path at {width}x{height}")
+    return records
+
+
+def print_profile(model: CCNeXt, left: torch.Tensor, right: torch.Tensor, title: str, rows: int = 15) -> None:
+    """torch.profiler table of the ops that take the most self CPU time over three forwards."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with torch.inference_mode():
+        model(left, right)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(3):
+                model(left, right)
+    print(f"\nprofile ({title}, 3 forwards, torch.profiler, self CPU time):")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows))
+
+
+def bench_attention(widths: list[int], runs: int, threads: int, fraction: float = 0.26,
+                    channels: int = 64, height: int = 144, warmup: int = 2) -> list[dict]:
+    """Dense (reference) vs banded CrossAttention, fp32, eval, on (1, C, H, w) pairs; prints a table."""
+    from .attention import CrossAttention
+
+    torch.set_num_threads(threads)
+    dense = randomise_parameters(CrossAttention(channels, banded=False)).eval()
+    banded = CrossAttention(channels, banded=True).eval()
+    banded.load_state_dict(dense.state_dict())
+    config = CCNeXtConfig(window_fraction=fraction)
+    print(f"CrossAttention C={channels} H={height}, window fraction {fraction}, fp32, threads {threads}, "
+          f"{runs} interleaved runs, median / min")
+    records = []
+    gen = torch.Generator().manual_seed(0)
+    for width in widths:
+        x1 = torch.randn(1, channels, height, width, generator=gen)
+        x2 = torch.randn(1, channels, height, width, generator=gen)
+        radius = config.window_radius(width, 4 * width, 2)
+        with torch.inference_mode():
+            for _ in range(warmup):
+                dense(x1, x2, radius)
+                banded(x1, x2, radius)
+            t_dense, t_banded = [], []
+            for _ in range(runs):
+                t_dense.append(time_call(dense, x1, x2, radius))
+                t_banded.append(time_call(banded, x1, x2, radius))
+            diff = max((a - b).abs().max().item() for a, b in zip(dense(x1, x2, radius),
+                                                                   banded(x1, x2, radius), strict=True))
+        ratio = statistics.median(t_dense) / statistics.median(t_banded)
+        band = (2 * radius + 1) / width
+        records.append({"width": width, "radius": radius, "dense_median_s": statistics.median(t_dense),
+                        "banded_median_s": statistics.median(t_banded), "ratio": ratio, "max_abs_diff": diff})
+        print(f"  w={width:4d} |k-j|<={radius:3d} (band {band:4.0%} of row): dense {summary(t_dense)}, "
+              f"banded {summary(t_banded)}, ratio {ratio:5.2f} x, max |diff| {diff:.1e}")
+    for a, b in zip(records, records[1:], strict=False):
+        print(f"  w {a['width']} -> {b['width']}: dense x{b['dense_median_s'] / a['dense_median_s']:.2f}, "
+              f"banded x{b['banded_median_s'] / a['banded_median_s']:.2f}")
+    return records
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ccnext-bench", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    model = sub.add_parser("model", help="faithful vs fast network, and StereoSGBM")
+    model.add_argument("--sizes", default="640x192,1280x384", help="WIDTHxHEIGHT list (multiples of 32)")
+    model.add_argument("--runs", type=int, default=10)
+    model.add_argument("--threads", type=int, default=2)
+    model.add_argument("--checkpoint", help="weights to time instead of random ones (load_model path)")
+    model.add_argument("--no-memory", dest="memory", action="store_false", help="skip the peak-RSS children")
+    model.add_argument("--profile", action="store_true", help="torch.profiler table of the fast path")
+    attention = sub.add_parser("attention", help="dense vs banded cross-attention")
+    attention.add_argument("--widths", default="160,320,640")
+    attention.add_argument("--runs", type=int, default=10)
+    attention.add_argument("--threads", type=int, default=2)
+    attention.add_argument("--fraction", type=float, default=0.26)
+    args = parser.parse_args(argv)
+    try:
+        if args.runs < 1:
+            raise ValueError("--runs must be >= 1")
+        if args.command == "model":
+            bench_model(parse_sizes(args.sizes), args.runs, args.threads, args.checkpoint,
+                        memory=args.memory, profile=args.profile)
+        else:
+            bench_attention([int(w) for w in args.widths.split(",")], args.runs, args.threads, args.fraction)
+    except (CCNeXtError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

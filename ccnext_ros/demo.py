@@ -1,0 +1,136 @@
+"""`make demo`: depth from the bundled sample bag through the depth_node pipeline.
+
+Runs `ccnext-bag process` (same code as the live node) on bags/synthetic_stereo with its params
+file, then writes into out/demo/:
+    depth_<frame>.png   the left image above its colour-mapped depth (turbo, near = red), with the range
+    depth_bag/          the processed rosbag2 bag (depth, depth/camera_info, disparity, points2)
+    summary.txt         pairs, fps, latency, and AbsRel / delta<1.25 against the bag's exact ground truth
+No trained CCNeXt weights ship with the repository, so the default backend is OpenCV SGBM;
+`python -m ccnext_ros.demo --weights FILE_OR_DIR` runs the network instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ccnext_core.bagio import detect_stereo_topics, read_images
+from ccnext_core.errors import CCNeXtError
+from ccnext_core.metrics import depth_metrics
+
+from .bag_process import process_bag
+from .params import ParameterError, build_config, load_params_file
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_BAG = REPO / "bags" / "synthetic_stereo"
+SAMPLE_PARAMS = REPO / "bags" / "synthetic_stereo.params.yaml"
+
+
+def colour_depth(depth: np.ndarray, near: float, far: float) -> np.ndarray:
+    """(H, W) metres (NaN invalid) -> (H, W, 3) uint8 BGR: turbo on inverse depth, invalid black."""
+    inverse = np.clip((1.0 / np.nan_to_num(depth, nan=far) - 1.0 / far) / (1.0 / near - 1.0 / far), 0, 1)
+    image = cv2.applyColorMap(np.rint(255 * inverse).astype(np.uint8), cv2.COLORMAP_TURBO)
+    image[~np.isfinite(depth)] = 0
+    return image
+
+
+def depth_figure(left_rgb: np.ndarray, depth: np.ndarray, stamp_text: str) -> np.ndarray:
+    """Left image above the colour-mapped depth and a labelled colour bar (BGR uint8)."""
+    valid = depth[np.isfinite(depth)]
+    near, far = 1.0, 100.0
+    if valid.size:
+        near, far = float(np.percentile(valid, 1)), float(np.percentile(valid, 99))
+    width = depth.shape[1]
+    bar_depths = 1.0 / np.linspace(1.0 / far, 1.0 / near, width)
+    bar = np.repeat(colour_depth(bar_depths[None, :], near, far), 18, axis=0)
+    legend = np.zeros((22, width, 3), np.uint8)
+    ticks = [near, (near + far) / 4, (near + far) / 2, far]
+    for value in ticks:
+        x = int(np.argmin(np.abs(bar_depths - value)))
+        cv2.putText(legend, f"{value:.1f} m", (min(x, width - 60), 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    panel = colour_depth(depth, near, far)
+    cv2.putText(panel, f"depth {stamp_text}, black = invalid", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    return np.vstack([cv2.cvtColor(left_rgb, cv2.COLOR_RGB2BGR), panel, bar, legend])
+
+
+def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS, weights: str | None = None,
+             frame: int | None = None, progress: bool = True) -> list[str]:
+    """Process ``bag`` into ``out_dir`` and evaluate it; returns the summary lines (also in summary.txt)."""
+    values = dict(load_params_file(params).values) if params else {}
+    if weights:
+        values.update(backend="ccnext", weights=weights)
+    config = build_config(values)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    processed = out_dir / "depth_bag"
+    shutil.rmtree(processed, ignore_errors=True)
+    topics = detect_stereo_topics(bag)
+    summary = process_bag(bag, processed, config, topics, progress=progress)
+    if summary.damage:
+        raise CCNeXtError(summary.damage)
+
+    predicted = read_images(processed, summary.output_topics["depth"])
+    truth = read_images(bag, topics.depth) if topics.depth else {}
+    lefts = read_images(bag, topics.left_image)
+    stamps = sorted(predicted)
+    gt_all, pred_all = [], []
+    for stamp in stamps:
+        if stamp in truth:
+            gt, pred = truth[stamp].astype(np.float64), predicted[stamp].astype(np.float64)
+            both = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+            gt_all.append(gt[both])
+            pred_all.append(pred[both])
+    index = len(stamps) // 2 if frame is None else min(max(frame, 0), len(stamps) - 1)
+    png = out_dir / f"depth_{index:04d}.png"
+    stamp = stamps[index]
+    cv2.imwrite(str(png), depth_figure(lefts[stamp], predicted[stamp], f"frame {index}"))
+
+    backend = config.backend.name
+    lines = [f"ccnext demo on {bag.relative_to(REPO) if bag.is_relative_to(REPO) else bag}"]
+    if config.backend_auto_selected or backend == "sgbm":
+        lines.append("backend: sgbm (OpenCV StereoSGBM). No trained CCNeXt weights ship with the repository; "
+                     "run `python -m ccnext_ros.demo --weights FILE_OR_DIR` (a project checkpoint or the "
+                     "authors' release folder) to use the network.")
+    else:
+        lines.append(f"backend: {backend} ({config.backend.weights})")
+    lines += summary.lines()
+    if gt_all:
+        metrics = depth_metrics(np.concatenate(gt_all), np.concatenate(pred_all))
+        truth_pixels = sum(int(np.isfinite(truth[s]).sum()) for s in stamps if s in truth)
+        coverage = sum(len(g) for g in gt_all) / truth_pixels
+        lines.append(f"vs ground truth ({len(gt_all)} frames, {100 * coverage:.1f} % of pixels have depth): "
+                     f"AbsRel {metrics['abs_rel']:.4f}, delta<1.25 {metrics['a1']:.4f}, "
+                     f"RMSE {metrics['rmse']:.3f} m")
+    else:
+        lines.append("no ground-truth depth topic in the bag: metrics skipped")
+    lines.append(f"depth image: {png}")
+    lines.append(f"processed bag: {processed}")
+    (out_dir / "summary.txt").write_text("\n".join(lines) + "\n")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ccnext_ros.demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--out-dir", type=Path, default=Path("out/demo"), help="default: out/demo")
+    parser.add_argument("--bag", type=Path, default=SAMPLE_BAG, help="default: the bundled sample bag")
+    parser.add_argument("--params-file", type=Path, default=SAMPLE_PARAMS, help="depth_node params file")
+    parser.add_argument("--weights", help="CCNeXt weights (checkpoint file or the authors' release folder)")
+    parser.add_argument("--frame", type=int, help="which processed frame to draw (default: the middle one)")
+    args = parser.parse_args(argv)
+    try:
+        lines = run_demo(args.out_dir, args.bag, args.params_file, args.weights, args.frame)
+    except (CCNeXtError, ParameterError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+#!/usr/bin/env python3
+"""End-to-end latency and output rate of the installed depth_node, measured from outside.
+
+Starts `<prefix>/lib/ccnext_ros/depth_node` as its own process, publishes a synthetic textured
+stereo pair (plus camera_infos) at --rate Hz, subscribes to depth (and points2 unless
+--no-points) and prints, after a warm-up: pairs published, depth received, output rate, and the
+latency from publishing the images to receiving their depth (median / p90 / max), plus the load
+average, because on a shared machine the figures move with it.
+
+    python scripts/bench_depth_node.py --backend sgbm --size 640x192
+    python scripts/bench_depth_node.py --backend sgbm --size 1242x375 --disparity-range 128
+    python scripts/bench_depth_node.py --backend ccnext --size 640x192        # random weights
+    python scripts/bench_depth_node.py --backend ccnext --weights model.pt --size 1242x375
+
+With --backend ccnext and no --weights a randomly initialised, untrained network is saved to a
+temporary checkpoint: its depth is meaningless, its speed is that of any trained weights.
+DDS stays on this machine (the variables of scripts/ros_env.sh are set when missing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("FASTDDS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds_localhost.xml"))
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+os.environ.setdefault("ROS_DOMAIN_ID", str(90 + os.getpid() % 10))
+if (REPO / ".venv").is_dir():
+    os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join(
+        p for p in (str(REPO / ".venv"), os.environ.get("AMENT_PREFIX_PATH", "")) if p)
+
+sys.path.insert(0, str(REPO))  # the checkout, whether or not the package is pip-installed
+
+import numpy as np  # noqa: E402
+
+
+def _scene(width: int, height: int, disparity: int) -> tuple[np.ndarray, np.ndarray]:
+    import cv2
+
+    noise = np.random.default_rng(0).integers(0, 256, size=(height, width, 3), dtype=np.uint8)
+    left = cv2.GaussianBlur(noise, (3, 3), 0.7)
+    return left, np.ascontiguousarray(np.roll(left, -disparity, axis=1))
+
+
+def _random_checkpoint(directory: str) -> str:
+    import torch
+
+    from ccnext_core.checkpoint import save_model
+    from ccnext_core.network import CCNeXt
+
+    torch.manual_seed(0)
+    path = os.path.join(directory, "random_untrained.pt")
+    save_model(CCNeXt(), path, note="randomly initialised, untrained: for timing only")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backend", choices=("sgbm", "ccnext"), default="sgbm")
+    parser.add_argument("--weights", default="", help="ccnext checkpoint (default: random, untrained)")
+    parser.add_argument("--size", default="640x192", help="image size WxH")
+    parser.add_argument("--input-size", default="640x192", help="ccnext network input size WxH")
+    parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+    parser.add_argument("--disparity-range", type=int, default=64, help="sgbm disparity_range")
+    parser.add_argument("--rate", type=float, default=10.0, help="input pairs per second")
+    parser.add_argument("--seconds", type=float, default=15.0, help="measured time after the warm-up")
+    parser.add_argument("--warmup", type=float, default=4.0)
+    parser.add_argument("--threads", type=int, default=0, help="node num_threads (0: library default)")
+    parser.add_argument("--no-points", action="store_true", help="subscribe to depth only")
+    args = parser.parse_args(argv)
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    net_w, net_h = (int(v) for v in args.input_size.lower().split("x"))
+
+    import rclpy
+    from ament_index_python.packages import get_package_prefix
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+    from ccnext_ros.conversions import array_to_image, ns_to_stamp, stamp_to_ns
+
+    with tempfile.TemporaryDirectory() as tmp:
+        weights = args.weights or (_random_checkpoint(tmp) if args.backend == "ccnext" else "")
+        node_args = ["-p", f"backend:={args.backend}", "-p", f"input_width:={net_w}",
+                     "-p", f"input_height:={net_h}", "-p", f"precision:={args.precision}",
+                     "-p", f"disparity_range:={args.disparity_range}", "-p", f"num_threads:={args.threads}",
+                     "-p", "image_qos_reliability:=reliable", "-p", "status_period_s:=5.0",
+                     "-r", "__node:=depth_node_bench"]
+        if weights:
+            node_args += ["-p", f"weights:={weights}"]
+        executable = os.path.join(get_package_prefix("ccnext_ros"), "lib", "ccnext_ros", "depth_node")
+        process = subprocess.Popen([executable, "--ros-args", *node_args], stderr=subprocess.PIPE, text=True,
+                                   cwd=REPO)
+        rclpy.init()
+        node = Node("depth_node_bench_driver")
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+            pubs = {name: node.create_publisher(t, name, qos) for name, t in (
+                ("left/image_rect", Image), ("right/image_rect", Image),
+                ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
+            published: dict[int, int] = {}
+            latencies: list[tuple[int, float]] = []   # (receive ns, latency s)
+
+            def on_depth(msg: Image) -> None:
+                now = time.monotonic_ns()
+                sent = published.get(stamp_to_ns(msg.header.stamp))
+                if sent is not None:
+                    latencies.append((now, (now - sent) / 1e9))
+
+            node.create_subscription(Image, "depth", on_depth, 5)
+            if not args.no_points:
+                node.create_subscription(PointCloud2, "points2", lambda msg: None, 5)
+            left, right = _scene(width, height, disparity=min(24, width // 8))
+            fx, baseline = 0.58 * width, 0.54
+            infos = []
+            for tx in (0.0, -fx * baseline):
+                info = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
+                info.k = [fx, 0.0, width / 2, 0.0, fx, height / 2, 0.0, 0.0, 1.0]
+                info.p = [fx, 0.0, width / 2, tx, 0.0, fx, height / 2, 0.0, 0.0, 0.0, 1.0, 0.0]
+                info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+                infos.append(info)
+            images = [array_to_image(left, "rgb8"), array_to_image(right, "rgb8")]
+
+            deadline = time.monotonic() + 60
+            while pubs["left/image_rect"].get_subscription_count() == 0 and time.monotonic() < deadline:
+                if process.poll() is not None:
+                    print(f"error: depth_node exited: {process.stderr.read().strip()}", file=sys.stderr)
+                    return 1
+                executor.spin_once(timeout_sec=0.1)
+            load_before = os.getloadavg()
+            period_ns = int(1e9 / args.rate)
+            start = time.monotonic_ns()
+            measure_from = start + int(args.warmup * 1e9)
+            end = measure_from + int(args.seconds * 1e9)
+            next_send, count = start, 0
+            while time.monotonic_ns() < end:
+                now = time.monotonic_ns()
+                if now >= next_send:
+                    stamp = 1_000_000_000 + count * period_ns
+                    for msg in (*infos, *images):
+                        msg.header.stamp = ns_to_stamp(stamp)
+                        msg.header.frame_id = "bench_left"
+                    published[stamp] = time.monotonic_ns()
+                    for name, msg in zip(("left/camera_info", "right/camera_info", "left/image_rect",
+                                          "right/image_rect"), (*infos, *images), strict=True):
+                        pubs[name].publish(msg)
+                    count += 1
+                    next_send += period_ns
+                executor.spin_once(timeout_sec=max(0.0, min(0.005, (next_send - now) / 1e9)))
+            drain = time.monotonic() + 3.0
+            while time.monotonic() < drain:
+                executor.spin_once(timeout_sec=0.05)
+            sent_measured = sum(1 for s, t in published.items() if measure_from <= t < end)
+            measured = [lat for received, lat in latencies if measure_from <= received < end]
+            load_after = os.getloadavg()
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+            rclpy.try_shutdown()
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+            try:
+                _, node_log = process.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                _, node_log = process.communicate()
+
+    status = [line for line in node_log.splitlines() if "status:" in line]
+    label = f"{args.backend}" + (f" net {net_w}x{net_h} {args.precision}" if args.backend == "ccnext" else
+                                 f" range {args.disparity_range}")
+    print(f"depth_node bench: {label}, images {width}x{height}, input {args.rate:g} Hz, "
+          f"points2 {'off' if args.no_points else 'on'}, {args.seconds:g} s measured")
+    if not measured:
+        print(f"  no depth received in the measured window; node log tail:\n{node_log[-2000:]}")
+        return 1
+    q = np.percentile(measured, [50, 90, 100])
+    print(f"  pairs sent {sent_measured}, depth received {len(measured)}, output "
+          f"{len(measured) / args.seconds:.2f} Hz")
+    print(f"  latency publish->depth received: median {1e3 * q[0]:.0f} ms, p90 {1e3 * q[1]:.0f} ms, "
+          f"max {1e3 * q[2]:.0f} ms (mean {1e3 * statistics.fmean(measured):.0f} ms)")
+    print(f"  load average (1 min) before/after: {load_before[0]:.2f} / {load_after[0]:.2f} on "
+          f"{os.cpu_count()} CPUs")
+    if status:
+        print(f"  node's last status line: {status[-1].split('status: ', 1)[-1]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

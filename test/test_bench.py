@@ -1,0 +1,31 @@
+"""ccnext-bench smoke tests: the benchmark functions run at a tiny size (no timing assertions)."""
+
+from ccnext_core import bench
+
+
+def test_model_benchmark_runs_and_reports(capsys):
+    records = bench.bench_model([(128, 64)], runs=1, threads=1, memory=False)
+    (record,) = records
+    assert record["size"] == "128x64"
+    assert record["faithful_median_s"] > 0 and record["fast_median_s"] > 0 and record["sgbm_median_s"] > 0
+    assert 0 <= record["sigma_max_abs_diff"] < 0.1
+    assert "max |sigma_fast - sigma_faithful|" in capsys.readouterr().out
+
+
+def test_attention_benchmark_runs_and_matches():
+    records = bench.bench_attention([32, 64], runs=1, threads=1, height=4)
+    assert [r["width"] for r in records] == [32, 64]
+    assert [r["radius"] for r in records] == [7, 15]  # int(w * 0.26) - 1
+    assert all(r["max_abs_diff"] <= 1e-4 for r in records)
+
+
+def test_cli_rejects_bad_sizes(capsys):
+    assert bench.main(["model", "--sizes", "640by192", "--runs", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ")
+
+
+def test_stereo_pair_is_shifted():
+    left, right = bench.stereo_pair(64, 32, shift=8)
+    assert left.shape == right.shape == (32, 64, 3)
+    assert (left[:, :-8] == right[:, 8:]).all()

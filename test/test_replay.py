@@ -1,0 +1,205 @@
+"""End to end: `ccnext-bag play` -> depth_node (sgbm) -> `ccnext-bag record`, separate processes.
+
+DDS stays on this machine (conftest.py's environment is inherited by every subprocess).
+"""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ccnext_core.bagio import BagReader, read_images
+from ccnext_core.metrics import depth_metrics
+from ccnext_ros.bag_process import process_bag
+from ccnext_ros.params import load_params_file
+from ccnext_ros.processor import OutputSelection
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "bags" / "synthetic_stereo"
+PARAMS = REPO / "bags" / "synthetic_stereo.params.yaml"
+INPUTS = ["/stereo/left/image_rect", "/stereo/right/image_rect", "/stereo/left/camera_info",
+          "/stereo/right/camera_info"]
+
+
+def _start(tmp_path: Path, name: str, *args: str) -> subprocess.Popen:
+    log = (tmp_path / f"{name}.log").open("w")
+    return subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _stop(process: subprocess.Popen, timeout: float = 20.0) -> int:
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            return process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    return process.returncode
+
+
+def _node_and_recorder(tmp_path: Path, out: Path, *node_args: str):
+    node = _start(tmp_path, "node", "-m", "ccnext_ros.depth_node", "--ros-args", "-r", "__ns:=/stereo",
+                  "--params-file", str(PARAMS), *node_args)
+    recorder = _start(tmp_path, "record", "-m", "ccnext_ros.bag_cli", "record", "-o", str(out),
+                      "/stereo/depth")
+    return node, recorder
+
+
+def _wait_for_graph(ros_context, node: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Until depth_node subscribes its inputs and the recorder subscribes /stereo/depth."""
+    import rclpy
+
+    probe = rclpy.create_node("replay_probe", context=ros_context)
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert node.poll() is None, "depth_node exited early"
+            if probe.count_subscribers(INPUTS[0]) and probe.count_subscribers("/stereo/depth"):
+                # Seeing the recorder's subscription in the graph does not mean depth_node's
+                # publisher has matched it yet (the node computes nothing without subscribers).
+                time.sleep(3.0)
+                return
+            time.sleep(0.2)
+        raise AssertionError("depth_node / recorder did not come up")
+    finally:
+        probe.destroy_node()
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmRSS")
+
+
+def _stereo_metrics(depths: dict, truth: dict) -> dict:
+    gt_all, pred_all = [], []
+    for stamp, pred in depths.items():
+        gt = truth[stamp]
+        both = np.isfinite(gt) & np.isfinite(pred) & (pred > 0)
+        gt_all.append(gt[both])
+        pred_all.append(pred[both])
+    return depth_metrics(np.concatenate(gt_all), np.concatenate(pred_all))
+
+
+def test_play_node_record_matches_ground_truth_and_offline_process(tmp_path, ros_context):
+    recorded = tmp_path / "recorded"
+    # Reliable image subscriptions: with the default best-effort ones, Fast DDS's 512 KB default
+    # shared-memory segment drops some of these 368 KB images when several are in flight.
+    node, recorder = _node_and_recorder(tmp_path, recorded, "-p", "image_qos_reliability:=reliable")
+    try:
+        _wait_for_graph(ros_context, node)
+        # half speed: the 2 shared CPU cores must keep up with every pair for the accuracy check
+        play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE),
+                               "--rate", "0.5", "--topics", *INPUTS, "--wait-for-subscribers", "10"],
+                              cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert play.returncode == 0, play.stderr
+        assert "published 80 messages" in play.stderr
+        time.sleep(2.0)  # the last pair's depth
+        assert node.poll() is None
+    finally:
+        assert _stop(recorder) == 0, (tmp_path / "record.log").read_text()
+        _stop(node)
+
+    # an interrupted record leaves a complete bag
+    with BagReader(recorded) as reader:
+        assert reader.damage is None
+    live = read_images(recorded, "/stereo/depth")
+    truth = read_images(SAMPLE, "/stereo/left/depth_gt")
+    missing = sorted((s - min(truth)) // 100_000_000 for s in set(truth) - set(live))
+    assert len(live) >= 0.9 * len(truth), (missing, (tmp_path / "node.log").read_text()[-3000:])
+    metrics = _stereo_metrics(live, truth)
+    assert metrics["abs_rel"] <= 0.05 and metrics["a1"] >= 0.95, metrics
+
+    offline = tmp_path / "offline"
+    summary = process_bag(SAMPLE, offline, load_params_file(PARAMS),
+                          outputs=OutputSelection(True, False, False), progress=False)
+    assert summary.pairs == len(truth)
+    processed = read_images(offline, "/stereo/depth")
+    for stamp, depth in live.items():
+        assert np.allclose(depth, processed[stamp], rtol=0, atol=1e-6, equal_nan=True)
+
+
+def test_fast_playback_drops_pairs_and_memory_stays_flat(tmp_path, ros_context):
+    recorded = tmp_path / "recorded"
+    node, recorder = _node_and_recorder(tmp_path, recorded, "-p", "status_period_s:=1.0")
+    play = None
+    try:
+        _wait_for_graph(ros_context, node)
+        play = _start(tmp_path, "play", "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE), "--rate", "5",
+                      "--loop", "--topics", *INPUTS)
+        samples = []
+        start = time.monotonic()
+        while time.monotonic() - start < 9.0:
+            samples.append((time.monotonic() - start, _rss_mb(node.pid)))
+            time.sleep(0.25)
+        assert node.poll() is None, "depth_node died under fast playback"
+        assert _stop(play) == 0
+        time.sleep(1.5)  # one more status line
+    finally:
+        if play is not None:
+            _stop(play)
+        assert _stop(recorder) == 0
+        _stop(node)
+
+    early = np.median([rss for t, rss in samples if 2.0 <= t < 4.0])
+    late = max(rss for t, rss in samples if t >= 6.0)
+    assert late - early < 40.0, samples
+    log = (tmp_path / "node.log").read_text()
+    dropped = [int(n) for n in re.findall(r"dropped (\d+) pairs", log)]
+    assert dropped and max(dropped) > 0, log[-2000:]
+    with BagReader(recorded) as reader:
+        assert reader.damage is None
+        count = {t.topic: t.count for t in reader.topics}["/stereo/depth"]
+    offered = 9.0 * 5 * 10  # seconds x rate x 10 pairs/s in the bag
+    assert 5 <= count < 0.9 * offered
+
+
+def test_play_remap_and_clock_are_recorded_bit_for_bit(tmp_path, ros_context):
+    recorded = tmp_path / "copy"
+    recorder = _start(tmp_path, "record", "-m", "ccnext_ros.bag_cli", "record", "-o", str(recorded),
+                      "/copy/left", "/clock")
+    try:
+        play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE), "--rate", "4",
+                               "--topics", "/stereo/left/camera_info", "--remap",
+                               "/stereo/left/camera_info:=/copy/left", "--clock",
+                               "--wait-for-subscribers", "30"],
+                              cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert play.returncode == 0, play.stderr
+        time.sleep(1.0)
+    finally:
+        assert _stop(recorder) == 0, (tmp_path / "record.log").read_text()
+    with BagReader(SAMPLE) as reader:
+        original = [m.data for m in reader.messages(["/stereo/left/camera_info"])]
+        start, end = reader.start_ns, reader.end_ns
+    with BagReader(recorded) as reader:
+        copied = [m.data for m in reader.messages(["/copy/left"])]
+        clock = [m.data for m in reader.messages(["/clock"])] if reader.topic_type("/clock") else []
+    # reliable publisher -> reliable recorder: nothing lost, bytes unchanged up to the 0-3 bytes of
+    # final CDR alignment padding that DDS adds (rosbags serializes without them)
+    assert len(copied) == len(original)
+    assert all(c[:len(o)] == o and 0 <= len(c) - len(o) < 4 for c, o in zip(copied, original, strict=True))
+    assert clock, "no /clock recorded"
+    from ccnext_core.bagio import RawMessage, deserialize
+
+    times = [deserialize(RawMessage("/clock", "rosgraph_msgs/msg/Clock", 0, c)).clock for c in clock]
+    assert all(start <= t.sec * 1_000_000_000 + t.nanosec <= end for t in times)
+
+
+def test_play_errors_are_one_line(tmp_path):
+    for args, text in ((["--topics", "/nope"], "/nope not in the bag"),
+                       (["--remap", "nonsense"], "remap must look like FROM:=TO")):
+        result = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE), *args],
+                                cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert result.returncode == 1
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and text in lines[0]
