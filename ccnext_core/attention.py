@@ -27,8 +27,9 @@ from .errors import ModelInputError
 @lru_cache(maxsize=64)
 def band_mask(width: int, radius: int, device: torch.device) -> torch.Tensor:
     """(width, width) bool, True where |key - query| <= radius (row = query column)."""
-    idx = torch.arange(width, device=device)
-    return (idx[None, :] - idx[:, None]).abs() <= radius
+    with torch.inference_mode(False):  # cached: must stay usable by autograd after an inference call
+        idx = torch.arange(width, device=device)
+        return (idx[None, :] - idx[:, None]).abs() <= radius
 
 
 @lru_cache(maxsize=64)
@@ -36,10 +37,11 @@ def _tile_masks(width: int, radius: int, tile: int, device: torch.device) -> tup
     """Per query tile [t0, t1): (t1 - t0, k1 - k0) bool, True where a score must be DROPPED, for the
     keys [k0, k1) = [t0 - radius, t1 + radius) clipped to the row."""
     masks = []
-    for t0 in range(0, width, tile):
-        t1, k0, k1 = min(t0 + tile, width), max(0, t0 - radius), min(width, t0 + tile + radius)
-        offset = torch.arange(k0, k1, device=device)[None, :] - torch.arange(t0, t1, device=device)[:, None]
-        masks.append(offset.abs() > radius)
+    with torch.inference_mode(False):  # cached: must stay usable by autograd after an inference call
+        for t0 in range(0, width, tile):
+            t1, k0, k1 = min(t0 + tile, width), max(0, t0 - radius), min(width, t0 + tile + radius)
+            keys, queries = torch.arange(k0, k1, device=device), torch.arange(t0, t1, device=device)
+            masks.append((keys[None, :] - queries[:, None]).abs() > radius)
     return tuple(masks)
 
 
@@ -101,7 +103,8 @@ def _fold_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.T
 
 
 class CrossAttention(nn.Module):
-    """W_CA: (x1, x2) each (B, C, H, W) -> (z1, z2) same shapes, attention along rows within ``radius``.
+    """W_CA: (x1, x2) each (B, C, H, W) -> (z1, z2) same shapes, attention along rows within ``radius``
+    (``forward_stacked`` takes and returns both views stacked on the batch axis, saving two copies).
 
     ``banded`` picks the row kernel. In eval mode the banded module also fuses the Q/K/V projections
     (with V's BatchNorm folded in) into one 1x1 conv over both views and batches both directions; the
@@ -129,37 +132,45 @@ class CrossAttention(nn.Module):
         if x1.shape != x2.shape or x1.dim() != 4:
             raise ModelInputError(f"cross-attention needs two equal (B, C, H, W) maps, got "
                                   f"{tuple(x1.shape)} and {tuple(x2.shape)}")
-        if x1.dtype != self.query.weight.dtype or torch.is_autocast_enabled(x1.device.type):
+        z = self.forward_stacked(torch.cat([x1, x2]), radius)
+        return z[: x1.shape[0]], z[x1.shape[0]:]
+
+    def forward_stacked(self, x: torch.Tensor, radius: int) -> torch.Tensor:
+        """Both views stacked on the batch axis, (2B, C, H, W) = cat[x1, x2] -> cat[z1, z2]."""
+        if x.dim() != 4 or x.shape[0] % 2:
+            raise ModelInputError(f"stacked cross-attention input must be (2B, C, H, W), "
+                                  f"got {tuple(x.shape)}")
+        if x.dtype != self.query.weight.dtype or torch.is_autocast_enabled(x.device.type):
             # Unscaled dot products make the softmax sharp: low-precision scores would change which
             # keys win, so attention runs in its parameters' precision (fp32) whatever surrounds it.
-            with torch.autocast(x1.device.type, enabled=False):
-                dtype = self.query.weight.dtype
-                z1, z2 = self.forward(x1.to(dtype), x2.to(dtype), radius)
-            return z1.to(x1.dtype), z2.to(x2.dtype)
+            with torch.autocast(x.device.type, enabled=False):
+                return self.forward_stacked(x.to(self.query.weight.dtype), radius).to(x.dtype)
         if self.banded and not self.training:
-            return self._fused_forward(x1, x2, radius)
-        b, _, h, _ = x1.shape
+            return self._fused_forward(x, radius)
+        b, _, h, _ = x.shape
+        b //= 2
+        x1, x2 = x[:b], x[b:]
         # BatchNorm sees each view on its own, as in the reference (matters for training statistics).
         q1, q2 = self.query(x1), self.query(x2)
         k1, k2 = self.key(x1), self.key(x2)
         v1, v2 = self.value(x1), self.value(x2)
         o1 = _unrows(self._attend(_rows(q1), _rows(k2), _rows(v2), radius), b, h).contiguous()
         o2 = _unrows(self._attend(_rows(q2), _rows(k1), _rows(v1), radius), b, h).contiguous()
-        return x1 + self.out(o1), x2 + self.out(o2)
+        return torch.cat([x1 + self.out(o1), x2 + self.out(o2)])
 
-    def _fused_forward(self, x1: torch.Tensor, x2: torch.Tensor,
-                       radius: int) -> tuple[torch.Tensor, torch.Tensor]:
-        b, c, h, w = x1.shape
+    def _fused_forward(self, x: torch.Tensor, radius: int) -> torch.Tensor:
+        b, c, h, w = x.shape
+        b //= 2
         v_weight, v_bias = _fold_bn(self.value[0], self.value[1])
         weight = torch.cat([self.query.weight, self.key.weight, v_weight]).reshape(3 * c, c)
         bias = torch.cat([self.query.bias, self.key.bias, v_bias])
         # Channels-last rows throughout: 1x1 convs become one matmul each, with no layout copies.
-        x = torch.cat([x1, x2]).permute(0, 2, 3, 1)  # (2B, H, W, C)
+        x = x.permute(0, 2, 3, 1)  # (2B, H, W, C)
         qkv = F.linear(x, weight, bias)
         q, k, v = (t.reshape(2 * b * h, w, c) for t in qkv.split(c, dim=-1))
         rows = b * h  # view-1 queries meet view-2 keys and vice versa
         o = torch.cat([self._attend(q[:rows], k[rows:], v[rows:], radius),
                        self._attend(q[rows:], k[:rows], v[:rows], radius)])
         out_weight, out_bias = _fold_bn(self.out[0], self.out[1])
-        z = (x + F.linear(o.reshape(2 * b, h, w, c), out_weight.reshape(c, c), out_bias)).permute(0, 3, 1, 2)
-        return z[:b], z[b:]
+        z = x + F.linear(o.reshape(2 * b, h, w, c), out_weight.reshape(c, c), out_bias)
+        return z.permute(0, 3, 1, 2)

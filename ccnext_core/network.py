@@ -80,7 +80,7 @@ class StereoEncoder(nn.Module):
                     raise ModelInputError(
                         f"window fraction {self.config.window_fraction} leaves no key on the {width}-column "
                         f"attention map of a {input_width}-px-wide input; use a wider input")
-                x = torch.cat(self.attention[index](x[:batch], x[batch:], radius))
+                x = self.attention[index].forward_stacked(x, radius)
         return [f[:batch] for f in features], [f[batch:] for f in features]
 
 

@@ -2,7 +2,7 @@
 
     ccnext-bag info BAG
     ccnext-bag play BAG [--rate R] [--loop] [--topics T ...] [--remap FROM:=TO ...] [--clock]
-                        [--start-offset S] [--wait-for-subscribers S]
+                        [--start-offset S] [--wait-for-subscribers S] [--delay S]
     ccnext-bag record -o OUT TOPIC ... [--duration S] [--max-messages N]
     ccnext-bag process BAG -o OUT [--backend B] [--weights W] [--params-file F]
                         [--left-image T --right-image T --left-info T --right-info T] ...
@@ -129,7 +129,7 @@ def cmd_play(args: argparse.Namespace) -> int:
         return _error(f"--rate must be > 0, got {args.rate}")
     options = PlayOptions(rate=args.rate, loop=args.loop, topics=tuple(args.topics), remaps=remaps,
                           clock=args.clock, start_offset_s=args.start_offset,
-                          wait_for_subscribers_s=args.wait_for_subscribers)
+                          wait_for_subscribers_s=args.wait_for_subscribers, delay_s=args.delay)
     BagReader(args.bag).close()  # fail on a bad bag before starting ROS
 
     def run() -> int:
@@ -192,6 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds until every played topic has a subscriber")
+    p.add_argument("--delay", type=float, default=0.0, metavar="S",
+                   help="wait S seconds after creating the publishers (and after --wait-for-subscribers)")
     p.set_defaults(run=cmd_play)
 
     p = sub.add_parser("record", help="record live topics into a rosbag2 MCAP bag")

@@ -37,6 +37,7 @@ class PlayOptions:
     clock: bool = False
     start_offset_s: float = 0.0
     wait_for_subscribers_s: float = 0.0        # > 0: wait up to this long for every topic to be subscribed
+    delay_s: float = 0.0                       # pause after creating the publishers (as ros2 bag play -d)
 
 
 def parse_remap(text: str) -> tuple[str, str]:
@@ -78,6 +79,10 @@ def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | N
                 clock_pub = node.create_publisher(Clock, "/clock", 10)
             if options.wait_for_subscribers_s > 0:
                 _wait_for_subscribers(node, publishers, options.wait_for_subscribers_s)
+            # Discovery is asymmetric: a publisher can count a subscriber that has not matched the
+            # publisher yet, and messages sent meanwhile are lost; a delay gives slow machines time.
+            time.sleep(max(options.delay_s, 0.0))
+            node.get_logger().info(f"playing {len(publishers)} topics of {bag_path} at rate {options.rate:g}")
             published = 0
             while True:
                 published += _play_once(reader, node, publishers, clock_pub, options)

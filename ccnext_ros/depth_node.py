@@ -7,6 +7,11 @@ images; one worker thread runs the backend on the newest complete pair (a one-sl
 older pairs are dropped and counted when input outruns inference and latency stays bounded).
 Nothing is computed while no output has a subscriber.
 
+Status line (every status_period_s): input images/s per camera and pairs/s, outputs/s, pairs
+dropped because a newer one arrived while the backend was busy, images the pairing discarded,
+the median latency from receiving the image that completed a pair to publishing its outputs,
+and the backend. Input problems are logged as warnings throttled per (topic, problem kind).
+
 Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`.
 """
 
@@ -31,7 +36,7 @@ from ccnext_core.errors import CCNeXtError
 from ccnext_core.inference import make_backend
 
 from .params import DepthNodeConfig, ParameterError, declare_parameters
-from .processor import SIDES, DepthProcessor, InputError, OutputSelection
+from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, OutputSelection
 
 _NS_PER_S = 1e9
 _WORKER_JOIN_S = 10.0
@@ -72,6 +77,10 @@ class LatestMailbox:
         with self._condition:
             self._closed = True
             self._condition.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
 
 class _Stats:
@@ -243,13 +252,15 @@ class DepthNode(Node):
                 problem = f"backend failed: {type(err).__name__}: {err}"
                 self._warn(InputError(self.processor.backend.name, problem, "backend"))
                 continue
-            if out.depth is not None:
-                self._pub_depth.publish(out.depth)
-                self._pub_depth_info.publish(out.depth_info)
-            if out.disparity is not None:
-                self._pub_disparity.publish(out.disparity)
-            if out.points is not None:
-                self._pub_points.publish(out.points)
+            if self._mailbox.closed:
+                return
+            try:
+                self._publish(out)
+            except Exception as err:  # a shutdown (SIGINT) can invalidate the context mid-publish
+                if self._mailbox.closed or not self.context.ok():
+                    return
+                self._warn(InputError("publish", f"{type(err).__name__}: {err}", "publish"))
+                continue
             latency_s = (time.monotonic_ns() - out.receive_time_ns) / _NS_PER_S
             with self._stats.lock:
                 self._stats.outputs += 1
@@ -259,6 +270,15 @@ class DepthNode(Node):
                 recovered, self._unhealthy = self._unhealthy, False
             if recovered:
                 self.get_logger().info("input is good again: depth published")
+
+    def _publish(self, out: DepthOutputs) -> None:
+        if out.depth is not None:
+            self._pub_depth.publish(out.depth)
+            self._pub_depth_info.publish(out.depth_info)
+        if out.disparity is not None:
+            self._pub_disparity.publish(out.disparity)
+        if out.points is not None:
+            self._pub_points.publish(out.points)
 
     def destroy_node(self) -> None:
         self._mailbox.close()

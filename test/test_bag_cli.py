@@ -68,9 +68,11 @@ def test_process_writes_depth_for_every_pair(tmp_path, capsys):
 def test_process_bare_mcap_with_approximate_sync_processes_every_pair(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["process", str(BARE), "-o", str(out), "--params-file", str(PARAMS), "--approximate-sync",
-                 "--outputs", "depth", "--quiet"]) == 0
+                 "--outputs", "depth", "--include-input", "--quiet"]) == 0
     assert "pairs processed: 8 (from 16 images)" in capsys.readouterr().out
-    assert len(read_images(out, "/kitti/depth")) == 8
+    depth = read_images(out, "/kitti/depth")
+    left = read_images(out, "/kitti/camera_color_left/image_raw")  # copied input
+    assert len(depth) == 8 and depth.keys() == left.keys()
 
 
 def test_process_truncated_bag_keeps_what_it_read(tmp_path, capsys):

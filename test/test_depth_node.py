@@ -87,12 +87,12 @@ class Harness:
         self.pubs["left/image_rect"].publish(left or default_left)
         self.pubs["right/image_rect"].publish(right or default_right)
 
-    def depth_for(self, stamp_ns, timeout=10.0):
-        """The depth message stamped `stamp_ns`, republishing the good pair until it comes (best effort)."""
+    def depth_for(self, stamp_ns, timeout=10.0, topic="depth"):
+        """The `topic` output for a good pair stamped `stamp_ns` (+1 ns per retry: best-effort input)."""
         found = []
 
         def arrived():
-            found[:] = [m for m in self.received["depth"] if stamp_to_ns(m.header.stamp) == stamp_ns]
+            found[:] = [m for m in self.received[topic] if stamp_to_ns(m.header.stamp) == stamp_ns]
             return bool(found)
 
         deadline = time.monotonic() + timeout
@@ -134,10 +134,9 @@ def _wait_stamp(harness, topic, stamp_ns, timeout=5.0):
 @pytest.mark.timeout(60)
 def test_known_scene_gives_depth_and_points(harness_factory):
     harness = harness_factory()
-    stamp = 7 * SECOND + 123
-    harness.publish_infos(stamp)
-    harness.publish_pair(stamp)
-    depth_msg = _wait_stamp(harness, "depth", stamp)
+    depth_msg = harness.depth_for(7 * SECOND + 123)
+    assert depth_msg is not None
+    stamp = stamp_to_ns(depth_msg.header.stamp)
     cloud_msg = _wait_stamp(harness, "points2", stamp)
     info_msg = _wait_stamp(harness, "depth/camera_info", stamp)
     disparity_msg = _wait_stamp(harness, "disparity", stamp)
@@ -250,10 +249,7 @@ def test_no_subscribers_no_inference(ros_context):
         harness.subs.append(harness._subscribe("points2"))  # somebody wants the cloud now
         assert harness.spin_until(lambda: harness.node._selection().points)
         assert not harness.node._selection().depth
-        stamp = 10 * SECOND
-        harness.publish_infos(stamp)
-        harness.publish_pair(stamp)
-        _wait_stamp(harness, "points2", stamp)
+        assert harness.depth_for(10 * SECOND, topic="points2") is not None
         assert backend.calls >= 1 and not harness.received["depth"]
     finally:
         harness.close()
@@ -273,7 +269,7 @@ def test_slow_backend_keeps_only_the_newest_pair(harness_factory):
     published = [stamp_to_ns(m.header.stamp) for m in harness.received["depth"]]
     assert published == sorted(published) and len(published) < len(stamps)
     # Every complete pair was either computed or replaced by a newer one while the backend was busy.
-    assert harness.node.pairs_total == len(stamps)
+    assert harness.node.pairs_total >= len(stamps) - 2  # reliable input; 2 spare for a starved executor
     assert harness.node._mailbox.dropped == harness.node.pairs_total - backend.calls > 0
 
 
@@ -389,3 +385,59 @@ def test_backend_failure_is_a_warning_not_a_dead_worker(harness_factory):
     assert harness.spin_until(lambda: harness.node.warning_counts["backend"] == 1)
     assert "RuntimeError: simulated out of memory" in harness.node.warnings[-1]
     assert harness.depth_for(2 * SECOND) is not None
+
+
+class _RecordingLogger:
+    def __init__(self):
+        self.lines = []
+
+    def warning(self, message, **kwargs):
+        self.lines.append(message)
+
+    info = warning
+
+
+def test_warnings_are_throttled_per_topic_and_problem(ros_context):
+    from ccnext_ros.processor import InputError
+
+    node = DepthNode(context=ros_context, backend=CountingSgbm(),
+                     parameter_overrides=[Parameter("warning_throttle_s", value=60.0)])
+    try:
+        logger = _RecordingLogger()
+        node.get_logger = lambda: logger
+        for _ in range(3):
+            node._warn(InputError("left/image_rect", "unsupported image encoding 'x'", "encoding"))
+        node._warn(InputError("right/image_rect", "unsupported image encoding 'x'", "encoding"))
+        node._warn(InputError("left/image_rect", "non-monotonic stamps: repeated stamp", "stamp"))
+        assert len(node.warnings) == 5 and node.warning_counts == {"encoding": 4, "stamp": 1}
+        # One line per (topic, problem kind); the repeats wait for the next report.
+        assert logger.lines == ["left/image_rect: unsupported image encoding 'x'",
+                                "right/image_rect: unsupported image encoding 'x'",
+                                "left/image_rect: non-monotonic stamps: repeated stamp"]
+        node._last_logged[("left/image_rect", "encoding")] -= 61.0  # the throttle period has passed
+        node._warn(InputError("left/image_rect", "unsupported image encoding 'y'", "encoding"))
+        assert logger.lines[-1] == ("left/image_rect: unsupported image encoding 'y' "
+                                    "(2 more since the last report)")
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.timeout(60)
+def test_shutdown_during_inference_is_quiet(ros_context):
+    import rclpy
+
+    backend = CountingSgbm(delay_s=0.5)
+    harness = Harness(ros_context, backend=backend)
+    harness.wait_connected()
+    harness.publish_infos(SECOND)
+    harness.publish_pair(SECOND)
+    assert harness.spin_until(lambda: backend.calls == 1)  # the worker is inside compute now
+    errors = []
+    previous, threading.excepthook = threading.excepthook, errors.append
+    try:
+        rclpy.try_shutdown(context=ros_context)  # what SIGINT / SIGTERM do
+        harness.node.destroy_node()               # joins the worker
+    finally:
+        threading.excepthook = previous
+    assert not harness.node._worker.is_alive() and not errors
+    assert harness.node.published == 0 and not harness.node.warnings

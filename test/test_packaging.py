@@ -113,9 +113,10 @@ def _start_and_stop(exe: Path, env: dict, context) -> None:
 def test_pip_install_into_prefix_gives_what_ros2_run_needs(tmp_path, monkeypatch, ros_context):
     src = _source_copy(tmp_path / "src")
     prefix = tmp_path / "prefix"
+    # --ignore-installed: without it pip uninstalls the checkout's editable install from the venv.
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-         "--disable-pip-version-check", "--prefix", str(prefix), str(src)],
+         "--ignore-installed", "--disable-pip-version-check", "--prefix", str(prefix), str(src)],
         check=True,
         cwd=tmp_path,
     )

@@ -264,3 +264,31 @@ def test_ccnext_backend_through_the_processor(tmp_path):
     depth = image_to_array(out.depth)
     assert depth.shape == (scene.HEIGHT, scene.WIDTH) and np.isfinite(depth).all() and (depth > 0).all()
     assert out.points.width * out.points.height == scene.HEIGHT * scene.WIDTH
+
+
+@pytest.mark.parametrize("reader", ["rclpy", "rosbags"])
+def test_messages_deserialised_from_a_bag(reader):
+    """`ccnext-bag process` feeds messages read back from CDR bytes, with rclpy or rosbags classes."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import CameraInfo, Image
+
+    if reader == "rosbags":
+        from rosbags.typesys import Stores, get_typestore
+
+        store = get_typestore(Stores.ROS2_JAZZY)
+
+        def read_back(msg):
+            name = "sensor_msgs/msg/Image" if isinstance(msg, Image) else "sensor_msgs/msg/CameraInfo"
+            return store.deserialize_cdr(serialize_message(msg), name)
+    else:
+        def read_back(msg):
+            return deserialize_message(serialize_message(msg), type(msg))
+
+    processor = _processor()
+    for side, info in zip(("left", "right"), scene.camera_info_msgs(SECOND), strict=True):
+        processor.add_info(side, read_back(info))
+    left, right = scene.pair_msgs(SECOND)
+    processor.add_image("left", read_back(left), 1)
+    out = processor.process(processor.add_image("right", read_back(right), 2))
+    assert isinstance(out.depth_info, CameraInfo) and out.depth_info.header.frame_id == scene.FRAME
+    assert scene.depth_accuracy(image_to_array(out.depth)) >= 0.9

@@ -66,7 +66,7 @@ def _wait_for_graph(ros_context, node: subprocess.Popen, timeout: float = 60.0) 
             if probe.count_subscribers(INPUTS[0]) and probe.count_subscribers("/stereo/depth"):
                 # Seeing the recorder's subscription in the graph does not mean depth_node's
                 # publisher has matched it yet (the node computes nothing without subscribers).
-                time.sleep(3.0)
+                time.sleep(2.0)
                 return
             time.sleep(0.2)
         raise AssertionError("depth_node / recorder did not come up")
@@ -100,8 +100,10 @@ def test_play_node_record_matches_ground_truth_and_offline_process(tmp_path, ros
         _wait_for_graph(ros_context, node)
         # half speed: the 2 shared CPU cores must keep up with every pair for the accuracy check
         play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE),
-                               "--rate", "0.5", "--topics", *INPUTS, "--wait-for-subscribers", "10"],
+                               "--rate", "0.5", "--topics", *INPUTS, "--wait-for-subscribers", "10",
+                               "--delay", "3"],
                               cwd=REPO, capture_output=True, text=True, timeout=120)
+        (tmp_path / "play.log").write_text(play.stderr)
         assert play.returncode == 0, play.stderr
         assert "published 80 messages" in play.stderr
         time.sleep(2.0)  # the last pair's depth
