@@ -85,7 +85,7 @@ class BagStereoFrame(NamedTuple):
 
     left, right: (H, W, 3) uint8 RGB. left_info, right_info: the latest CameraInfo of each side.
     stamp_ns: header stamp of the left image. depth: (H, W) float32 metres (NaN invalid) from the
-    ground-truth topic when there is one, else None.
+    ground-truth topic (32FC1 metres or 16UC1 millimetres) when there is one, else None.
     """
 
     left: np.ndarray
@@ -120,7 +120,7 @@ def _string(buf: bytes, pos: int) -> tuple[str, int]:
     return buf[pos + 4:pos + 4 + n].decode("utf-8"), pos + 4 + n
 
 
-def _decompress(data: bytes, compression: str, size: int) -> bytes:
+def _decompress(data: bytes, compression: str) -> bytes:
     if compression == "":
         return data
     if compression == "zstd":
@@ -214,7 +214,7 @@ class _McapScanner:
                     compression, pos = _string(body, 28)
                     (csize,) = struct.unpack_from("<Q", body, pos)
                     try:
-                        records = _decompress(body[pos + 8:pos + 8 + csize], compression, usize)
+                        records = _decompress(body[pos + 8:pos + 8 + csize], compression)
                     except (ValueError, RuntimeError, zstd.ZstdError) as err:
                         raise _Damage(path, offset, f"corrupt chunk ({err})") from err
                     if len(records) != usize or (crc and (_crc32(records) != crc)):
@@ -594,7 +594,10 @@ def _pair_frames(reader: BagReader, rig: StereoTopics, depth_topic: str | None, 
             if depth_topic:
                 match = min(depths, key=lambda d: abs(d[0] - stamp), default=None)
                 if match is not None and abs(match[0] - stamp) <= tolerance:
-                    gt = image_from_msg(deserialize(match[1])).astype(np.float32)
+                    depth_msg = deserialize(match[1])
+                    gt = image_from_msg(depth_msg).astype(np.float32)
+                    if depth_msg.encoding in ("16UC1", "mono16"):  # REP 118: millimetres
+                        gt /= 1000.0
                     gt = np.where(gt > 0, gt, np.nan).astype(np.float32)
                 del depths[:max(0, bisect.bisect_left([d[0] for d in depths], stamp - tolerance))]
             yield BagStereoFrame(rgb_from_msg(deserialize(left)), rgb_from_msg(deserialize(right)),

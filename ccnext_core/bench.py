@@ -180,8 +180,10 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
                 times["fast"].append(time_call(fast, left, right))
                 times["sgbm"].append(time_call(sgbm_call))
             want, got = faithful(left, right), fast(left, right)
-        diff = max((want[s] - got[s]).abs().max().item() for s in want)
+        per_scale = [(want[s] - got[s]).abs().max().item() for s in sorted(want)]
+        diff = max(per_scale)
         record = {"size": f"{width}x{height}", "runs": runs, "sigma_max_abs_diff": diff,
+                  "sigma_max_abs_diff_per_scale": per_scale,
                   **{f"{k}_median_s": statistics.median(v) for k, v in times.items()},
                   **{f"{k}_min_s": min(v) for k, v in times.items()}}
         record["speedup_median"] = record["faithful_median_s"] / record["fast_median_s"]
@@ -190,7 +192,8 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         print(f"  fast (banded, channels_last, {str(fast_dtype).replace('torch.', '')})"
               f"{' ' * max(0, 12 - len(str(fast_dtype)))}{summary(times['fast'])}")
         print(f"  speedup (median faithful / median fast)   {record['speedup_median']:8.2f} x")
-        print(f"  max |sigma_fast - sigma_faithful|        {diff:10.2e} (all 4 scales)")
+        print(f"  max |sigma_fast - sigma_faithful|        {diff:10.2e} (all 4 scales; per scale 0..3: "
+              + ", ".join(f"{d:.1e}" for d in per_scale) + ")")
         print(f"  SGBM: {sgbm_name}  {summary(times['sgbm'])}")
         if memory:
             for path in ("faithful", "fast"):
@@ -249,14 +252,28 @@ def bench_attention(widths: list[int], runs: int, threads: int, fraction: float 
                                                                    banded(x1, x2, radius), strict=True))
         ratio = statistics.median(t_dense) / statistics.median(t_banded)
         band = (2 * radius + 1) / width
+        flops = attention_macs(channels, height, width, radius)
         records.append({"width": width, "radius": radius, "dense_median_s": statistics.median(t_dense),
-                        "banded_median_s": statistics.median(t_banded), "ratio": ratio, "max_abs_diff": diff})
+                        "banded_median_s": statistics.median(t_banded), "ratio": ratio, "max_abs_diff": diff,
+                        "dense_gmac": flops[0] / 1e9, "band_gmac": flops[1] / 1e9})
         print(f"  w={width:4d} |k-j|<={radius:3d} (band {band:4.0%} of row): dense {summary(t_dense)}, "
-              f"banded {summary(t_banded)}, ratio {ratio:5.2f} x, max |diff| {diff:.1e}")
+              f"banded {summary(t_banded)}, ratio {ratio:5.2f} x (MAC bound {flops[0] / flops[1]:.2f} x: "
+              f"{flops[0] / 1e9:.2f} vs {flops[1] / 1e9:.2f} GMAC), max |diff| {diff:.1e}")
     for a, b in zip(records, records[1:], strict=False):
         print(f"  w {a['width']} -> {b['width']}: dense x{b['dense_median_s'] / a['dense_median_s']:.2f}, "
               f"banded x{b['banded_median_s'] / a['banded_median_s']:.2f}")
     return records
+
+
+def attention_macs(channels: int, height: int, width: int, radius: int) -> tuple[int, int]:
+    """Multiply-adds of one CrossAttention call at batch 1: (dense form, in-band scores only).
+
+    Projections: Q, K, V, W on both views (8 C x C per pixel); scores and weighted sums: 2 products per
+    direction, C per (query, key) pair, over all w keys (dense) or the in-band keys (banded)."""
+    projections = 8 * height * width * channels * channels
+    keys = sum(min(width, j + radius + 1) - max(0, j - radius) for j in range(width))
+    return (projections + 4 * height * width * width * channels,
+            projections + 4 * height * keys * channels)
 
 
 def main(argv: list[str] | None = None) -> int:

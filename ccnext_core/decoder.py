@@ -72,7 +72,8 @@ class DecoderBranch(nn.Module):
 
     def forward(self, left: list[torch.Tensor], right: list[torch.Tensor],
                 skips: nn.ModuleDict) -> dict[int, torch.Tensor]:
-        fused = [F.relu(conv(torch.cat([l_i, r_i], 1)))
+        dtype = self.fusion[0].weight.dtype  # the encoder may run in another precision
+        fused = [F.relu(conv(torch.cat([l_i, r_i], 1).to(dtype)))
                  for conv, l_i, r_i in zip(self.fusion, left, right, strict=True)]
         out: dict[int, torch.Tensor] = {}
         x = fused[4]
@@ -85,7 +86,8 @@ class DecoderBranch(nn.Module):
                 x = skips[str(i)](x)
             x = F.interpolate(x, scale_factor=2.0, mode="nearest")
             if i in SCALES:
-                out[i] = torch.sigmoid(self.heads[i](x))
+                head = self.heads[i]
+                out[i] = torch.sigmoid(head(x.to(head.conv.weight.dtype)))
         return dict(sorted(out.items()))
 
 

@@ -10,7 +10,7 @@ Frames: world x right, y down, z forward (the ROS optical convention); the camer
 origin looking down +z, 1.65 m above the ground (KITTI's camera height), drives forward with a
 slight sway and yaw. Depth is z-depth in the left camera frame, metres.
 
-Only integer hashing, +, *, floor, sqrt and libm cos/sin of a few pose angles are used, so a frame
+Only integer hashing, +, *, floor and libm cos/sin of a few pose angles are used, so a frame
 renders bitwise identically on every run on one platform (the sample-bag test relies on this).
 """
 

@@ -153,3 +153,17 @@ def test_interrupted_recording_without_metadata_is_read(tmp_path):
         assert {t.topic for t in reader.topics} >= {"/stereo/left/image_rect", "/stereo/left/camera_info"}
         with pytest.raises(BagError):
             list(reader.messages())
+
+
+def test_corrupt_chunk_of_a_crc_checked_mcap_raises_after_the_good_messages(tmp_path):
+    bare = tmp_path / "flipped.mcap"
+    data = bytearray(BARE.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
+    bare.write_bytes(bytes(data))
+    read = 0
+    expected = r"flipped.mcap.*read \d+ messages before it"
+    with BagReader(bare) as reader, pytest.raises(BagError, match=expected):
+        for _ in reader.messages():
+            read += 1
+    assert 0 < read < 32

@@ -29,3 +29,14 @@ def test_stereo_pair_is_shifted():
     left, right = bench.stereo_pair(64, 32, shift=8)
     assert left.shape == right.shape == (32, 64, 3)
     assert (left[:, :-8] == right[:, 8:]).all()
+
+
+def test_attention_mac_count_matches_reference_facts():
+    # REFERENCE_FACTS 4: (1,64,144,320) at window 0.26: conv 1.510 G + matmul 3.775 G dense; in-band
+    # scores are 45,994 of 102,400 per row, 1.696 G for the four products.
+    dense, banded = bench.attention_macs(64, 144, 320, 82)
+    projections = 8 * 144 * 320 * 64 * 64
+    assert round(projections / 1e9, 3) == 1.510
+    assert round((dense - projections) / 1e9, 3) == 3.775
+    assert (banded - projections) == 4 * 144 * 45_994 * 64
+    assert round((banded - projections) / 1e9, 3) == 1.696

@@ -1,9 +1,9 @@
 """Photometric error, SSIM, auto-masking, smoothness and the Eq. 5 total."""
 
 import torch
-from ccnext_core.convention import DisparityConvention, sigmoid_to_disparity
 from training_scene import layered_pair, to_tensor
 
+from ccnext_core.convention import DisparityConvention, sigmoid_to_disparity
 from ccnext_core.losses import (
     automask,
     photometric_error,

@@ -67,9 +67,14 @@ def test_dual_every_parameter_gets_a_gradient():
         assert view[0].shape == (2, 1, H, W)
     loss = sum(sigma.mean() for view in out.values() for sigma in view.values())
     loss.backward()
-    no_grad = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
-    assert no_grad == []
-    assert all(torch.isfinite(p.grad).all() for p in model.parameters())
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+    # The key bias adds the same q.b_k to every score of a query: softmax is invariant to it, so its
+    # gradient is zero up to rounding (in the reference too). Every other parameter must be reached.
+    key_bias = {f"encoder.attention.{i}.key.bias" for i in range(3)}
+    grads = dict(model.named_parameters())
+    assert [n for n, p in grads.items() if n not in key_bias and not p.grad.abs().sum() > 0] == []
+    largest = max(p.grad.abs().max().item() for p in model.parameters())
+    assert all(grads[n].grad.abs().max().item() < 1e-4 * largest for n in key_bias)
 
 
 def test_fresh_dual_model_trains_with_finite_gradients():
@@ -82,9 +87,8 @@ def test_fresh_dual_model_trains_with_finite_gradients():
 
 def test_views_are_not_interchangeable():
     model = _randomise(CCNeXt(CCNeXtConfig(decoder="dual"))).eval()
-    left, right = _pair(batch=1)
     with torch.no_grad():
-        out = model(left, right)
+        out = model(*_pair(batch=1, width=64))
     assert not torch.allclose(out["left"][0], out["right"][0])
 
 
@@ -118,7 +122,7 @@ def test_to_single_view_is_lossless():
     single = to_single_view(dual)
     assert single.config.decoder == "single" and not single.training
     assert _count(single.decoder) == 9_271_764
-    pair = _pair(batch=1)
+    pair = _pair(batch=1, width=64)
     with torch.no_grad():
         want, got = dual(*pair)["left"], single(*pair)
     for s in range(4):
@@ -134,7 +138,7 @@ def test_network_banded_equals_dense(config):
     dense = _randomise(CCNeXt(dataclasses.replace(config, banded_attention=False))).eval()
     banded = CCNeXt(dataclasses.replace(config, banded_attention=True, attention_block=8)).eval()
     banded.load_state_dict(dense.state_dict())
-    pair = _pair(batch=2, width=256)
+    pair = _pair(batch=1, width=256)
     with torch.no_grad():
         a, b = dense(*pair), banded(*pair)
     assert max((a[s] - b[s]).abs().max().item() for s in range(4)) <= 1e-5

@@ -29,10 +29,32 @@ INPUTS = ["/stereo/left/image_rect", "/stereo/right/image_rect", "/stereo/left/c
           "/stereo/right/camera_info"]
 
 
+def _fast_repair_profile(tmp_path: Path) -> Path:
+    """The project's localhost-only Fast DDS profile plus a 100 ms writer heartbeat.
+
+    A reliable sample lost on the way (the first ones to a just-matched reader can be) is only
+    repaired at the writer's next heartbeat, and in-order delivery holds every later sample of that
+    topic back until then; with the default period (3 s) the node misses its first camera_infos.
+    """
+    profile = tmp_path / "fastdds.xml"
+    text = (REPO / "config" / "fastdds_localhost.xml").read_text()
+    writer = ('  <data_writer profile_name="ccnext_replay_writer" is_default_profile="true">\n'
+              "    <times><heartbeat_period><sec>0</sec><nanosec>100000000</nanosec>"
+              "</heartbeat_period></times>\n"
+              "  </data_writer>\n</profiles>")
+    profile.write_text(text.replace("</profiles>", writer))
+    return profile
+
+
 def _start(tmp_path: Path, name: str, *args: str) -> subprocess.Popen:
     log = (tmp_path / f"{name}.log").open("w")
     return subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                            env=_env(tmp_path))
+
+
+def _env(tmp_path: Path) -> dict:
+    profile = _fast_repair_profile(tmp_path)
+    return dict(os.environ, PYTHONUNBUFFERED="1", FASTDDS_DEFAULT_PROFILES_FILE=str(profile))
 
 
 def _stop(process: subprocess.Popen, timeout: float = 20.0) -> int:
@@ -66,7 +88,7 @@ def _wait_for_graph(ros_context, node: subprocess.Popen, timeout: float = 60.0) 
             if probe.count_subscribers(INPUTS[0]) and probe.count_subscribers("/stereo/depth"):
                 # Seeing the recorder's subscription in the graph does not mean depth_node's
                 # publisher has matched it yet (the node computes nothing without subscribers).
-                time.sleep(2.0)
+                time.sleep(1.0)
                 return
             time.sleep(0.2)
         raise AssertionError("depth_node / recorder did not come up")
@@ -101,8 +123,9 @@ def test_play_node_record_matches_ground_truth_and_offline_process(tmp_path, ros
         # half speed: the 2 shared CPU cores must keep up with every pair for the accuracy check
         play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE),
                                "--rate", "0.5", "--topics", *INPUTS, "--wait-for-subscribers", "10",
-                               "--delay", "3"],
-                              cwd=REPO, capture_output=True, text=True, timeout=120)
+                               "--delay", "1"],
+                              cwd=REPO, capture_output=True, text=True, timeout=120,
+                              env=_env(tmp_path))
         (tmp_path / "play.log").write_text(play.stderr)
         assert play.returncode == 0, play.stderr
         assert "published 80 messages" in play.stderr
@@ -120,6 +143,8 @@ def test_play_node_record_matches_ground_truth_and_offline_process(tmp_path, ros
     missing = sorted((s - min(truth)) // 100_000_000 for s in set(truth) - set(live))
     assert len(live) >= 0.9 * len(truth), (missing, (tmp_path / "node.log").read_text()[-3000:])
     metrics = _stereo_metrics(live, truth)
+    print(f"live depth for {len(live)}/{len(truth)} pairs: AbsRel {metrics['abs_rel']:.4f}, "
+          f"delta<1.25 {metrics['a1']:.4f}")
     assert metrics["abs_rel"] <= 0.05 and metrics["a1"] >= 0.95, metrics
 
     offline = tmp_path / "offline"
@@ -155,6 +180,7 @@ def test_fast_playback_drops_pairs_and_memory_stays_flat(tmp_path, ros_context):
 
     early = np.median([rss for t, rss in samples if 2.0 <= t < 4.0])
     late = max(rss for t, rss in samples if t >= 6.0)
+    print(f"node RSS {early:.0f} MB at 2-4 s, at most {late:.0f} MB after 6 s")
     assert late - early < 40.0, samples
     log = (tmp_path / "node.log").read_text()
     dropped = [int(n) for n in re.findall(r"dropped (\d+) pairs", log)]
@@ -163,6 +189,8 @@ def test_fast_playback_drops_pairs_and_memory_stays_flat(tmp_path, ros_context):
         assert reader.damage is None
         count = {t.topic: t.count for t in reader.topics}["/stereo/depth"]
     offered = 9.0 * 5 * 10  # seconds x rate x 10 pairs/s in the bag
+    print(f"rate 5: {count} depth images recorded for {offered:.0f} pairs offered; node reported up to "
+          f"{max(dropped)} dropped pairs")
     assert 5 <= count < 0.9 * offered
 
 
@@ -175,7 +203,7 @@ def test_play_remap_and_clock_are_recorded_bit_for_bit(tmp_path, ros_context):
                                "--topics", "/stereo/left/camera_info", "--remap",
                                "/stereo/left/camera_info:=/copy/left", "--clock",
                                "--wait-for-subscribers", "30"],
-                              cwd=REPO, capture_output=True, text=True, timeout=120)
+                              cwd=REPO, capture_output=True, text=True, timeout=120, env=_env(tmp_path))
         assert play.returncode == 0, play.stderr
         time.sleep(1.0)
     finally:
@@ -205,3 +233,17 @@ def test_play_errors_are_one_line(tmp_path):
         assert result.returncode == 1
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and text in lines[0]
+
+
+def test_record_duration_without_publishers_leaves_an_empty_valid_bag(tmp_path):
+    out = tmp_path / "empty"
+    result = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "record", "-o", str(out), "/nobody",
+                             "--duration", "1.5"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "recorded 0 messages" in result.stderr
+    with BagReader(out) as reader:
+        assert reader.topics == [] and reader.damage is None
+    again = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "record", "-o", str(out), "/nobody"],
+                           cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 1
+    assert again.stderr.strip() == f"error: {out}: output exists already, not overwriting"

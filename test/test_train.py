@@ -10,7 +10,6 @@ import json
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -51,8 +50,12 @@ def measure(model, left, right, gt, config):
     return float(loss.photometric), float((disparity - gt).abs().mean())
 
 
-def overfit(steps, width=128, height=64, frames=2, batch_size=1, learning_rate=2e-4, seed=0, report=None):
-    """Train on a few synthetic frames without augmentation; returns (initial, final) (photometric, EPE)."""
+def overfit(steps, width=128, height=64, frames=2, batch_size=1, learning_rate=2e-4, seed=0, report=None,
+            per_scale=None):
+    """Train on a few synthetic frames without augmentation; returns (initial, final) (photometric, EPE).
+
+    EPE is that of the first view's scale-0 disparity (what the node uses); ``per_scale(model, data)``
+    is called at the end when given."""
     left, right, gt = synthetic_sequence(width, height, frames)
     config = TrainConfig(width=width, height=height, batch_size=batch_size, learning_rate=learning_rate,
                          augmentation=False, seed=seed)
@@ -71,6 +74,8 @@ def overfit(steps, width=128, height=64, frames=2, batch_size=1, learning_rate=2
         optimizer.step()
         if report and (step + 1) % 25 == 0:
             report(step + 1, measure(model, left, right, gt, config))
+    if per_scale:
+        per_scale(model, (left, right, gt))
     return initial, measure(model, left, right, gt, config)
 
 
@@ -199,8 +204,19 @@ if __name__ == "__main__":
         print(f"step {step:4d}  photometric {values[0]:.4f}  EPE {values[1]:.2f} px  "
               f"({time.perf_counter() - start:.0f} s)", flush=True)
 
+    def per_scale(model, data):
+        from ccnext_core.convention import sigmoid_to_disparity
+
+        left, right, gt = data
+        with torch.no_grad():
+            outputs = model.eval()(left, right)["left"]
+        for scale, sigma in outputs.items():
+            full = torch.nn.functional.interpolate(sigma, size=gt.shape[-2:], mode="bilinear")
+            epe = float((sigmoid_to_disparity(full, gt.shape[-1], model.convention) - gt).abs().mean())
+            print(f"first view, scale {scale} upsampled: EPE {epe:.2f} px")
+
     (l0, e0), (l1, e1) = overfit(args.steps, args.width, args.height, args.frames, learning_rate=args.lr,
-                                 report=report)
+                                 report=report, per_scale=per_scale)
     print(f"photometric -{100 * (1 - l1 / l0):.1f} %, EPE -{100 * (1 - e1 / e0):.1f} % "
           f"({np.round(e0, 2)} -> {np.round(e1, 2)} px)")
     sys.exit(0)

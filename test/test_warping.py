@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 import torch
-from ccnext_core.convention import DisparityConvention, sigmoid_to_disparity
 from training_scene import layered_pair, to_tensor
 
+from ccnext_core.convention import DisparityConvention, sigmoid_to_disparity
 from ccnext_core.warping import warp_direction, warp_horizontal
 
 

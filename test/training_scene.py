@@ -20,17 +20,18 @@ def smooth_texture(rng: np.random.Generator, height: int, width: int, cell: int 
 
 def layered_pair(
     seed: int = 0, height: int = 64, width: int = 128, background: int = 4, foreground: int = 10,
-    box: tuple[int, int, int, int] | None = None,
+    box: tuple[int, int, int, int] | None = None, cell: int = 4,
 ) -> dict[str, np.ndarray]:
     """Left/right (H,W,3) float32 images, left disparity (H,W) px and the left non-occluded mask.
 
-    box = (row0, row1, col0, col1) of the foreground rectangle in left-image coordinates.
+    box = (row0, row1, col0, col1) of the foreground rectangle in left-image coordinates; ``cell``
+    is the texture's grain in px (larger: smoother, wider basin for photometric matching).
     """
     rng = np.random.default_rng(seed)
     r0, r1, c0, c1 = box or (height // 4, 3 * height // 4, width // 3, 2 * width // 3)
     pad = foreground + 2
-    back = smooth_texture(rng, height, width + 2 * pad)
-    front = smooth_texture(rng, height, width + 2 * pad)
+    back = smooth_texture(rng, height, width + 2 * pad, cell)
+    front = smooth_texture(rng, height, width + 2 * pad, cell)
     u = np.arange(width)
     rows = np.arange(height)[:, None]
     in_box = (rows >= r0) & (rows < r1)
