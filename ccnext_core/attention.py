@@ -160,17 +160,18 @@ class CrossAttention(nn.Module):
 
     def _fused_forward(self, x: torch.Tensor, radius: int) -> torch.Tensor:
         b, c, h, w = x.shape
-        b //= 2
         v_weight, v_bias = _fold_bn(self.value[0], self.value[1])
-        weight = torch.cat([self.query.weight, self.key.weight, v_weight]).reshape(3 * c, c)
-        bias = torch.cat([self.query.bias, self.key.bias, v_bias])
-        # Channels-last rows throughout: 1x1 convs become one matmul each, with no layout copies.
+        kv_weight = torch.cat([self.key.weight, v_weight]).reshape(2 * c, c)
+        kv_bias = torch.cat([self.key.bias, v_bias])
+        # Channels-last rows throughout: 1x1 convs become matmuls with no layout copies. Keys and
+        # values come from the views swapped, so one call serves both directions (view-1 queries meet
+        # view-2 keys and vice versa).
         x = x.permute(0, 2, 3, 1)  # (2B, H, W, C)
-        qkv = F.linear(x, weight, bias)
-        q, k, v = (t.reshape(2 * b * h, w, c) for t in qkv.split(c, dim=-1))
-        rows = b * h  # view-1 queries meet view-2 keys and vice versa
-        o = torch.cat([self._attend(q[:rows], k[rows:], v[rows:], radius),
-                       self._attend(q[rows:], k[:rows], v[:rows], radius)])
+        half = b // 2
+        q = F.linear(x, self.query.weight.reshape(c, c), self.query.bias).reshape(b * h, w, c)
+        kv = F.linear(torch.cat([x[half:], x[:half]]), kv_weight, kv_bias)
+        k, v = (t.reshape(b * h, w, c) for t in kv.split(c, dim=-1))
+        o = self._attend(q, k, v, radius)
         out_weight, out_bias = _fold_bn(self.out[0], self.out[1])
-        z = x + F.linear(o.reshape(2 * b, h, w, c), out_weight.reshape(c, c), out_bias)
+        z = x + F.linear(o.reshape(b, h, w, c), out_weight.reshape(c, c), out_bias)
         return z.permute(0, 3, 1, 2)

@@ -8,8 +8,9 @@
 channels_last, bf16 backbone/decoder where the CPU has bf16, attention fp32) *interleaved* in one process,
 so that load from other processes hits both alike; it prints median/min latency, their ratio, the max
 |sigma difference| between the paths, and OpenCV StereoSGBM on the same size. Peak memory is the
-high-water resident set (``resource.getrusage`` ru_maxrss) of a fresh child process that builds one path
-and runs two forwards. Without ``--checkpoint`` the weights are random with every parameter and BN
+high-water resident set of a fresh child process that builds one path
+and runs two forwards: the kernel's high-water mark (VmHWM) reset once the model is built, so it is the
+peak while running. Without ``--checkpoint`` the weights are random with every parameter and BN
 statistic randomised (fresh init makes the attention and skip blocks identities, hiding their cost in
 the sigma comparison).
 """
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import multiprocessing
 import resource
 import statistics
@@ -111,30 +113,57 @@ def build_paths(checkpoint: str | None, seed: int = 0) -> tuple[CCNeXt, CCNeXt]:
     return faithful, fast_inference_copy(faithful, dtype)
 
 
+def _status_kib(field: str) -> int | None:
+    """A ``VmRSS``/``VmHWM`` value of /proc/self/status in KiB (None where /proc is unavailable)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the kernel's RSS high-water mark (Linux >= 4.0: write 5 to clear_refs)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as refs:
+            refs.write("5")
+    except OSError:
+        return False
+    return True
+
+
 def _peak_rss_child(queue: multiprocessing.Queue, path: str, width: int, height: int, threads: int,
                     checkpoint: str | None) -> None:
     torch.set_num_threads(threads)
     faithful, fast = build_paths(checkpoint)
     model = fast if path == "fast" else faithful
     del faithful, fast
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    gc.collect()
     left, right = (to_tensor(v) for v in stereo_pair(width, height))
+    built = _status_kib("VmRSS")
+    reset = _reset_peak_rss()
     with torch.inference_mode():
         for _ in range(2):
             model(left, right)
-    queue.put((before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+    peak = _status_kib("VmHWM") if reset else None
+    if peak is None or built is None:  # no /proc: the process-lifetime high-water mark
+        built = peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    queue.put((built, peak))
 
 
 def peak_rss_mib(path: str, width: int, height: int, threads: int,
                  checkpoint: str | None = None) -> tuple[float, float]:
-    """(RSS high-water after building both paths, after two forwards of ``path``) in MiB, fresh process."""
+    """(RSS with ``path`` built, RSS high-water during two forwards) in MiB, in a fresh process."""
     context = multiprocessing.get_context("spawn")
     queue = context.Queue()
     child = context.Process(target=_peak_rss_child, args=(queue, path, width, height, threads, checkpoint))
     child.start()
-    before, after = queue.get(timeout=600)
+    built, peak = queue.get(timeout=600)
     child.join()
-    return before / 1024, after / 1024  # Linux reports ru_maxrss in KiB
+    return built / 1024, peak / 1024
 
 
 def sgbm_timer(left: np.ndarray, right: np.ndarray, threads: int) -> tuple[str, Callable[[], object]]:
@@ -199,8 +228,8 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
             for path in ("faithful", "fast"):
                 built, peak = peak_rss_mib(path, width, height, threads, checkpoint)
                 record[f"{path}_peak_rss_mib"] = peak
-                print(f"  peak RSS {path:8s} {peak:7.0f} MiB (fresh process; {built:.0f} MiB before the "
-                      "first forward)")
+                print(f"  peak RSS {path:8s} {peak:7.0f} MiB during 2 forwards (fresh process; "
+                      f"{built:.0f} MiB with the model built, before them)")
         records.append(record)
     if profile:
         width, height = sizes[0]

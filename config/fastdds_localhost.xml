@@ -13,6 +13,8 @@
     <transport_descriptor>
       <transport_id>ccnext_shm</transport_id>
       <type>SHM</type>
+      <!-- Room for several full-resolution images in flight (the default 512 KiB drops some). -->
+      <segment_size>4194304</segment_size>
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="ccnext_localhost" is_default_profile="true">
@@ -24,4 +26,11 @@
       <useBuiltinTransports>false</useBuiltinTransports>
     </rtps>
   </participant>
+  <!-- A reliable sample lost on the way is only repaired at the writer's next heartbeat, and
+       in-order delivery holds every later sample of that topic until then: 100 ms, not 3 s. -->
+  <data_writer profile_name="ccnext_writer" is_default_profile="true">
+    <times>
+      <heartbeat_period><sec>0</sec><nanosec>100000000</nanosec></heartbeat_period>
+    </times>
+  </data_writer>
 </profiles>

@@ -29,32 +29,14 @@ INPUTS = ["/stereo/left/image_rect", "/stereo/right/image_rect", "/stereo/left/c
           "/stereo/right/camera_info"]
 
 
-def _fast_repair_profile(tmp_path: Path) -> Path:
-    """The project's localhost-only Fast DDS profile plus a 100 ms writer heartbeat.
-
-    A reliable sample lost on the way (the first ones to a just-matched reader can be) is only
-    repaired at the writer's next heartbeat, and in-order delivery holds every later sample of that
-    topic back until then; with the default period (3 s) the node misses its first camera_infos.
-    """
-    profile = tmp_path / "fastdds.xml"
-    text = (REPO / "config" / "fastdds_localhost.xml").read_text()
-    writer = ('  <data_writer profile_name="ccnext_replay_writer" is_default_profile="true">\n'
-              "    <times><heartbeat_period><sec>0</sec><nanosec>100000000</nanosec>"
-              "</heartbeat_period></times>\n"
-              "  </data_writer>\n</profiles>")
-    profile.write_text(text.replace("</profiles>", writer))
-    return profile
-
-
 def _start(tmp_path: Path, name: str, *args: str) -> subprocess.Popen:
     log = (tmp_path / f"{name}.log").open("w")
     return subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
-                            env=_env(tmp_path))
+                            env=_env())
 
 
-def _env(tmp_path: Path) -> dict:
-    profile = _fast_repair_profile(tmp_path)
-    return dict(os.environ, PYTHONUNBUFFERED="1", FASTDDS_DEFAULT_PROFILES_FILE=str(profile))
+def _env() -> dict:
+    return dict(os.environ, PYTHONUNBUFFERED="1")
 
 
 def _stop(process: subprocess.Popen, timeout: float = 20.0) -> int:
@@ -125,7 +107,7 @@ def test_play_node_record_matches_ground_truth_and_offline_process(tmp_path, ros
                                "--rate", "0.5", "--topics", *INPUTS, "--wait-for-subscribers", "10",
                                "--delay", "1"],
                               cwd=REPO, capture_output=True, text=True, timeout=120,
-                              env=_env(tmp_path))
+                              env=_env())
         (tmp_path / "play.log").write_text(play.stderr)
         assert play.returncode == 0, play.stderr
         assert "published 80 messages" in play.stderr
@@ -202,8 +184,8 @@ def test_play_remap_and_clock_are_recorded_bit_for_bit(tmp_path, ros_context):
         play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE), "--rate", "4",
                                "--topics", "/stereo/left/camera_info", "--remap",
                                "/stereo/left/camera_info:=/copy/left", "--clock",
-                               "--wait-for-subscribers", "30"],
-                              cwd=REPO, capture_output=True, text=True, timeout=120, env=_env(tmp_path))
+                               "--wait-for-subscribers", "30", "--delay", "1"],
+                              cwd=REPO, capture_output=True, text=True, timeout=120, env=_env())
         assert play.returncode == 0, play.stderr
         time.sleep(1.0)
     finally:
@@ -216,9 +198,10 @@ def test_play_remap_and_clock_are_recorded_bit_for_bit(tmp_path, ros_context):
         clock = [m.data for m in reader.messages(["/clock"])] if reader.topic_type("/clock") else []
     # reliable publisher -> reliable recorder: nothing lost, bytes unchanged up to the 0-3 bytes of
     # final CDR alignment padding that DDS adds (rosbags serializes without them)
-    assert len(copied) == len(original)
+    logs = (play.stderr, (tmp_path / "record.log").read_text())
+    assert len(copied) == len(original), logs
     assert all(c[:len(o)] == o and 0 <= len(c) - len(o) < 4 for c, o in zip(copied, original, strict=True))
-    assert clock, "no /clock recorded"
+    assert clock, ("no /clock recorded", logs)
     from ccnext_core.bagio import RawMessage, deserialize
 
     times = [deserialize(RawMessage("/clock", "rosgraph_msgs/msg/Clock", 0, c)).clock for c in clock]
