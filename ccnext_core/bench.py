@@ -94,8 +94,15 @@ def summary(times: list[float]) -> str:
 
 
 def bf16_supported() -> bool:
-    capability = torch.backends.cpu.get_cpu_capability()
-    return torch.backends.mkldnn.is_available() and capability in ("AVX512", "AVX512_BF16", "AMX")
+    """True where oneDNN is built in and the CPU has native bf16 (AVX512-BF16 or AMX-BF16)."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            flags = next((line for line in cpuinfo if line.startswith("flags")), "").split()
+    except OSError:
+        flags = []
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def build_paths(checkpoint: str | None, seed: int = 0) -> tuple[CCNeXt, CCNeXt]:

@@ -105,7 +105,8 @@ class CCNeXt(nn.Module):
 
     def set_attention_window(self, window_fraction: float | None = None,
                              geometric_window: GeometricWindow | None = None) -> None:
-        """Change the window used from the next call on (geometric wins when given; weights unchanged)."""
+        """Change the attention window from the next call on (weights unchanged): a ``geometric_window``
+        selects the paper's Eq. 1 mode, None the fraction mode (``window_fraction`` if given)."""
         changes: dict = {"geometric_window": geometric_window}
         if window_fraction is not None:
             changes["window_fraction"] = window_fraction

@@ -68,8 +68,8 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.width % 32 or self.height % 32 or self.width <= 0 or self.height <= 0:
-            raise TrainingError(f"training size must be positive multiples of 32, got "
+        if self.width % 32 or self.height % 32 or min(self.width, self.height) < 64:
+            raise TrainingError(f"training size must be multiples of 32 and at least 64, got "
                                 f"{self.width}x{self.height}")
         for name in ("batch_size", "epochs", "lr_step_epochs"):
             if getattr(self, name) < 1:

@@ -30,7 +30,7 @@
        in-order delivery holds every later sample of that topic until then: 100 ms, not 3 s. -->
   <data_writer profile_name="ccnext_writer" is_default_profile="true">
     <times>
-      <heartbeat_period><sec>0</sec><nanosec>100000000</nanosec></heartbeat_period>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
     </times>
   </data_writer>
 </profiles>

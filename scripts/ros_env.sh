@@ -3,6 +3,8 @@
 _ccnext_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")/.." && pwd)"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export FASTDDS_DEFAULT_PROFILES_FILE="$_ccnext_root/config/fastdds_localhost.xml"
+# Fast DDS 2.14 (Jazzy) reads only the older name; both point at the same profile.
+export FASTRTPS_DEFAULT_PROFILES_FILE="$FASTDDS_DEFAULT_PROFILES_FILE"
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export ROS_DOMAIN_ID="${CCNEXT_ROS_DOMAIN_ID:-57}"
 if [ -d "$_ccnext_root/.venv" ]; then

@@ -14,6 +14,8 @@ SHARED = REPO.parent / "shared"
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = str(REPO / "config" / "fastdds_localhost.xml")
+# Fast DDS 2.14 (Jazzy) reads only the older name; both point at the same profile.
+os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = os.environ["FASTDDS_DEFAULT_PROFILES_FILE"]
 os.environ["RMW_IMPLEMENTATION"] = "rmw_fastrtps_cpp"
 # A domain per test process, so concurrent runs on one machine never see each other's topics.
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("CCNEXT_ROS_DOMAIN_ID") or str(10 + os.getpid() % 80)

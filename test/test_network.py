@@ -138,7 +138,7 @@ def test_network_banded_equals_dense(config):
     dense = _randomise(CCNeXt(dataclasses.replace(config, banded_attention=False))).eval()
     banded = CCNeXt(dataclasses.replace(config, banded_attention=True, attention_block=8)).eval()
     banded.load_state_dict(dense.state_dict())
-    pair = _pair(batch=1, width=256)
+    pair = _pair(batch=1)
     with torch.no_grad():
         a, b = dense(*pair), banded(*pair)
     assert max((a[s] - b[s]).abs().max().item() for s in range(4)) <= 1e-5
@@ -146,7 +146,7 @@ def test_network_banded_equals_dense(config):
 
 def test_window_choice_changes_the_output():
     model = _randomise(CCNeXt()).eval()
-    pair = _pair(batch=1, width=256)
+    pair = _pair(batch=1)
     with torch.no_grad():
         narrow = model(*pair)[0]
         model.set_attention_window(window_fraction=1.0)
@@ -166,7 +166,7 @@ def test_channels_last_input_gives_same_result():
 
 def test_fast_inference_copy_matches_faithful_model():
     faithful = _randomise(CCNeXt(CCNeXtConfig(banded_attention=False))).eval()
-    pair = _pair(batch=1, width=256)
+    pair = _pair(batch=1)
     with torch.no_grad():
         want = faithful(*pair)
         fp32 = fast_inference_copy(faithful, torch.float32)(*pair)

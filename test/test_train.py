@@ -115,8 +115,8 @@ def test_dual_to_single_export_is_bit_identical(tmp_path):
     from ccnext_core.network import to_single_view
 
     torch.manual_seed(1)
-    dual = build_model(TrainConfig(width=64, height=32)).eval()
-    left, right = torch.rand(1, 3, 32, 64), torch.rand(1, 3, 32, 64)
+    dual = build_model(TrainConfig(width=64, height=64)).eval()
+    left, right = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
     with torch.no_grad():
         expected = dual(left, right)["left"][0]
         single = to_single_view(dual).eval()
@@ -126,10 +126,10 @@ def test_dual_to_single_export_is_bit_identical(tmp_path):
 
 
 def test_bf16_autocast_step_is_finite():
-    config = TrainConfig(width=64, height=32, batch_size=1, bf16=True)
+    config = TrainConfig(width=64, height=64, batch_size=1, bf16=True)
     torch.manual_seed(0)
     model = build_model(config)
-    loss = compute_loss(model, torch.rand(1, 3, 32, 64), torch.rand(1, 3, 32, 64), torch.ones(1), config)
+    loss = compute_loss(model, torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64), torch.ones(1), config)
     loss.total.backward()
     assert math.isfinite(loss.total.item())
     assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
@@ -138,7 +138,7 @@ def test_bf16_autocast_step_is_finite():
 class TinyPairs(torch.utils.data.Dataset):
     def __init__(self, n=2):
         generator = torch.Generator().manual_seed(5)
-        self.images = torch.rand(n, 2, 3, 32, 64, generator=generator)
+        self.images = torch.rand(n, 2, 3, 64, 64, generator=generator)
 
     def __len__(self):
         return len(self.images)
@@ -149,7 +149,7 @@ class TinyPairs(torch.utils.data.Dataset):
 
 
 def test_resume_continues_exactly(tmp_path):
-    config = TrainConfig(width=64, height=32, batch_size=1, epochs=2, max_steps_per_epoch=1, progress=False)
+    config = TrainConfig(width=64, height=64, batch_size=1, epochs=2, max_steps_per_epoch=1, progress=False)
     data = TinyPairs()
     straight = train(config, data, tmp_path / "straight")
     train(TrainConfig(**{**config.__dict__, "epochs": 1}), data, tmp_path / "split")
