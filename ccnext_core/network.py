@@ -23,6 +23,7 @@ from .convention import DisparityConvention
 from .convnext import WIDTHS, ConvNeXtPico
 from .decoder import ICEPDecoder
 from .errors import ModelInputError
+from .fastpath import fuse_for_inference
 
 IMAGE_MEAN = 0.45  # monodepth2 normalisation used by the reference, not ImageNet's
 IMAGE_STD = 0.225
@@ -66,7 +67,7 @@ class StereoEncoder(nn.Module):
                 right: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         batch, input_width = left.shape[0], left.shape[-1]
         x = (torch.cat([left, right]) - IMAGE_MEAN) / IMAGE_STD
-        x = x.to(self.backbone.stem.conv.weight.dtype)
+        x = x.to(self.backbone.stem_norm.weight.dtype)  # the backbone's precision
         stem, x = self.backbone.stem(x)
         features = [stem]
         x = self.backbone.stem_norm(x)
@@ -128,14 +129,16 @@ def fast_inference_copy(model: CCNeXt, dtype: torch.dtype = torch.bfloat16) -> C
     """An eval-mode copy for CPU inference: banded attention, channels_last, backbone and decoder
     weights in ``dtype`` (bf16 uses AMX / AVX512-BF16 where present), attention kept in fp32.
 
-    Same inputs and outputs as ``model`` (outputs fp32); sigmoid differences against the fp32 model
-    are bf16 rounding (measured by ``ccnext-bench model``). ``dtype=torch.float32`` keeps full precision.
+    The modules are replaced by the fused, frozen forms of ``fastpath.py`` (BatchNorm / LayerNorm
+    affine / layer scale folded into convolutions, GELU, ReLU, sigmoid and residual adds fused into
+    them, no concatenations in the decoder), so the copy is for inference only. Same inputs and
+    outputs as ``model`` (outputs fp32); sigmoid differences against the fp32 model are bf16 rounding
+    (measured by ``ccnext-bench model``). ``dtype=torch.float32`` keeps full precision.
     """
     config = dataclasses.replace(model.config, banded_attention=True)
     fast = CCNeXt(config, model.convention)
     fast.load_state_dict(model.state_dict())
     param = next(model.parameters())
-    fast = fast.to(param.device, memory_format=torch.channels_last).eval()
-    fast.encoder.backbone.to(dtype)
-    fast.decoder.to(dtype)
-    return fast
+    fast = fast.to(param.device).eval()
+    fuse_for_inference(fast, dtype)
+    return fast.to(memory_format=torch.channels_last).requires_grad_(False)

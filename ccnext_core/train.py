@@ -267,8 +267,7 @@ def train(config: TrainConfig, train_set: Dataset, out_dir: str | Path, val_set:
     if resume:
         start_epoch, step = resume_checkpoint(Path(resume), model, optimizer, scheduler, config.device)
     val_loader = DataLoader(val_set, batch_size=config.batch_size, shuffle=False) if val_set else None
-    log = open(out_dir / "train_log.jsonl", "a")
-    try:
+    with open(out_dir / "train_log.jsonl", "a") as log:
         for epoch in range(start_epoch, config.epochs):
             order = torch.Generator().manual_seed(config.seed * 7919 + epoch)
             loader = DataLoader(train_set, batch_size=config.batch_size, shuffle=True, generator=order,
@@ -304,8 +303,6 @@ def train(config: TrainConfig, train_set: Dataset, out_dir: str | Path, val_set:
             log.flush()
             save_checkpoint(model, optimizer, scheduler, out_dir / f"epoch_{epoch + 1:03d}.pt", epoch + 1,
                             step, config)
-    finally:
-        log.close()
     single = out_dir / "model_single.pt"
     save_model(to_single_view(model).cpu(), single, source="ccnext-train", epoch=config.epochs, step=step)
     return single

@@ -11,6 +11,7 @@ import math
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 from training_scene import layered_pair, to_tensor
@@ -198,6 +199,16 @@ def test_cli_user_mistakes(tmp_path, capsys):
     assert main(["--dataset", "folder", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--size", "128x64"]) == 2
     assert capsys.readouterr().err.startswith("error: --dataset folder needs")
+    import cv2
+
+    for side in ("left", "right"):
+        (tmp_path / side).mkdir()
+        cv2.imwrite(str(tmp_path / side / "a.png"), np.zeros((64, 64, 3), np.uint8))
+    assert main(["--dataset", "folder", "--data", str(tmp_path / "left"), str(tmp_path / "right"),
+                 "--out", str(tmp_path / "o"), "--size", "64x64", "--backbone-weights",
+                 str(tmp_path / "pico.pth")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: checkpoint file not found")
 
 
 if __name__ == "__main__":

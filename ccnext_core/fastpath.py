@@ -1,0 +1,274 @@
+"""Eval-only fused modules of the fast CPU path (built by ``network.fast_inference_copy``).
+
+Each module here is made from a trained module of convnext.py / attention.py / decoder.py and computes
+the same function in eval mode, with the algebra folded ahead of time and the elementwise work fused
+into the convolutions:
+
+* ConvNeXt block: LayerNorm's affine folded into fc1, GELU fused into fc1, layer scale ``gamma``
+  folded into fc2 and the residual add fused into fc2 (one oneDNN primitive each);
+* stem: LayerNorm affine folded into the 1x1 expansion, GELU fused into it; downsample: LayerNorm
+  affine folded into the 2x2 conv (no padding, so the fold is exact);
+* cross-attention: V and W BatchNorms folded once (not per call), K and V projections concatenated;
+* decoder: fusion conv(cat[l, r]) split as conv_l(l) + conv_r(r) with the add and ReLU fused (no
+  concatenation), upconv(cat[x, F]) split likewise, each intra-skip block (two 1x1 convs and two
+  BatchNorms, no nonlinearity between) folded into one 1x1 conv with the residual add fused, and
+  the heads' sigmoid fused.
+
+Folding is done in fp32, then weights are cast to the fast path's dtype. The modules are frozen
+(``requires_grad`` False) and ignore ``train()``: they always compute eval-mode BatchNorm. Where
+oneDNN is not available the same folded weights run through plain ``torch.nn.functional`` ops.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .attention import CrossAttention, banded_attention
+from .convnext import BottleneckStem, ConvNeXtBlock, Downsample
+from .decoder import DECODER_CHANNELS, SCALES, SKIP_LEVELS, DecoderBranch, ICEPDecoder, SkipBlock
+from .errors import ModelInputError
+
+ONEDNN_ENABLED = True  # tests switch it off to check the plain-op fallback against the fused kernels
+
+
+def _onednn_ready(x: torch.Tensor) -> bool:
+    return (ONEDNN_ENABLED and x.device.type == "cpu" and torch.backends.mkldnn.is_available()
+            and not torch.is_grad_enabled())
+
+
+def conv_pointwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                   padding: int = 0, stride: int = 1, groups: int = 1, unary: str | None = None,
+                   other: torch.Tensor | None = None) -> torch.Tensor:
+    """``unary(conv2d(x) + other)``: x (B, C_in, H, W), other None or (B, C_out, H', W') like the
+    output, unary None | "gelu" (exact, erf) | "relu" | "sigmoid". One oneDNN primitive on the CPU."""
+    if _onednn_ready(x):
+        pad, step, one = [padding, padding], [stride, stride], [1, 1]
+        algorithm = "none" if unary == "gelu" else ""
+        if other is None:
+            return torch.ops.mkldnn._convolution_pointwise(
+                x, weight, bias, pad, step, one, groups, unary or "none", [], algorithm)
+        return torch.ops.mkldnn._convolution_pointwise.binary(
+            x, other, weight, bias, pad, step, one, groups, "add", None, unary, [], algorithm or None)
+    y = F.conv2d(x, weight, bias, stride, padding, 1, groups)
+    if other is not None:
+        y = y + other
+    if unary is None:
+        return y
+    return {"gelu": F.gelu, "relu": F.relu, "sigmoid": torch.sigmoid}[unary](y)
+
+
+def _frozen(tensor: torch.Tensor | None, dtype: torch.dtype) -> nn.Parameter | None:
+    if tensor is None:
+        return None
+    return nn.Parameter(tensor.detach().to(dtype).contiguous(), requires_grad=False)
+
+
+def _fold_layer_norm_affine(norm: nn.LayerNorm, conv: nn.Conv2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """conv(LN(x)) = conv'(LN_plain(x)) for a conv without padding: weight * gamma per input channel,
+    bias + sum(weight * beta). Returns (weight, bias) in fp32."""
+    weight = conv.weight.detach().float()
+    bias = conv.bias.detach().float() if conv.bias is not None else torch.zeros(weight.shape[0])
+    gamma, beta = norm.weight.detach().float(), norm.bias.detach().float()
+    folded_bias = bias + (weight * beta.reshape(1, -1, 1, 1)).sum(dim=(1, 2, 3))
+    return weight * gamma.reshape(1, -1, 1, 1), folded_bias
+
+
+def _layer_norm_plain(x: torch.Tensor, channels: int, eps: float) -> torch.Tensor:
+    """Affine-free LayerNorm over the channels of (B, C, H, W); free permutes for channels_last."""
+    return F.layer_norm(x.permute(0, 2, 3, 1), (channels,), None, None, eps).permute(0, 3, 1, 2)
+
+
+def _fold_batch_norm(weight: torch.Tensor, bias: torch.Tensor | None,
+                     bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """(weight, bias) of a conv followed by eval-mode ``bn``, fp32."""
+    scale = bn.weight.detach().float() / torch.sqrt(bn.running_var.float() + bn.eps)
+    bias = bias if bias is not None else torch.zeros(weight.shape[0])
+    return (weight * scale.reshape(-1, *([1] * (weight.dim() - 1))),
+            (bias - bn.running_mean.float()) * scale + bn.bias.detach().float())
+
+
+class FusedConvNeXtBlock(nn.Module):
+    """``ConvNeXtBlock`` in three primitives: dwconv, LN, fc1+GELU, fc2*gamma + residual."""
+
+    def __init__(self, block: ConvNeXtBlock, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.channels, self.eps = block.norm.normalized_shape[0], block.norm.eps
+        self.dw_weight = _frozen(block.conv_dw.weight, dtype)
+        self.dw_bias = _frozen(block.conv_dw.bias, dtype)
+        fc1_weight, fc1_bias = _fold_layer_norm_affine(block.norm, block.fc1)
+        self.fc1_weight, self.fc1_bias = _frozen(fc1_weight, dtype), _frozen(fc1_bias, dtype)
+        gamma = block.gamma.detach().float()
+        self.fc2_weight = _frozen(block.fc2.weight.detach().float() * gamma.reshape(-1, 1, 1, 1), dtype)
+        self.fc2_bias = _frozen(block.fc2.bias.detach().float() * gamma, dtype)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = conv_pointwise(x, self.dw_weight, self.dw_bias, padding=3, groups=self.channels)
+        y = conv_pointwise(_layer_norm_plain(y, self.channels, self.eps), self.fc1_weight, self.fc1_bias,
+                           unary="gelu")
+        return conv_pointwise(y, self.fc2_weight, self.fc2_bias, other=x)
+
+
+class FusedDownsample(nn.Module):
+    """``Downsample``: affine-free LN, then the 2x2/2 conv with the LN affine folded in."""
+
+    def __init__(self, down: Downsample, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.channels, self.eps = down.norm.normalized_shape[0], down.norm.eps
+        weight, bias = _fold_layer_norm_affine(down.norm, down.conv)
+        self.weight, self.bias = _frozen(weight, dtype), _frozen(bias, dtype)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return conv_pointwise(_layer_norm_plain(x, self.channels, self.eps), self.weight, self.bias, stride=2)
+
+
+class FusedStem(nn.Module):
+    """``BottleneckStem``: conv7x7/2, LN, expand+GELU (affine folded), project, max-pool."""
+
+    def __init__(self, stem: BottleneckStem, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.channels, self.eps = stem.norm.normalized_shape[0], stem.norm.eps
+        self.conv_weight, self.conv_bias = _frozen(stem.conv.weight, dtype), _frozen(stem.conv.bias, dtype)
+        weight, bias = _fold_layer_norm_affine(stem.norm, stem.expand)
+        self.expand_weight, self.expand_bias = _frozen(weight, dtype), _frozen(bias, dtype)
+        self.project_weight = _frozen(stem.project.weight, dtype)
+        self.project_bias = _frozen(stem.project.bias, dtype)
+        self.pool = stem.pool
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        y = conv_pointwise(x, self.conv_weight, self.conv_bias, padding=3, stride=2)
+        y = conv_pointwise(_layer_norm_plain(y, self.channels, self.eps), self.expand_weight,
+                           self.expand_bias, unary="gelu")
+        feature = conv_pointwise(y, self.project_weight, self.project_bias)
+        return feature, self.pool(feature)
+
+
+class FusedCrossAttention(nn.Module):
+    """Eval-mode ``CrossAttention`` (banded kernel) with its folded projections computed once.
+    Only ``forward_stacked`` (the encoder's entry point): (2B, C, H, W) = cat[x1, x2] -> cat[z1, z2]."""
+
+    def __init__(self, attention: CrossAttention) -> None:
+        super().__init__()
+        self.tile = attention.tile
+        c = attention.query.weight.shape[0]
+        dtype = attention.query.weight.dtype
+        v_weight, v_bias = _fold_batch_norm(attention.value[0].weight.detach().float().reshape(c, c),
+                                            attention.value[0].bias.detach().float(), attention.value[1])
+        out_weight, out_bias = _fold_batch_norm(attention.out[0].weight.detach().float().reshape(c, c),
+                                                attention.out[0].bias.detach().float(), attention.out[1])
+        self.query_weight = _frozen(attention.query.weight.reshape(c, c), dtype)
+        self.query_bias = _frozen(attention.query.bias, dtype)
+        self.kv_weight = _frozen(torch.cat([attention.key.weight.detach().reshape(c, c), v_weight]), dtype)
+        self.kv_bias = _frozen(torch.cat([attention.key.bias.detach(), v_bias]), dtype)
+        self.out_weight, self.out_bias = _frozen(out_weight, dtype), _frozen(out_bias, dtype)
+
+    def forward_stacked(self, x: torch.Tensor, radius: int) -> torch.Tensor:
+        if x.dim() != 4 or x.shape[0] % 2:
+            raise ModelInputError(f"stacked cross-attention input must be (2B, C, H, W), "
+                                  f"got {tuple(x.shape)}")
+        dtype = x.dtype
+        b, c, h, w = x.shape
+        # fp32 whatever surrounds it: unscaled dot products make the softmax sharp (see attention.py).
+        x = x.to(self.query_weight.dtype).permute(0, 2, 3, 1)  # (2B, H, W, C), free for channels_last
+        half = b // 2
+        q = F.linear(x, self.query_weight, self.query_bias).reshape(b * h, w, c)
+        kv = F.linear(torch.cat([x[half:], x[:half]]), self.kv_weight, self.kv_bias)
+        k, v = (t.reshape(b * h, w, c) for t in kv.split(c, dim=-1))
+        o = banded_attention(q, k, v, radius, self.tile)
+        z = x + F.linear(o.reshape(b, h, w, c), self.out_weight, self.out_bias)
+        return z.permute(0, 3, 1, 2).to(dtype)
+
+
+class FusedSkip(nn.Module):
+    """``SkipBlock`` x + BN2(conv2(BN1(conv1(x)))) as one 1x1 conv plus the fused residual add."""
+
+    def __init__(self, skip: SkipBlock, dtype: torch.dtype) -> None:
+        super().__init__()
+        c = skip.conv1.weight.shape[0]
+        w1, b1 = _fold_batch_norm(skip.conv1.weight.detach().float().reshape(c, c),
+                                  skip.conv1.bias.detach().float(), skip.bn1)
+        w2, b2 = _fold_batch_norm(skip.conv2.weight.detach().float().reshape(c, c),
+                                  skip.conv2.bias.detach().float(), skip.bn2)
+        self.weight = _frozen((w2 @ w1).reshape(c, c, 1, 1), dtype)
+        self.bias = _frozen(w2 @ b1 + b2, dtype)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return conv_pointwise(x, self.weight, self.bias, other=x)
+
+
+def _reflect(x: torch.Tensor) -> torch.Tensor:
+    return F.pad(x, (1, 1, 1, 1), mode="reflect")
+
+
+class FusedDecoderBranch(nn.Module):
+    """``DecoderBranch`` without concatenations: every conv over cat[a, b] runs as conv_a(a) + conv_b(b)."""
+
+    def __init__(self, branch: DecoderBranch, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.fusion_left, self.fusion_right = nn.ParameterList(), nn.ParameterList()
+        for conv in branch.fusion:
+            c = conv.weight.shape[1] // 2
+            self.fusion_left.append(_frozen(conv.weight[:, :c], dtype))
+            self.fusion_right.append(_frozen(conv.weight[:, c:], dtype))
+        self.up_weights, self.up_biases = nn.ParameterDict(), nn.ParameterDict()
+        self.skip_weights = nn.ParameterDict()  # upconv i_1's weights on the fusion feature F_i
+        for name, block in branch.upconvs.items():
+            weight = block.conv.weight
+            if name.endswith("_1") and name != "4_1":
+                c = DECODER_CHANNELS[int(name[0])]  # input cat[x, F_i]: the decoder channels come first
+                self.skip_weights[name] = _frozen(weight[:, c:], dtype)
+                weight = weight[:, :c]
+            self.up_weights[name] = _frozen(weight, dtype)
+            self.up_biases[name] = _frozen(block.conv.bias, dtype)
+        self.head_weights = nn.ParameterList(_frozen(h.conv.weight, dtype) for h in branch.heads)
+        self.head_biases = nn.ParameterList(_frozen(h.conv.bias, dtype) for h in branch.heads)
+
+    def forward(self, left: list[torch.Tensor], right: list[torch.Tensor],
+                skips: nn.ModuleDict) -> dict[int, torch.Tensor]:
+        dtype = self.fusion_left[0].dtype
+        fused = [conv_pointwise(r.to(dtype), w_r, None, padding=1,
+                                other=conv_pointwise(l.to(dtype), w_l, None, padding=1), unary="relu")
+                 for l, r, w_l, w_r in zip(left, right, self.fusion_left, self.fusion_right, strict=True)]
+        out: dict[int, torch.Tensor] = {}
+        x = fused[4]
+        for i in range(4, -1, -1):
+            x = F.elu(conv_pointwise(_reflect(x), self.up_weights[f"{i}_0"], self.up_biases[f"{i}_0"]))
+            name = f"{i}_1"
+            partial = None  # upconv i_1 over cat[x, F_i] = conv_x(x) + conv_F(F_i)
+            if i < 4:
+                partial = conv_pointwise(_reflect(fused[i]), self.skip_weights[name], None)
+            x = F.elu(conv_pointwise(_reflect(x), self.up_weights[name], self.up_biases[name], other=partial))
+            if i in SKIP_LEVELS:
+                x = skips[str(i)](x)
+            x = F.interpolate(x, scale_factor=2.0, mode="nearest")
+            if i in SCALES:
+                out[i] = conv_pointwise(_reflect(x), self.head_weights[i], self.head_biases[i],
+                                        unary="sigmoid")
+        return dict(sorted(out.items()))
+
+
+class FusedDecoder(nn.Module):
+    """``ICEPDecoder`` with fused branches and folded skip blocks; same forward contract."""
+
+    def __init__(self, decoder: ICEPDecoder, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.skips = nn.ModuleDict({name: FusedSkip(s, dtype) for name, s in decoder.skips.items()})
+        self.branches = nn.ModuleList(FusedDecoderBranch(b, dtype) for b in decoder.branches)
+
+    def forward(self, left: list[torch.Tensor], right: list[torch.Tensor]) -> list[dict[int, torch.Tensor]]:
+        return [branch(left, right, self.skips) for branch in self.branches]
+
+
+def fuse_for_inference(model: nn.Module, dtype: torch.dtype) -> None:
+    """Replace, in place, the backbone, attention and decoder modules of an eval-mode ``CCNeXt`` by
+    their fused forms (backbone/decoder weights in ``dtype``, attention in its own precision)."""
+    backbone = model.encoder.backbone
+    backbone.stem = FusedStem(backbone.stem, dtype)
+    backbone.stem_norm.to(dtype)
+    for stage in backbone.stages:
+        if stage.downsample is not None:
+            stage.downsample = FusedDownsample(stage.downsample, dtype)
+        stage.blocks = nn.Sequential(*(FusedConvNeXtBlock(b, dtype) for b in stage.blocks))
+    model.encoder.attention = nn.ModuleList(FusedCrossAttention(a) for a in model.encoder.attention)
+    model.decoder = FusedDecoder(model.decoder, dtype)
