@@ -34,14 +34,14 @@ def band_mask(width: int, radius: int, device: torch.device) -> torch.Tensor:
 
 @lru_cache(maxsize=64)
 def _tile_masks(width: int, radius: int, tile: int, device: torch.device) -> tuple[torch.Tensor, ...]:
-    """Per query tile [t0, t1): (t1 - t0, k1 - k0) bool, True where a score must be DROPPED, for the
+    """Per query tile [t0, t1): (t1 - t0, k1 - k0) bool, True where a key is in the band, for the
     keys [k0, k1) = [t0 - radius, t1 + radius) clipped to the row."""
     masks = []
     with torch.inference_mode(False):  # cached: must stay usable by autograd after an inference call
         for t0 in range(0, width, tile):
             t1, k0, k1 = min(t0 + tile, width), max(0, t0 - radius), min(width, t0 + tile + radius)
             keys, queries = torch.arange(k0, k1, device=device), torch.arange(t0, t1, device=device)
-            masks.append((keys[None, :] - queries[:, None]).abs() > radius)
+            masks.append((keys[None, :] - queries[:, None]).abs() <= radius)
     return tuple(masks)
 
 
@@ -62,12 +62,15 @@ def dense_band_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, radi
 
 
 def banded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, radius: int,
-                     tile: int = 32) -> torch.Tensor:
+                     tile: int = 64) -> torch.Tensor:
     """Same result as ``dense_band_attention`` computing only tile x (tile + 2 radius) score blocks.
 
     (N, w, C) rows -> (N, w, C) contiguous. Queries are cut into tiles of ``tile`` columns; each tile
     meets only the keys it can reach, a slice of the key rows (a view: no key window is copied, and
-    inputs may be strided views such as channel slices of a fused QKV projection).
+    inputs may be strided views such as channel slices of a fused QKV projection). Each tile runs
+    through ``scaled_dot_product_attention`` (scale 1: the reference has no 1/sqrt(C)), whose fused
+    CPU kernel never materialises the probabilities: ~1.4x faster than matmul + mask + softmax +
+    matmul per tile, measured with ``ccnext-bench attention``.
     """
     _check(q, k, v, radius)
     width = q.shape[1]
@@ -76,9 +79,8 @@ def banded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, radius: 
     outputs = []
     for index, t0 in enumerate(range(0, width, tile)):
         t1, k0, k1 = min(t0 + tile, width), max(0, t0 - radius), min(width, t0 + tile + radius)
-        scores = torch.matmul(q[:, t0:t1], k[:, k0:k1].transpose(1, 2))
-        scores = scores.masked_fill(masks[index], float("-inf"))
-        outputs.append(torch.matmul(torch.softmax(scores, dim=-1), v[:, k0:k1]))
+        outputs.append(F.scaled_dot_product_attention(q[:, None, t0:t1], k[:, None, k0:k1], v[:, None, k0:k1],
+                                                      attn_mask=masks[index], scale=1.0)[:, 0])
     return torch.cat(outputs, dim=1)
 
 
@@ -111,7 +113,7 @@ class CrossAttention(nn.Module):
     dense module keeps the reference's module-by-module order, so it stays the oracle of all of it.
     """
 
-    def __init__(self, channels: int, banded: bool = True, tile: int = 32) -> None:
+    def __init__(self, channels: int, banded: bool = True, tile: int = 64) -> None:
         super().__init__()
         self.banded = banded
         self.tile = tile
@@ -158,20 +160,38 @@ class CrossAttention(nn.Module):
         o2 = _unrows(self._attend(_rows(q2), _rows(k1), _rows(v1), radius), b, h).contiguous()
         return torch.cat([x1 + self.out(o1), x2 + self.out(o2)])
 
-    def _fused_forward(self, x: torch.Tensor, radius: int) -> torch.Tensor:
-        b, c, h, w = x.shape
+    def fused_weights(self) -> tuple[torch.Tensor, ...]:
+        """Eval-mode projections as matrices: (q_weight (C, C), q_bias, kv_weight (2C, C), kv_bias,
+        out_weight (C, C), out_bias), V's and W's BatchNorms folded in (running statistics)."""
+        c = self.query.weight.shape[0]
         v_weight, v_bias = _fold_bn(self.value[0], self.value[1])
-        kv_weight = torch.cat([self.key.weight, v_weight]).reshape(2 * c, c)
-        kv_bias = torch.cat([self.key.bias, v_bias])
-        # Channels-last rows throughout: 1x1 convs become matmuls with no layout copies. Keys and
-        # values come from the views swapped, so one call serves both directions (view-1 queries meet
-        # view-2 keys and vice versa).
-        x = x.permute(0, 2, 3, 1)  # (2B, H, W, C)
-        half = b // 2
-        q = F.linear(x, self.query.weight.reshape(c, c), self.query.bias).reshape(b * h, w, c)
-        kv = F.linear(torch.cat([x[half:], x[:half]]), kv_weight, kv_bias)
-        k, v = (t.reshape(b * h, w, c) for t in kv.split(c, dim=-1))
-        o = self._attend(q, k, v, radius)
         out_weight, out_bias = _fold_bn(self.out[0], self.out[1])
-        z = x + F.linear(o.reshape(b, h, w, c), out_weight.reshape(c, c), out_bias)
-        return z.permute(0, 3, 1, 2)
+        return (self.query.weight.reshape(c, c), self.query.bias,
+                torch.cat([self.key.weight, v_weight]).reshape(2 * c, c), torch.cat([self.key.bias, v_bias]),
+                out_weight.reshape(c, c), out_bias)
+
+    def _fused_forward(self, x: torch.Tensor, radius: int) -> torch.Tensor:
+        return fused_stacked_attention(x, self.fused_weights(), radius, self.tile)
+
+
+def fused_stacked_attention(x: torch.Tensor, weights: tuple[torch.Tensor, ...], radius: int,
+                            tile: int) -> torch.Tensor:
+    """Eval-mode stacked cross-attention, (2B, C, H, W) = cat[x1, x2] -> cat[z1, z2] (channels_last
+    strides), from ``CrossAttention.fused_weights``; banded row kernel.
+
+    Channels-last rows throughout: 1x1 convs become matmuls with no layout copies (one copy up front
+    if ``x`` is not channels_last). Keys and values come from the views swapped, so one call serves
+    both directions (view-1 queries meet view-2 keys and vice versa).
+    """
+    q_weight, q_bias, kv_weight, kv_bias, out_weight, out_bias = weights
+    b, c, h, w = x.shape
+    x = x.permute(0, 2, 3, 1).contiguous()  # (2B, H, W, C); free for channels_last inputs
+    half = b // 2
+    q = F.linear(x, q_weight, q_bias).reshape(b * h, w, c)
+    swapped = torch.cat([x[half:], x[:half]])
+    # Separate K and V products: contiguous rows, which the per-tile matmuls read without copies.
+    k = F.linear(swapped, kv_weight[:c], kv_bias[:c]).reshape(b * h, w, c)
+    v = F.linear(swapped, kv_weight[c:], kv_bias[c:]).reshape(b * h, w, c)
+    o = banded_attention(q, k, v, radius, tile)
+    z = torch.addmm(x.reshape(-1, c), o.reshape(-1, c), out_weight.t())
+    return z.add_(out_bias).reshape(b, h, w, c).permute(0, 3, 1, 2)

@@ -4,8 +4,9 @@
     ccnext-bench attention [--runs 10] [--widths 160,320,640] [--fraction 0.26]
 
 ``model`` times, at batch 1 and ``--threads`` (default 2) intra-op threads, the reference-faithful path
-(dense masked attention, fp32, contiguous) and the fast path (``fast_inference_copy``: banded attention,
-channels_last, bf16 backbone/decoder where the CPU has bf16, attention fp32) *interleaved* in one process,
+(dense masked attention, fp32, contiguous) and the fast path (``fast_inference_copy``: fused modules of
+fastpath.py, banded attention, channels_last, bf16 backbone/decoder convolutions where the CPU has bf16,
+attention, stem input conv, residual stream and heads fp32) *interleaved* in one process,
 so that load from other processes hits both alike; it prints median/min latency, their ratio, the max
 |sigma difference| between the paths, and OpenCV StereoSGBM on the same size. Peak memory is the
 high-water resident set of a fresh child process that builds one path
@@ -218,8 +219,9 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
             want, got = faithful(left, right), fast(left, right)
         per_scale = [(want[s] - got[s]).abs().max().item() for s in sorted(want)]
         diff = max(per_scale)
+        tail = [torch.quantile((want[s] - got[s]).abs().flatten(), 0.999).item() for s in sorted(want)]
         record = {"size": f"{width}x{height}", "runs": runs, "sigma_max_abs_diff": diff,
-                  "sigma_max_abs_diff_per_scale": per_scale,
+                  "sigma_max_abs_diff_per_scale": per_scale, "sigma_p999_abs_diff_per_scale": tail,
                   **{f"{k}_median_s": statistics.median(v) for k, v in times.items()},
                   **{f"{k}_min_s": min(v) for k, v in times.items()}}
         record["speedup_median"] = record["faithful_median_s"] / record["fast_median_s"]
@@ -230,6 +232,8 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         print(f"  speedup (median faithful / median fast)   {record['speedup_median']:8.2f} x")
         print(f"  max |sigma_fast - sigma_faithful|        {diff:10.2e} (all 4 scales; per scale 0..3: "
               + ", ".join(f"{d:.1e}" for d in per_scale) + ")")
+        print("  99.9th percentile |sigma difference|   per scale 0..3: "
+              + ", ".join(f"{d:.1e}" for d in tail))
         print(f"  SGBM: {sgbm_name}  {summary(times['sgbm'])}")
         if memory:
             for path in ("faithful", "fast"):

@@ -54,7 +54,7 @@ class CCNeXtConfig:
     window_fraction: float = 0.26
     geometric_window: GeometricWindow | None = None
     banded_attention: bool = True
-    attention_block: int = 32  # query columns per tile of the banded form (speed only)
+    attention_block: int = 64  # query columns per tile of the banded form (speed only)
 
     def __post_init__(self) -> None:
         if self.decoder not in DECODERS:

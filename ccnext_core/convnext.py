@@ -84,6 +84,7 @@ class BottleneckStem(nn.Module):
         self.pool = nn.MaxPool2d(3, stride=2, padding=1)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = x.to(self.conv.weight.dtype)
         feature = self.project(self.act(self.expand(self.norm(self.conv(x)))))
         return feature, self.pool(feature)
 

@@ -21,11 +21,13 @@ oneDNN is not available the same folded weights run through plain ``torch.nn.fun
 
 from __future__ import annotations
 
+import weakref
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .attention import CrossAttention, banded_attention
+from .attention import CrossAttention, fused_stacked_attention
 from .convnext import BottleneckStem, ConvNeXtBlock, Downsample
 from .decoder import DECODER_CHANNELS, SCALES, SKIP_LEVELS, DecoderBranch, ICEPDecoder, SkipBlock
 from .errors import ModelInputError
@@ -38,14 +40,36 @@ def _onednn_ready(x: torch.Tensor) -> bool:
             and not torch.is_grad_enabled())
 
 
+# Weights reordered into oneDNN's blocked layout, per (weight, input shape): without it every call
+# re-packs its weight (up to 5x the conv itself on the small deep maps, measured). Keyed weakly by the
+# frozen weight tensor, so the cache goes with the model; its storage pointer and version are part of
+# the key, so replaced or modified weights are packed afresh.
+_PACKED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _packed_weight(weight: torch.Tensor, x: torch.Tensor, padding: list[int], stride: list[int],
+                   groups: int) -> torch.Tensor:
+    key = (tuple(x.shape), x.dtype, weight.data_ptr(), weight._version)
+    per_shape = _PACKED.setdefault(weight, {})
+    packed = per_shape.get(key)
+    if packed is None:
+        per_shape.clear()  # one input shape at a time (a stream has one size)
+        packed = torch._C._nn.mkldnn_reorder_conv2d_weight(
+            weight.to_mkldnn(), padding, stride, [1, 1], groups, list(x.shape))
+        per_shape[key] = packed
+    return packed
+
+
 def conv_pointwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
                    padding: int = 0, stride: int = 1, groups: int = 1, unary: str | None = None,
                    other: torch.Tensor | None = None) -> torch.Tensor:
     """``unary(conv2d(x) + other)``: x (B, C_in, H, W), other None or (B, C_out, H', W') like the
-    output, unary None | "gelu" (exact, erf) | "relu" | "sigmoid". One oneDNN primitive on the CPU."""
+    output, unary None | "gelu" (exact, erf) | "relu" | "sigmoid". One oneDNN primitive on the CPU,
+    with the weight pre-packed for the input's shape."""
     if _onednn_ready(x):
         pad, step, one = [padding, padding], [stride, stride], [1, 1]
         algorithm = "none" if unary == "gelu" else ""
+        weight = _packed_weight(weight, x, pad, step, groups)
         if other is None:
             return torch.ops.mkldnn._convolution_pointwise(
                 x, weight, bias, pad, step, one, groups, unary or "none", [], algorithm)
@@ -90,7 +114,7 @@ def _fold_batch_norm(weight: torch.Tensor, bias: torch.Tensor | None,
 
 
 class FusedConvNeXtBlock(nn.Module):
-    """``ConvNeXtBlock`` in three primitives: dwconv, LN, fc1+GELU, fc2*gamma + residual."""
+    """``ConvNeXtBlock``: dwconv, LN, fc1+GELU, fc2*gamma (+ residual, in fp32). Returns fp32."""
 
     def __init__(self, block: ConvNeXtBlock, dtype: torch.dtype) -> None:
         super().__init__()
@@ -104,10 +128,16 @@ class FusedConvNeXtBlock(nn.Module):
         self.fc2_bias = _frozen(block.fc2.bias.detach().float() * gamma, dtype)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = conv_pointwise(x, self.dw_weight, self.dw_bias, padding=3, groups=self.channels)
-        y = conv_pointwise(_layer_norm_plain(y, self.channels, self.eps), self.fc1_weight, self.fc1_bias,
-                           unary="gelu")
-        return conv_pointwise(y, self.fc2_weight, self.fc2_bias, other=x)
+        # The residual stream stays fp32: rounding it to bf16 after every block roughly doubled the
+        # sigma error at scales 2-3 (attention's unscaled softmax amplifies it), for ~5 % of the time.
+        x = x.float()
+        y = conv_pointwise(x.to(self.dw_weight.dtype), self.dw_weight, self.dw_bias, padding=3,
+                           groups=self.channels)
+        y = _layer_norm_plain(y, self.channels, self.eps).to(self.fc1_weight.dtype)
+        y = conv_pointwise(y, self.fc1_weight, self.fc1_bias, unary="gelu")
+        if self.fc2_weight.dtype == torch.float32:
+            return conv_pointwise(y, self.fc2_weight, self.fc2_bias, other=x)
+        return x + conv_pointwise(y, self.fc2_weight, self.fc2_bias)
 
 
 class FusedDownsample(nn.Module):
@@ -120,7 +150,8 @@ class FusedDownsample(nn.Module):
         self.weight, self.bias = _frozen(weight, dtype), _frozen(bias, dtype)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return conv_pointwise(_layer_norm_plain(x, self.channels, self.eps), self.weight, self.bias, stride=2)
+        y = _layer_norm_plain(x, self.channels, self.eps).to(self.weight.dtype)  # LN before rounding
+        return conv_pointwise(y, self.weight, self.bias, stride=2)
 
 
 class FusedStem(nn.Module):
@@ -129,7 +160,10 @@ class FusedStem(nn.Module):
     def __init__(self, stem: BottleneckStem, dtype: torch.dtype) -> None:
         super().__init__()
         self.channels, self.eps = stem.norm.normalized_shape[0], stem.norm.eps
-        self.conv_weight, self.conv_bias = _frozen(stem.conv.weight, dtype), _frozen(stem.conv.bias, dtype)
+        # The 3-channel input conv stays in fp32 (its cost is small; in bf16 it was the largest single
+        # source of sigma error, measured by ccnext-bench model).
+        self.conv_weight = _frozen(stem.conv.weight, torch.float32)
+        self.conv_bias = _frozen(stem.conv.bias, torch.float32)
         weight, bias = _fold_layer_norm_affine(stem.norm, stem.expand)
         self.expand_weight, self.expand_bias = _frozen(weight, dtype), _frozen(bias, dtype)
         self.project_weight = _frozen(stem.project.weight, dtype)
@@ -137,9 +171,10 @@ class FusedStem(nn.Module):
         self.pool = stem.pool
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = x.to(self.conv_weight.dtype)
         y = conv_pointwise(x, self.conv_weight, self.conv_bias, padding=3, stride=2)
-        y = conv_pointwise(_layer_norm_plain(y, self.channels, self.eps), self.expand_weight,
-                           self.expand_bias, unary="gelu")
+        y = _layer_norm_plain(y, self.channels, self.eps).to(self.expand_weight.dtype)
+        y = conv_pointwise(y, self.expand_weight, self.expand_bias, unary="gelu")
         feature = conv_pointwise(y, self.project_weight, self.project_bias)
         return feature, self.pool(feature)
 
@@ -151,33 +186,18 @@ class FusedCrossAttention(nn.Module):
     def __init__(self, attention: CrossAttention) -> None:
         super().__init__()
         self.tile = attention.tile
-        c = attention.query.weight.shape[0]
-        dtype = attention.query.weight.dtype
-        v_weight, v_bias = _fold_batch_norm(attention.value[0].weight.detach().float().reshape(c, c),
-                                            attention.value[0].bias.detach().float(), attention.value[1])
-        out_weight, out_bias = _fold_batch_norm(attention.out[0].weight.detach().float().reshape(c, c),
-                                                attention.out[0].bias.detach().float(), attention.out[1])
-        self.query_weight = _frozen(attention.query.weight.reshape(c, c), dtype)
-        self.query_bias = _frozen(attention.query.bias, dtype)
-        self.kv_weight = _frozen(torch.cat([attention.key.weight.detach().reshape(c, c), v_weight]), dtype)
-        self.kv_bias = _frozen(torch.cat([attention.key.bias.detach(), v_bias]), dtype)
-        self.out_weight, self.out_bias = _frozen(out_weight, dtype), _frozen(out_bias, dtype)
+        with torch.no_grad():
+            weights = attention.fused_weights()
+        self.weights = nn.ParameterList(_frozen(t, t.dtype) for t in weights)
 
     def forward_stacked(self, x: torch.Tensor, radius: int) -> torch.Tensor:
         if x.dim() != 4 or x.shape[0] % 2:
             raise ModelInputError(f"stacked cross-attention input must be (2B, C, H, W), "
                                   f"got {tuple(x.shape)}")
-        dtype = x.dtype
-        b, c, h, w = x.shape
-        # fp32 whatever surrounds it: unscaled dot products make the softmax sharp (see attention.py).
-        x = x.to(self.query_weight.dtype).permute(0, 2, 3, 1)  # (2B, H, W, C), free for channels_last
-        half = b // 2
-        q = F.linear(x, self.query_weight, self.query_bias).reshape(b * h, w, c)
-        kv = F.linear(torch.cat([x[half:], x[:half]]), self.kv_weight, self.kv_bias)
-        k, v = (t.reshape(b * h, w, c) for t in kv.split(c, dim=-1))
-        o = banded_attention(q, k, v, radius, self.tile)
-        z = x + F.linear(o.reshape(b, h, w, c), self.out_weight, self.out_bias)
-        return z.permute(0, 3, 1, 2).to(dtype)
+        # fp32 whatever surrounds it (autocast too): unscaled dot products make the softmax sharp.
+        with torch.autocast(x.device.type, enabled=False):
+            z = fused_stacked_attention(x.to(self.weights[0].dtype), tuple(self.weights), radius, self.tile)
+        return z.to(x.dtype)
 
 
 class FusedSkip(nn.Module):
@@ -194,6 +214,7 @@ class FusedSkip(nn.Module):
         self.bias = _frozen(w2 @ b1 + b2, dtype)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(self.weight.dtype)
         return conv_pointwise(x, self.weight, self.bias, other=x)
 
 
@@ -221,8 +242,10 @@ class FusedDecoderBranch(nn.Module):
                 weight = weight[:, :c]
             self.up_weights[name] = _frozen(weight, dtype)
             self.up_biases[name] = _frozen(block.conv.bias, dtype)
-        self.head_weights = nn.ParameterList(_frozen(h.conv.weight, dtype) for h in branch.heads)
-        self.head_biases = nn.ParameterList(_frozen(h.conv.bias, dtype) for h in branch.heads)
+        # Heads (C -> 1, a few % of the decoder's work) stay fp32: a bf16 sigmoid map alone is off by
+        # up to 2e-3 (its ulp is 2^-8 near 0.5), and bf16 logits by as much through the slope.
+        self.head_weights = nn.ParameterList(_frozen(h.conv.weight, torch.float32) for h in branch.heads)
+        self.head_biases = nn.ParameterList(_frozen(h.conv.bias, torch.float32) for h in branch.heads)
 
     def forward(self, left: list[torch.Tensor], right: list[torch.Tensor],
                 skips: nn.ModuleDict) -> dict[int, torch.Tensor]:
@@ -243,7 +266,7 @@ class FusedDecoderBranch(nn.Module):
                 x = skips[str(i)](x)
             x = F.interpolate(x, scale_factor=2.0, mode="nearest")
             if i in SCALES:
-                out[i] = conv_pointwise(_reflect(x), self.head_weights[i], self.head_biases[i],
+                out[i] = conv_pointwise(_reflect(x).float(), self.head_weights[i], self.head_biases[i],
                                         unary="sigmoid")
         return dict(sorted(out.items()))
 

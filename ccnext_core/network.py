@@ -66,8 +66,7 @@ class StereoEncoder(nn.Module):
     def forward(self, left: torch.Tensor,
                 right: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         batch, input_width = left.shape[0], left.shape[-1]
-        x = (torch.cat([left, right]) - IMAGE_MEAN) / IMAGE_STD
-        x = x.to(self.backbone.stem_norm.weight.dtype)  # the backbone's precision
+        x = (torch.cat([left, right]) - IMAGE_MEAN) / IMAGE_STD  # the stem casts to its precision
         stem, x = self.backbone.stem(x)
         features = [stem]
         x = self.backbone.stem_norm(x)

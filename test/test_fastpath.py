@@ -1,0 +1,102 @@
+"""Fused fast-path modules (fastpath.py) against the modules they are built from, in fp32.
+
+Every fold (LayerNorm affine, layer scale, BatchNorm, split concatenations, skip block collapse) and
+every fused oneDNN primitive must give the unfused module's result; the plain-op fallback too.
+"""
+
+import pytest
+import torch
+from test_network import _pair, _randomise
+
+from ccnext_core import fastpath
+from ccnext_core.attention import CrossAttention
+from ccnext_core.convnext import BottleneckStem, ConvNeXtBlock, Downsample
+from ccnext_core.decoder import DECODER_CHANNELS, ENCODER_CHANNELS, ICEPDecoder
+from ccnext_core.network import CCNeXt, fast_inference_copy
+
+F32 = torch.float32
+
+
+@pytest.fixture(params=[True, False], ids=["onednn", "plain_ops"])
+def onednn(request, monkeypatch):
+    if request.param and not torch.backends.mkldnn.is_available():
+        pytest.skip("oneDNN not built in")
+    monkeypatch.setattr(fastpath, "ONEDNN_ENABLED", request.param)
+    return request.param
+
+
+def _close(a, b, tol=2e-5):
+    scale = max(1.0, b.abs().max().item())
+    assert (a.float() - b.float()).abs().max().item() <= tol * scale
+
+
+def _features(batch, height, width, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return [torch.randn(batch, c, height >> i, width >> i, generator=gen)
+            for i, c in enumerate(ENCODER_CHANNELS)]
+
+
+@torch.no_grad()
+def test_conv_pointwise_matches_separate_ops(onednn):
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 8, 6, 10, generator=gen).to(memory_format=torch.channels_last)
+    w, b = torch.randn(16, 8, 3, 3, generator=gen), torch.randn(16, generator=gen)
+    other = torch.randn(2, 16, 6, 10, generator=gen).to(memory_format=torch.channels_last)
+    conv = torch.nn.functional.conv2d(x, w, b, padding=1)
+    _close(fastpath.conv_pointwise(x, w, b, padding=1, unary="gelu"), torch.nn.functional.gelu(conv))
+    _close(fastpath.conv_pointwise(x, w, b, padding=1, unary="relu", other=other), torch.relu(conv + other))
+    _close(fastpath.conv_pointwise(x, w, None, padding=1, unary="sigmoid"),
+           torch.sigmoid(conv - b[:, None, None]))
+
+
+@torch.no_grad()
+def test_fused_backbone_parts_equal_originals(onednn):
+    block, down, stem = (_randomise(m).eval()
+                         for m in (ConvNeXtBlock(16), Downsample(16, 32), BottleneckStem(16)))
+    x = torch.randn(2, 16, 8, 12)
+    _close(fastpath.FusedConvNeXtBlock(block, F32)(x), block(x))
+    _close(fastpath.FusedDownsample(down, F32)(x), down(x))
+    image = torch.randn(2, 3, 16, 24)
+    for got, want in zip(fastpath.FusedStem(stem, F32)(image), stem(image), strict=True):
+        _close(got, want)
+
+
+@torch.no_grad()
+def test_fused_attention_folds_batch_norms(onednn):
+    attention = _randomise(CrossAttention(8, banded=False)).eval()
+    x = torch.randn(4, 8, 3, 20)
+    _close(fastpath.FusedCrossAttention(attention).forward_stacked(x, 4), attention.forward_stacked(x, 4))
+
+
+@pytest.mark.parametrize("branches", [1, 2])
+@torch.no_grad()
+def test_fused_decoder_equals_original(onednn, branches):
+    decoder = _randomise(ICEPDecoder(branches)).eval()
+    left, right = _features(1, 64, 96, seed=1), _features(1, 64, 96, seed=2)
+    got, want = fastpath.FusedDecoder(decoder, F32)(left, right), decoder(left, right)
+    assert len(got) == branches
+    for g, w in zip(got, want, strict=True):
+        assert sorted(g) == sorted(w)
+        for s in w:
+            _close(g[s], w[s])
+
+
+@torch.no_grad()
+def test_skip_block_collapses_to_one_conv():
+    decoder = _randomise(ICEPDecoder()).eval()
+    skip = decoder.skips["3"]
+    x = torch.randn(1, DECODER_CHANNELS[3], 5, 7)
+    fused = fastpath.FusedSkip(skip, F32)
+    assert fused.weight.shape == (DECODER_CHANNELS[3], DECODER_CHANNELS[3], 1, 1)
+    _close(fused(x), skip(x))
+
+
+@torch.no_grad()
+def test_fast_copy_fp32_equals_faithful_and_is_frozen(onednn):
+    faithful = _randomise(CCNeXt()).eval()
+    fast = fast_inference_copy(faithful, F32)
+    assert not any(p.requires_grad for p in fast.parameters())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())  # all folded
+    pair = _pair(batch=2)
+    got, want = fast(*pair), faithful(*pair)
+    assert max((got[s] - want[s]).abs().max().item() for s in range(4)) <= 1e-5
