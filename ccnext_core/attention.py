@@ -161,14 +161,19 @@ class CrossAttention(nn.Module):
         return torch.cat([x1 + self.out(o1), x2 + self.out(o2)])
 
     def fused_weights(self) -> tuple[torch.Tensor, ...]:
-        """Eval-mode projections as matrices: (q_weight (C, C), q_bias, kv_weight (2C, C), kv_bias,
-        out_weight (C, C), out_bias), V's and W's BatchNorms folded in (running statistics)."""
+        """Eval-mode projections as matrices: (q_weight (C, C), q_bias, k_weight (C, C), v_weight (C, C),
+        out_weight (C, C), out_bias), V's and W's BatchNorms folded in (running statistics).
+
+        K and V lose their biases exactly: K's adds q . b_k to every score of a query, a constant the
+        softmax cancels; V's comes out of the softmax unchanged (weights sum to 1) and is moved into
+        the output bias, W b_v + b_out.
+        """
         c = self.query.weight.shape[0]
         v_weight, v_bias = _fold_bn(self.value[0], self.value[1])
         out_weight, out_bias = _fold_bn(self.out[0], self.out[1])
-        return (self.query.weight.reshape(c, c), self.query.bias,
-                torch.cat([self.key.weight, v_weight]).reshape(2 * c, c), torch.cat([self.key.bias, v_bias]),
-                out_weight.reshape(c, c), out_bias)
+        out_weight = out_weight.reshape(c, c)
+        return (self.query.weight.reshape(c, c), self.query.bias, self.key.weight.reshape(c, c),
+                v_weight.reshape(c, c), out_weight, out_weight @ v_bias + out_bias)
 
     def _fused_forward(self, x: torch.Tensor, radius: int) -> torch.Tensor:
         return fused_stacked_attention(x, self.fused_weights(), radius, self.tile)
@@ -183,15 +188,15 @@ def fused_stacked_attention(x: torch.Tensor, weights: tuple[torch.Tensor, ...], 
     if ``x`` is not channels_last). Keys and values come from the views swapped, so one call serves
     both directions (view-1 queries meet view-2 keys and vice versa).
     """
-    q_weight, q_bias, kv_weight, kv_bias, out_weight, out_bias = weights
+    q_weight, q_bias, k_weight, v_weight, out_weight, out_bias = weights
     b, c, h, w = x.shape
     x = x.permute(0, 2, 3, 1).contiguous()  # (2B, H, W, C); free for channels_last inputs
     half = b // 2
     q = F.linear(x, q_weight, q_bias).reshape(b * h, w, c)
     swapped = torch.cat([x[half:], x[:half]])
-    # Separate K and V products: contiguous rows, which the per-tile matmuls read without copies.
-    k = F.linear(swapped, kv_weight[:c], kv_bias[:c]).reshape(b * h, w, c)
-    v = F.linear(swapped, kv_weight[c:], kv_bias[c:]).reshape(b * h, w, c)
+    # Separate bias-free K and V products: contiguous rows, read by the per-tile kernels without copies.
+    k = torch.matmul(swapped, k_weight.t()).reshape(b * h, w, c)
+    v = torch.matmul(swapped, v_weight.t()).reshape(b * h, w, c)
     o = banded_attention(q, k, v, radius, tile)
     z = torch.addmm(x.reshape(-1, c), o.reshape(-1, c), out_weight.t())
     return z.add_(out_bias).reshape(b, h, w, c).permute(0, 3, 1, 2)

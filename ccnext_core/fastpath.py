@@ -8,13 +8,16 @@ into the convolutions:
   folded into fc2 and the residual add fused into fc2 (one oneDNN primitive each);
 * stem: LayerNorm affine folded into the 1x1 expansion, GELU fused into it; downsample: LayerNorm
   affine folded into the 2x2 conv (no padding, so the fold is exact);
-* cross-attention: V and W BatchNorms folded once (not per call), K and V projections concatenated;
+* cross-attention: V and W BatchNorms folded once (not per call), banded kernel (attention.py);
 * decoder: fusion conv(cat[l, r]) split as conv_l(l) + conv_r(r) with the add and ReLU fused (no
   concatenation), upconv(cat[x, F]) split likewise, each intra-skip block (two 1x1 convs and two
   BatchNorms, no nonlinearity between) folded into one 1x1 conv with the residual add fused, and
   the heads' sigmoid fused.
 
-Folding is done in fp32, then weights are cast to the fast path's dtype. The modules are frozen
+Folding is done in fp32, then weights are cast to the fast path's dtype, except where bf16 measurably
+cost accuracy (``ccnext-bench model``, sigma against the faithful path): the stem's 3-channel input
+conv, the backbone's residual stream, the attention and the sigmoid heads stay fp32. Convolution
+weights are packed into oneDNN's layout once per input shape. The modules are frozen
 (``requires_grad`` False) and ignore ``train()``: they always compute eval-mode BatchNorm. Where
 oneDNN is not available the same folded weights run through plain ``torch.nn.functional`` ops.
 """
@@ -41,22 +44,23 @@ def _onednn_ready(x: torch.Tensor) -> bool:
 
 
 # Weights reordered into oneDNN's blocked layout, per (weight, input shape): without it every call
-# re-packs its weight (up to 5x the conv itself on the small deep maps, measured). Keyed weakly by the
-# frozen weight tensor, so the cache goes with the model; its storage pointer and version are part of
-# the key, so replaced or modified weights are packed afresh.
-_PACKED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+# re-packs its weight (up to 5x the conv itself on the small deep maps, measured). Keyed by the id of
+# the frozen weight tensor and dropped when that tensor dies; its storage pointer and version are part
+# of the key, so replaced or modified weights are packed afresh.
+_PACKED: dict[int, tuple[tuple, torch.Tensor]] = {}
 
 
 def _packed_weight(weight: torch.Tensor, x: torch.Tensor, padding: list[int], stride: list[int],
                    groups: int) -> torch.Tensor:
-    key = (tuple(x.shape), x.dtype, weight.data_ptr(), weight._version)
-    per_shape = _PACKED.setdefault(weight, {})
-    packed = per_shape.get(key)
-    if packed is None:
-        per_shape.clear()  # one input shape at a time (a stream has one size)
-        packed = torch._C._nn.mkldnn_reorder_conv2d_weight(
-            weight.to_mkldnn(), padding, stride, [1, 1], groups, list(x.shape))
-        per_shape[key] = packed
+    key = (tuple(x.shape), x.dtype, weight.dtype, weight.data_ptr(), weight._version)
+    cached = _PACKED.get(id(weight))
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    if cached is None:
+        weakref.finalize(weight, _PACKED.pop, id(weight), None)
+    packed = torch._C._nn.mkldnn_reorder_conv2d_weight(
+        weight.to_mkldnn(), padding, stride, [1, 1], groups, list(x.shape))
+    _PACKED[id(weight)] = (key, packed)  # one input shape at a time: a stream has one size
     return packed
 
 

@@ -72,7 +72,7 @@ def test_fused_attention_folds_batch_norms(onednn):
 @torch.no_grad()
 def test_fused_decoder_equals_original(onednn, branches):
     decoder = _randomise(ICEPDecoder(branches)).eval()
-    left, right = _features(1, 64, 96, seed=1), _features(1, 64, 96, seed=2)
+    left, right = _features(1, 64, 64, seed=1), _features(1, 64, 64, seed=2)
     got, want = fastpath.FusedDecoder(decoder, F32)(left, right), decoder(left, right)
     assert len(got) == branches
     for g, w in zip(got, want, strict=True):
@@ -97,6 +97,16 @@ def test_fast_copy_fp32_equals_faithful_and_is_frozen(onednn):
     fast = fast_inference_copy(faithful, F32)
     assert not any(p.requires_grad for p in fast.parameters())
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())  # all folded
-    pair = _pair(batch=2)
+    pair = _pair(batch=1)
     got, want = fast(*pair), faithful(*pair)
     assert max((got[s] - want[s]).abs().max().item() for s in range(4)) <= 1e-5
+
+
+@torch.no_grad()
+def test_packed_weights_follow_the_input_shape():
+    faithful = _randomise(CCNeXt()).eval()
+    fast = fast_inference_copy(faithful, F32)
+    for batch, height, width in ((1, 64, 64), (2, 64, 96), (1, 64, 64)):
+        pair = _pair(batch=batch, height=height, width=width)
+        got, want = fast(*pair), faithful(*pair)
+        assert max((got[s] - want[s]).abs().max().item() for s in range(4)) <= 1e-5

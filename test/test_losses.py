@@ -92,3 +92,23 @@ def test_stereo_loss_combines_both_views_over_scales():
     expected = (first.photometric + second.photometric + 1e-3 * (first.smoothness + second.smoothness)) / 8
     assert torch.allclose(loss.total, expected)
     assert loss.total.requires_grad is False and loss.photometric > 0
+
+
+def test_every_scale_gets_the_same_photometric_signal_for_the_same_field():
+    # Guards the scale-0 path (no upsampling) against drifting from the others (detach, width, image):
+    # a constant sigma map means the same full-resolution disparity at every scale, so the photometric
+    # term and its gradient w.r.t. a uniform offset of the map (the sum of its gradient) must agree.
+    scene = layered_pair(seed=2, height=32, width=64)
+    left, right = to_tensor(scene["left"]), to_tensor(scene["right"])
+    value = float(disparity_to_sigma(torch.tensor(5.3), 64))  # off-integer: no one-sided sampling gradient
+    terms, offsets = [], []
+    for scale in range(4):
+        sigma = torch.full((1, 1, 32 >> scale, 64 >> scale), value, requires_grad=True)
+        loss = view_loss({scale: sigma}, left, right, 1.0, CONVENTION, tie_break_std=0)
+        loss.photometric.backward()
+        terms.append(loss.photometric.detach())
+        offsets.append(sigma.grad.sum())
+    assert offsets[0].abs() > 0
+    for scale in range(1, 4):
+        assert torch.allclose(terms[scale], terms[0], atol=1e-6)
+        assert torch.allclose(offsets[scale], offsets[0], rtol=1e-4, atol=1e-6)
