@@ -92,8 +92,9 @@ def overfit(data, steps, batch_size=2, learning_rate=2e-4, seed=0, report=None):
 
 @pytest.mark.slow
 def test_overfitting_a_synthetic_pair_lowers_loss_and_disparity_error():
-    # Learning is coarse to fine: within a test's budget the coarsest head converges first (the
-    # documented run, `python test/test_train.py`, follows scale 0 for hundreds of steps).
+    # Each head must reach the narrow photometric basin from sigma ~ 0.5 (~37 px here); which heads get
+    # there early depends on the initialisation (with this seed the coarsest does within 30 steps).
+    # Scale 0 is followed by the documented run, `python test/test_train.py`.
     torch.set_num_threads(1)
     (loss0, epe0), (loss1, epe1) = overfit(layered_sequence(), steps=30)
     print(f"photometric {loss0:.4f} -> {loss1:.4f}, EPE by scale {epe0} -> {epe1}")
