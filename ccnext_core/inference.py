@@ -80,7 +80,8 @@ class CCNeXtBackend:
     model: a CCNeXt in eval mode with a `convention` attribute (ccnext_core.convention.DisparityConvention);
     model(left, right) with (B,3,h,w) float in [0,1] returns {0: sigma_0 (B,1,h,w), ...}.
     input_width, input_height: network size px (multiples of 32). device: "cpu" | "cuda" | "auto".
-    precision: "fp32" | "bf16" (autocast) | "fp16" (autocast, CUDA only).
+    precision: "fp32" (the faithful network) | "bf16" (on the CPU: the fused channels_last bf16
+    copy from network.fast_inference_copy; on CUDA: autocast) | "fp16" (autocast, CUDA only).
     """
 
     name = "ccnext"
@@ -106,11 +107,17 @@ class CCNeXtBackend:
         self.input_width, self.input_height = int(input_width), int(input_height)
         self.precision = precision
         self.model = model.to(self.device).eval()
+        # On the CPU the fused copy beats autocast (weights cast and packed once, attention in fp32).
+        self._fused = precision == "bf16" and self.device == "cpu"
+        if self._fused:
+            from .network import fast_inference_copy
+
+            self.model = fast_inference_copy(self.model)
         self._torch = torch
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         torch = self._torch
-        if self.precision == "fp32":
+        if self.precision == "fp32" or self._fused:
             return contextlib.nullcontext()
         dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
         return torch.autocast(device_type=self.device, dtype=dtype)

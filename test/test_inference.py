@@ -95,3 +95,18 @@ def test_make_backend(random_checkpoint):
         make_backend(BackendConfig(name="ccnext"))
     with pytest.raises(BackendError, match="backend must be"):
         make_backend(BackendConfig(name="magic"))
+
+
+def test_bf16_on_cpu_runs_the_fused_copy_close_to_fp32(random_checkpoint, backend):
+    fast = CCNeXtBackend(load_model(random_checkpoint), NET_W, NET_H, device="cpu", precision="bf16")
+    assert fast.model is not backend.model
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.model.modules())  # folded
+    left = _texture(NET_H, NET_W, 4)
+    right = np.roll(left, -3, axis=1)
+    reference, result = backend.compute(left, right), fast.compute(left, right)
+    assert np.isfinite(result).all() and (result > 0).all()
+    # Compared as inverse depth in training units (a * sigma + b): bf16 keeps sigma within ~1e-2.
+    convention = backend.model.convention
+    scale = convention.virtual_baseline * convention.fx_normalised * NET_W
+    span = 1 / convention.min_depth - 1 / convention.max_depth
+    assert np.abs(result - reference).max() / (scale * span) < 2e-2
