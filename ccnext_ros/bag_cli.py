@@ -102,6 +102,13 @@ def cmd_process(args: argparse.Namespace) -> int:
     print(f"output: {args.out} ({written})")
     if summary.damage:
         return _error(f"{summary.damage}; {args.out} holds the {summary.pairs} pairs processed before it")
+    if summary.pairs == 0 and not config.approximate_sync:
+        gap = summary.largest_stamp_gap_s()
+        if gap is not None and gap > 0:
+            lefts, rights = len(summary.stamps_ns["left"]), len(summary.stamps_ns["right"])
+            return _error(f"no stereo pairs were formed from {lefts} left and {rights} right images with exact "
+                          f"stamp matching; the stamps differ by up to {1e3 * gap:.1f} ms — try "
+                          f"--approximate-sync (and --sync-slop, seconds, at least {gap:.3g})")
     return 0
 
 

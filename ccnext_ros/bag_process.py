@@ -9,6 +9,7 @@ dropped for lack of time (only images without a partner are).
 
 from __future__ import annotations
 
+import bisect
 import importlib
 import statistics
 import sys
@@ -63,6 +64,7 @@ class ProcessSummary:
     compute_s: list[float] = field(default_factory=list)
     damage: str | None = None
     output_topics: dict[str, str] = field(default_factory=dict)
+    stamps_ns: dict[str, list[int]] = field(default_factory=lambda: {"left": [], "right": []})
 
     @property
     def fps(self) -> float:
@@ -78,6 +80,18 @@ class ProcessSummary:
             f"throughput: {self.fps:.2f} pairs/s over {self.wall_s:.2f} s",
             f"median latency: {median(self.latencies_s)} per pair (backend {median(self.compute_s)})",
         ]
+
+    def largest_stamp_gap_s(self) -> float | None:
+        """Over the left images, the largest distance (s) to the nearest right image stamp: the
+        smallest sync slop that would pair every left image; None without images on both sides."""
+        lefts, rights = self.stamps_ns["left"], sorted(self.stamps_ns["right"])
+        if not lefts or not rights:
+            return None
+        gap = 0
+        for stamp in lefts:
+            i = bisect.bisect_left(rights, stamp)
+            gap = max(gap, min(abs(stamp - rights[j]) for j in (i - 1, i) if 0 <= j < len(rights)))
+        return gap / 1e9
 
 
 class _Progress:
@@ -171,6 +185,8 @@ def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: f
             processor.add_info(side, msg)
             return
         summary.images += 1
+        stamp = msg.header.stamp
+        summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
         pair = processor.add_image(side, msg, raw.log_time_ns)
         if pair is None:
             return

@@ -2,7 +2,8 @@
 #   ros2 run ccnext_ros depth_node --ros-args --params-file config/depth_node.yaml
 # Topics (remap with -r): left/image_rect, right/image_rect, left/camera_info, right/camera_info
 # in; depth, depth/camera_info, disparity, points2 out.
-depth_node:
+# `/**/depth_node` applies in any namespace (`-r __ns:=/kitti`); a bare `depth_node:` would not.
+/**/depth_node:
   ros__parameters:
     # Backend: auto runs ccnext when weights is set (a project checkpoint or the directory of the
     # authors' release files), else the classical sgbm.

@@ -2,7 +2,8 @@
 #   ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml \
 #       -p weights:=/path/to/ccnext_kitti.pt
 # Without weights the sgbm backend runs (backend: auto).
-depth_node:
+# `/**/depth_node` applies in any namespace (`-r __ns:=/kitti`); a bare `depth_node:` would not.
+/**/depth_node:
   ros__parameters:
     backend: auto
     weights: ""

@@ -75,6 +75,16 @@ def test_process_bare_mcap_with_approximate_sync_processes_every_pair(tmp_path, 
     assert len(depth) == 8 and depth.keys() == left.keys()
 
 
+def test_process_bare_mcap_with_exact_sync_fails_and_suggests_approximate_sync(tmp_path, capsys):
+    code = main(["process", str(BARE), "-o", str(tmp_path / "out"), "--params-file", str(PARAMS), "--outputs",
+                 "depth", "--quiet"])
+    assert code == 1
+    line = _error_line(capsys)
+    assert "no stereo pairs were formed from 8 left and 8 right images with exact stamp matching" in line
+    assert "the stamps differ by up to 2.1 ms" in line  # right camera 2.000-2.055 ms after the left
+    assert "--approximate-sync" in line and "--sync-slop" in line
+
+
 def test_process_truncated_bag_keeps_what_it_read(tmp_path, capsys):
     bag = tmp_path / "cut"
     shutil.copytree(SAMPLE, bag)

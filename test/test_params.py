@@ -73,7 +73,7 @@ def test_every_spec_default_is_valid_and_described():
 
 def test_default_params_file_lists_every_default():
     document = yaml.safe_load((CONFIG / "depth_node.yaml").read_text())
-    assert document["depth_node"]["ros__parameters"] == default_values()
+    assert document["/**/depth_node"]["ros__parameters"] == default_values()
     assert load_params_file(CONFIG / "depth_node.yaml") == build_config({})
 
 
@@ -166,3 +166,25 @@ def test_node_exits_with_one_error_line(ros_args, message):
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert "Traceback" not in result.stderr
     assert any(line.startswith(message) for line in lines), result.stderr
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("namespace", ["/", "/kitti"])
+def test_kitti_params_file_applies_in_any_namespace(ros_context, namespace):
+    import rclpy
+
+    context = rclpy.context.Context()
+    rclpy.init(context=context, args=["--ros-args", "--params-file", str(CONFIG / "kitti.yaml")])
+    node = rclpy.create_node("depth_node", namespace=namespace, context=context)
+    try:
+        config = declare_parameters(node)
+        assert config.approximate_sync and config.sync_slop == 0.03
+        assert (config.backend.input_width, config.backend.input_height) == (1280, 384)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_network_size_below_64_is_rejected():
+    with pytest.raises(ParameterError, match="'input_height' = 32 is outside"):
+        build_config({"input_height": 32})
