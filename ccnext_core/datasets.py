@@ -258,8 +258,10 @@ def bag_records(paths: Sequence[str | Path], left_topic: str | None = None, righ
                 width: int | None = None) -> list[PairRecord]:
     """Synchronised pairs of one or more bags (topics auto-detected unless given), decoded into memory.
 
-    With ``height``/``width`` the images are resized right away, so a long bag costs
-    ``2 * H * W * 3`` bytes per pair. A ground-truth depth topic, when the rig has one, is kept.
+    Pairing: equal header stamps, or with ``approximate`` the nearest partner within ``slop_s`` s
+    (``bagio.iter_stereo_frames``). With ``height``/``width`` the images are resized right away,
+    so a long bag costs ``2 * H * W * 3`` bytes per pair. A ground-truth depth topic, when the rig
+    has one, is kept.
     """
     from ccnext_core import bagio
 
@@ -289,5 +291,8 @@ def bag_records(paths: Sequence[str | Path], left_topic: str | None = None, righ
                 raise
             raise DatasetError(f"{path}: {err}") from err
     if not records:
-        raise DatasetError(f"no synchronised stereo pairs in {', '.join(map(str, paths))}")
+        how = (f"within {slop_s:g} s; try a larger --sync-slop" if approximate else
+               "with exact stamp matching; for cameras stamped separately (e.g. kitti2mcap bags) try "
+               "--approximate-sync (and --sync-slop S)")
+        raise DatasetError(f"no synchronised stereo pairs in {', '.join(map(str, paths))} {how}")
     return records

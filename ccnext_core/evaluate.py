@@ -15,6 +15,7 @@ import argparse
 import csv
 import itertools
 import json
+import os
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from ccnext_core.metrics import (
     evaluate_depth,
     evaluate_disparity,
 )
+from ccnext_core.sgbm import SgbmConfig
 
 GT_KINDS = ("disparity", "depth")
 
@@ -194,13 +196,15 @@ def error_map_picture(left: np.ndarray, pred_depth: np.ndarray, abs_rel: np.ndar
 
 
 def make_backend(name: str, weights: str | None = None, device: str = "cpu",
-                 size: tuple[int, int] = (640, 192), precision: str = "fp32") -> Any:
-    """'sgbm' or 'ccnext' (needs ``weights``; network input ``size`` = (W, H)) backend."""
+                 size: tuple[int, int] = (640, 192), precision: str = "fp32",
+                 sgbm: SgbmConfig | None = None) -> Any:
+    """'sgbm' (settings ``sgbm``, default SgbmConfig()) or 'ccnext' (needs ``weights``; network input
+    ``size`` = (W, H)) backend."""
     from ccnext_core.inference import BackendConfig
     from ccnext_core.inference import make_backend as build
 
     return build(BackendConfig(name=name, weights=weights or "", device=device, precision=precision,
-                               input_width=size[0], input_height=size[1]))
+                               input_width=size[0], input_height=size[1], sgbm=sgbm or SgbmConfig()))
 
 
 def file_samples(lefts: Sequence[str], rights: Sequence[str], gts: Sequence[str],
@@ -221,12 +225,14 @@ def _camera_info_topic(image_topic: str) -> str:
 
 
 def bag_samples(bag: str, left_topic: str | None = None, right_topic: str | None = None,
-                gt_topic: str | None = None) -> tuple[Iterator[EvalSample], Camera]:
+                gt_topic: str | None = None, approximate: bool = False,
+                slop_s: float = 0.02) -> tuple[Iterator[EvalSample], Camera]:
     """Samples (read lazily) from a bag's stereo pairs with a ground-truth depth image (metres), and
     the rig's camera from the first pair's CameraInfo messages.
 
     Topics left as None are auto-detected (``bagio.detect_stereo_topics``); camera_info topics sit
-    beside the image topics. Pairs without a depth image are skipped.
+    beside the image topics. Pairs without a depth image are skipped. Pairing: equal header stamps,
+    or with ``approximate`` the nearest partner (and depth image) within ``slop_s`` seconds.
     """
     from ccnext_core import bagio
     from ccnext_core.geometry import StereoCamera
@@ -241,10 +247,15 @@ def bag_samples(bag: str, left_topic: str | None = None, right_topic: str | None
     if depth is None:
         raise EvaluationError(f"{bag}: no ground-truth depth topic found; name one with --gt-topic")
     frames = (f for f in bagio.iter_stereo_frames(bag, rig.left_image, rig.right_image, rig.left_info,
-                                                  rig.right_info, depth) if f.depth is not None)
+                                                  rig.right_info, depth, approximate, slop_s)
+              if f.depth is not None)
     first = next(frames, None)
     if first is None:
-        raise EvaluationError(f"{bag}: no stereo pair with a ground-truth depth image on {depth}")
+        how = (f"within {slop_s:g} s; try a larger --sync-slop" if approximate else
+               "with exact stamp matching; for cameras stamped separately (e.g. kitti2mcap bags) try "
+               "--approximate-sync (and --sync-slop S)")
+        raise EvaluationError(f"{bag}: no synchronised stereo pair with a ground-truth depth image on "
+                              f"{depth} {how}")
     stereo = StereoCamera.from_camera_infos(first.left_info, first.right_info)
 
     def samples() -> Iterator[EvalSample]:
@@ -302,6 +313,14 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--left-topic")
     parser.add_argument("--right-topic")
     parser.add_argument("--gt-topic")
+    parser.add_argument("--approximate-sync", action="store_true",
+                        help="bag: pair by nearest stamp within --sync-slop (per-camera stamps, e.g. KITTI)")
+    parser.add_argument("--sync-slop", type=float, default=0.02, metavar="S",
+                        help="bag: approximate sync tolerance, seconds (default 0.02)")
+    parser.add_argument("--sgbm-disparity-range", type=int, metavar="N",
+                        help="sgbm: number of disparities searched, a multiple of 16 (default 64)")
+    parser.add_argument("--sgbm-window", type=int, metavar="N",
+                        help="sgbm: odd matching window width px (default 15)")
     parser.add_argument("--fx", type=float, help="focal length px at the image size")
     parser.add_argument("--baseline", type=float, help="baseline m")
     parser.add_argument("--doffs", type=float, default=0.0, help="cx_right - cx_left px")
@@ -323,11 +342,40 @@ def _parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def _sgbm_config(args: argparse.Namespace) -> SgbmConfig:
+    changes = {name: value for name, value in (("disparity_range", args.sgbm_disparity_range),
+                                               ("correlation_window_size", args.sgbm_window))
+               if value is not None}
+    if changes and args.backend != "sgbm":
+        raise EvaluationError("--sgbm-disparity-range / --sgbm-window need --backend sgbm")
+    try:
+        return SgbmConfig(**changes)
+    except ValueError as err:
+        option = {"disparity_range": "--sgbm-disparity-range", "correlation_window_size": "--sgbm-window"}
+        text = str(err)
+        for field_name, flag in option.items():
+            text = text.replace(f"SgbmConfig.{field_name}", flag)
+        raise EvaluationError(text) from err
+
+
+def compare_labels(paths: Sequence[str | Path]) -> tuple[str, ...]:
+    """Column labels of compared CSV files: the file stems, or where stems collide
+    (``runs/a/metrics.csv`` vs ``runs/b/metrics.csv``) the paths below their common folder
+    without the suffix (``a/metrics``, ``b/metrics``)."""
+    stems = tuple(Path(p).stem for p in paths)
+    if len(set(stems)) == len(stems):
+        return stems
+    resolved = [Path(p).resolve() for p in paths]
+    common = Path(os.path.commonpath([p.parent for p in resolved]))
+    labels = tuple(p.relative_to(common).with_suffix("").as_posix() for p in resolved)
+    return labels if len(set(labels)) == len(labels) else tuple(str(p) for p in paths)
+
+
 def _compare(paths: Sequence[str]) -> None:
     from ccnext_core.stats import compare, format_comparison, read_results
 
     a, b = (read_results(p) for p in paths)
-    print(format_comparison(compare(a, b), Path(paths[0]).stem, Path(paths[1]).stem))
+    print(format_comparison(compare(a, b), *compare_labels(paths)))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -336,20 +384,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.compare:
             _compare(args.compare)
             return 0
+        sgbm = _sgbm_config(args)
         camera = None
         if args.fx is not None or args.baseline is not None:
             if args.fx is None or args.baseline is None or args.fx <= 0 or args.baseline <= 0:
                 raise EvaluationError("--fx and --baseline go together and must be positive")
             camera = Camera(args.fx, args.baseline, args.doffs)
         if args.bag:
-            samples, bag_camera = bag_samples(args.bag, args.left_topic, args.right_topic, args.gt_topic)
+            if not args.sync_slop > 0:
+                raise EvaluationError(f"--sync-slop must be > 0 seconds, got {args.sync_slop}")
+            samples, bag_camera = bag_samples(args.bag, args.left_topic, args.right_topic, args.gt_topic,
+                                              args.approximate_sync, args.sync_slop)
             camera = camera or bag_camera
         elif args.left:
             samples = file_samples(args.left, args.right, args.gt, args.gt_kind)
         else:
             raise EvaluationError("give --left/--right/--gt files or --bag")
         backend = make_backend(args.backend, args.weights, args.device, _parse_size(args.size),
-                               args.precision)
+                               args.precision, sgbm)
         summary = run_evaluation(samples, backend, camera, PROTOCOLS[args.protocol], Path(args.out),
                                  args.pictures)
     except (CCNeXtError, ValueError, OSError) as err:

@@ -87,12 +87,13 @@ def compare(
 
 
 def format_comparison(comparisons: list[Comparison], name_a: str = "A", name_b: str = "B") -> str:
-    """A fixed-width table of :func:`compare` results."""
-    lines = [f"{'metric':<10} {'n':>5} {'median ' + name_a:>14} {'median ' + name_b:>14} "
+    """A fixed-width table of :func:`compare` results (median columns widen to fit long names)."""
+    wa, wb = max(14, len(name_a) + 7), max(14, len(name_b) + 7)
+    lines = [f"{'metric':<10} {'n':>5} {'median ' + name_a:>{wa}} {'median ' + name_b:>{wb}} "
              f"{'shapiro A':>10} {'shapiro B':>10} {'wilcoxon':>10} {'bonferroni':>10}"]
     for c in comparisons:
         mark = " *" if c.significant else ""
-        lines.append(f"{c.metric:<10} {c.n:>5} {c.median_a:>14.4f} {c.median_b:>14.4f} "
+        lines.append(f"{c.metric:<10} {c.n:>5} {c.median_a:>{wa}.4f} {c.median_b:>{wb}.4f} "
                      f"{c.shapiro_p_a:>10.3g} {c.shapiro_p_b:>10.3g} {c.wilcoxon_p:>10.3g} "
                      f"{c.corrected_p:>10.3g}{mark}")
     return "\n".join(lines)

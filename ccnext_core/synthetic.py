@@ -298,7 +298,8 @@ RECEIVE_DELAY_NS = 5_000_000  # log time = stamp + this, as a recorder would see
 
 
 def right_stamp_offset_ns(index: int) -> int:
-    """The bare variant's right camera fires 2-5 ms after the left (deterministic jitter)."""
+    """Right-camera stamp lag of frame `index` in the bare variant, ns: 2 ms plus a deterministic jitter
+    that grows by 7.919 us per frame (2.000-2.055 ms over the 8 bundled frames)."""
     return 2_000_000 + (index * 7919) % 3_000_001
 
 

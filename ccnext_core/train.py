@@ -319,6 +319,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--calib", help="folder: calibration (JSON/YAML fx + baseline, or KITTI cam_to_cam)")
     parser.add_argument("--left-topic")
     parser.add_argument("--right-topic")
+    parser.add_argument("--approximate-sync", action="store_true",
+                        help="bag: pair by nearest stamp within --sync-slop (per-camera stamps, e.g. KITTI)")
+    parser.add_argument("--sync-slop", type=float, default=0.02, metavar="S",
+                        help="bag: approximate sync tolerance, seconds (default 0.02)")
     parser.add_argument("--out", required=True, help="output folder for checkpoints and the log")
     parser.add_argument("--size", help="training WxH (default: 1280x384, DrivingStereo 640x288)")
     parser.add_argument("--epochs", type=int, default=30)
@@ -353,6 +357,9 @@ def build_datasets(args: argparse.Namespace, width: int, height: int) -> tuple[D
     from ccnext_core import datasets
 
     val = None
+    if not args.sync_slop > 0:
+        raise TrainingError(f"--sync-slop must be > 0 seconds, got {args.sync_slop}")
+    sync = {"approximate": args.approximate_sync, "slop_s": args.sync_slop}
     if args.dataset == "kitti":
         if not args.split:
             raise TrainingError("--dataset kitti needs --split (an Eigen split file)")
@@ -368,10 +375,10 @@ def build_datasets(args: argparse.Namespace, width: int, height: int) -> tuple[D
         records = datasets.folder_records(args.data[0], args.data[1], args.calib)
     else:
         records = datasets.bag_records(args.data, args.left_topic, args.right_topic, height=height,
-                                       width=width)
+                                       width=width, **sync)
     if args.val_bag:
         val_records = datasets.bag_records(args.val_bag, args.left_topic, args.right_topic, height=height,
-                                           width=width)
+                                           width=width, **sync)
         val = datasets.StereoPairs(val_records, height, width, with_ground_truth=True)
     return datasets.StereoPairs(records, height, width), val
 

@@ -106,8 +106,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         gap = summary.largest_stamp_gap_s()
         if gap is not None and gap > 0:
             lefts, rights = len(summary.stamps_ns["left"]), len(summary.stamps_ns["right"])
-            return _error(f"no stereo pairs were formed from {lefts} left and {rights} right images with exact "
-                          f"stamp matching; the stamps differ by up to {1e3 * gap:.1f} ms — try "
+            return _error(f"no stereo pairs were formed from {lefts} left and {rights} right images with "
+                          f"exact stamp matching; the stamps differ by up to {1e3 * gap:.1f} ms — try "
                           f"--approximate-sync (and --sync-slop, seconds, at least {gap:.3g})")
     return 0
 

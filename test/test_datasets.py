@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -103,3 +104,13 @@ def test_bag_with_ground_truth(tmp_path):
     np.testing.assert_allclose(gt[0].numpy(), expected, rtol=1e-4)
     with pytest.raises(DatasetError):
         bag_records([tmp_path / "missing_bag"])
+
+
+def test_bag_with_per_camera_stamps_pairs_only_with_approximate_sync():
+    bare = Path(__file__).resolve().parents[1] / "bags" / "synthetic_kitti_bare.mcap"
+    with pytest.raises(DatasetError, match="exact stamp matching.*--approximate-sync"):
+        bag_records([bare], height=32, width=64)
+    records = bag_records([bare], approximate=True, slop_s=0.005, height=32, width=64)
+    assert len(records) == 8 and records[0].left.shape == (32, 64, 3)
+    with pytest.raises(DatasetError, match="within 0.001 s; try a larger --sync-slop"):
+        bag_records([bare], approximate=True, slop_s=0.001)

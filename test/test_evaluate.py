@@ -1,6 +1,7 @@
 """ccnext-eval: ground-truth readers, per-image metrics, pictures, CLI, and a real KITTI pair."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -10,6 +11,7 @@ from ccnext_core.evaluate import (
     Camera,
     EvalSample,
     EvaluationError,
+    compare_labels,
     evaluate_prediction,
     main,
     read_ground_truth,
@@ -138,3 +140,81 @@ def test_flyingthings_pfm_ground_truth_matches_sgbm(shared_dir, tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     # An upside-down ground truth would give an EPE of tens of pixels.
     assert summary["median"]["epe"] < 10
+
+
+BARE = Path(__file__).resolve().parents[1] / "bags" / "synthetic_kitti_bare.mcap"
+
+
+def _bare_bag_with_depth(path):
+    """bags/synthetic_kitti_bare.mcap (right camera 2 ms after the left) plus a constant 10 m
+    ground-truth depth image per frame, stamped like the left camera."""
+    from ccnext_core.bagio import BagReader, BagWriter, header_stamp_ns, image_msg, serialize
+
+    with BagReader(BARE) as reader:
+        messages = [(m.log_time_ns, m.topic, m.data, m.msgtype) for m in reader.messages()]
+    depth = np.full((192, 640), 10.0, np.float32)
+    depths = [(log - 1, "/kitti/camera_color_left/depth_gt",
+               serialize(image_msg(depth, "32FC1", log - 1, "camera_color_left")), "sensor_msgs/msg/Image")
+              for log, topic, _, _ in messages if topic == "/kitti/camera_color_left/image_raw"]
+    with BagWriter(path) as writer:
+        for log, topic, data, msgtype in sorted(messages + depths):
+            writer.write(topic, log, data, msgtype)
+    with BagReader(path) as reader:
+        stamps = [header_stamp_ns(m) for m in reader.messages(["/kitti/camera_color_left/depth_gt"])]
+    assert len(stamps) == 8
+
+
+def test_cli_bag_with_per_camera_stamps_needs_approximate_sync(tmp_path, capsys, monkeypatch):
+    import ccnext_core.evaluate as evaluate
+
+    bag = tmp_path / "bag"
+    _bare_bag_with_depth(bag)
+    assert main(["--backend", "sgbm", "--bag", str(bag), "--out", str(tmp_path / "exact"),
+                 "--no-pictures"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "exact stamp matching" in err and "--approximate-sync" in err
+    built = []
+    real = evaluate.make_backend
+    monkeypatch.setattr(evaluate, "make_backend", lambda *a, **k: built.append(real(*a, **k)) or built[-1])
+    assert main(["--backend", "sgbm", "--bag", str(bag), "--approximate-sync", "--sync-slop", "0.005",
+                 "--sgbm-disparity-range", "32", "--sgbm-window", "5", "--out", str(tmp_path / "approx"),
+                 "--no-pictures"]) == 0
+    summary = json.loads((tmp_path / "approx" / "summary.json").read_text())
+    assert summary["images"] == 8 and summary["backend"] == "sgbm"
+    assert built[0].config.disparity_range == 32 and built[0].config.correlation_window_size == 5
+    assert main(["--backend", "sgbm", "--bag", str(bag), "--approximate-sync", "--sync-slop", "0.001",
+                 "--out", str(tmp_path / "tight"), "--no-pictures"]) == 2
+    assert "try a larger --sync-slop" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("option", "message"), [
+    (["--sgbm-disparity-range", "30"], "error: --sgbm-disparity-range must be a multiple of 16"),
+    (["--sgbm-window", "4"], "error: --sgbm-window must be odd"),
+])
+def test_cli_rejects_bad_sgbm_settings(tmp_path, capsys, option, message):
+    for name in ("l.png", "r.png"):
+        cv2.imwrite(str(tmp_path / name), np.zeros((32, 64, 3), np.uint8))
+    np.save(tmp_path / "gt.npy", np.ones((32, 64), np.float32))
+    assert main(["--backend", "sgbm", "--left", str(tmp_path / "l.png"), "--right", str(tmp_path / "r.png"),
+                 "--gt", str(tmp_path / "gt.npy"), "--out", str(tmp_path / "o"), *option]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(message)
+
+
+def test_sgbm_options_need_the_sgbm_backend(capsys):
+    assert main(["--backend", "ccnext", "--left", "a", "--right", "b", "--gt", "c",
+                 "--sgbm-window", "5"]) == 2
+    assert "need --backend sgbm" in capsys.readouterr().err
+
+
+def test_cli_compare_labels_same_named_files_by_folder(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    for name, shift in (("baseline", 0.0), ("tuned", 0.05)):
+        (tmp_path / "runs" / name).mkdir(parents=True)
+        rows = ["image,abs_rel"] + [f"i{i},{v + shift}" for i, v in enumerate(rng.random(12))]
+        (tmp_path / "runs" / name / "metrics.csv").write_text("\n".join(rows) + "\n")
+    assert main(["--compare", str(tmp_path / "runs" / "baseline" / "metrics.csv"),
+                 str(tmp_path / "runs" / "tuned" / "metrics.csv")]) == 0
+    header = capsys.readouterr().out.splitlines()[0]
+    assert "median baseline/metrics" in header and "median tuned/metrics" in header
+    assert compare_labels(["x/a.csv", "y/b.csv"]) == ("a", "b")

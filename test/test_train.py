@@ -10,6 +10,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -237,3 +238,20 @@ if __name__ == "__main__":
     print(f"photometric {l0:.4f} -> {l1:.4f} (-{100 * (1 - l1 / l0):.1f} %); scale-0 EPE {e0[0]:.2f} -> "
           f"{e1[0]:.2f} px (-{100 * (1 - e1[0] / e0[0]):.1f} %)")
     sys.exit(0)
+
+
+def test_cli_bag_dataset_with_per_camera_stamps(tmp_path, capsys):
+    from ccnext_core.train import _parser, build_datasets
+
+    bare = str(Path(__file__).resolve().parents[1] / "bags" / "synthetic_kitti_bare.mcap")
+    common = ["--dataset", "bag", "--data", bare, "--out", str(tmp_path / "o"), "--size", "64x64",
+              "--epochs", "1", "--no-progress"]
+    assert main(common) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: no synchronised stereo pairs") and "--approximate-sync" in err
+    assert not (tmp_path / "o" / "epoch_001.pt").exists()
+    train_set, val_set = build_datasets(_parser().parse_args(common + ["--approximate-sync", "--sync-slop",
+                                                                       "0.005"]), 64, 64)
+    assert len(train_set) == 8 and val_set is None and train_set[0]["first"].shape == (3, 64, 64)
+    assert main(common + ["--approximate-sync", "--sync-slop", "0"]) == 2
+    assert "--sync-slop must be > 0" in capsys.readouterr().err
