@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -26,6 +27,7 @@ PUBLISH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=
                          durability=DurabilityPolicy.VOLATILE)
 _CLOCK_PERIOD_S = 0.025
 _SETTLE_S = 1.0
+_ACK_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,13 @@ def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | N
             while True:
                 published += _play_once(reader, node, publishers, clock_pub, options)
                 if not options.loop or not rclpy.ok(context=context):
-                    return published
+                    break
+            # Destroying a reliable writer drops what its readers have not acknowledged yet:
+            # without this wait the last messages of a play are sometimes never delivered.
+            for publisher in publishers.values():
+                if rclpy.ok(context=context):
+                    publisher.wait_for_all_acked(Duration(seconds=_ACK_TIMEOUT_S))
+            return published
         finally:
             node.destroy_node()
 
