@@ -190,6 +190,17 @@ def test_cli_train_on_bag_then_eval_then_load(tmp_path, capsys):
     assert model.config.decoder == "single" and model.provenance["source"] == "ccnext-train"
     # The training checkpoint itself loads too (pruned to the single decoder).
     assert load_model(out / "epoch_001.pt").config.decoder == "single"
+    # ... and the node's offline pipeline runs the exported checkpoint over the same bag.
+    from ccnext_core.bagio import read_images
+    from ccnext_ros.bag_cli import main as bag_main
+
+    processed = tmp_path / "processed"
+    code = bag_main(["process", str(bag), "-o", str(processed), "--weights", str(single),
+                     "--param", "input_width=128", "--param", "input_height=64"])
+    assert code == 0, capsys.readouterr().err
+    depths = read_images(processed, "/stereo/depth")
+    assert len(depths) == 2
+    assert all(d.shape == (64, 128) and np.isfinite(d).any() for d in depths.values())
 
 
 def test_cli_user_mistakes(tmp_path, capsys):
