@@ -37,6 +37,7 @@ from ccnext_core.metrics import (
     evaluate_disparity,
 )
 from ccnext_core.sgbm import SgbmConfig
+from ccnext_core.sync import add_bag_sync_arguments
 
 GT_KINDS = ("disparity", "depth")
 
@@ -313,10 +314,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--left-topic")
     parser.add_argument("--right-topic")
     parser.add_argument("--gt-topic")
-    parser.add_argument("--approximate-sync", action="store_true",
-                        help="bag: pair by nearest stamp within --sync-slop (per-camera stamps, e.g. KITTI)")
-    parser.add_argument("--sync-slop", type=float, default=0.02, metavar="S",
-                        help="bag: approximate sync tolerance, seconds (default 0.02)")
+    add_bag_sync_arguments(parser)
     parser.add_argument("--sgbm-disparity-range", type=int, metavar="N",
                         help="sgbm: number of disparities searched, a multiple of 16 (default 64)")
     parser.add_argument("--sgbm-window", type=int, metavar="N",

@@ -16,6 +16,7 @@ Policy:
 
 from __future__ import annotations
 
+import argparse
 import bisect
 import math
 import numbers
@@ -130,3 +131,11 @@ class StereoSynchronizer:
         if n:
             del stamps[:n], self._items[side][:n]
             self.dropped += n
+
+
+def add_bag_sync_arguments(parser: argparse.ArgumentParser) -> None:
+    """Bag pairing options shared by ccnext-train and ccnext-eval (the node's sync parameters)."""
+    parser.add_argument("--approximate-sync", action="store_true",
+                        help="bag: pair by nearest stamp within --sync-slop (per-camera stamps, e.g. KITTI)")
+    parser.add_argument("--sync-slop", type=float, default=0.02, metavar="S",
+                        help="bag: approximate sync tolerance, seconds (default 0.02)")

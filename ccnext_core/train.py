@@ -35,6 +35,7 @@ from torch.utils.data import DataLoader, Dataset
 from ccnext_core.augment import AugmentConfig, augment_pair
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.losses import SMOOTHNESS_WEIGHT, StereoLoss, stereo_loss
+from ccnext_core.sync import add_bag_sync_arguments
 from ccnext_core.warping import warp_direction
 
 PRESETS = {"kitti": (1280, 384), "drivingstereo": (640, 288)}
@@ -319,10 +320,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--calib", help="folder: calibration (JSON/YAML fx + baseline, or KITTI cam_to_cam)")
     parser.add_argument("--left-topic")
     parser.add_argument("--right-topic")
-    parser.add_argument("--approximate-sync", action="store_true",
-                        help="bag: pair by nearest stamp within --sync-slop (per-camera stamps, e.g. KITTI)")
-    parser.add_argument("--sync-slop", type=float, default=0.02, metavar="S",
-                        help="bag: approximate sync tolerance, seconds (default 0.02)")
+    add_bag_sync_arguments(parser)
     parser.add_argument("--out", required=True, help="output folder for checkpoints and the log")
     parser.add_argument("--size", help="training WxH (default: 1280x384, DrivingStereo 640x288)")
     parser.add_argument("--epochs", type=int, default=30)
