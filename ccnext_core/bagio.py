@@ -33,7 +33,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from .errors import BagError
 from .geometry import CameraInfoData
-from .image_encoding import decode_image, encode_image, to_rgb8
+from .image_encoding import decode_image, encode_image, image_message_to_rgb8
 from .sync import StereoSynchronizer
 
 if sys.version_info >= (3, 14):
@@ -397,8 +397,8 @@ def image_from_msg(msg: Any) -> np.ndarray:
 
 
 def rgb_from_msg(msg: Any) -> np.ndarray:
-    """sensor_msgs/Image -> (H, W, 3) uint8 RGB."""
-    return to_rgb8(image_from_msg(msg), msg.encoding)
+    """sensor_msgs/Image or CompressedImage (rosbags or rclpy) -> (H, W, 3) uint8 RGB."""
+    return image_message_to_rgb8(msg)
 
 
 def image_msg(array: np.ndarray, encoding: str, stamp_ns: int, frame_id: str) -> Any:

@@ -2,7 +2,8 @@
 
 The functions take the message fields (height, width, encoding, step, data, is_bigendian), so
 rclpy messages, rosbags messages and plain bytes all work; ``decode_image_message`` and
-``image_message_to_rgb8`` read those fields from any object that has them.
+``image_message_to_rgb8`` read those fields from any object that has them. sensor_msgs/CompressedImage
+(image_transport's ``compressed``: jpeg / png) goes through ``decode_compressed`` / ``encode_compressed``.
 
 Row layout: row ``v`` starts at byte ``v * step``; ``step`` may exceed
 ``width * channels * bytes_per_channel`` (padding at the end of each row is skipped).
@@ -158,5 +159,80 @@ def decode_image_message(msg: Any) -> np.ndarray:
 
 
 def image_message_to_rgb8(msg: Any) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from a sensor_msgs/Image-like object."""
+    """(H, W, 3) uint8 RGB from a sensor_msgs/Image- or sensor_msgs/CompressedImage-like object.
+
+    A message with a ``format`` field and no ``encoding`` is taken as a CompressedImage.
+    """
+    if is_compressed_message(msg):
+        return decode_compressed(msg.format, msg.data)
     return to_rgb8(decode_image_message(msg), msg.encoding)
+
+
+# sensor_msgs/CompressedImage: image_transport's compressed plugin writes ``format`` as
+# "<original encoding>; <jpeg|png> compressed <encoding the codec holds>", older drivers just "jpeg" / "png".
+COMPRESSED_FORMATS = ("jpeg", "png")
+
+
+def is_compressed_message(msg: Any) -> bool:
+    """True for a sensor_msgs/CompressedImage-like object (``format`` field, no ``encoding``)."""
+    return hasattr(msg, "format") and not hasattr(msg, "encoding")
+
+
+def compressed_codec(format_string: str) -> str:
+    """"jpeg" or "png" from a CompressedImage ``format``; raises ImageEncodingError for anything else."""
+    text = str(format_string).lower()
+    if "compresseddepth" in text:
+        raise ImageEncodingError(
+            f"compressedDepth images ({format_string!r}) hold depth, not a camera image; use the raw or "
+            f"compressed transport of the rectified image")
+    words = text.replace(";", " ").split()
+    for codec in COMPRESSED_FORMATS:
+        if codec in words or (codec == "jpeg" and "jpg" in words):
+            return codec
+    raise ImageEncodingError(
+        f"unsupported compressed image format {format_string!r}; supported: jpeg, png")
+
+
+def decode_compressed(format_string: str, data: Any) -> np.ndarray:
+    """CompressedImage ``format`` + ``data`` (jpeg or png bytes) -> (H, W, 3) uint8 RGB.
+
+    Grey images are replicated to three channels; 16-bit png is scaled to 8 bit by ``>> 8`` like
+    ``to_rgb8``. Raises ImageEncodingError naming the problem (format, empty or undecodable data).
+    """
+    import cv2  # OpenCV is needed only for compressed transport
+
+    compressed_codec(format_string)
+    flat = _as_bytes(data)
+    if flat.size == 0:
+        raise ImageEncodingError(f"compressed image ({format_string}) has no data")
+    image = cv2.imdecode(flat, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ImageEncodingError(
+            f"compressed image ({format_string}, {flat.size} bytes) could not be decoded")
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def encode_compressed(rgb: np.ndarray, codec: str = "jpeg", quality: int = 95) -> tuple[str, bytes]:
+    """(H, W, 3) uint8 RGB -> (format, data) of a sensor_msgs/CompressedImage as image_transport writes it.
+
+    ``codec``: "jpeg" (``quality`` 1-100) or "png" (lossless, ``quality`` ignored).
+    """
+    import cv2
+
+    if codec not in COMPRESSED_FORMATS:
+        raise ImageEncodingError(f"unsupported compression {codec!r}; supported: jpeg, png")
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ImageEncodingError(
+            f"compression needs an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if codec == "jpeg" else []
+    ok, buffer = cv2.imencode("." + ("jpg" if codec == "jpeg" else "png"), rgb[:, :, ::-1], params)
+    if not ok:
+        raise ImageEncodingError(f"OpenCV could not {codec}-compress a {rgb.shape[1]}x{rgb.shape[0]} image")
+    return f"rgb8; {codec} compressed bgr8", buffer.tobytes()

@@ -22,7 +22,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CalibrationError, ImageEncodingError
 from ccnext_core.geometry import CameraInfoData, StereoCamera
-from ccnext_core.image_encoding import decode_image, to_rgb8
+from ccnext_core.image_encoding import image_message_to_rgb8
 from ccnext_core.inference import make_backend
 from ccnext_core.sync import StereoPair, StereoSynchronizer
 
@@ -154,9 +154,7 @@ class DepthProcessor:
                 problem = f"repeated stamp {stamp} ns; image dropped"
             raise InputError(topic, f"non-monotonic stamps: {problem}", "stamp")
         try:
-            image = decode_image(int(msg.height), int(msg.width), str(msg.encoding), int(msg.step), msg.data,
-                                 bool(msg.is_bigendian))
-            rgb = to_rgb8(image, str(msg.encoding))
+            rgb = image_message_to_rgb8(msg)  # sensor_msgs/Image or CompressedImage
         except ImageEncodingError as err:
             raise InputError(topic, str(err), "encoding") from err
         self._last_stamp[side] = stamp

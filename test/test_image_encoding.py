@@ -170,3 +170,58 @@ def test_to_rgb8_errors():
         to_rgb8(np.zeros((H, W), np.uint8), "rgb8")
     with pytest.raises(ImageEncodingError, match="mono16 image must be uint16, got uint8"):
         to_rgb8(np.zeros((H, W), np.uint8), "mono16")
+
+
+class _Compressed:
+    """A sensor_msgs/CompressedImage-like object (format + data, no encoding)."""
+
+    def __init__(self, format_string, data):
+        self.format, self.data = format_string, data
+
+
+@pytest.mark.parametrize("codec", ["jpeg", "png"])
+def test_compressed_round_trip(codec):
+    from ccnext_core.image_encoding import decode_compressed, encode_compressed, image_message_to_rgb8
+
+    rng = np.random.default_rng(3)
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[:, :32] = (200, 30, 10)          # flat colour blocks survive jpeg nearly unchanged
+    rgb[:, 32:] = (10, 180, 250)
+    rgb[20:28] = rng.integers(0, 255, (8, 64, 3), dtype=np.uint8) if codec == "png" else rgb[20:28]
+    fmt, data = encode_compressed(rgb, codec)
+    assert fmt == f"rgb8; {codec} compressed bgr8"
+    back = decode_compressed(fmt, data)
+    assert back.shape == rgb.shape and back.dtype == np.uint8
+    if codec == "png":
+        np.testing.assert_array_equal(back, rgb)
+    else:
+        assert np.abs(back.astype(int) - rgb.astype(int)).mean() < 3
+    np.testing.assert_array_equal(image_message_to_rgb8(_Compressed(fmt, data)), back)
+    np.testing.assert_array_equal(decode_compressed(codec, data), back)  # old drivers: bare "jpeg"/"png"
+
+
+def test_compressed_errors_name_the_problem():
+    from ccnext_core.image_encoding import decode_compressed, encode_compressed
+
+    _, data = encode_compressed(np.zeros((8, 8, 3), np.uint8), "png")
+    with pytest.raises(ImageEncodingError, match="unsupported compressed image format"):
+        decode_compressed("tiff", data)
+    with pytest.raises(ImageEncodingError, match="compressedDepth"):
+        decode_compressed("16UC1; compressedDepth png", data)
+    with pytest.raises(ImageEncodingError, match="no data"):
+        decode_compressed("png", b"")
+    with pytest.raises(ImageEncodingError, match="could not be decoded"):
+        decode_compressed("jpeg", b"\x00" * 100)
+
+
+def test_compressed_grey_png_is_replicated():
+    import cv2
+
+    from ccnext_core.image_encoding import decode_compressed
+
+    grey = np.arange(64, dtype=np.uint8).reshape(8, 8)
+    ok, buf = cv2.imencode(".png", grey)
+    assert ok
+    rgb = decode_compressed("mono8; png compressed mono8", buf.tobytes())
+    assert rgb.shape == (8, 8, 3)
+    np.testing.assert_array_equal(rgb[:, :, 1], grey)
