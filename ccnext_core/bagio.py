@@ -1,53 +1,48 @@
-"""Reading and writing ROS 2 bags without a ROS runtime (``rosbags`` file-format library).
+"""Reading and writing ROS 2 bags without a ROS runtime, damage-tolerant and CRC-checked.
 
 Accepted inputs: a rosbag2 directory (metadata.yaml + MCAP or sqlite3 storage), a bare ``.mcap``
-file without metadata.yaml (kitti2mcap, Foxglove, mcap-ros2-support) or a ``.db3`` file. Healthy
-files go through ``rosbags.rosbag2.Reader`` (indexed, log-time order). When it cannot open an MCAP
-file (truncated: no footer/index, foreign profile), a sequential record scanner takes over: it
-yields every message before the damage and then raises ``BagError`` naming the file, the byte
-offset and what is wrong, so callers can keep what was read.
+file without metadata.yaml (kitti2mcap, Foxglove, mcap-ros2-support) or a ``.db3`` file. MCAP files
+are read by ``ccnext_core.mcap_reader`` (every chunk's CRC checked before a message of it is handed
+out; a damaged or truncated chunk is skipped and reading goes on with the next intact one),
+sqlite3 files by ``ccnext_core.sqlite_bag``. What was skipped is listed in
+``BagReader.damage_found`` (``Damage``: file, byte range, log-time range, reason); ``strict``
+readers raise ``BagError`` at the first damage instead. ``reindex_bag`` (``ccnext_core.bagrepair``)
+rebuilds the summary and metadata.yaml of a bag whose writer died.
 
 Messages travel as raw CDR bytes (``RawMessage``); ``deserialize`` turns them into rosbags message
 objects, whose fields match rclpy's (``image_from_msg``, ``camera_info_from_msg`` work on both).
 Output bags are rosbag2 MCAP directories (metadata.yaml version 8, as ROS 2 Jazzy writes) with
-zstd chunk compression, readable by ``ros2 bag``.
+zstd chunk compression and CRCs (``ccnext_core.mcap_writer``), readable by ``ros2 bag``.
 """
 
 from __future__ import annotations
 
 import bisect
-import sqlite3
+import heapq
+import re
 import struct
-import sys
-import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, NamedTuple
+from typing import Any, NamedTuple
 
-import lz4.frame
 import numpy as np
-from rosbags.rosbag2 import Reader, ReaderError, Writer, WriterError
-from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
+from .bag_damage import Damage
+from .bag_metadata import FileRecord, TopicRecord, listed_files, metadata_yaml, write_metadata
+from .bagrepair import reindex_bag as reindex_bag  # re-exported
 from .errors import BagError
 from .geometry import CameraInfoData
 from .image_encoding import decode_image, encode_image, image_message_to_rgb8
+from .mcap_reader import McapFile
+from .mcap_writer import McapWriter
+from .sqlite_bag import SqliteFile
 from .sync import StereoSynchronizer
-
-if sys.version_info >= (3, 14):
-    from compression import zstd
-else:
-    from backports import zstd
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
-# Everything the reading libraries raise for unreadable content (never programming errors).
-_READ_ERRORS = (ReaderError, OSError, EOFError, ValueError, RuntimeError, KeyError, struct.error,
-                sqlite3.Error, zstd.ZstdError)
 
 
 @dataclass(frozen=True)
@@ -97,212 +92,123 @@ class BagStereoFrame(NamedTuple):
 
 
 # ---------------------------------------------------------------------------------------------
-# Sequential MCAP scanner (recovery path)
-
-class _Damage(Exception):
-    """Where and why a sequential scan had to stop."""
-
-    def __init__(self, path: Path, offset: int, reason: str) -> None:
-        super().__init__(f"{path}: {reason} at byte {offset}")
-        self.path, self.offset, self.reason = path, offset, reason
-
-
-def _read_exact(f: BinaryIO, size: int, path: Path, what: str) -> bytes:
-    start = f.tell()
-    data = f.read(size)
-    if len(data) != size:
-        raise _Damage(path, start, f"file ends inside {what} (truncated)")
-    return data
-
-
-def _string(buf: bytes, pos: int) -> tuple[str, int]:
-    (n,) = struct.unpack_from("<I", buf, pos)
-    return buf[pos + 4:pos + 4 + n].decode("utf-8"), pos + 4 + n
-
-
-def _decompress(data: bytes, compression: str) -> bytes:
-    if compression == "":
-        return data
-    if compression == "zstd":
-        return zstd.decompress(data)
-    if compression == "lz4":
-        return lz4.frame.decompress(data)
-    raise ValueError(f"unsupported chunk compression {compression!r}")
-
-
-class _McapScanner:
-    """Reads MCAP files record by record, without the summary section or indexes."""
-
-    def __init__(self, files: list[Path]) -> None:
-        self.files = files
-        self.schemas: dict[tuple[Path, int], str] = {}
-        self.channels: dict[tuple[Path, int], tuple[str, str]] = {}
-        self.counts: dict[str, int] = {}
-        self.types: dict[str, str] = {}
-        self.start_ns = 0
-        self.end_ns = 0
-        self.damage: _Damage | None = None
-        times = []
-        try:
-            for _, msg in self._scan(with_data=False):
-                self.counts[msg.topic] = self.counts.get(msg.topic, 0) + 1
-                times.append(msg.log_time_ns)
-        except _Damage as damage:
-            self.damage = damage
-        if times:
-            self.start_ns, self.end_ns = min(times), max(times)
-
-    def messages(self, topics: set[str] | None) -> Iterator[RawMessage]:
-        count = 0
-        try:
-            for _, msg in self._scan(with_data=True):
-                if topics is None or msg.topic in topics:
-                    count += 1
-                    yield msg
-        except _Damage as damage:
-            raise BagError(f"{damage}; read {count} messages before it") from damage
-
-    def _records(self, buf: bytes, path: Path, base: int) -> Iterator[tuple[int, int, bytes]]:
-        pos = 0
-        while pos < len(buf):
-            if pos + 9 > len(buf):
-                raise _Damage(path, base + pos, "chunk ends inside a record header")
-            op, size = struct.unpack_from("<BQ", buf, pos)
-            if pos + 9 + size > len(buf):
-                raise _Damage(path, base + pos, "record overruns its chunk")
-            yield op, base + pos, buf[pos + 9:pos + 9 + size]
-            pos += 9 + size
-
-    def _handle(self, op: int, body: bytes, path: Path, with_data: bool,
-                ) -> Iterator[tuple[int, RawMessage]]:
-        if op == 0x03:  # Schema
-            (sid,) = struct.unpack_from("<H", body, 0)
-            name, _ = _string(body, 2)
-            self.schemas[(path, sid)] = name
-        elif op == 0x04:  # Channel
-            cid, sid = struct.unpack_from("<HH", body, 0)
-            topic, _ = _string(body, 4)
-            msgtype = self.schemas.get((path, sid), "")
-            self.channels[(path, cid)] = (topic, msgtype)
-            self.types[topic] = msgtype
-        elif op == 0x05:  # Message
-            cid, _, log_time, _ = struct.unpack_from("<HIQQ", body, 0)
-            topic, msgtype = self.channels.get((path, cid), ("", ""))
-            if topic:
-                yield log_time, RawMessage(topic, msgtype, log_time, body[22:] if with_data else b"")
-
-    def _scan(self, with_data: bool) -> Iterator[tuple[int, RawMessage]]:
-        for path in self.files:
-            with path.open("rb") as f:
-                if f.read(8) != _MCAP_MAGIC:
-                    raise _Damage(path, 0, "not an MCAP file (bad magic)")
-                while True:
-                    offset = f.tell()
-                    head = f.read(9)
-                    if not head:
-                        raise _Damage(path, offset, "file ends without a footer (truncated)")
-                    if len(head) != 9:
-                        raise _Damage(path, offset, "file ends inside a record header (truncated)")
-                    op, size = struct.unpack("<BQ", head)
-                    if op in (0x0F, 0x02):  # DataEnd / Footer: the data section is complete
-                        break
-                    body = _read_exact(f, size, path, f"record 0x{op:02x}")
-                    if op != 0x06:
-                        yield from self._handle(op, body, path, with_data)
-                        continue
-                    _, _, usize, crc = struct.unpack_from("<QQQI", body, 0)
-                    compression, pos = _string(body, 28)
-                    (csize,) = struct.unpack_from("<Q", body, pos)
-                    try:
-                        records = _decompress(body[pos + 8:pos + 8 + csize], compression)
-                    except (ValueError, RuntimeError, zstd.ZstdError) as err:
-                        raise _Damage(path, offset, f"corrupt chunk ({err})") from err
-                    if len(records) != usize or (crc and (_crc32(records) != crc)):
-                        raise _Damage(path, offset, "corrupt chunk (size or CRC mismatch)")
-                    in_chunk = []
-                    for sub_op, _, sub_body in self._records(records, path, offset):
-                        in_chunk.extend(self._handle(sub_op, sub_body, path, with_data))
-                    in_chunk.sort(key=lambda item: item[0])
-                    yield from in_chunk
-
-
-def _crc32(data: bytes) -> int:
-    return zlib.crc32(data) & 0xFFFFFFFF
-
-
-# ---------------------------------------------------------------------------------------------
 # Reader
 
+def _storage_files(path: Path) -> list[Path]:
+    """The storage files of a bag: the file itself, or a directory's files (metadata.yaml order)."""
+    if path.is_file():
+        return [path]
+    listed = listed_files(path)
+    if listed is not None and all((path / name).is_file() for name in listed):
+        return [path / name for name in listed]
+    found = [f for f in path.iterdir() if f.suffix in (".mcap", ".db3")]
+    return sorted(found, key=lambda f: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", f.name)])
+
+
 class BagReader:
-    """Read-only view of one bag; use as a context manager or call ``close``.
+    """Read-only, damage-tolerant view of one bag; use as a context manager or call ``close``.
 
     Raises ``BagError`` (naming the path) when the bag is missing or cannot be opened at all.
-    ``damage`` is a description of the damage when the bag could only be scanned partially
-    (``messages`` then raises ``BagError`` after the last readable message).
+    Damage (a chunk failing its CRC, a truncated file, a corrupt sqlite page) is skipped: reading
+    goes on with the next intact piece and each skipped piece is appended to ``damage_found``
+    (a ``Damage``) when it is met, at opening (scan of a file without usable summary) or while
+    ``messages`` iterates. No message of a damaged piece is ever yielded. ``strict``: raise
+    ``BagError`` at the first damage instead.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, strict: bool = False) -> None:
         self.path = Path(path)
-        self._reader: Reader | None = None
-        self._scanner: _McapScanner | None = None
+        self.strict = strict
+        self.damage_found: list[Damage] = []
+        self._files: list[McapFile | SqliteFile] = []
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag (expected a rosbag2 directory or a .mcap/.db3 file)")
-        mcap_files = self._mcap_files()
-        if self.path.is_dir() and not (self.path / "metadata.yaml").exists() and not mcap_files:
-            raise BagError(f"{self.path}: not a bag (no metadata.yaml and no .mcap file in it)")
         if self.path.is_file() and self.path.suffix not in (".mcap", ".db3"):
             raise BagError(f"{self.path}: not a bag (expected a .mcap or .db3 file or a rosbag2 directory)")
+        files = _storage_files(self.path)
+        if not files:
+            raise BagError(f"{self.path}: not a bag (no metadata.yaml and no .mcap/.db3 file in it)")
         try:
-            reader = Reader(self.path)
-            reader.open()
-            self._reader = reader
-        except _READ_ERRORS as err:
-            if not mcap_files:
-                raise BagError(f"{self.path}: cannot read bag: {err}") from err
-            self._scanner = _McapScanner(mcap_files)
-            if not self._scanner.counts and self._scanner.damage is not None:
-                raise BagError(f"{self.path}: cannot read bag: {self._scanner.damage.reason} "
-                               f"at byte {self._scanner.damage.offset} ({err})") from err
+            for file in files:
+                if file.suffix == ".mcap":
+                    self._files.append(McapFile(file, self._report))
+                elif file.suffix == ".db3":
+                    self._files.append(SqliteFile(file, self._report))
+                else:
+                    raise BagError(f"{file}: unsupported storage file (expected .mcap or .db3; "
+                                   "file-compressed bags are not supported)")
+        except OSError as err:
+            self.close()
+            raise BagError(f"{self.path}: cannot read bag: {err}") from err
+        except BagError:
+            self.close()
+            raise
+        self._topics = self._topic_table()
 
-    def _mcap_files(self) -> list[Path]:
-        if self.path.is_file():
-            return [self.path] if self.path.suffix == ".mcap" else []
-        if self.path.is_dir():
-            return sorted(self.path.glob("*.mcap"))
-        return []
+    def _report(self, damage: Damage) -> None:
+        if self.strict:
+            raise BagError(f"{damage.path}: {damage.describe()} (strict: stopping at the first damage)")
+        self.damage_found.append(damage)
+
+    def _topic_table(self) -> dict[str, list[tuple[int, int, str, int]]]:
+        """topic -> [(file number, channel/topic id, msgtype, count)]."""
+        table: dict[str, list[tuple[int, int, str, int]]] = {}
+        for number, file in enumerate(self._files):
+            if isinstance(file, McapFile):
+                for cid, channel in file.channels.items():
+                    schema = file.schemas.get(channel.schema_id)
+                    table.setdefault(channel.topic, []).append(
+                        (number, cid, schema.name if schema else "", (file.counts or {}).get(cid, 0)))
+            else:
+                for tid, (name, msgtype) in file.topics.items():
+                    table.setdefault(name, []).append((number, tid, msgtype, file.counts.get(tid, 0)))
+        return table
 
     @property
     def damage(self) -> str | None:
-        """Why the bag can only be read partially, or None for an intact bag."""
-        if self._scanner is not None and self._scanner.damage is not None:
-            return str(self._scanner.damage)
-        return None
+        """One line summing up ``damage_found`` (None while nothing was found)."""
+        if not self.damage_found:
+            return None
+        text = "; ".join(f"{d.path}: {d.describe()}" for d in self.damage_found[:3])
+        more = len(self.damage_found) - 3
+        return text + (f"; and {more} more" if more > 0 else "")
+
+    @property
+    def lost_messages(self) -> bool:
+        """Whether a piece with messages in it was skipped (recovered damage does not count)."""
+        return any(d.messages_lost for d in self.damage_found)
+
+    def verify(self) -> list[Damage]:
+        """Check every chunk of every file (CRCs, decompression, record lengths) without deserializing.
+
+        Returns everything found so far (``damage_found``, now complete) plus one "unchecked" entry
+        per chunk written without a CRC (rosbags, older versions of this project), which is read
+        but cannot be verified.
+        """
+        unchecked = []
+        for file in self._files:
+            if isinstance(file, McapFile):
+                unchecked.extend(file.verify())
+            else:
+                for _ in file.messages(None):
+                    pass
+        return list(self.damage_found) + unchecked
 
     @property
     def topics(self) -> list[TopicInfo]:
-        """Topics sorted by name."""
-        if self._reader is not None:
-            infos = [TopicInfo(name, info.msgtype or "", info.msgcount)
-                     for name, info in self._reader.topics.items()]
-        else:
-            assert self._scanner is not None
-            infos = [TopicInfo(name, self._scanner.types.get(name, ""), count)
-                     for name, count in self._scanner.counts.items()]
-        return sorted(infos, key=lambda info: info.topic)
+        """Topics sorted by name (counts as the bag's index states them)."""
+        return [TopicInfo(name, next((t for _, _, t, _ in rows if t), ""), sum(r[3] for r in rows))
+                for name, rows in sorted(self._topics.items())]
 
     @property
     def start_ns(self) -> int:
         """Log time of the first message, ns (0 for an empty bag)."""
-        if self._reader is not None:
-            return self._reader.start_time if self._reader.message_count else 0
-        return self._scanner.start_ns
+        return min((f.start_ns for f in self._files if f.start_ns is not None), default=0)
 
     @property
     def end_ns(self) -> int:
         """Log time of the last message, ns."""
-        if self._reader is not None:
-            return max(self._reader.end_time - 1, 0) if self._reader.message_count else 0
-        return self._scanner.end_ns
+        return max((f.end_ns for f in self._files if f.end_ns is not None), default=0)
 
     @property
     def message_count(self) -> int:
@@ -326,29 +232,37 @@ class BagReader:
                 f"camera_info topics: {', '.join(infos) or 'none'}")
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
-        """Messages in log-time order, optionally only of ``topics``.
+        """Verified messages in log-time order, optionally only of ``topics``.
 
-        Raises ``BagError`` after the last readable message of a damaged bag.
+        Damaged pieces are skipped and appended to ``damage_found``; with ``strict`` the first
+        one raises ``BagError`` instead.
         """
         wanted = None if topics is None else set(topics)
-        if self._scanner is not None:
-            yield from self._scanner.messages(wanted)
-            return
-        assert self._reader is not None
-        connections = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
-        if not connections:
-            return
-        count = 0
-        try:
-            for connection, timestamp, data in self._reader.messages(connections=connections):
-                count += 1
-                yield RawMessage(connection.topic, connection.msgtype, timestamp, bytes(data))
-        except _READ_ERRORS as err:
-            raise BagError(f"{self.path}: corrupt data ({err}); read {count} messages before it") from err
+        streams = []
+        for number, file in enumerate(self._files):
+            ids = {cid: (name, msgtype) for name, rows in self._topics.items()
+                   for n, cid, msgtype, _ in rows if n == number and (wanted is None or name in wanted)}
+            if ids:
+                streams.append(self._file_messages(number, file, ids))
+        for _, message in heapq.merge(*streams, key=lambda item: item[0]):
+            yield message
+
+    @staticmethod
+    def _file_messages(number: int, file: McapFile | SqliteFile, ids: dict[int, tuple[str, str]],
+                       ) -> Iterator[tuple[tuple, RawMessage]]:
+        if isinstance(file, McapFile):
+            for key, record in file.messages(set(ids)):
+                topic, msgtype = ids[record.channel_id]
+                yield (key[0], number, key), RawMessage(topic, msgtype, record.log_time, record.data)
+        else:
+            for key, tid, timestamp, data in file.messages(set(ids)):
+                topic, msgtype = ids[tid]
+                yield (key[0], number, key), RawMessage(topic, msgtype, timestamp, data)
 
     def close(self) -> None:
-        if self._reader is not None and self._reader.is_open:
-            self._reader.close()
+        for file in self._files:
+            file.close()
+        self._files = []
 
     def __enter__(self) -> BagReader:
         return self
@@ -435,46 +349,73 @@ def camera_info_msg(info: CameraInfoData, stamp_ns: int, frame_id: str | None = 
 class BagWriter:
     """Writes a rosbag2 MCAP bag directory (refuses to overwrite); use as a context manager.
 
-    ``close`` writes the MCAP summary and metadata.yaml, so a bag closed after an error or an
-    interrupt is complete up to the last message written.
+    The MCAP file carries chunk CRCs and the data-section CRC (``ccnext_core.mcap_writer``);
+    ``compress``: zstd chunks. A chunk is closed and flushed to the OS when it holds 1 MiB, on
+    ``flush``, and (``chunk_interval_s``) with the first message that many seconds after the last
+    flush, so a killed recording loses at most the messages of that interval (``reindex_bag`` then
+    restores the summary and metadata.yaml). ``close`` writes the MCAP summary and metadata.yaml
+    (version 8, as Jazzy writes), so a bag closed after an error or an interrupt is complete up to
+    the last message written.
     """
 
-    def __init__(self, path: str | Path, compress: bool = True) -> None:
+    def __init__(self, path: str | Path, compress: bool = True,
+                 chunk_interval_s: float | None = None) -> None:
         self.path = Path(path)
         if self.path.exists():
             raise BagError(f"{self.path}: output exists already, not overwriting")
+        if chunk_interval_s is not None and not chunk_interval_s > 0:
+            raise BagError(f"{self.path}: chunk interval must be > 0 s, got {chunk_interval_s}")
+        self._file_name = f"{self.path.name}.mcap"
         try:
-            self._writer = Writer(self.path, version=8, storage_plugin=StoragePlugin.MCAP)
-            if compress:
-                self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-            self._writer.open()
-        except (WriterError, OSError) as err:
+            self.path.mkdir(parents=True)
+            self._mcap = McapWriter(self.path / self._file_name, "zstd" if compress else "",
+                                    chunk_interval_ns=None if chunk_interval_s is None
+                                    else round(chunk_interval_s * 1e9))
+        except OSError as err:
             raise BagError(f"{self.path}: cannot create bag: {err}") from err
-        self._connections: dict[str, Any] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._schemas: dict[str, int] = {}
         self.count = 0
 
     def add_topic(self, topic: str, msgtype: str) -> None:
         """Declare ``topic`` (idempotent); ``msgtype`` must be known to the Jazzy typestore."""
-        if topic in self._connections:
+        if topic in self._channels:
             return
         if msgtype not in TYPESTORE.types:
             raise BagError(f"{self.path}: cannot record {topic}: unknown message type {msgtype}")
-        self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+        if msgtype not in self._schemas:
+            msgdef, _ = TYPESTORE.generate_msgdef(msgtype, ros_version=2)
+            encoding = "ros2idl" if msgdef.startswith("=" * 80 + "\nIDL: ") else "ros2msg"
+            self._schemas[msgtype] = self._mcap.add_schema(msgtype, encoding, msgdef.encode("utf-8"))
+        metadata = {"offered_qos_profiles": "", "topic_type_hash": TYPESTORE.hash_rihs01(msgtype)}
+        channel_id = self._mcap.add_channel(topic, self._schemas[msgtype], "cdr", metadata)
+        self._channels[topic] = (channel_id, msgtype)
 
     def write(self, topic: str, log_time_ns: int, data: bytes, msgtype: str | None = None) -> None:
         """Append raw CDR ``data`` on ``topic`` (declared now if ``msgtype`` is given)."""
         if msgtype is not None:
             self.add_topic(topic, msgtype)
-        self._writer.write(self._connections[topic], int(log_time_ns), data)
+        self._mcap.write_message(self._channels[topic][0], int(log_time_ns), bytes(data))
         self.count += 1
 
     def write_msg(self, topic: str, log_time_ns: int, msg: Any) -> None:
         """Serialize and append a rosbags message object."""
         self.write(topic, log_time_ns, serialize(msg), msg.__msgtype__)
 
+    def flush(self) -> None:
+        """Close the open chunk and hand it to the OS (a crash after this loses none of it)."""
+        self._mcap.flush()
+
     def close(self) -> None:
-        if self._writer.storage is not None:
-            self._writer.close()
+        if self._mcap.closed:
+            return
+        self._mcap.close()
+        counts = self._mcap.counts
+        topics = [TopicRecord(topic, msgtype, counts[cid], TYPESTORE.hash_rihs01(msgtype))
+                  for topic, (cid, msgtype) in self._channels.items()]
+        start, end = self._mcap.start_ns or 0, self._mcap.end_ns or 0
+        write_metadata(self.path, metadata_yaml("mcap", [FileRecord(self._file_name, self.count, start, end)],
+                                                topics))
 
     def __enter__(self) -> BagWriter:
         return self

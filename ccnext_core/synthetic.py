@@ -305,7 +305,9 @@ def right_stamp_offset_ns(index: int) -> int:
 
 def write_sample_bag(path: str | Path, config: SceneConfig = SceneConfig(),
                      topics: SampleTopics = SampleTopics()) -> int:
-    """Render the sequence into a rosbag2 MCAP bag (zstd chunks); returns the frame count.
+    """Render the sequence into a rosbag2 MCAP bag; returns the frame count.
+
+    zstd chunks with CRCs, one chunk per frame (so a damaged chunk costs one pair).
 
     Per frame, both CameraInfos, the ground-truth depth (32FC1 metres) and both rgb8 images, all
     stamped with the frame time; log times are stamp + 5 ms (+1 us per message, to keep the order).
@@ -325,6 +327,7 @@ def write_sample_bag(path: str | Path, config: SceneConfig = SceneConfig(),
                           image_msg(frame.left, "rgb8", frame.stamp_ns, topics.left_frame))
             bag.write_msg(topics.right_image, log + 4000,
                           image_msg(frame.right, "rgb8", frame.stamp_ns, topics.right_frame))
+            bag.flush()
     return config.frames
 
 
@@ -335,11 +338,14 @@ def write_bare_mcap(path: str | Path, config: SceneConfig = SceneConfig(frames=8
     mcap-ros2-support writer (ros2 profile, ros2msg schemas, zstd chunks, no metadata.yaml), rgb8
     images, per-camera stamps (the right camera ``right_stamp_offset_ns`` after the left), log time
     = header stamp, KITTI raw topic names and frame ids, and a KITTI-raw-like left P[0,3] =
-    fx * 0.06 m. Needs the ``mcap-ros2-support`` package (a test extra). Returns the frame count.
+    fx * 0.06 m. The writer computes chunk and summary CRCs; the data-section CRC, which it leaves
+    0, is filled in afterwards (``mcap_writer.seal_data_crc``). Needs the ``mcap-ros2-support``
+    package (a test extra). Returns the frame count.
     """
     from mcap_ros2.writer import Writer as McapRos2Writer
 
     from .bagio import TYPESTORE
+    from .mcap_writer import seal_data_crc
 
     left_info, right_info = camera_infos(config, left_tx=KITTI_LEFT_TX_M,
                                          frame_ids=(topics.left_frame, topics.right_frame))
@@ -370,4 +376,5 @@ def write_bare_mcap(path: str | Path, config: SceneConfig = SceneConfig(frames=8
                     "data": image.tobytes(),
                 }, log_time=stamp + 1, publish_time=stamp + 1)
         writer.finish()
+    seal_data_crc(path)
     return config.frames

@@ -38,8 +38,9 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(f"bag:       {args.bag}")
         print(f"messages:  {reader.message_count}")
         print(f"duration:  {duration:.3f} s (log time {reader.start_ns} .. {reader.end_ns} ns)")
-        if reader.damage:
-            print(f"damaged:   {reader.damage} (everything before it is readable)")
+        for damage in reader.verify():
+            print(f"{'unchecked' if damage.status == 'unchecked' else 'damaged'}: {damage.path.name}: "
+                  f"{damage.describe()}")
         width = max((len(t.topic) for t in topics), default=5)
         print("topics:")
         for t in topics:

@@ -166,6 +166,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                     bar.update(done, summary.pairs)
             except BagError as err:
                 summary.damage = str(err)
+            if reader.damage_found and summary.damage is None:
+                summary.damage = reader.damage
             bar.finish()
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired

@@ -99,16 +99,14 @@ def test_sqlite3_bag_is_read(tmp_path):
     assert list(images) == [1] and np.array_equal(images[1], image)
 
 
-def test_truncated_bag_yields_what_it_can_then_raises(tmp_path):
+def test_truncated_bag_yields_every_complete_chunk_and_reports_the_cut(tmp_path):
     bag = _truncated_copy(tmp_path, 0.6)
     with BagReader(bag) as reader:
+        read = list(reader.messages())
         assert reader.damage is not None and "truncated" in reader.damage
-        read = []
-        with pytest.raises(BagError, match=r"truncated.*read \d+ messages before it") as info:
-            for message in reader.messages():
-                read.append(message)
-        assert str(next(bag.glob("*.mcap"))) in str(info.value)
-        assert 20 < len(read) < 100
+        assert str(next(bag.glob("*.mcap"))) in reader.damage
+    assert len(read) % 5 == 0 and 50 <= len(read) < 100  # whole frames: one chunk per frame
+    assert [m.log_time_ns for m in read] == sorted(m.log_time_ns for m in read)
 
 
 def test_truncated_bare_mcap_without_metadata(tmp_path):
@@ -117,8 +115,8 @@ def test_truncated_bare_mcap_without_metadata(tmp_path):
     bare.write_bytes(data[: len(data) // 2])
     with BagReader(bare) as reader:
         assert sum(t.count for t in reader.topics) > 0
-        with pytest.raises(BagError, match="cut.mcap"):
-            list(reader.messages())
+        assert 0 < len(list(reader.messages())) < 32
+        assert reader.damage_found and all(d.path == bare for d in reader.damage_found)
 
 
 @pytest.mark.parametrize("content", [b"", b"not a bag at all" * 10])
@@ -151,19 +149,27 @@ def test_interrupted_recording_without_metadata_is_read(tmp_path):
     with BagReader(bag) as reader:
         assert reader.damage is not None
         assert {t.topic for t in reader.topics} >= {"/stereo/left/image_rect", "/stereo/left/camera_info"}
-        with pytest.raises(BagError):
-            list(reader.messages())
+        assert 40 <= len(list(reader.messages())) < 100
 
 
-def test_corrupt_chunk_of_a_crc_checked_mcap_raises_after_the_good_messages(tmp_path):
+def test_corrupt_chunk_of_a_crc_checked_mcap_is_skipped_and_reading_goes_on(tmp_path):
     bare = tmp_path / "flipped.mcap"
     data = bytearray(BARE.read_bytes())
     middle = len(data) // 2
     data[middle:middle + 64] = bytes(b ^ 0xFF for b in data[middle:middle + 64])
     bare.write_bytes(bytes(data))
-    read = 0
-    expected = r"flipped.mcap.*read \d+ messages before it"
-    with BagReader(bare) as reader, pytest.raises(BagError, match=expected):
-        for _ in reader.messages():
-            read += 1
-    assert 0 < read < 32
+    with BagReader(bare) as reader:
+        read = list(reader.messages())
+        assert [d.path for d in reader.damage_found] == [bare]
+        damage = reader.damage_found[0]
+    assert damage.start <= middle < damage.end and damage.messages_lost
+    assert 16 < len(read) < 32
+    expected = r"flipped.mcap: skipped chunk"
+    with BagReader(bare, strict=True) as reader, pytest.raises(BagError, match=expected):
+        list(reader.messages())
+
+
+def test_sample_bags_verify_clean():
+    for bag in (SAMPLE, BARE):
+        with BagReader(bag) as reader:
+            assert reader.verify() == []

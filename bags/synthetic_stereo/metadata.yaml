@@ -14,7 +14,7 @@ rosbag2_bagfile_information:
   message_count: 100
   relative_file_paths:
   - synthetic_stereo.mcap
-  ros_distro: rosbags
+  ros_distro: jazzy
   starting_time:
     nanoseconds_since_epoch: 1317000000005000000
   storage_identifier: mcap
@@ -25,38 +25,33 @@ rosbag2_bagfile_information:
       offered_qos_profiles: ''
       serialization_format: cdr
       type: sensor_msgs/msg/CameraInfo
-      type_description_hash: 
-        RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275
+      type_description_hash: RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275
   - message_count: 20
     topic_metadata:
       name: /stereo/right/camera_info
       offered_qos_profiles: ''
       serialization_format: cdr
       type: sensor_msgs/msg/CameraInfo
-      type_description_hash: 
-        RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275
+      type_description_hash: RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275
   - message_count: 20
     topic_metadata:
       name: /stereo/left/depth_gt
       offered_qos_profiles: ''
       serialization_format: cdr
       type: sensor_msgs/msg/Image
-      type_description_hash: 
-        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
+      type_description_hash: RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
   - message_count: 20
     topic_metadata:
       name: /stereo/left/image_rect
       offered_qos_profiles: ''
       serialization_format: cdr
       type: sensor_msgs/msg/Image
-      type_description_hash: 
-        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
+      type_description_hash: RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
   - message_count: 20
     topic_metadata:
       name: /stereo/right/image_rect
       offered_qos_profiles: ''
       serialization_format: cdr
       type: sensor_msgs/msg/Image
-      type_description_hash: 
-        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
+      type_description_hash: RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
   version: 8
