@@ -104,6 +104,8 @@ def chunk_index(index: ChunkIndex) -> bytes:
 
 @dataclass(frozen=True)
 class Statistics:
+    """Summary statistics; times are log times in ns, counts per channel id."""
+
     message_count: int
     schema_count: int
     channel_count: int
@@ -201,6 +203,8 @@ def iter_records(buf: bytes | memoryview) -> Iterator[tuple[int, int, Cursor]]:
 
 @dataclass(frozen=True)
 class SchemaRecord:
+    """A message definition: name (``pkg/msg/Type``), encoding (``ros2msg``), text as bytes."""
+
     schema_id: int
     name: str
     encoding: str
@@ -215,6 +219,8 @@ def parse_schema(body: Cursor) -> SchemaRecord:
 
 @dataclass(frozen=True)
 class ChannelRecord:
+    """A topic: its schema, message encoding (``cdr``) and string metadata (QoS, type hash)."""
+
     channel_id: int
     schema_id: int
     topic: str
@@ -229,6 +235,8 @@ def parse_channel(body: Cursor) -> ChannelRecord:
 
 @dataclass(frozen=True)
 class MessageRecord:
+    """One message; times in ns, ``data`` the serialized (CDR) bytes."""
+
     channel_id: int
     sequence: int
     log_time: int

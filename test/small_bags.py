@@ -15,25 +15,27 @@ TOPICS = ("/stereo/left/camera_info", "/stereo/right/camera_info", "/stereo/left
 STAMP0 = 1_000_000_000
 
 
-def frame_messages(frames: int) -> list[tuple[str, int, bytes, str]]:
-    """(topic, log time, CDR bytes, msgtype) of ``frames`` stereo frames with distinct noise images."""
+def frame_messages(frames: int, config: SceneConfig = SMALL) -> list[tuple[str, int, bytes, str]]:
+    """(topic, log time, CDR bytes, msgtype) of ``frames`` stereo frames of random texture."""
     rng = np.random.default_rng(7)
-    left_info, right_info = camera_infos(SMALL, frame_ids=("left", "right"))
+    left_info, right_info = camera_infos(config, frame_ids=("left", "right"))
+    shape = (config.height, config.width, 3)
     out = []
     for i in range(frames):
         stamp = STAMP0 + i * 100_000_000
+        left = rng.integers(0, 256, shape, dtype=np.uint8)
+        right = np.roll(left, -4, axis=1)  # 4 px disparity everywhere but the wrapped border
         msgs = (camera_info_msg(left_info, stamp), camera_info_msg(right_info, stamp),
-                image_msg(rng.integers(0, 256, (8, 16, 3), dtype=np.uint8), "rgb8", stamp, "left"),
-                image_msg(rng.integers(0, 256, (8, 16, 3), dtype=np.uint8), "rgb8", stamp, "right"))
+                image_msg(left, "rgb8", stamp, "left"), image_msg(right, "rgb8", stamp, "right"))
         for k, (topic, msg) in enumerate(zip(TOPICS, msgs, strict=True)):
             out.append((topic, stamp + k * 1000, serialize(msg), msg.__msgtype__))
     return out
 
 
-def write_mcap_bag(path: Path, frames: int = 10) -> Path:
+def write_mcap_bag(path: Path, frames: int = 10, config: SceneConfig = SMALL) -> Path:
     """rosbag2 MCAP bag, one chunk per frame (the layout of the sample bags)."""
     with BagWriter(path) as bag:
-        for n, (topic, log_time, data, msgtype) in enumerate(frame_messages(frames)):
+        for n, (topic, log_time, data, msgtype) in enumerate(frame_messages(frames, config)):
             bag.write(topic, log_time, data, msgtype)
             if n % len(TOPICS) == len(TOPICS) - 1:
                 bag.flush()

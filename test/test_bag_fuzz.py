@@ -10,12 +10,14 @@ reported damage whenever a message is missing.
 import random
 from pathlib import Path
 
+import numpy as np
 import pytest
 from small_bags import read_all, write_mcap_bag, write_sqlite_bag
 
-from ccnext_core.bagio import BagReader, iter_stereo_frames
+from ccnext_core.bagio import BagReader, iter_stereo_frames, read_images
 from ccnext_core.errors import BagError
 from ccnext_core.mcap_reader import McapFile
+from ccnext_core.synthetic import SceneConfig
 
 SEED = 11
 FLIPS = 160
@@ -131,3 +133,30 @@ def test_stereo_pairs_of_intact_chunks_survive_a_flip(tmp_path, mcap_sample):
         clean = clean_frames[frame.stamp_ns]
         assert (frame.left == clean.left).all() and (frame.right == clean.right).all()
         assert frame.left_info == clean.left_info and frame.right_info == clean.right_info
+
+
+def test_process_bag_writes_every_intact_pair_bit_identical(tmp_path):
+    pytest.importorskip("rclpy")
+    from ccnext_ros.bag_process import process_bag
+    from ccnext_ros.params import build_config
+
+    config = build_config({"backend": "sgbm", "disparity_range": 16})
+    scene = SceneConfig(width=64, height=32, fx=40.0, fy=40.0, cx=31.5, cy=15.5)
+    bag = write_mcap_bag(tmp_path / "bag", frames=5, config=scene)
+    clean = process_bag(bag, tmp_path / "clean", config, progress=False)
+    assert clean.damage is None and clean.pairs == 5
+    mcap = next(bag.glob("*.mcap"))
+    file = McapFile(mcap, lambda damage: None)
+    chunk = sorted(file.chunks, key=lambda c: c.offset)[2]
+    file.close()
+    data = bytearray(mcap.read_bytes())
+    data[chunk.offset + chunk.length // 2] ^= 0x04
+    mcap.write_bytes(bytes(data))
+    damaged = process_bag(bag, tmp_path / "out", config, progress=False)
+    assert damaged.pairs == 4 and "skipped chunk at bytes" in damaged.damage
+    expected = read_images(tmp_path / "clean", "/stereo/depth")
+    got = read_images(tmp_path / "out", "/stereo/depth")
+    assert sorted(got) == sorted(s for s in expected if not chunk.start_ns <= s <= chunk.end_ns)
+    for stamp, depth in got.items():
+        assert np.isfinite(depth).mean() > 0.5
+        assert np.array_equal(depth, expected[stamp], equal_nan=True)
