@@ -13,9 +13,10 @@ class Damage:
     """One skipped, recovered or unverifiable piece of a bag.
 
     path: the storage file (.mcap / .db3). start, end: byte range [start, end) in that file; for
-    sqlite3 files (``reason`` starting with "sqlite") they are message row ids [start, end), since
-    sqlite does not tell byte offsets. first_ns, last_ns: log-time range of the messages lost when
-    known (chunk index or chunk header), else None. what: "chunk", "records", "summary", "rows", ...
+    lost sqlite3 rows (``what`` "rows", ``reason`` starting with "sqlite") they are message row ids
+    [start, end), since sqlite does not tell byte offsets. first_ns, last_ns: log-time range of
+    the messages lost when known (chunk index or chunk header), else None. what: "chunk",
+    "records", "summary", "rows", ...
     status: "skipped" (messages lost), "recovered" (damaged, but read around without losing a
     message: a bad summary replaced by a scan of the data section) or "unchecked" (a chunk written
     without a CRC, read but not verifiable; only ``BagReader.verify`` lists those).
@@ -36,6 +37,6 @@ class Damage:
 
     def describe(self) -> str:
         """One line, e.g. 'skipped chunk at bytes A-B (messages t0..t1): CRC mismatch'."""
-        unit = "rows" if self.reason.startswith("sqlite") else "bytes"
+        unit = "rows" if self.what == "rows" else "bytes"
         times = "" if self.first_ns is None else f" (messages {self.first_ns}..{self.last_ns})"
         return f"{self.status} {self.what} at {unit} {self.start}-{self.end}{times}: {self.reason}"

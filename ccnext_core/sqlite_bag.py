@@ -14,10 +14,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from urllib.request import pathname2url
 
-from .bag_damage import Damage
+from .bag_damage import RECOVERED, Damage
 from .errors import BagError
 
 _MISSES_BEFORE_STOP = 256           # consecutive unknown row ids that end probing
+# sqlite's own errors, and the UnicodeDecodeError Python raises for an error text or schema that a
+# damaged page turned into invalid utf-8
+_SQL_ERRORS = (sqlite3.Error, UnicodeDecodeError)
 
 
 class SqliteFile:
@@ -28,20 +31,55 @@ class SqliteFile:
         try:
             uri = f"file:{pathname2url(str(path.resolve()))}?mode=ro&immutable=1"
             self._db = sqlite3.connect(uri, uri=True)
-        except sqlite3.Error as err:
-            raise BagError(f"{path}: cannot open sqlite3 bag: {err}") from err
-        try:
-            self.topics = {tid: (name, msgtype) for tid, name, msgtype in
-                           self._db.execute("SELECT id, name, type FROM topics")}
-        except sqlite3.Error as err:
+            self.topics = self._read_topics()
+        except _SQL_ERRORS as err:
             self._db.close()
-            raise BagError(f"{path}: not a readable sqlite3 bag ({err})") from err
+            self._db = self._repaired_copy(err)
+            try:
+                self.topics = self._read_topics()
+            except _SQL_ERRORS as again:
+                self._db.close()
+                raise BagError(f"{path}: not a readable sqlite3 bag ({err})") from again
         self.rows = self._list_rows()   # (timestamp, id, topic id), log-time order
         self.counts: dict[int, int] = {}
         for _, _, tid in self.rows:
             self.counts[tid] = self.counts.get(tid, 0) + 1
         self.start_ns = self.rows[0][0] if self.rows else None
         self.end_ns = max(r[0] for r in self.rows) if self.rows else None
+
+    def _read_topics(self) -> dict[int, tuple[str, str]]:
+        # a damaged page can hold any bytes in a text column: never let decoding raise
+        self._db.text_factory = lambda raw: raw.decode("utf-8", errors="replace")
+        return {tid: (name, msgtype) for tid, name, msgtype in
+                self._db.execute("SELECT id, name, type FROM topics")}
+
+    def _repaired_copy(self, err: Exception) -> sqlite3.Connection:
+        """An in-memory copy of a truncated file: whole pages only, header page count fixed.
+
+        sqlite refuses a file with a torn last page or fewer pages than its header says.
+
+        Raises BagError when the file is no sqlite database or is not truncated (nothing to repair).
+        """
+        data = self.path.read_bytes()
+        page_size = int.from_bytes(data[16:18], "big") if len(data) >= 100 else 0
+        page_size = 65536 if page_size == 1 else page_size
+        if not data.startswith(b"SQLite format 3\x00") or page_size < 512:
+            raise BagError(f"{self.path}: not a readable sqlite3 bag ({err})")
+        pages = len(data) // page_size
+        if len(data) % page_size == 0 and int.from_bytes(data[28:32], "big") <= pages:
+            raise BagError(f"{self.path}: not a readable sqlite3 bag ({err})")  # not truncated
+        repaired = bytearray(data[:pages * page_size])
+        repaired[28:32] = pages.to_bytes(4, "big")     # in-header page count
+        db = sqlite3.connect(":memory:")
+        try:
+            db.deserialize(bytes(repaired))
+        except _SQL_ERRORS as again:
+            db.close()
+            raise BagError(f"{self.path}: not a readable sqlite3 bag ({err})") from again
+        self._report(Damage(self.path, pages * page_size, len(data), None, None,
+                            f"sqlite: file truncated after {pages} whole pages; read what they hold",
+                            "file end", RECOVERED))
+        return db
 
     def close(self) -> None:
         self._db.close()
@@ -54,7 +92,7 @@ class SqliteFile:
                       "SELECT timestamp, id, topic_id FROM messages NOT INDEXED"):
             try:
                 return sorted(self._db.execute(query).fetchall())
-            except sqlite3.Error:
+            except _SQL_ERRORS:
                 continue
         return self._probe_rows()
 
@@ -64,7 +102,7 @@ class SqliteFile:
             try:
                 found = self._db.execute("SELECT timestamp, topic_id FROM messages WHERE id = ?",
                                          (row_id,)).fetchone()
-            except sqlite3.Error as err:
+            except _SQL_ERRORS as err:
                 bad.append((row_id, str(err)))
                 found = None
             if found is None:
@@ -80,7 +118,10 @@ class SqliteFile:
         for i, row in enumerate(lost):
             start = row if start is None else start
             if i + 1 == len(lost) or lost[i + 1] != row + 1:
-                self._damage(start, row + 1, reasons.get(start, "message rows unreadable (table damaged)"))
+                reason = reasons.get(start, "message rows missing (table damaged)")
+                if row + 1 == row_id:
+                    reason += f"; no row readable after id {start - 1}, the end is a guess"
+                self._damage(start, row + 1, reason)
                 start = None
         if not rows:
             raise BagError(f"{self.path}: sqlite3 bag damaged beyond recovery (no message row readable)")
@@ -93,7 +134,7 @@ class SqliteFile:
                 continue
             try:
                 found = self._db.execute("SELECT data FROM messages WHERE id = ?", (row_id,)).fetchone()
-            except sqlite3.Error as err:
+            except _SQL_ERRORS as err:
                 self._damage(row_id, row_id + 1, str(err))
                 continue
             if found is None or not isinstance(found[0], bytes):
