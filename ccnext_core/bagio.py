@@ -190,8 +190,7 @@ class BagReader:
             if isinstance(file, McapFile):
                 unchecked.extend(file.verify())
             else:
-                for _ in file.messages(None):
-                    pass
+                file.verify()
         return list(self.damage_found) + unchecked
 
     @property

@@ -28,6 +28,7 @@ class SqliteFile:
 
     def __init__(self, path: Path, report: Callable[[Damage], None]) -> None:
         self.path, self._report = path, report
+        self._reported: set[int] = set()    # first row ids of the damage reported
         try:
             uri = f"file:{pathname2url(str(path.resolve()))}?mode=ro&immutable=1"
             self._db = sqlite3.connect(uri, uri=True)
@@ -85,6 +86,9 @@ class SqliteFile:
         self._db.close()
 
     def _damage(self, first_id: int, end_id: int, reason: str) -> None:
+        if first_id in self._reported:
+            return
+        self._reported.add(first_id)
         self._report(Damage(self.path, first_id, end_id, None, None, f"sqlite: {reason}", "rows"))
 
     def _list_rows(self) -> list[tuple[int, int, int]]:
@@ -141,3 +145,15 @@ class SqliteFile:
                 self._damage(row_id, row_id + 1, "message row lost its data")
                 continue
             yield (timestamp, row_id), tid, timestamp, found[0]
+
+    def verify(self) -> None:
+        """Read every row and run sqlite's quick_check; what fails goes to ``report``."""
+        for _ in self.messages(None):
+            pass
+        try:
+            problems = [row[0] for row in self._db.execute("PRAGMA quick_check(5)")]
+        except _SQL_ERRORS as err:
+            problems = [str(err)]
+        if problems != ["ok"]:
+            self._report(Damage(self.path, 0, 0, None, None,
+                                f"sqlite: integrity check: {'; '.join(problems)}", "database", RECOVERED))

@@ -225,3 +225,13 @@ def test_reindex_drops_damaged_chunks_and_reports_them(tmp_path):
     empty.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
     with pytest.raises(BagError):
         reindex_bag(empty)
+
+
+def test_sqlite_bag_is_reindexed_and_verified(tmp_path):
+    bag = write_sqlite_bag(tmp_path / "sql", frames=3)
+    (bag / "metadata.yaml").unlink()
+    assert "12 messages on 4 topics in 1 file(s)" in reindex_bag(bag)
+    with Reader(bag) as reader:
+        assert reader.message_count == 12 and len(reader.topics) == 4
+    with BagReader(bag) as ours:
+        assert ours.verify() == []
