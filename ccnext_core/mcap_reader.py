@@ -112,8 +112,10 @@ class McapFile:
 
     def _open(self) -> None:
         mm, size = self._mm, self._size
-        if size <= len(rec.MAGIC) + rec.RECORD_HEAD:
+        if size <= len(rec.MAGIC) + rec.RECORD_HEAD and mm[:8] == rec.MAGIC:
             raise BagError(f"{self.path}: not a bag (an MCAP file holding only its magic bytes, no records)")
+        if size <= len(rec.MAGIC) + rec.RECORD_HEAD:
+            raise BagError(f"{self.path}: not an MCAP file (bad magic bytes)")
         if mm[:8] != rec.MAGIC:
             if mm[8] != rec.OP_HEADER or mm[size - 8:] != rec.MAGIC:
                 raise BagError(f"{self.path}: not an MCAP file (bad magic bytes)")
