@@ -22,25 +22,42 @@ import statistics
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSPolicyKind,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_policy_name_from_kind,
+)
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.inference import make_backend
 
+from . import qos
+from .conversions import stamp_to_ns
 from .params import DepthNodeConfig, ParameterError, declare_parameters
 from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, OutputSelection
+from .qos import AutoReliability, ReliabilityChange
+from .topics import input_topics
+from .transport_diagnosis import Diagnosis, InputContext, InputMonitor
 
 _NS_PER_S = 1e9
 _WORKER_JOIN_S = 10.0
 _LATENCIES_KEPT = 1000   # per status period; bounded even with the status line off
+_GRAPH_POLL_S = 1.0      # how often auto reliability looks at the input topics' publishers
+_DIAGNOSIS_PERIOD_S = 2.0
 
 
 class LatestMailbox:
@@ -107,12 +124,30 @@ class _Stats:
         return snapshot
 
 
+@dataclass
+class _Input:
+    """One input subscription: what it reads and the reliability it has now."""
+
+    role: str                      # "left", "right", "left_info", "right_info"
+    topic: str                     # resolved topic subscribed
+    msg_type: Any
+    callback: Any
+    reliability: str
+    auto: AutoReliability | None   # None: fixed by the parameter or an explicit qos_override
+    override_reliability: bool     # qos_overrides.<topic>.subscription.reliability was given
+    subscription: Any = None
+
+
 class DepthNode(Node):
     """The depth node. `backend` replaces the configured one (tests); kwargs go to rclpy Node.
 
     Raises ParameterError for bad parameters and CCNeXtError when the backend cannot be built.
+    The inputs, the outputs and the worker are opened and closed by separate methods
+    (`open_outputs`/`close_outputs`, `open_inputs`/`close_inputs`, `start_worker`/`stop_worker`)
+    so that a lifecycle node can call them from its transitions; this node opens all at start.
     Test hooks: `warnings` (every input problem, logged or throttled), `warning_counts` (per
-    kind), `pairs_total` (complete pairs received), `published` (pairs published).
+    kind), `pairs_total` (complete pairs received), `published` (pairs published),
+    `diagnoses` (transport / stamp diagnoses made), `qos_changes` (auto reliability changes).
     """
 
     def __init__(self, node_name: str = "depth_node", backend: Any = None, **kwargs: Any) -> None:
@@ -121,30 +156,17 @@ class DepthNode(Node):
         cfg = self.config
         if backend is None:
             backend = make_backend(cfg.backend)
-
-        image_qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=cfg.image_qos_depth, durability=DurabilityPolicy.VOLATILE,
-            reliability=(ReliabilityPolicy.BEST_EFFORT if cfg.image_qos_reliability == "best_effort"
-                         else ReliabilityPolicy.RELIABLE))
-        output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                                reliability=ReliabilityPolicy.RELIABLE)
-        self._pub_depth = self.create_publisher(Image, "depth", output_qos)
-        self._pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", output_qos)
-        self._pub_disparity = self.create_publisher(DisparityImage, "disparity", output_qos)
-        self._pub_points = self.create_publisher(PointCloud2, "points2", output_qos)
+        self.input_topics = {side: input_topics(self.resolve_topic_name, side, cfg.image_transport)
+                             for side in SIDES}
         topics = {}
-        self._subscriptions_kept = []
-        for side in SIDES:
-            image_sub = self.create_subscription(
-                Image, f"{side}/image_rect", lambda msg, s=side: self._on_image(s, msg), image_qos)
-            info_sub = self.create_subscription(
-                CameraInfo, f"{side}/camera_info", lambda msg, s=side: self._on_info(s, msg), image_qos)
-            topics[side], topics[f"{side}_info"] = image_sub.topic_name, info_sub.topic_name
-            self._subscriptions_kept += [image_sub, info_sub]
+        for side, names in self.input_topics.items():
+            topics[side], topics[f"{side}_info"] = names.subscribed_image, names.info
         self.processor = DepthProcessor(cfg, backend, topics)
 
         self.warnings: collections.deque[str] = collections.deque(maxlen=200)
         self.warning_counts: collections.Counter[str] = collections.Counter()
+        self.diagnoses: list[Diagnosis] = []
+        self.qos_changes: list[ReliabilityChange] = []
         self.published = 0
         self.pairs_total = 0
         self._warn_lock = threading.Lock()
@@ -153,8 +175,18 @@ class DepthNode(Node):
         self._unhealthy = False
         self._stats = _Stats()
         self._mailbox = LatestMailbox()
-        self._worker = threading.Thread(target=self._work, name="depth_node_worker", daemon=True)
-        self._worker.start()
+        self._worker: threading.Thread | None = None
+        self._inputs: dict[str, _Input] = {}
+        self._input_timers: list[Any] = []
+        self._monitor = InputMonitor(cfg.approximate_sync, cfg.sync_slop)
+        self._stamps_warned = False
+        self._publishers_offer: str | None = None
+        self._image_bytes = 0
+        self._pub_depth = self._pub_depth_info = self._pub_disparity = self._pub_points = None
+
+        self.open_outputs()
+        self.open_inputs()
+        self.start_worker()
         if cfg.status_period_s > 0:
             self.create_timer(cfg.status_period_s, self._log_status)
 
@@ -164,13 +196,153 @@ class DepthNode(Node):
             backend_line += (f" ({cfg.backend.weights}, {size}, "
                              f"{getattr(self.processor.backend, 'device', cfg.backend.device)}, "
                              f"{cfg.backend.precision})")
+        inputs = ", ".join(f"{i.topic} ({i.reliability}{' auto' if i.auto else ''})"
+                           for i in self._inputs.values())
         self.get_logger().info(f"{backend_line}; sync {'approximate' if cfg.approximate_sync else 'exact'}; "
-                               f"image QoS {cfg.image_qos_reliability} depth {cfg.image_qos_depth}")
+                               f"image QoS {cfg.image_qos_reliability} depth {cfg.image_qos_depth}, "
+                               f"transport {cfg.image_transport}; inputs {inputs}")
         if cfg.backend_auto_selected:
             self.get_logger().info(
                 "no CCNeXt weights configured, so the classical sgbm backend runs. To use CCNeXt set the "
                 "'weights' parameter to a checkpoint file or to the directory of the authors' release files, "
                 "e.g. --ros-args -p weights:=/path/to/ccnext.pt (backend auto picks ccnext then)")
+
+    # set-up and tear-down (a lifecycle node calls these from its transitions) ----------------
+    def open_outputs(self) -> None:
+        """Create the four publishers (reliable, keep last 1)."""
+        output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                                reliability=ReliabilityPolicy.RELIABLE)
+        self._pub_depth = self.create_publisher(Image, "depth", output_qos)
+        self._pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", output_qos)
+        self._pub_disparity = self.create_publisher(DisparityImage, "disparity", output_qos)
+        self._pub_points = self.create_publisher(PointCloud2, "points2", output_qos)
+
+    def close_outputs(self) -> None:
+        for name in ("_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_points"):
+            publisher = getattr(self, name)
+            if publisher is not None:
+                self.destroy_publisher(publisher)
+                setattr(self, name, None)
+
+    def open_inputs(self) -> None:
+        """Subscribe the images and camera_infos with their QoS; poll the graph for auto reliability."""
+        cfg = self.config
+        image_type = CompressedImage if cfg.image_transport == "compressed" else Image
+        overrides = self._parameter_overrides  # only what the user gave (params files, -p)
+        for side, names in self.input_topics.items():
+            for role, topic, msg_type, callback in (
+                    (side, names.subscribed_image, image_type, lambda msg, s=side: self._on_image(s, msg)),
+                    (f"{side}_info", names.info, CameraInfo, lambda msg, s=side: self._on_info(s, msg))):
+                given = qos.explicit_override(
+                    {name: p.value for name, p in overrides.items()}, topic, "reliability")
+                reliability = qos.initial_reliability(cfg.image_qos_reliability, given)
+                auto = (AutoReliability(topic, reliability)
+                        if given is None and cfg.image_qos_reliability == qos.AUTO else None)
+                entry = _Input(role, topic, msg_type, callback, reliability, auto, given is not None)
+                self._inputs[role] = entry
+                self._subscribe(entry)
+        self._input_timers = [self.create_timer(_GRAPH_POLL_S, self._poll_publishers),
+                              self.create_timer(_DIAGNOSIS_PERIOD_S, self._diagnose)]
+
+    def close_inputs(self) -> None:
+        for timer in self._input_timers:
+            self.destroy_timer(timer)
+        self._input_timers = []
+        for entry in self._inputs.values():
+            if entry.subscription is not None:
+                self.destroy_subscription(entry.subscription)
+        self._inputs = {}
+
+    def start_worker(self) -> None:
+        """Start the inference thread (a fresh one-slot mailbox)."""
+        if self._worker is not None and self._worker.is_alive():
+            return
+        self._mailbox = LatestMailbox()
+        self._worker = threading.Thread(target=self._work, name="depth_node_worker", daemon=True)
+        self._worker.start()
+
+    def stop_worker(self) -> None:
+        """Close the mailbox and join the worker (it finishes the pair it is computing)."""
+        self._mailbox.close()
+        if self._worker is not None and self._worker.is_alive():
+            self._worker.join(_WORKER_JOIN_S)
+
+    def _subscribe(self, entry: _Input) -> None:
+        """(Re-)create the subscription of `entry` with its current reliability."""
+        if entry.subscription is not None:
+            self.destroy_subscription(entry.subscription)
+            entry.subscription = None
+        profile = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=self.config.image_qos_depth,
+            durability=DurabilityPolicy.VOLATILE,
+            reliability=(ReliabilityPolicy.RELIABLE if entry.reliability == qos.RELIABLE
+                         else ReliabilityPolicy.BEST_EFFORT))
+        # An explicit reliability override is declared (and wins); otherwise auto owns the policy.
+        kinds = [QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH]
+        if entry.override_reliability:
+            kinds.append(QoSPolicyKind.RELIABILITY)
+        role = entry.role
+        events = {"incompatible_qos": lambda event, r=role: self._on_incompatible_qos(r, event)}
+        if entry.role in SIDES:
+            events["message_lost"] = lambda event, r=role: self._on_message_lost(r, event)
+        try:
+            entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+        except UnsupportedEventTypeError:  # an RMW without message-lost events: the stamp pattern decides
+            events.pop("message_lost")
+            entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+        entry.reliability = qos.policy_name(entry.subscription.qos_profile.reliability)
+
+    def _create_input_subscription(self, entry: _Input, profile: QoSProfile, kinds: list[Any],
+                                   events: dict[str, Any]) -> Any:
+        return self.create_subscription(
+            entry.msg_type, entry.topic, entry.callback, profile,
+            qos_overriding_options=QoSOverridingOptions(kinds),
+            event_callbacks=SubscriptionEventCallbacks(**events))
+
+    # executor thread: QoS and transport diagnosis ---------------------------------------------
+    def _poll_publishers(self) -> None:
+        offers = {}
+        for entry in list(self._inputs.values()):
+            infos = self.get_publishers_info_by_topic(entry.topic)
+            offered = [qos.policy_name(info.qos_profile.reliability) for info in infos]
+            offers[entry.role] = qos.offered_reliability(offered)
+            change = entry.auto.update(offered) if entry.auto is not None else None
+            if change is not None:
+                entry.reliability = change.new
+                self._subscribe(entry)
+                self.qos_changes.append(change)
+                self.get_logger().info(change.describe())
+        image_offers = {offers.get(side) for side in SIDES} - {None}
+        self._publishers_offer = (None if not image_offers else
+                                  qos.RELIABLE if image_offers == {qos.RELIABLE} else qos.BEST_EFFORT)
+
+    def _diagnose(self) -> None:
+        cfg = self.config
+        reliabilities = {self._inputs[side].reliability for side in SIDES if side in self._inputs}
+        context = InputContext(
+            subscription_reliability=qos.RELIABLE if reliabilities == {qos.RELIABLE} else qos.BEST_EFFORT,
+            publishers_offer=self._publishers_offer, image_bytes=self._image_bytes,
+            approximate_sync=cfg.approximate_sync, sync_slop_s=cfg.sync_slop)
+        topics = f"{self.processor.topics['left']} + {self.processor.topics['right']}"
+        for diagnosis in self._monitor.diagnose(context):
+            if diagnosis.kind == "stamps":
+                if self._stamps_warned:
+                    continue
+                self._stamps_warned = True
+            self.diagnoses.append(diagnosis)
+            self._warn(InputError(topics, diagnosis.message, diagnosis.kind), unhealthy=False)
+
+    def _on_message_lost(self, side: str, event: Any) -> None:
+        self._monitor.lost(side, event.total_count_change)
+
+    def _on_incompatible_qos(self, role: str, event: Any) -> None:
+        entry = self._inputs.get(role)
+        if entry is None or entry.auto is not None:
+            return  # auto re-decides at the next graph poll
+        policy = qos_policy_name_from_kind(event.last_policy_kind)
+        self._warn(InputError(entry.topic, f"a publisher offers an incompatible QoS ({policy}); no messages "
+                              f"from it reach the {entry.reliability} subscription (image_qos_reliability "
+                              "auto follows the publishers)", "qos"), unhealthy=False)
 
     # executor thread -----------------------------------------------------------------------
     def _selection(self) -> OutputSelection:
@@ -186,10 +358,12 @@ class DepthNode(Node):
         except InputError as err:
             self._warn(err)
 
-    def _on_image(self, side: str, msg: Image) -> None:
+    def _on_image(self, side: str, msg: Image | CompressedImage) -> None:
         receive = time.monotonic_ns()
         with self._stats.lock:
             self._stats.images[side] += 1
+        self._monitor.image(side, stamp_to_ns(msg.header.stamp))
+        self._image_bytes = len(msg.data)
         if not self._selection().any:
             return
         try:
@@ -216,13 +390,14 @@ class DepthNode(Node):
             f"{latency}; backend {self.processor.backend.name}{idle}")
 
     # both threads --------------------------------------------------------------------------
-    def _warn(self, err: InputError) -> None:
+    def _warn(self, err: InputError, unhealthy: bool = True) -> None:
+        """Log `err` throttled per (topic, kind); `unhealthy` arms the "input is good again" line."""
         key = (err.topic, err.kind)
         now = time.monotonic()
         with self._warn_lock:
             self.warnings.append(str(err))
             self.warning_counts[err.kind] += 1
-            self._unhealthy = True
+            self._unhealthy = self._unhealthy or unhealthy
             # Throttled per (topic, kind): one call site logs many different problems, and
             # rclpy's own throttle (per call site) would let one problem hide another.
             last = self._last_logged.get(key)
@@ -280,10 +455,15 @@ class DepthNode(Node):
         if out.points is not None:
             self._pub_points.publish(out.points)
 
+    def log_totals(self) -> None:
+        """One line with the totals since start (the node logs it when it stops)."""
+        self.get_logger().info(
+            f"totals: {self.pairs_total} pairs received, {self.published} published, "
+            f"{self._mailbox.dropped} dropped (newer arrived), "
+            f"{self.processor.dropped_unpaired} unpaired images")
+
     def destroy_node(self) -> None:
-        self._mailbox.close()
-        if self._worker.is_alive():
-            self._worker.join(_WORKER_JOIN_S)
+        self.stop_worker()
         super().destroy_node()
 
 
@@ -310,6 +490,7 @@ def main(args: list[str] | None = None) -> int:
             raise
     finally:
         if node is not None:
+            node.log_totals()
             node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -82,11 +82,15 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("point_stride", 1, "points2 keeps every point_stride-th pixel in each direction",
               min=1, max=64),
     # QoS and status
-    ParamSpec("image_qos_reliability", "best_effort", "reliability of the image and camera_info "
-              "subscriptions: best_effort (sensor data, accepts every publisher) or reliable",
-              choices=("best_effort", "reliable")),
+    ParamSpec("image_qos_reliability", "auto", "reliability of the image and camera_info "
+              "subscriptions: auto (each takes what its publishers offer: reliable when all offer "
+              "reliable, else best effort), best_effort or reliable; qos_overrides win",
+              choices=("auto", "best_effort", "reliable")),
     ParamSpec("image_qos_depth", 5, "history depth of the image and camera_info subscriptions",
               min=1, max=1000),
+    ParamSpec("image_transport", "raw", "image transport of the inputs (image_transport's name): raw "
+              "(<image topic>, sensor_msgs/Image) or compressed (<image topic>/compressed, jpeg/png "
+              "sensor_msgs/CompressedImage)", choices=("raw", "compressed")),
     ParamSpec("status_period_s", 5.0, "seconds between status lines; 0 turns them off", min=0.0, max=3600.0),
     ParamSpec("warning_throttle_s", 5.0,
               "a repeated input warning is logged at most once per this many seconds",
@@ -141,8 +145,9 @@ class DepthNodeConfig:
     depth_encoding: str = "32FC1"
     publish_colour_cloud: bool = True
     point_stride: int = 1
-    image_qos_reliability: str = "best_effort"
+    image_qos_reliability: str = "auto"
     image_qos_depth: int = 5
+    image_transport: str = "raw"
     status_period_s: float = 5.0
     warning_throttle_s: float = 5.0
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
@@ -219,7 +224,8 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         min_depth=v["min_depth"], max_depth=v["max_depth"], baseline=v["baseline"],
         depth_encoding=v["depth_encoding"], publish_colour_cloud=v["publish_colour_cloud"],
         point_stride=v["point_stride"], image_qos_reliability=v["image_qos_reliability"],
-        image_qos_depth=v["image_qos_depth"], status_period_s=v["status_period_s"],
+        image_qos_depth=v["image_qos_depth"], image_transport=v["image_transport"],
+        status_period_s=v["status_period_s"],
         warning_throttle_s=v["warning_throttle_s"], values=dict(v))
 
 

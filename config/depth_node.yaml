@@ -1,7 +1,8 @@
 # depth_node defaults (the same values the node declares; test_params checks they agree).
 #   ros2 run ccnext_ros depth_node --ros-args --params-file config/depth_node.yaml
-# Topics (remap with -r): left/image_rect, right/image_rect, left/camera_info, right/camera_info
-# in; depth, depth/camera_info, disparity, points2 out.
+# Topics (remap with -r): left/image_rect, right/image_rect in (camera_info beside each resolved
+# image topic unless left/camera_info, right/camera_info are remapped); depth, depth/camera_info,
+# disparity, points2 out.
 # `/**/depth_node` applies in any namespace (`-r __ns:=/kitti`); a bare `depth_node:` would not.
 /**/depth_node:
   ros__parameters:
@@ -25,9 +26,11 @@
     depth_encoding: 32FC1   # 32FC1 metres | 16UC1 millimetres
     publish_colour_cloud: true
     point_stride: 1
-    # Input QoS: best_effort (sensor data) also connects to reliable publishers.
-    image_qos_reliability: best_effort
+    # Input QoS: auto takes what the publishers offer (reliable when all of them are reliable,
+    # else best effort); qos_overrides./<topic>.subscription.reliability|depth|history win.
+    image_qos_reliability: auto   # auto | best_effort | reliable
     image_qos_depth: 5
+    image_transport: raw          # raw | compressed (<image topic>/compressed, jpeg/png)
     status_period_s: 5.0    # 0 = no status line
     warning_throttle_s: 5.0
     # sgbm, stereo_image_proc names and defaults.

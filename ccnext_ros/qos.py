@@ -1,0 +1,100 @@
+"""Input QoS of depth_node: which reliability each image / camera_info subscription takes.
+
+`image_qos_reliability`:
+- `auto` (default): follow the topic's publishers. Reliable when every publisher offers reliable
+  (a best-effort subscription would downgrade a reliable publisher to best-effort delivery, and
+  large images then get lost on the way), best effort as soon as one offers best effort (a
+  reliable subscription would not match it). With no publisher the current choice stays.
+- `best_effort` / `reliable`: fixed.
+An explicit `qos_overrides./<topic>.subscription.reliability` parameter (the ROS 2 QoS override
+convention, as in Jazzy's stereo_image_proc) wins over both.
+
+Pure functions on the policy names "reliable" / "best_effort"; the node polls the graph, calls
+`AutoReliability.update` and re-creates a subscription when it returns a change.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+AUTO, BEST_EFFORT, RELIABLE = "auto", "best_effort", "reliable"
+RELIABILITY_CHOICES = (AUTO, BEST_EFFORT, RELIABLE)
+# Policies a subscription of the node takes from the qos_overrides parameters.
+OVERRIDABLE_POLICIES = ("history", "depth", "reliability")
+
+
+def override_name(topic: str, policy: str) -> str:
+    """The ROS 2 QoS override parameter of a subscription: qos_overrides.<topic>.subscription.<policy>.
+
+    `topic` is the fully resolved topic name (remaps applied), as rclpy declares it.
+    """
+    return f"qos_overrides.{topic}.subscription.{policy}"
+
+
+def explicit_override(overrides: Mapping[str, Any], topic: str, policy: str) -> Any:
+    """The value the user gave for `policy` of `topic` (params file or -p), or None."""
+    return overrides.get(override_name(topic, policy))
+
+
+def policy_name(policy: Any) -> str:
+    """rclpy ReliabilityPolicy (or its name) -> "reliable" / "best_effort" / "system_default" / "unknown"."""
+    return str(getattr(policy, "name", policy)).lower()
+
+
+def offered_reliability(offered: Iterable[str]) -> str | None:
+    """What publishers together offer: "reliable" if all do, "best_effort" if any does not, None if none."""
+    names = [policy_name(p) for p in offered]
+    if not names:
+        return None
+    return RELIABLE if all(name == RELIABLE for name in names) else BEST_EFFORT
+
+
+def initial_reliability(mode: str, override: str | None = None) -> str:
+    """Reliability of a subscription at creation: the override, the fixed mode, or best effort for auto.
+
+    auto starts best effort because that matches any publisher, so data flows before the graph
+    is known; the first poll switches to reliable if the publishers offer it.
+    """
+    if override is not None:
+        return policy_name(override)
+    if mode not in RELIABILITY_CHOICES:
+        raise ValueError(f"reliability mode must be one of {', '.join(RELIABILITY_CHOICES)}, got {mode!r}")
+    return BEST_EFFORT if mode == AUTO else mode
+
+
+@dataclass(frozen=True)
+class ReliabilityChange:
+    """A decision to re-create one subscription with another reliability."""
+
+    topic: str
+    old: str
+    new: str
+    publishers: int
+
+    def describe(self) -> str:
+        offer = RELIABLE if self.new == RELIABLE else "best effort (at least one)"
+        return (f"{self.topic}: {self.publishers} publisher(s) offer {offer}; "
+                f"subscription reliability {self.old} -> {self.new} (image_qos_reliability auto)")
+
+
+class AutoReliability:
+    """Tracks the reliability of one auto subscription; `update` with its publishers' offers.
+
+    `current` is the reliability the subscription has now.
+    """
+
+    def __init__(self, topic: str, current: str = BEST_EFFORT) -> None:
+        self.topic = topic
+        self.current = policy_name(current)
+
+    def update(self, offered: Iterable[str]) -> ReliabilityChange | None:
+        """The change to make for the publishers' offered reliabilities, or None (keep it)."""
+        offered = list(offered)
+        wanted = offered_reliability(offered)
+        if wanted is None or wanted == self.current:
+            return None
+        change = ReliabilityChange(self.topic, self.current, wanted, len(offered))
+        self.current = wanted
+        return change

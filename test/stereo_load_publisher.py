@@ -1,0 +1,158 @@
+"""A camera stand-in for the transport tests: KITTI-size stereo pairs at a fixed rate, depth counted.
+
+    python test/stereo_load_publisher.py --reliability reliable --rate 5 --duration 20
+
+Publishes left/right image_rect (rgb8, 1242x375 by default) and camera_info, waits until a
+depth_node subscribes to all four and publishes `depth`, then sends `rate` pairs per second for
+`duration` seconds and prints one JSON line: pairs sent, depth images received (by stamp), and
+how long discovery took. Runs in its own process so it gets the DDS profile of its environment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+SECOND = 1_000_000_000
+DISPARITY_PX = 20
+
+
+def _stereo_arrays(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Blurred-noise texture and the same texture shifted by DISPARITY_PX (sgbm finds it)."""
+    import cv2
+
+    noise = np.random.default_rng(0).integers(0, 256, size=(height, width, 3), dtype=np.uint8)
+    left = cv2.GaussianBlur(noise, (3, 3), 0.7)
+    return left, np.ascontiguousarray(np.roll(left, -DISPARITY_PX, axis=1))
+
+
+def _image(array: np.ndarray, frame: str) -> Image:
+    msg = Image(height=array.shape[0], width=array.shape[1], encoding="rgb8", is_bigendian=0,
+                step=array.shape[1] * 3)
+    msg.header.frame_id = frame
+    msg.data = array.tobytes()
+    return msg
+
+
+def _compressed(array: np.ndarray, frame: str, codec: str) -> CompressedImage:
+    from ccnext_core.image_encoding import encode_compressed
+
+    fmt, data = encode_compressed(array, codec)
+    msg = CompressedImage(format=fmt)
+    msg.header.frame_id = frame
+    msg.data = data
+    return msg
+
+
+def _infos(width: int, height: int, frame: str) -> list[CameraInfo]:
+    fx = 720.0
+    infos = []
+    for tx in (0.0, -fx * 0.54):
+        msg = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
+        msg.header.frame_id = frame
+        cx, cy = (width - 1) / 2, (height - 1) / 2
+        msg.k = [fx, 0.0, cx, 0.0, fx, cy, 0.0, 0.0, 1.0]
+        msg.p = [fx, 0.0, cx, tx, 0.0, fx, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+        msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        msg.d = [0.0] * 5
+        infos.append(msg)
+    return infos
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reliability", choices=("reliable", "best_effort"), default="reliable")
+    parser.add_argument("--depth", type=int, default=5, help="publisher history depth")
+    parser.add_argument("--rate", type=float, default=5.0, help="pairs per second")
+    parser.add_argument("--duration", type=float, default=20.0, help="seconds of publishing")
+    parser.add_argument("--width", type=int, default=1242)
+    parser.add_argument("--height", type=int, default=375)
+    parser.add_argument("--prefix", default="", help="topic prefix, e.g. /cam (default: relative names)")
+    parser.add_argument("--image-name", default="image_rect")
+    parser.add_argument("--compressed", choices=("", "jpeg", "png"), default="",
+                        help="publish <image>/compressed CompressedImage instead of raw Image")
+    parser.add_argument("--stamp-offset-ms", type=float, default=0.0, help="right stamp = left + offset")
+    parser.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the node")
+    parser.add_argument("--linger", type=float, default=3.0,
+                        help="seconds to collect depth after the last pair")
+    args = parser.parse_args(argv)
+
+    rclpy.init()
+    node = Node("stereo_load_publisher")
+    reliability = (ReliabilityPolicy.RELIABLE if args.reliability == "reliable"
+                   else ReliabilityPolicy.BEST_EFFORT)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=args.depth, reliability=reliability)
+    prefix = f"{args.prefix.rstrip('/')}/" if args.prefix else ""
+    image_pubs, info_pubs = [], []
+    for side in ("left", "right"):
+        image_topic = f"{prefix}{side}/{args.image_name}"
+        if args.compressed:
+            image_pubs.append(node.create_publisher(CompressedImage, f"{image_topic}/compressed", qos))
+        else:
+            image_pubs.append(node.create_publisher(Image, image_topic, qos))
+        info_pubs.append(node.create_publisher(CameraInfo, f"{prefix}{side}/camera_info", qos))
+    received: list[int] = []
+    node.create_subscription(Image, f"{prefix}depth",
+                             lambda m: received.append(m.header.stamp.sec * SECOND + m.header.stamp.nanosec),
+                             QoSProfile(depth=10))
+    depth_topic = node.resolve_topic_name(f"{prefix}depth")
+
+    start = time.monotonic()
+    while time.monotonic() - start < args.wait and not (
+            all(p.get_subscription_count() > 0 for p in image_pubs + info_pubs)
+            and node.count_publishers(depth_topic) > 0):
+        rclpy.spin_once(node, timeout_sec=0.1)
+    discovery_s = time.monotonic() - start
+    if discovery_s >= args.wait:
+        print(json.dumps({"error": "the node never connected", "discovery_s": discovery_s}))
+        return 1
+    time.sleep(1.0)  # the node's own graph poll decides its QoS within a second
+
+    left, right = _stereo_arrays(args.width, args.height)
+    if args.compressed:
+        images = [_compressed(a, "left_optical", args.compressed) for a in (left, right)]
+    else:
+        images = [_image(a, "left_optical") for a in (left, right)]
+    infos = _infos(args.width, args.height, "left_optical")
+    count = int(round(args.rate * args.duration))
+    base = 1000 * SECOND
+    period = 1.0 / args.rate
+    t0 = time.monotonic()
+    sent = []
+    for i in range(count):
+        stamp = base + i * round(SECOND * period)
+        for side, offset in ((0, 0), (1, round(args.stamp_offset_ms * 1e6))):
+            sec, nsec = divmod(stamp + offset, SECOND)
+            for msg in (infos[side], images[side]):
+                msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
+            info_pubs[side].publish(infos[side])
+            image_pubs[side].publish(images[side])
+        sent.append(stamp)
+        while True:
+            left_s = t0 + (i + 1) * period - time.monotonic()
+            if left_s <= 0:
+                break
+            rclpy.spin_once(node, timeout_sec=min(left_s, 0.05))
+    end = time.monotonic() + args.linger
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    answered = sorted(set(received) & set(sent))
+    print(json.dumps({"sent": len(sent), "answered": len(answered), "discovery_s": round(discovery_s, 2),
+                      "publish_s": round(time.monotonic() - t0 - args.linger, 2),
+                      "image_bytes": len(images[0].data)}))
+    sys.stdout.flush()
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""depth_node input QoS decisions (ccnext_ros.qos) and input topic names (ccnext_ros.topics): pure logic."""
+
+import pytest
+
+from ccnext_ros import qos
+from ccnext_ros.qos import AutoReliability
+from ccnext_ros.topics import camera_info_beside, input_topics, transport_topic
+
+
+@pytest.mark.parametrize("offered, expected", [
+    ([], None),
+    (["reliable"], "reliable"),
+    (["reliable", "reliable"], "reliable"),
+    (["reliable", "best_effort"], "best_effort"),
+    (["best_effort"], "best_effort"),
+    (["system_default"], "best_effort"),  # not known to be reliable: best effort matches it
+])
+def test_offered_reliability(offered, expected):
+    assert qos.offered_reliability(offered) == expected
+
+
+def test_policy_names_from_rclpy_enums():
+    from rclpy.qos import ReliabilityPolicy
+
+    assert qos.policy_name(ReliabilityPolicy.RELIABLE) == "reliable"
+    mixed = [ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT]
+    assert qos.offered_reliability(mixed) == "best_effort"
+
+
+def test_initial_reliability_override_wins():
+    assert qos.initial_reliability("auto") == "best_effort"  # matches any publisher until the graph is known
+    assert qos.initial_reliability("reliable") == "reliable"
+    assert qos.initial_reliability("best_effort", override="reliable") == "reliable"
+    assert qos.initial_reliability("auto", override="BEST_EFFORT") == "best_effort"
+    with pytest.raises(ValueError, match="one of auto, best_effort, reliable"):
+        qos.initial_reliability("sometimes")
+
+
+def test_auto_reliability_changes_once_per_change_of_publishers():
+    auto = AutoReliability("/left/image_rect")
+    assert auto.update([]) is None and auto.current == "best_effort"
+    change = auto.update(["reliable"])
+    assert (change.old, change.new, change.publishers) == ("best_effort", "reliable", 1)
+    assert "1 publisher(s) offer reliable" in change.describe() and "/left/image_rect" in change.describe()
+    assert auto.update(["reliable"]) is None                     # same publishers: no churn
+    assert auto.update([]) is None and auto.current == "reliable"  # publisher gone: keep the choice
+    change = auto.update(["reliable", "best_effort"])               # a best-effort one joins
+    assert (change.old, change.new) == ("reliable", "best_effort")
+    assert auto.update(["best_effort", "reliable"]) is None
+
+
+def test_override_parameter_names():
+    name = qos.override_name("/cam/left/image_raw", "reliability")
+    assert name == "qos_overrides./cam/left/image_raw.subscription.reliability"
+    assert qos.explicit_override({name: "reliable"}, "/cam/left/image_raw", "reliability") == "reliable"
+    assert qos.explicit_override({name: "reliable"}, "/cam/left/image_raw", "depth") is None
+
+
+@pytest.mark.parametrize("image, info", [
+    ("/left/image_rect", "/left/camera_info"),
+    ("/cam/left/image_raw", "/cam/left/camera_info"),
+    ("/image", "/camera_info"),
+])
+def test_camera_info_beside_the_image(image, info):
+    assert camera_info_beside(image) == info
+
+
+def test_transport_topic():
+    assert transport_topic("/cam/left/image_raw", "raw") == "/cam/left/image_raw"
+    assert transport_topic("/cam/left/image_raw", "compressed") == "/cam/left/image_raw/compressed"
+    with pytest.raises(ValueError, match="raw, compressed"):
+        transport_topic("/x", "theora")
+
+
+def _resolver(remaps, namespace="/ns"):
+    def resolve(name, only_expand=False):
+        expanded = name if name.startswith("/") else f"{namespace}/{name}"
+        return expanded if only_expand else remaps.get(expanded, expanded)
+    return resolve
+
+
+def test_input_topics_follow_the_image_remap_unless_info_is_remapped():
+    topics = input_topics(_resolver({}), "left")
+    assert (topics.image, topics.info) == ("/ns/left/image_rect", "/ns/left/camera_info")
+    assert not topics.info_remapped
+    topics = input_topics(_resolver({"/ns/left/image_rect": "/cam/left/image_raw"}), "left", "compressed")
+    assert topics.info == "/cam/left/camera_info" and not topics.info_remapped
+    assert topics.subscribed_image == "/cam/left/image_raw/compressed"
+    remaps = {"/ns/left/image_rect": "/cam/left/image_raw", "/ns/left/camera_info": "/calib/left"}
+    topics = input_topics(_resolver(remaps), "left")
+    assert topics.info == "/calib/left" and topics.info_remapped
