@@ -267,6 +267,11 @@ class DepthNode(Node):
         if self._worker is not None and self._worker.is_alive():
             self._worker.join(_WORKER_JOIN_S)
 
+    @property
+    def input_reliability(self) -> dict[str, str]:
+        """{resolved input topic: "reliable" / "best_effort"} of the subscriptions now."""
+        return {entry.topic: entry.reliability for entry in self._inputs.values()}
+
     def _subscribe(self, entry: _Input) -> None:
         """(Re-)create the subscription of `entry` with its current reliability."""
         if entry.subscription is not None:

@@ -4,8 +4,8 @@ The live node feeds `InputMonitor` every image stamp it receives (and the middle
 message-lost counts where the RMW reports them) and asks `diagnose` now and then. Evidence, over
 the last `window` stamps per camera:
 
-- the publisher's period, estimated as the median spacing of consecutive stamps; a camera that
-  received fewer images than its stamp span implies (gaps of whole periods) lost some;
+- the publishers' period, estimated as the median spacing of consecutive stamps (the shorter of
+  the two cameras); a camera that received fewer images than its stamp span implies lost some;
 - for each image inside the other camera's stamp span: a partner within the pairing tolerance
   (equal stamps, or `sync_slop` with approximate sync), a partner at an *offset* (nearest other
   stamp closer than half a period but beyond the tolerance: the stamps differ), or no partner
@@ -92,11 +92,16 @@ class InputMonitor:
             self._stamps[side].clear()
             self._lost[side] = 0
 
+    def period_ns(self) -> int | None:
+        """The publishers' period (ns): the shorter median stamp spacing of the two cameras."""
+        periods = [p for p in (_period_ns(list(self._stamps[side])) for side in SIDES) if p is not None]
+        return min(periods) if periods else None
+
     def evidence(self, side: str) -> SideEvidence:
         """The evidence of camera `side` over its recent stamps."""
         own = list(self._stamps[side])
         other = sorted(self._stamps["right" if side == "left" else "left"])
-        period = _period_ns(own)
+        period = self.period_ns()
         expected = len(own)
         if period is not None:
             expected = max(expected, round((own[-1] - own[0]) / period) + 1)

@@ -47,13 +47,18 @@ class CountingSgbm(SgbmMatcher):
 class Harness:
     """A DepthNode plus a helper node that publishes the inputs and records the outputs."""
 
-    def __init__(self, context, backend=None, outputs=tuple(OUTPUTS), **params):
+    def __init__(self, context, backend=None, outputs=tuple(OUTPUTS), cli_args=None, input_topics=None,
+                 **params):
         overrides = [Parameter(k, value=v) for k, v in {**NODE_PARAMS, **params}.items()]
-        self.node = DepthNode(context=context, backend=backend, parameter_overrides=overrides)
+        self.node = DepthNode(context=context, backend=backend, parameter_overrides=overrides,
+                              cli_args=cli_args)
         self.io = Node("depth_node_test_io", context=context)
-        self.pubs = {f"{side}/{kind}": self.io.create_publisher(msg_type, f"{side}/{kind}", 10)
-                     for side in ("left", "right")
-                     for kind, msg_type in (("image_rect", Image), ("camera_info", CameraInfo))}
+        # {"left/image_rect": (type, topic), ...}: where the inputs are published (default: the node's names)
+        kinds = (("image_rect", Image), ("camera_info", CameraInfo))
+        input_topics = input_topics or {f"{side}/{kind}": (msg_type, f"{side}/{kind}")
+                                        for side in ("left", "right") for kind, msg_type in kinds}
+        self.pubs = {name: self.io.create_publisher(msg_type, topic, 10)
+                     for name, (msg_type, topic) in input_topics.items()}
         self.received = {name: [] for name in OUTPUTS}
         self.subs = [self._subscribe(name) for name in outputs]
         self.executor = SingleThreadedExecutor(context=context)
@@ -72,6 +77,11 @@ class Harness:
         return condition()
 
     def wait_connected(self):
+        assert self.spin_until(lambda: all(p.get_subscription_count() > 0 for p in self.pubs.values()))
+        # auto reliability: the node re-subscribes reliable within a graph poll (the publishers are reliable)
+        assert self.spin_until(lambda: all(self.node.input_reliability[p.topic_name] == "reliable"
+                                           for p in self.pubs.values())
+                               or self.node.config.image_qos_reliability != "auto")
         assert self.spin_until(lambda: all(p.get_subscription_count() > 0 for p in self.pubs.values()))
         if self.subs:
             assert self.spin_until(lambda: self.node._selection().any)

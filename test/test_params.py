@@ -25,7 +25,7 @@ def test_defaults_pick_sgbm_and_say_so():
     assert config.backend.name == "sgbm" and config.backend_auto_selected
     assert (config.backend.input_width, config.backend.input_height) == (640, 192)
     assert not config.approximate_sync and config.sync_slop == 0.02 and config.queue_size == 5
-    assert config.image_qos_reliability == "best_effort" and config.depth_encoding == "32FC1"
+    assert config.image_qos_reliability == "auto" and config.depth_encoding == "32FC1"
     assert config.backend.sgbm.disparity_range == SPECS["disparity_range"].default
 
 
@@ -45,7 +45,8 @@ def test_weights_select_ccnext(tmp_path):
     ({"input_width": 100}, "'input_width' = 100 must be a positive multiple of 32"),
     ({"input_height": 0}, "'input_height' = 0 is outside"),
     ({"input_height": -64}, "outside"),
-    ({"image_qos_reliability": "sometimes"}, "must be one of best_effort, reliable"),
+    ({"image_qos_reliability": "sometimes"}, "must be one of auto, best_effort, reliable"),
+    ({"image_transport": "theora"}, "must be one of raw, compressed"),
     ({"sync_slop": 1}, r"must be float, got int 1 \(write 1.0\)"),
     ({"approximate_sync": "yes"}, "must be bool"),
     ({"min_depth": 5.0, "max_depth": 2.0}, "min_depth"),

@@ -48,6 +48,13 @@ def test_small_images_from_best_effort_publishers_get_other_advice():
     assert "a publisher is best effort" in diagnosis.message and "LARGE_DATA" not in diagnosis.message
 
 
+def test_heavy_loss_on_one_side_takes_the_period_of_the_other():
+    monitor = InputMonitor()
+    _feed(monitor, lose=[i for i in range(20) if i % 4])   # right keeps every fourth image
+    right = monitor.evidence("right")
+    assert right.period_ns == PERIOD and right.received == 5 and right.expected == 17
+
+
 def test_middleware_lost_events_alone_are_a_diagnosis():
     monitor = InputMonitor()
     _feed(monitor)
