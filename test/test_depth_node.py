@@ -79,9 +79,8 @@ class Harness:
     def wait_connected(self):
         assert self.spin_until(lambda: all(p.get_subscription_count() > 0 for p in self.pubs.values()))
         # auto reliability: the node re-subscribes reliable within a graph poll (the publishers are reliable)
-        assert self.spin_until(lambda: all(self.node.input_reliability[p.topic_name] == "reliable"
-                                           for p in self.pubs.values())
-                               or self.node.config.image_qos_reliability != "auto")
+        assert self.spin_until(lambda: all(entry.auto is None or entry.reliability == "reliable"
+                                           for entry in self.node._inputs.values()))
         assert self.spin_until(lambda: all(p.get_subscription_count() > 0 for p in self.pubs.values()))
         if self.subs:
             assert self.spin_until(lambda: self.node._selection().any)
