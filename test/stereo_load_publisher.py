@@ -81,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="publish <image>/compressed CompressedImage instead of raw Image")
     parser.add_argument("--stamp-offset-ms", type=float, default=0.0, help="right stamp = left + offset")
     parser.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the node")
+    parser.add_argument("--settle", type=float, default=2.0,
+                        help="seconds between connecting and the first pair (the node's QoS decision)")
     parser.add_argument("--linger", type=float, default=3.0,
                         help="seconds to collect depth after the last pair")
     args = parser.parse_args(argv)
@@ -114,7 +116,9 @@ def main(argv: list[str] | None = None) -> int:
     if discovery_s >= args.wait:
         print(json.dumps({"error": "the node never connected", "discovery_s": discovery_s}))
         return 1
-    time.sleep(1.0)  # the node's own graph poll decides its QoS within a second
+    end = time.monotonic() + args.settle  # the node's graph poll decides its QoS within a second
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
 
     left, right = _stereo_arrays(args.width, args.height)
     if args.compressed:
@@ -125,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     count = int(round(args.rate * args.duration))
     base = 1000 * SECOND
     period = 1.0 / args.rate
-    t0 = time.monotonic()
+    t0, start_wall = time.monotonic(), time.time()
     sent = []
     for i in range(count):
         stamp = base + i * round(SECOND * period)
@@ -146,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         rclpy.spin_once(node, timeout_sec=0.05)
     answered = sorted(set(received) & set(sent))
     print(json.dumps({"sent": len(sent), "answered": len(answered), "discovery_s": round(discovery_s, 2),
-                      "publish_s": round(time.monotonic() - t0 - args.linger, 2),
+                      "publish_s": round(time.monotonic() - t0 - args.linger, 2), "start_wall": start_wall,
                       "image_bytes": len(images[0].data)}))
     sys.stdout.flush()
     node.destroy_node()
