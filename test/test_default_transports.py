@@ -33,20 +33,24 @@ TOTALS = re.compile(r"totals: (\d+) pairs received, (\d+) published, (\d+) dropp
 DIAGNOSIS = re.compile(r"\[WARN\] \[(\d+\.\d+)\] \[depth_node\]: .*images lost in transport")
 
 
-def _env():
+def _env(profile=PROFILE):
     env = dict(os.environ)
-    env["FASTDDS_DEFAULT_PROFILES_FILE"] = env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(PROFILE)
+    env["FASTDDS_DEFAULT_PROFILES_FILE"] = env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     # Its own domain: 90-100, outside the 10-89 that conftest gives the other test processes.
     env["ROS_DOMAIN_ID"] = str(90 + os.getpid() % 11)
     return env
 
 
-def run_node_and_camera(reliability, duration_s, node_args=()):
-    """(publisher summary, node stderr, (received, published, dropped)) of one run."""
-    env = _env()
+def run_node_and_camera(reliability, duration_s, node_args=(), node_profile=PROFILE, camera_profile=PROFILE):
+    """(publisher summary, node stderr, (received, published, dropped)) of one run.
+
+    The profiles are the Fast DDS XML files of the two processes (measurements use others).
+    """
+    env = _env(camera_profile)
     node = subprocess.Popen([sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args", *node_args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=_env(node_profile))
     try:
         camera = subprocess.run(
             [sys.executable, str(TEST_DIR / "stereo_load_publisher.py"), "--reliability", reliability,
