@@ -315,3 +315,27 @@ def declare_parameters(node) -> DepthNodeConfig:
         except ParameterException as err:
             raise ParameterError(f"parameter '{spec.name}': {err}") from err
     return build_config(values)
+
+
+_TYPE_NAMES = {bool: "bool", int: "int", float: "double", str: "string"}
+
+
+def markdown_table() -> str:
+    """The README's parameter table (name, ROS type, default, allowed, description), one row per spec."""
+    def default(spec: ParamSpec) -> str:
+        value = spec.default
+        if isinstance(value, bool):
+            return "`true`" if value else "`false`"
+        return f"`{value}`" if value != "" else '`""`'
+
+    def allowed(spec: ParamSpec) -> str:
+        if spec.choices:
+            return ", ".join(spec.choices)
+        if spec.min is None:
+            return ""
+        return f"[{spec.min:g}, {spec.max:g}]" + (f" x{spec.multiple_of}" if spec.multiple_of > 1 else "")
+
+    rows = ["| name | type | default | allowed | description |", "|---|---|---|---|---|"]
+    rows += [f"| `{s.name}` | {_TYPE_NAMES[s.type]} | {default(s)} | {allowed(s)} | {s.description} |"
+             for s in PARAMETERS]
+    return "\n".join(rows)
