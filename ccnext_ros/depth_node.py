@@ -1,8 +1,12 @@
 """depth_node: rectified stereo images in, metric depth, disparity and a point cloud out.
 
-Subscribes left/image_rect, right/image_rect, left/camera_info, right/camera_info (remappable;
-sensor-data QoS by default) and publishes depth, depth/camera_info, disparity and points2
-(reliable, depth 1) stamped like the left image. The executor thread only decodes and pairs
+Subscribes left/image_rect and right/image_rect (remappable; `<topic>/compressed` CompressedImage
+with `image_transport: compressed`) and the camera_info beside each resolved image topic (unless
+left/camera_info, right/camera_info are remapped), and publishes depth, depth/camera_info,
+disparity and points2 (reliable, depth 1) stamped like the left image. Input reliability `auto`
+follows each topic's publishers (a graph poll every second, see qos.py); `qos_overrides.*` win.
+A transport diagnosis every few seconds tells images lost on the way from stamps that differ
+(transport_diagnosis.py). The executor thread only decodes and pairs
 images; one worker thread runs the backend on the newest complete pair (a one-slot mailbox, so
 older pairs are dropped and counted when input outruns inference and latency stays bounded).
 Nothing is computed while no output has a subscriber.
