@@ -222,7 +222,7 @@ class DepthNode(Node):
         self._pub_points = self.create_publisher(PointCloud2, "points2", output_qos)
 
     def close_outputs(self) -> None:
-        for name in ("_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_points"):
+        for name in ("_pub_points", "_pub_depth", "_pub_depth_info", "_pub_disparity"):  # points: _selection
             publisher = getattr(self, name)
             if publisher is not None:
                 self.destroy_publisher(publisher)
@@ -231,6 +231,7 @@ class DepthNode(Node):
     def open_inputs(self) -> None:
         """Subscribe the images and camera_infos with their QoS; poll the graph for auto reliability."""
         cfg = self.config
+        self._monitor.reset()
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
         overrides = self._parameter_overrides  # only what the user gave (params files, -p)
         for side, names in self.input_topics.items():
@@ -348,13 +349,15 @@ class DepthNode(Node):
         entry = self._inputs.get(role)
         if entry is None or entry.auto is not None:
             return  # auto re-decides at the next graph poll
-        policy = qos_policy_name_from_kind(event.last_policy_kind)
+        policy = str(qos_policy_name_from_kind(event.last_policy_kind)).lower()
         self._warn(InputError(entry.topic, f"a publisher offers an incompatible QoS ({policy}); no messages "
                               f"from it reach the {entry.reliability} subscription (image_qos_reliability "
                               "auto follows the publishers)", "qos"), unhealthy=False)
 
     # executor thread -----------------------------------------------------------------------
     def _selection(self) -> OutputSelection:
+        if self._pub_points is None:  # outputs closed
+            return OutputSelection(False, False, False)
         return OutputSelection(
             depth=self._pub_depth.get_subscription_count() > 0
             or self._pub_depth_info.get_subscription_count() > 0,

@@ -75,6 +75,7 @@ class InputMonitor:
         self.tolerance_ns = round(slop_s * 1e9) if approximate else 0
         self._stamps: dict[str, collections.deque[int]] = {s: collections.deque(maxlen=window) for s in SIDES}
         self._lost: dict[str, int] = dict.fromkeys(SIDES, 0)
+        self._news = 0   # images and lost events since the last diagnose()
 
     def image(self, side: str, stamp_ns: int) -> None:
         """Record one received image; a stamp that goes back (bag loop) starts the history afresh."""
@@ -82,10 +83,12 @@ class InputMonitor:
         if stamps and stamp_ns <= stamps[-1]:
             self.reset()
         stamps.append(int(stamp_ns))
+        self._news += 1
 
     def lost(self, side: str, count: int) -> None:
         """Messages the middleware reported lost on `side`'s image subscription."""
         self._lost[side] += int(count)
+        self._news += int(count)
 
     def reset(self) -> None:
         for side in SIDES:
@@ -133,7 +136,14 @@ class InputMonitor:
         return statistics.median(offsets) / 1e6
 
     def diagnose(self, context: InputContext | None = None) -> list[Diagnosis]:
-        """Diagnoses of the recent input, "stamps" before "transport"; empty when nothing is wrong (yet)."""
+        """Diagnoses of the recent input, "stamps" before "transport".
+
+        Empty when nothing is wrong (yet), and when nothing arrived since the last call: a camera
+        that stopped does not repeat its last diagnosis forever.
+        """
+        if not self._news:
+            return []
+        self._news = 0
         context = context or InputContext()
         sides = {side: self.evidence(side) for side in SIDES}
         found = []

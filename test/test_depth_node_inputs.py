@@ -60,6 +60,33 @@ def test_explicit_qos_overrides_win_over_auto(harness_factory):
 
 
 @pytest.mark.timeout(30)
+def test_qos_overrides_from_a_params_file(ros_context, tmp_path):
+    params = tmp_path / "params.yaml"   # the README example
+    params.write_text("/**/depth_node:\n  ros__parameters:\n    qos_overrides:\n      /left/image_rect:\n"
+                      "        subscription: {reliability: reliable, depth: 2, history: keep_last}\n")
+    node = DepthNode(context=ros_context, cli_args=["--ros-args", "--params-file", str(params)])
+    try:
+        profile = node._inputs["left"].subscription.qos_profile
+        assert (profile.reliability, profile.depth) == (ReliabilityPolicy.RELIABLE, 2)
+        assert node._inputs["left"].auto is None and node._inputs["right"].auto is not None
+        assert node._inputs["right"].subscription.qos_profile.depth == 5
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.timeout(30)
+def test_fixed_reliable_warns_about_a_best_effort_publisher(harness_factory):
+    harness = harness_factory(image_qos_reliability="reliable")
+    sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    extra = harness.io.create_publisher(CameraInfo, "right/camera_info", sensor)
+    assert harness.spin_until(lambda: harness.node.warning_counts["qos"] > 0, timeout=10)
+    assert any("/right/camera_info: a publisher offers an incompatible QoS (reliability" in w
+               for w in harness.node.warnings), list(harness.node.warnings)
+    assert not harness.node.qos_changes
+    harness.io.destroy_publisher(extra)
+
+
+@pytest.mark.timeout(30)
 def test_camera_info_follows_the_image_remap(ros_context):
     node = DepthNode(context=ros_context, cli_args=REMAPS)
     try:

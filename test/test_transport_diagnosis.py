@@ -39,6 +39,9 @@ def test_missing_partners_are_lost_in_transport():
     assert "set image_qos_reliability auto (default) or reliable" in diagnosis.message
     assert "1.3 MiB exceed Fast DDS's default 512 KiB" in diagnosis.message
     assert "FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA" in diagnosis.message
+    assert monitor.diagnose() == []          # nothing new since: no repeat
+    monitor.lost("right", 1)                 # new evidence: diagnosed again
+    assert [d.kind for d in monitor.diagnose()] == ["transport"]
 
 
 def test_small_images_from_best_effort_publishers_get_other_advice():
