@@ -42,7 +42,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
     qos_policy_name_from_kind,
 )
-from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.qos_overriding_options import InvalidQosOverridesError, QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
@@ -233,13 +233,13 @@ class DepthNode(Node):
         cfg = self.config
         self._monitor.reset()
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
-        overrides = self._parameter_overrides  # only what the user gave (params files, -p)
+        # rclpy keeps only what the user gave (params files, -p) here; there is no public accessor.
+        overrides = {name: p.value for name, p in self._parameter_overrides.items()}
         for side, names in self.input_topics.items():
             for role, topic, msg_type, callback in (
                     (side, names.subscribed_image, image_type, lambda msg, s=side: self._on_image(s, msg)),
                     (f"{side}_info", names.info, CameraInfo, lambda msg, s=side: self._on_info(s, msg))):
-                given = qos.explicit_override(
-                    {name: p.value for name, p in overrides.items()}, topic, "reliability")
+                given = qos.explicit_override(overrides, topic, "reliability")
                 reliability = qos.initial_reliability(cfg.image_qos_reliability, given)
                 auto = (AutoReliability(topic, reliability)
                         if given is None and cfg.image_qos_reliability == qos.AUTO else None)
@@ -296,10 +296,13 @@ class DepthNode(Node):
         if entry.role in SIDES:
             events["message_lost"] = lambda event, r=role: self._on_message_lost(r, event)
         try:
-            entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
-        except UnsupportedEventTypeError:  # an RMW without message-lost events: the stamp pattern decides
-            events.pop("message_lost")
-            entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+            try:
+                entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+            except UnsupportedEventTypeError:  # an RMW without message-lost events: stamps decide alone
+                events.pop("message_lost")
+                entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+        except (RuntimeError, InvalidQosOverridesError) as err:  # rclpy's errors for a bad qos_override
+            raise ParameterError(f"qos_overrides.{entry.topic}.subscription: {err}") from err
         entry.reliability = qos.policy_name(entry.subscription.qos_profile.reliability)
 
     def _create_input_subscription(self, entry: _Input, profile: QoSProfile, kinds: list[Any],

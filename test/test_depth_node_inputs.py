@@ -6,6 +6,7 @@ pytest.importorskip("rclpy")
 
 import depth_node_scene as scene  # noqa: E402
 import test_depth_node as base  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage  # noqa: E402
 
@@ -72,6 +73,16 @@ def test_qos_overrides_from_a_params_file(ros_context, tmp_path):
         assert node._inputs["right"].subscription.qos_profile.depth == 5
     finally:
         node.destroy_node()
+
+
+def test_a_bad_qos_override_is_a_parameter_error(ros_context):
+    from ccnext_ros.params import ParameterError
+
+    bad = [Parameter("qos_overrides./right/camera_info.subscription.reliability", value="sometimes")]
+    message = "qos_overrides./right/camera_info.subscription: .*sometimes"
+    with pytest.raises(ParameterError, match=message) as info:
+        DepthNode(context=ros_context, parameter_overrides=bad)
+    assert "\n" not in str(info.value)
 
 
 @pytest.mark.timeout(30)
