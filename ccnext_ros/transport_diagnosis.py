@@ -200,9 +200,10 @@ def _transport_message(sides: dict[str, SideEvidence], context: InputContext) ->
     elif context.publishers_offer == "best_effort":
         fixes.append("a publisher is best effort, so nothing repairs a loss: make the camera driver "
                      "publish reliable if it can")
-    if context.image_bytes > FASTDDS_DEFAULT_SHM_SEGMENT:
-        fixes.append(f"images of {context.image_bytes / 2**20:.1f} MiB exceed Fast DDS's default 512 KiB "
-                     "shared-memory segment: start the camera driver and this node with "
+    # A stereo driver writes both images of a pair into its one segment, back to back.
+    if 2 * context.image_bytes > FASTDDS_DEFAULT_SHM_SEGMENT:
+        fixes.append(f"a stereo pair of {2 * context.image_bytes / 2**20:.1f} MiB exceeds Fast DDS's default "
+                     "512 KiB shared-memory segment: start the camera driver and this node with "
                      "FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA, or give both a Fast DDS profile with a "
                      "larger SHM <segment_size>")
     fixes.append("see the README section 'Large images and DDS'")

@@ -15,6 +15,7 @@ import json
 import sys
 import time
 
+import depth_node_scene as scene  # this directory is on sys.path when run as a script
 import numpy as np
 import rclpy
 from rclpy.node import Node
@@ -26,20 +27,9 @@ DISPARITY_PX = 20
 
 
 def _stereo_arrays(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Blurred-noise texture and the same texture shifted by DISPARITY_PX (sgbm finds it)."""
-    import cv2
-
-    noise = np.random.default_rng(0).integers(0, 256, size=(height, width, 3), dtype=np.uint8)
-    left = cv2.GaussianBlur(noise, (3, 3), 0.7)
+    """The scene texture at this size and the same texture shifted by DISPARITY_PX (sgbm finds it)."""
+    left = scene.texture(0, height, width)
     return left, np.ascontiguousarray(np.roll(left, -DISPARITY_PX, axis=1))
-
-
-def _image(array: np.ndarray, frame: str) -> Image:
-    msg = Image(height=array.shape[0], width=array.shape[1], encoding="rgb8", is_bigendian=0,
-                step=array.shape[1] * 3)
-    msg.header.frame_id = frame
-    msg.data = array.tobytes()
-    return msg
 
 
 def _compressed(array: np.ndarray, frame: str, codec: str) -> CompressedImage:
@@ -52,21 +42,6 @@ def _compressed(array: np.ndarray, frame: str, codec: str) -> CompressedImage:
     return msg
 
 
-def _infos(width: int, height: int, frame: str) -> list[CameraInfo]:
-    fx = 720.0
-    infos = []
-    for tx in (0.0, -fx * 0.54):
-        msg = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
-        msg.header.frame_id = frame
-        cx, cy = (width - 1) / 2, (height - 1) / 2
-        msg.k = [fx, 0.0, cx, 0.0, fx, cy, 0.0, 0.0, 1.0]
-        msg.p = [fx, 0.0, cx, tx, 0.0, fx, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-        msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-        msg.d = [0.0] * 5
-        infos.append(msg)
-    return infos
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reliability", choices=("reliable", "best_effort"), default="reliable")
@@ -75,11 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of publishing")
     parser.add_argument("--width", type=int, default=1242)
     parser.add_argument("--height", type=int, default=375)
-    parser.add_argument("--prefix", default="", help="topic prefix, e.g. /cam (default: relative names)")
-    parser.add_argument("--image-name", default="image_rect")
     parser.add_argument("--compressed", choices=("", "jpeg", "png"), default="",
                         help="publish <image>/compressed CompressedImage instead of raw Image")
-    parser.add_argument("--stamp-offset-ms", type=float, default=0.0, help="right stamp = left + offset")
     parser.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the node")
     parser.add_argument("--settle", type=float, default=2.0,
                         help="seconds between connecting and the first pair (the node's QoS decision)")
@@ -92,20 +64,19 @@ def main(argv: list[str] | None = None) -> int:
     reliability = (ReliabilityPolicy.RELIABLE if args.reliability == "reliable"
                    else ReliabilityPolicy.BEST_EFFORT)
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=args.depth, reliability=reliability)
-    prefix = f"{args.prefix.rstrip('/')}/" if args.prefix else ""
     image_pubs, info_pubs = [], []
     for side in ("left", "right"):
-        image_topic = f"{prefix}{side}/{args.image_name}"
+        image_topic = f"{side}/image_rect"
         if args.compressed:
             image_pubs.append(node.create_publisher(CompressedImage, f"{image_topic}/compressed", qos))
         else:
             image_pubs.append(node.create_publisher(Image, image_topic, qos))
-        info_pubs.append(node.create_publisher(CameraInfo, f"{prefix}{side}/camera_info", qos))
+        info_pubs.append(node.create_publisher(CameraInfo, f"{side}/camera_info", qos))
     received: list[int] = []
-    node.create_subscription(Image, f"{prefix}depth",
+    node.create_subscription(Image, "depth",
                              lambda m: received.append(m.header.stamp.sec * SECOND + m.header.stamp.nanosec),
                              QoSProfile(depth=10))
-    depth_topic = node.resolve_topic_name(f"{prefix}depth")
+    depth_topic = node.resolve_topic_name("depth")
 
     start = time.monotonic()
     while time.monotonic() - start < args.wait and not (
@@ -122,10 +93,10 @@ def main(argv: list[str] | None = None) -> int:
 
     left, right = _stereo_arrays(args.width, args.height)
     if args.compressed:
-        images = [_compressed(a, "left_optical", args.compressed) for a in (left, right)]
+        images = [_compressed(a, scene.FRAME, args.compressed) for a in (left, right)]
     else:
-        images = [_image(a, "left_optical") for a in (left, right)]
-    infos = _infos(args.width, args.height, "left_optical")
+        images = [scene.image_msg(a, 0) for a in (left, right)]
+    infos = scene.camera_info_msgs(0, fx=720.0, baseline=0.54, width=args.width, height=args.height)
     count = int(round(args.rate * args.duration))
     base = 1000 * SECOND
     period = 1.0 / args.rate
@@ -133,8 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     sent = []
     for i in range(count):
         stamp = base + i * round(SECOND * period)
-        for side, offset in ((0, 0), (1, round(args.stamp_offset_ms * 1e6))):
-            sec, nsec = divmod(stamp + offset, SECOND)
+        for side in (0, 1):
+            sec, nsec = divmod(stamp, SECOND)
             for msg in (infos[side], images[side]):
                 msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
             info_pubs[side].publish(infos[side])

@@ -37,7 +37,7 @@ def test_missing_partners_are_lost_in_transport():
     assert diagnosis.kind == "transport"
     assert "right received 14 of ~20" in diagnosis.message and "stamps 200 ms apart" in diagnosis.message
     assert "set image_qos_reliability auto (default) or reliable" in diagnosis.message
-    assert "1.3 MiB exceed Fast DDS's default 512 KiB" in diagnosis.message
+    assert "a stereo pair of 2.7 MiB exceeds Fast DDS's default 512 KiB" in diagnosis.message
     assert "FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA" in diagnosis.message
     assert monitor.diagnose() == []          # nothing new since: no repeat
     monitor.lost("right", 1)                 # new evidence: diagnosed again
@@ -47,7 +47,7 @@ def test_missing_partners_are_lost_in_transport():
 def test_small_images_from_best_effort_publishers_get_other_advice():
     monitor = InputMonitor()
     _feed(monitor, lose=range(1, 20, 2), lost_side="left")
-    (diagnosis,) = monitor.diagnose(InputContext(publishers_offer="best_effort", image_bytes=30_000))
+    (diagnosis,) = monitor.diagnose(InputContext(publishers_offer="best_effort", image_bytes=200_000))
     assert "a publisher is best effort" in diagnosis.message and "LARGE_DATA" not in diagnosis.message
 
 
