@@ -10,7 +10,7 @@ the last `window` stamps per camera:
   (equal stamps, or `sync_slop` with approximate sync), a partner at an *offset* (nearest other
   stamp closer than half a period but beyond the tolerance: the stamps differ), or no partner
   (it was lost on the other side);
-- message-lost events counted by the RMW.
+- message-lost events counted by the RMW since the previous diagnosis.
 
 `diagnose` returns at most one Diagnosis per kind ("transport", "stamps") with the fix in its
 message. Pure Python on integer nanosecond stamps; no ROS imports.
@@ -86,7 +86,7 @@ class InputMonitor:
         self._news += 1
 
     def lost(self, side: str, count: int) -> None:
-        """Messages the middleware reported lost on `side`'s image subscription."""
+        """Messages the RMW reported lost on `side`'s image subscription (counted until the next diagnose)."""
         self._lost[side] += int(count)
         self._news += int(count)
 
@@ -146,6 +146,7 @@ class InputMonitor:
         self._news = 0
         context = context or InputContext()
         sides = {side: self.evidence(side) for side in SIDES}
+        self._lost = dict.fromkeys(SIDES, 0)
         found = []
         offset_images = sum(e.offset_partner for e in sides.values())
         considered = sum(e.partnered + e.offset_partner + e.no_partner for e in sides.values())
@@ -155,7 +156,7 @@ class InputMonitor:
         no_partner = sum(e.no_partner for e in sides.values())
         missing = sum(e.missing for e in sides.values())
         expected = sum(e.expected for e in sides.values())
-        if (lost_events > 0
+        if (lost_events >= _MIN_EVIDENCE
                 or no_partner >= _MIN_EVIDENCE and no_partner >= _MIN_FRACTION * max(considered, 1)
                 or missing >= _MIN_EVIDENCE and missing >= _MIN_FRACTION * max(expected, 1)):
             found.append(Diagnosis("transport", _transport_message(sides, context)))

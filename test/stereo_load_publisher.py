@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of publishing")
     parser.add_argument("--width", type=int, default=1242)
     parser.add_argument("--height", type=int, default=375)
+    parser.add_argument("--namespace", default="/", help="namespace of the topics (the node's __ns)")
     parser.add_argument("--compressed", choices=("", "jpeg", "png"), default="",
                         help="publish <image>/compressed CompressedImage instead of raw Image")
     parser.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the node")
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     rclpy.init()
-    node = Node("stereo_load_publisher")
+    node = Node("stereo_load_publisher", namespace=args.namespace)
     reliability = (ReliabilityPolicy.RELIABLE if args.reliability == "reliable"
                    else ReliabilityPolicy.BEST_EFFORT)
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=args.depth, reliability=reliability)
@@ -87,16 +88,19 @@ def main(argv: list[str] | None = None) -> int:
     if discovery_s >= args.wait:
         print(json.dumps({"error": "the node never connected", "discovery_s": discovery_s}))
         return 1
-    end = time.monotonic() + args.settle  # the node's graph poll decides its QoS within a second
-    while time.monotonic() < end:
-        rclpy.spin_once(node, timeout_sec=0.05)
-
     left, right = _stereo_arrays(args.width, args.height)
     if args.compressed:
         images = [_compressed(a, scene.FRAME, args.compressed) for a in (left, right)]
     else:
         images = [scene.image_msg(a, 0) for a in (left, right)]
     infos = scene.camera_info_msgs(0, fx=720.0, baseline=0.54, width=args.width, height=args.height)
+    # Settle: the node's graph poll decides its QoS within a second. The camera_infos go out
+    # meanwhile, as a running driver's would: this measures transport, not start-up order.
+    end = time.monotonic() + args.settle
+    while time.monotonic() < end:
+        for pub, info in zip(info_pubs, infos, strict=True):
+            pub.publish(info)
+        rclpy.spin_once(node, timeout_sec=0.2)
     count = int(round(args.rate * args.duration))
     base = 1000 * SECOND
     period = 1.0 / args.rate

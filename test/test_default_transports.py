@@ -30,7 +30,7 @@ TEST_DIR = Path(__file__).resolve().parent
 PROFILE = TEST_DIR / "fastdds_default_transports.xml"
 RATE_HZ = 5.0
 TOTALS = re.compile(r"totals: (\d+) pairs received, (\d+) published, (\d+) dropped \(newer arrived\)")
-DIAGNOSIS = re.compile(r"\[WARN\] \[(\d+\.\d+)\] \[depth_node\]: .*images lost in transport")
+DIAGNOSIS = re.compile(r"\[WARN\] \[(\d+\.\d+)\] \[[\w.]*depth_node\]: .*images lost in transport")
 
 
 def _env(profile=PROFILE):
@@ -48,13 +48,16 @@ def run_node_and_camera(reliability, duration_s, node_args=(), node_profile=PROF
     The profiles are the Fast DDS XML files of the two processes (measurements use others).
     """
     env = _env(camera_profile)
-    node = subprocess.Popen([sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args", *node_args],
+    # A namespace of this run's own: another run of this test on the machine may share the domain.
+    namespace = f"/default_transports_{os.getpid()}"
+    node = subprocess.Popen([sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args",
+                             "-r", f"__ns:={namespace}", *node_args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(node_profile))
     try:
         camera = subprocess.run(
             [sys.executable, str(TEST_DIR / "stereo_load_publisher.py"), "--reliability", reliability,
-             "--rate", str(RATE_HZ), "--duration", str(duration_s)],
+             "--rate", str(RATE_HZ), "--duration", str(duration_s), "--namespace", namespace],
             capture_output=True, text=True, env=env, timeout=duration_s + 60)
         node.send_signal(signal.SIGINT)
         _, stderr = node.communicate(timeout=20)
@@ -75,7 +78,7 @@ def test_reliable_camera_on_default_shared_memory_gets_depth():
     assert summary["sent"] == 100 and summary["image_bytes"] == 1242 * 375 * 3
     takeable = summary["sent"] - dropped
     print(f"reliable: sent {summary['sent']}, node received {received}, dropped {dropped} "
-          f"(newer arrived), answered {summary['answered']} of {takeable}")
+          f"(newer arrived), published {published}, answered {summary['answered']} of {takeable}")
     assert "subscription reliability best_effort -> reliable" in stderr
     assert received >= 0.95 * summary["sent"], stderr[-3000:]
     assert summary["answered"] >= 0.9 * takeable, stderr[-3000:]

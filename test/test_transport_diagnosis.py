@@ -40,7 +40,7 @@ def test_missing_partners_are_lost_in_transport():
     assert "a stereo pair of 2.7 MiB exceeds Fast DDS's default 512 KiB" in diagnosis.message
     assert "FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA" in diagnosis.message
     assert monitor.diagnose() == []          # nothing new since: no repeat
-    monitor.lost("right", 1)                 # new evidence: diagnosed again
+    _feed(monitor, lose=range(2, 20, 3))     # new evidence: diagnosed again
     assert [d.kind for d in monitor.diagnose()] == ["transport"]
 
 
@@ -61,9 +61,12 @@ def test_heavy_loss_on_one_side_takes_the_period_of_the_other():
 def test_middleware_lost_events_alone_are_a_diagnosis():
     monitor = InputMonitor()
     _feed(monitor)
-    monitor.lost("left", 2)
+    monitor.lost("left", 1)      # one message lost (e.g. while a subscription was re-created): no verdict
+    assert monitor.diagnose() == []
+    monitor.lost("left", 3)
     (diagnosis,) = monitor.diagnose()
-    assert diagnosis.kind == "transport" and "2 reported lost by the middleware" in diagnosis.message
+    assert diagnosis.kind == "transport" and "3 reported lost by the middleware" in diagnosis.message
+    assert monitor.evidence("left").lost_events == 0   # counted per diagnosis
 
 
 @pytest.mark.parametrize("approximate, slop, fix", [
