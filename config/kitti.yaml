@@ -29,8 +29,8 @@
     depth_encoding: 32FC1
     publish_colour_cloud: true
     point_stride: 2
-    # kitti2mcap bags replay as reliable; best_effort subscriptions still connect to them.
-    image_qos_reliability: best_effort
+    # auto: reliable for reliable publishers (kitti2mcap bags replay as reliable), else best effort.
+    image_qos_reliability: auto
     image_qos_depth: 5
     status_period_s: 5.0
     # sgbm: KITTI disparities reach ~100 px at 4 m (fx 721 px, baseline 0.54 m).

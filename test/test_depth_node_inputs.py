@@ -172,3 +172,21 @@ def test_partners_at_an_offset_warn_once_with_the_offset(harness_factory):
     assert len(stamps) == 1 and stamps[0].offset_ms == pytest.approx(15.0)
     assert "set approximate_sync true and sync_slop >= 0.023" in stamps[0].message
     assert node.pairs_total == 0 and not [d for d in node.diagnoses if d.kind == "transport"]
+
+
+@pytest.mark.timeout(60)
+def test_inputs_outputs_and_worker_close_and_reopen(harness_factory):
+    """What a lifecycle node does on deactivate / cleanup and configure / activate."""
+    harness = harness_factory()
+    node = harness.node
+    assert harness.depth_for(2 * SECOND) is not None
+    node.close_inputs()
+    node.stop_worker()
+    node.close_outputs()
+    assert harness.spin_until(lambda: all(p.get_subscription_count() == 0 for p in harness.pubs.values()))
+    assert not node._selection().any and node.count_publishers("/depth") == 0
+    node.open_outputs()
+    node.open_inputs()
+    node.start_worker()
+    harness.wait_connected()
+    assert harness.depth_for(3 * SECOND) is not None
