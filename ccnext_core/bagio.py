@@ -33,7 +33,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from .errors import BagError
 from .geometry import CameraInfoData
-from .image_encoding import decode_image, encode_image, image_message_to_rgb8
+from .image_encoding import decode_image, encode_compressed, encode_image, image_message_to_rgb8
 from .sync import StereoSynchronizer
 
 if sys.version_info >= (3, 14):
@@ -44,6 +44,8 @@ else:
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)  # what a stereo rig's image topics may carry
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 # Everything the reading libraries raise for unreadable content (never programming errors).
 _READ_ERRORS = (ReaderError, OSError, EOFError, ValueError, RuntimeError, KeyError, struct.error,
@@ -320,7 +322,7 @@ class BagReader:
                            f"{self.describe_camera_topics()}")
 
     def describe_camera_topics(self) -> str:
-        images = [t.topic for t in self.topics if t.msgtype == IMAGE]
+        images = [t.topic for t in self.topics if t.msgtype in IMAGE_TYPES]
         infos = [t.topic for t in self.topics if t.msgtype == CAMERA_INFO]
         return (f"image topics: {', '.join(images) or 'none'}; "
                 f"camera_info topics: {', '.join(infos) or 'none'}")
@@ -407,6 +409,14 @@ def image_msg(array: np.ndarray, encoding: str, stamp_ns: int, frame_id: str) ->
     return TYPESTORE.types[IMAGE](
         header=_header(stamp_ns, frame_id), height=int(array.shape[0]), width=int(array.shape[1]),
         encoding=encoding, is_bigendian=0, step=step, data=np.frombuffer(data, dtype=np.uint8))
+
+
+def compressed_image_msg(rgb: np.ndarray, codec: str, stamp_ns: int, frame_id: str, quality: int = 95) -> Any:
+    """(H, W, 3) uint8 RGB -> rosbags sensor_msgs/CompressedImage (``codec`` "jpeg" or "png"), with the
+    ``format`` image_transport's compressed plugin writes (``rgb8; png compressed bgr8``)."""
+    fmt, data = encode_compressed(rgb, codec, quality)
+    return TYPESTORE.types[COMPRESSED_IMAGE](header=_header(stamp_ns, frame_id), format=fmt,
+                                             data=np.frombuffer(data, dtype=np.uint8))
 
 
 def camera_info_from_msg(msg: Any) -> CameraInfoData:
@@ -514,27 +524,37 @@ def _namespace(topic: str) -> str:
     return topic.rsplit("/", 1)[0]
 
 
-def _rank(topic: str) -> tuple[int, int]:
+def _camera_namespace(image_topic: str) -> str:
+    """Namespace of the camera an image topic belongs to; image_transport puts CompressedImage on
+    ``<image topic>/compressed``, so ``/cam/left/image_rect/compressed`` belongs to ``/cam/left``."""
+    return _namespace(image_topic.removesuffix("/compressed"))
+
+
+def _rank(topic: str) -> tuple[int, int, int]:
     name = topic.lower()
-    return (0 if "rect" in name else 1, 0 if ("color" in name or "colour" in name) else 1)
+    return (0 if "rect" in name else 1, 0 if ("color" in name or "colour" in name) else 1,
+            1 if name.endswith("/compressed") else 0)  # raw before (lossy) compressed
 
 
 def stereo_rigs(reader: BagReader) -> list[StereoTopics]:
-    """Every plausible stereo rig of the bag, best first (see ``detect_stereo_topics``)."""
-    images = [t.topic for t in reader.topics if t.msgtype == IMAGE]
+    """Every plausible stereo rig of the bag, best first (see ``detect_stereo_topics``); the
+    image topics may be Image or CompressedImage (``<image topic>/compressed``)."""
+    images = [t.topic for t in reader.topics if t.msgtype in IMAGE_TYPES]
     infos = {t.topic for t in reader.topics if t.msgtype == CAMERA_INFO}
-    depth_topics = [t for t in images if "depth" in t.lower()]
+    depth_topics = [t.topic for t in reader.topics if t.msgtype == IMAGE and "depth" in t.topic.lower()]
     rigs = []
     for left in images:
-        if left in depth_topics:
+        if "depth" in left.lower():
             continue
         for lw, rw in _SIDE_WORDS:
             if lw not in left:
                 continue
             right = left.replace(lw, rw)
-            left_info, right_info = _namespace(left) + "/camera_info", _namespace(right) + "/camera_info"
+            left_info = _camera_namespace(left) + "/camera_info"
+            right_info = _camera_namespace(right) + "/camera_info"
             if right in images and left_info in infos and right_info in infos:
-                ns, parent = _namespace(left), _namespace(_namespace(left))
+                ns = _camera_namespace(left)
+                parent = _namespace(ns)
                 depth = next((d for d in depth_topics if _namespace(d) in (ns, parent)), None)
                 rigs.append(StereoTopics(left, right, left_info, right_info, depth))
                 break

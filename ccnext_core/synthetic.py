@@ -20,6 +20,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -304,14 +305,22 @@ def right_stamp_offset_ns(index: int) -> int:
 
 
 def write_sample_bag(path: str | Path, config: SceneConfig = SceneConfig(),
-                     topics: SampleTopics = SampleTopics()) -> int:
+                     topics: SampleTopics = SampleTopics(), image_codec: str | None = None) -> int:
     """Render the sequence into a rosbag2 MCAP bag (zstd chunks); returns the frame count.
 
     Per frame, both CameraInfos, the ground-truth depth (32FC1 metres) and both rgb8 images, all
     stamped with the frame time; log times are stamp + 5 ms (+1 us per message, to keep the order).
+    ``image_codec`` "png" / "jpeg": the images are sensor_msgs/CompressedImage on
+    ``<image topic>/compressed`` instead (image_transport's compressed transport).
     """
-    from .bagio import BagWriter, camera_info_msg, image_msg
+    from .bagio import BagWriter, camera_info_msg, compressed_image_msg, image_msg
 
+    def image(rgb: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
+        if image_codec:
+            return compressed_image_msg(rgb, image_codec, stamp_ns, frame_id)
+        return image_msg(rgb, "rgb8", stamp_ns, frame_id)
+
+    suffix = "/compressed" if image_codec else ""
     left_info, right_info = camera_infos(config, frame_ids=(topics.left_frame, topics.right_frame))
     with BagWriter(path) as bag:
         for frame in render_sequence(config):
@@ -321,10 +330,10 @@ def write_sample_bag(path: str | Path, config: SceneConfig = SceneConfig(),
             if topics.depth:
                 bag.write_msg(topics.depth, log + 2000,
                               image_msg(frame.depth, "32FC1", frame.stamp_ns, topics.left_frame))
-            bag.write_msg(topics.left_image, log + 3000,
-                          image_msg(frame.left, "rgb8", frame.stamp_ns, topics.left_frame))
-            bag.write_msg(topics.right_image, log + 4000,
-                          image_msg(frame.right, "rgb8", frame.stamp_ns, topics.right_frame))
+            bag.write_msg(topics.left_image + suffix, log + 3000,
+                          image(frame.left, frame.stamp_ns, topics.left_frame))
+            bag.write_msg(topics.right_image + suffix, log + 4000,
+                          image(frame.right, frame.stamp_ns, topics.right_frame))
     return config.frames
 
 

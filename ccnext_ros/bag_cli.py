@@ -2,15 +2,21 @@
 
     ccnext-bag info BAG
     ccnext-bag play BAG [--rate R] [--loop] [--topics T ...] [--remap FROM:=TO ...] [--clock]
-                        [--start-offset S] [--wait-for-subscribers S] [--delay S]
-    ccnext-bag record -o OUT TOPIC ... [--duration S] [--max-messages N]
-    ccnext-bag process BAG -o OUT [--backend B] [--weights W] [--params-file F]
+                        [--start-offset S] [--wait-for-subscribers S] [--delay S] [--strict]
+    ccnext-bag record -o OUT TOPIC ... [--duration S] [--max-messages N] [--chunk-interval S]
+    ccnext-bag reindex BAG
+    ccnext-bag process BAG -o OUT [--backend B] [--weights W] [--params-file F] [--strict]
                         [--left-image T --right-image T --left-info T --right-info T] ...
     ccnext-bag convert kitti --kitti-dir D --date 2011_09_26 --drive 0001 -o OUT [--frames N] [--gray]
-    ccnext-bag convert pairs DIR --calib FILE -o OUT [--rate HZ]
+                        [--compress jpeg|png]
+    ccnext-bag convert pairs DIR --calib FILE -o OUT [--rate HZ] [--compress jpeg|png]
 
-BAG is a rosbag2 directory (MCAP or sqlite3) or a bare .mcap file. User mistakes (missing or
-damaged bag, unknown topic, bad parameter) end with one `error: ...` line and exit code 1.
+BAG is a rosbag2 directory (MCAP or sqlite3) or a bare .mcap file. Every failure ends with one
+`error: ...` line: exit code 2 for a user mistake (bad option or parameter, unknown topic or one
+of the wrong type, existing output), 1 when the run failed (unreadable bag, damaged pieces
+skipped, nothing processed). SIGINT (Ctrl-C) and SIGTERM stop a tool at the next message with a
+one-line note; the output bag is closed (readable) and the exit code is 128 + the signal number:
+130 for SIGINT, 143 for SIGTERM.
 """
 
 from __future__ import annotations
@@ -22,13 +28,37 @@ from pathlib import Path
 from ccnext_core.bagio import BagReader, StereoTopics, stereo_rigs
 from ccnext_core.errors import CCNeXtError
 
+from .bag_signals import StopRequest
+
 # Parameters the process subcommand exposes as options (the rest through --params-file / --param).
 _PROCESS_OPTIONS = ("backend", "weights", "device", "approximate_sync", "sync_slop")
+EXIT_FAILED, EXIT_USAGE = 1, 2
 
 
-def _error(message: str) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return 1
+class UsageError(CCNeXtError):
+    """The command line asks for something impossible (exit code 2)."""
+
+
+def _error(message: object, code: int = EXIT_FAILED) -> int:
+    text = str(message).strip()
+    print(f"error: {text.splitlines()[0] if text else type(message).__name__}", file=sys.stderr)
+    return code
+
+
+def _new_output(path: str) -> None:
+    if Path(path).exists():
+        raise UsageError(f"{path}: output exists already, not overwriting")
+
+
+def _positive(value: float | None, option: str) -> None:
+    if value is not None and not value > 0:
+        raise UsageError(f"{option} must be > 0, got {value:g}")
+
+
+def _report_skipped(skipped: list, bag: str, kept: str) -> int:
+    """The closing error line of a run that skipped damaged pieces (each was warned about)."""
+    return _error(f"{bag}: skipped {len(skipped)} damaged piece{'s' * (len(skipped) != 1)} (warnings "
+                  f"above); {kept}")
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -40,6 +70,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(f"duration:  {duration:.3f} s (log time {reader.start_ns} .. {reader.end_ns} ns)")
         if reader.damage:
             print(f"damaged:   {reader.damage} (everything before it is readable)")
+        damaged, unchecked = _verify(reader)
         width = max((len(t.topic) for t in topics), default=5)
         print("topics:")
         for t in topics:
@@ -52,10 +83,56 @@ def cmd_info(args: argparse.Namespace) -> int:
             print(f"  right {rig.right_image} + {rig.right_info}")
             if rig.depth:
                 print(f"  ground-truth depth {rig.depth}")
-            remaps = (f"-r left/image_rect:={rig.left_image} -r right/image_rect:={rig.right_image} "
-                      f"-r left/camera_info:={rig.left_info} -r right/camera_info:={rig.right_info}")
-            print(f"  depth_node remaps: --ros-args {remaps}")
+            print(f"  depth_node remaps: --ros-args {_node_remaps(rig)}")
+    if damaged:
+        return _report_skipped(damaged, args.bag, "the other pieces are readable")
+    if reader.damage:
+        return _error(f"{args.bag} is damaged: {reader.damage}")
     return 0
+
+
+def _node_remaps(rig: StereoTopics) -> str:
+    """depth_node arguments for a rig; CompressedImage topics (``<image>/compressed``) need the node's
+    compressed transport, which subscribes ``<image>/compressed`` itself."""
+    left, right = rig.left_image, rig.right_image
+    compressed = left.endswith("/compressed") and right.endswith("/compressed")
+    if compressed:
+        left, right = left.removesuffix("/compressed"), right.removesuffix("/compressed")
+    remaps = (f"-r left/image_rect:={left} -r right/image_rect:={right} "
+              f"-r left/camera_info:={rig.left_info} -r right/camera_info:={rig.right_info}")
+    return remaps + (" -p image_transport:=compressed" if compressed else "")
+
+
+def _verify(reader: BagReader) -> tuple[list, list]:
+    """Print the bag's integrity check (``BagReader.verify``); returns (damaged, CRC-unchecked) pieces."""
+    verify = getattr(reader, "verify", None)
+    if verify is None:  # a reader without CRC checking (before bagio's integrity support)
+        return [], []
+    found = verify()
+    unchecked = [d for d in found if getattr(d, "status", "") == "unchecked"]
+    damaged = [d for d in found if d not in unchecked]
+    if damaged:
+        print(f"integrity: {len(damaged)} damaged piece{'s' * (len(damaged) != 1)}")
+        for damage in damaged:
+            print(f"  {damage.describe()}")
+    else:
+        print("integrity: no damage found" + (" (some chunks CRC unchecked)" if unchecked else ""))
+    for damage in unchecked:
+        print(f"  CRC unchecked: {damage.describe()}")
+    return damaged, unchecked
+
+
+def _param_value(item: str) -> tuple[str, object]:
+    import yaml
+
+    name, sep, text = item.partition("=")
+    if not sep or not name:
+        raise UsageError(f"--param must look like NAME=VALUE, got {item!r}")
+    try:
+        return name, yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        problem = " ".join(str(getattr(err, "problem", None) or err).split())
+        raise UsageError(f"--param {item}: the value is not valid YAML ({problem})") from err
 
 
 def _process_config(args: argparse.Namespace):
@@ -66,42 +143,47 @@ def _process_config(args: argparse.Namespace):
         value = getattr(args, name)
         if value is not None:
             values[name] = value
-    for item in args.param:
-        name, sep, text = item.partition("=")
-        if not sep:
-            raise ValueError(f"--param must look like NAME=VALUE, got {item!r}")
-        import yaml
-
-        values[name] = yaml.safe_load(text)
+    values.update(_param_value(item) for item in args.param)
     return build_config(values)
 
 
 def cmd_process(args: argparse.Namespace) -> int:
-    from .bag_process import process_bag
+    from .bag_process import TopicError, process_bag
     from .processor import OutputSelection
 
     config = _process_config(args)
     given = [args.left_image, args.right_image, args.left_info, args.right_info]
     if any(given) and not all(given):
-        return _error("give all four of --left-image, --right-image, --left-info, --right-info, or none")
+        raise UsageError("give all four of --left-image, --right-image, --left-info, --right-info, or none")
     topics = StereoTopics(*given) if all(given) else None
     wanted = set(args.outputs.split(","))
     unknown = wanted - {"depth", "disparity", "points"}
     if unknown:
-        return _error(f"--outputs: unknown output(s) {', '.join(sorted(unknown))} (depth, disparity, points)")
+        raise UsageError(f"--outputs: unknown output(s) {', '.join(sorted(unknown))} "
+                         "(depth, disparity, points)")
+    _new_output(args.out)
     outputs = OutputSelection(depth="depth" in wanted, disparity="disparity" in wanted,
                               points="points" in wanted)
     if config.backend_auto_selected:
         print("backend: sgbm (no CCNeXt weights given; pass --weights FILE_OR_DIR to run the network)",
               file=sys.stderr)
-    summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
-                          output_ns=args.output_ns, progress=not args.quiet)
+    try:
+        summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
+                              output_ns=args.output_ns, progress=not args.quiet, strict=args.strict,
+                              stop=args.stop)
+    except TopicError as err:
+        raise UsageError(str(err)) from err
     for line in summary.lines():
         print(line)
     written = ", ".join(summary.output_topics[n] for n in ("depth", "disparity", "points2"))
     print(f"output: {args.out} ({written})")
+    if summary.interrupted:
+        return 0  # main reports the interruption
     if summary.damage:
         return _error(f"{summary.damage}; {args.out} holds the {summary.pairs} pairs processed before it")
+    if summary.skipped:
+        return _report_skipped(summary.skipped, args.bag,
+                               f"{args.out} holds the {summary.pairs} intact pairs")
     if summary.pairs == 0 and not config.approximate_sync:
         gap = summary.largest_stamp_gap_s()
         if gap is not None and gap > 0:
@@ -112,15 +194,15 @@ def cmd_process(args: argparse.Namespace) -> int:
     return 0
 
 
-def _with_rclpy(run, handle_signals: bool = True) -> int:
+def _with_rclpy(run) -> int:
+    """rclpy without its signal handlers: ours (bag_signals) stop the tools at a message boundary,
+    whereas rclpy's SIGTERM handler invalidates the context under a publishing player."""
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(signal_handler_options=SignalHandlerOptions.ALL if handle_signals else SignalHandlerOptions.NO)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     try:
         return run()
-    except KeyboardInterrupt:
-        return 0
     finally:
         rclpy.try_shutdown()
 
@@ -131,42 +213,70 @@ def cmd_play(args: argparse.Namespace) -> int:
     try:
         remaps = tuple(parse_remap(r) for r in args.remap)
     except ValueError as err:
-        return _error(str(err))
-    if not args.rate > 0:
-        return _error(f"--rate must be > 0, got {args.rate}")
+        raise UsageError(str(err)) from err
+    _positive(args.rate, "--rate")
     options = PlayOptions(rate=args.rate, loop=args.loop, topics=tuple(args.topics), remaps=remaps,
                           clock=args.clock, start_offset_s=args.start_offset,
-                          wait_for_subscribers_s=args.wait_for_subscribers, delay_s=args.delay)
+                          wait_for_subscribers_s=args.wait_for_subscribers, delay_s=args.delay,
+                          strict=args.strict)
     BagReader(args.bag).close()  # fail on a bad bag before starting ROS
 
     def run() -> int:
-        count = play(args.bag, options)
-        print(f"published {count} messages", file=sys.stderr)
+        result = play(args.bag, options, stop=args.stop)
+        print(f"published {result.published} messages", file=sys.stderr)
+        if result.skipped and not args.stop.requested:
+            return _report_skipped(result.skipped, args.bag, "every intact message was published")
         return 0
 
     return _with_rclpy(run)
 
 
+def _absolute_topics(topics: list[str]) -> list[str]:
+    """Topic names resolved against ``/`` (the recorder runs in the root namespace), with a note
+    for each relative one."""
+    resolved = []
+    for topic in topics:
+        if not topic.startswith("/"):
+            absolute = "/" + topic.lstrip("~/")
+            print(f"note: relative topic {topic} resolves to {absolute}", file=sys.stderr)
+            topic = absolute
+        resolved.append(topic)
+    return resolved
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from .bag_record import RecordOptions, record
 
-    if Path(args.out).exists():
-        return _error(f"{args.out}: output exists already, not overwriting")
-    options = RecordOptions(duration_s=args.duration, max_messages=args.max_messages)
+    _new_output(args.out)
+    _positive(args.duration, "--duration")
+    _positive(args.max_messages, "--max-messages")
+    _positive(args.chunk_interval, "--chunk-interval")
+    topics = _absolute_topics(args.topics)
+    options = RecordOptions(duration_s=args.duration or 0.0, max_messages=args.max_messages or 0,
+                            chunk_interval_s=args.chunk_interval)
 
     def run() -> int:
-        counts = record(args.out, args.topics, options)
+        counts = record(args.out, topics, options, stop=args.stop)
         print(f"recorded {sum(counts.values())} messages into {args.out}: "
               + ", ".join(f"{t} {n}" for t, n in counts.items()), file=sys.stderr)
         return 0
 
-    return _with_rclpy(run, handle_signals=False)
+    return _with_rclpy(run)
+
+
+def cmd_reindex(args: argparse.Namespace) -> int:
+    from ccnext_core.bagio import reindex_bag
+
+    print(reindex_bag(args.bag))
+    return 0
 
 
 def cmd_convert_kitti(args: argparse.Namespace) -> int:
     from .bag_convert import convert_kitti
 
-    counts = convert_kitti(args.kitti_dir, args.date, args.drive, args.out, args.frames, args.gray)
+    _new_output(args.out)
+    counts = convert_kitti(args.kitti_dir, args.date, args.drive, args.out, args.frames, args.gray,
+                           compress=args.compress, stop=args.stop)
     print(f"wrote {args.out}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     return 0
 
@@ -174,10 +284,20 @@ def cmd_convert_kitti(args: argparse.Namespace) -> int:
 def cmd_convert_pairs(args: argparse.Namespace) -> int:
     from .bag_convert import convert_pairs
 
-    count = convert_pairs(args.folder, args.calib, args.out, args.rate)
-    print(f"wrote {args.out}: {count} stereo pairs at {args.rate:g} Hz on /stereo/left|right/image_rect "
+    _new_output(args.out)
+    _positive(args.rate, "--rate")
+    count = convert_pairs(args.folder, args.calib, args.out, args.rate, compress=args.compress,
+                          stop=args.stop)
+    images = "image_rect/compressed" if args.compress else "image_rect"
+    print(f"wrote {args.out}: {count} stereo pairs at {args.rate:g} Hz on /stereo/left|right/{images} "
           "+ camera_info")
     return 0
+
+
+_STRICT_HELP = "stop at the first damaged piece of the bag instead of skipping it"
+COMPRESS_CHOICES = ("jpeg", "png")
+_COMPRESS_HELP = ("write sensor_msgs/CompressedImage on <image topic>/compressed (jpeg quality 95, or "
+                  "lossless png) instead of raw Image")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -185,9 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      description="Bag tools for ccnext_ros (no ros2 bag needed).")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("info", help="topics, types, counts, duration and stereo rigs of a bag")
+    p = sub.add_parser("info", help="topics, types, counts, duration, integrity and stereo rigs of a bag")
     p.add_argument("bag")
-    p.set_defaults(run=cmd_info)
+    p.set_defaults(run=cmd_info, stop_at_once=True)
 
     p = sub.add_parser("play", help="publish a bag with its recorded timing")
     p.add_argument("bag")
@@ -201,14 +321,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wait up to S seconds until every played topic has a subscriber")
     p.add_argument("--delay", type=float, default=0.0, metavar="S",
                    help="wait S seconds after creating the publishers (and after --wait-for-subscribers)")
+    p.add_argument("--strict", action="store_true", help=_STRICT_HELP)
     p.set_defaults(run=cmd_play)
 
     p = sub.add_parser("record", help="record live topics into a rosbag2 MCAP bag")
     p.add_argument("topics", nargs="+", metavar="TOPIC")
     p.add_argument("-o", "--out", required=True, help="output bag directory (must not exist)")
-    p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
-    p.add_argument("--max-messages", type=int, default=0, metavar="N", help="stop after N messages")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (> 0)")
+    p.add_argument("--max-messages", type=int, metavar="N", help="stop after N messages (> 0)")
+    p.add_argument("--chunk-interval", type=float, default=0.5, metavar="S",
+                   help="write a chunk to disk at least every S seconds, so a killed recorder loses at "
+                        "most that (default 0.5)")
     p.set_defaults(run=cmd_record)
+
+    p = sub.add_parser("reindex", help="rebuild the summary, footer and metadata.yaml of a bag whose "
+                                       "writer died (ros2 bag reindex)")
+    p.add_argument("bag")
+    p.set_defaults(run=cmd_reindex)
 
     p = sub.add_parser("process", help="run the depth_node pipeline over a bag, as fast as possible")
     p.add_argument("bag")
@@ -230,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="namespace of the output topics (default: the image topics' common one)")
     p.add_argument("--include-input", action="store_true", help="copy every input topic into the output bag")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--strict", action="store_true", help=_STRICT_HELP)
     p.set_defaults(run=cmd_process)
 
     p = sub.add_parser("convert", help="image folders to bags")
@@ -241,6 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("-o", "--out", required=True)
     k.add_argument("--frames", type=int, help="only the first N frames")
     k.add_argument("--gray", action="store_true", help="also the grey cameras 00/01")
+    k.add_argument("--compress", choices=COMPRESS_CHOICES, help=_COMPRESS_HELP)
     k.set_defaults(run=cmd_convert_kitti)
     q = conv.add_parser("pairs", help="NAME_left/NAME_right images (or left/ right/ folders) + a calibration")
     q.add_argument("folder")
@@ -248,6 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="KITTI calib, Middlebury calib.txt, or YAML (fx, cx, cy, baseline)")
     q.add_argument("-o", "--out", required=True)
     q.add_argument("--rate", type=float, default=10.0, help="frame rate of the stamps, Hz (default 10)")
+    q.add_argument("--compress", choices=COMPRESS_CHOICES, help=_COMPRESS_HELP)
     q.set_defaults(run=cmd_convert_pairs)
     return parser
 
@@ -256,10 +388,28 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .params import ParameterError
 
+    args.stop = StopRequest(at_once=getattr(args, "stop_at_once", False)).install()
+    forced = False
     try:
-        return args.run(args)
-    except (CCNeXtError, ParameterError, ValueError, OSError) as err:
-        return _error(str(err).splitlines()[0] if str(err) else type(err).__name__)
+        code = args.run(args)
+    except KeyboardInterrupt:  # a second signal, or the first one for a tool that writes nothing
+        code, forced = 0, not args.stop.at_once
+    except (UsageError, ParameterError) as err:
+        code = _error(err, EXIT_USAGE)
+    except (CCNeXtError, ValueError, OSError) as err:
+        code = _error(err)
+    except MemoryError:
+        code = _error("out of memory (a damaged length field in the bag can ask for huge buffers)")
+    finally:
+        args.stop.restore()
+    if args.stop.requested:
+        out = getattr(args, "out", None)
+        closed = ""
+        if out and Path(out).exists():
+            closed = f"; {out} may be incomplete" if forced else f"; {out} is closed and readable"
+        print(f"interrupted by {args.stop.name}{' twice' if forced else ''}{closed}", file=sys.stderr)
+        return args.stop.exit_code
+    return code
 
 
 if __name__ == "__main__":

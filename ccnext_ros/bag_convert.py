@@ -9,6 +9,10 @@ kitti: a KITTI raw synced drive with the topic layout of kitti2bag / kitti2mcap
 pairs: left/right image files (``NAME_left.EXT`` + ``NAME_right.EXT`` side by side, or ``left/NAME``
     + ``right/NAME`` subfolders) in name order, with one calibration for all, stamped at --rate:
     /stereo/left/image_rect, /stereo/right/image_rect, /stereo/left|right/camera_info.
+
+With ``compress`` ("jpeg" or "png") the colour images are written as sensor_msgs/CompressedImage on
+``<image topic>/compressed`` (image_transport's name), e.g. /stereo/left/image_rect/compressed.
+Both stop early, with the bag closed, when ``stop`` is requested.
 """
 
 from __future__ import annotations
@@ -24,10 +28,12 @@ import cv2
 import numpy as np
 import yaml
 
-from ccnext_core.bagio import BagWriter, camera_info_msg, image_msg
+from ccnext_core.bagio import BagWriter, camera_info_msg, compressed_image_msg, image_msg
 from ccnext_core.calibration import read_kitti_cam_to_cam
 from ccnext_core.errors import CalibrationError, DatasetError
 from ccnext_core.geometry import CameraInfoData
+
+from .bag_signals import StopRequest
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 PAIRS_START_NS = 1_000_000_000_000_000_000  # an arbitrary fixed epoch, so conversions are reproducible
@@ -81,12 +87,25 @@ def _kitti_camera_files(drive_dir: Path, camera: KittiCamera,
     return images[:count], stamps[:count]
 
 
+def _write_image(bag: BagWriter, topic: str, stamp: int, image: np.ndarray, encoding: str, frame: str,
+                 compress: str | None) -> str:
+    """Write one image, raw or (colour only) compressed on ``<topic>/compressed``; returns the topic used."""
+    if compress and encoding == "rgb8":
+        topic = f"{topic}/compressed"
+        bag.write_msg(topic, stamp, compressed_image_msg(image, compress, stamp, frame))
+    else:
+        bag.write_msg(topic, stamp, image_msg(image, encoding, stamp, frame))
+    return topic
+
+
 def convert_kitti(kitti_dir: str | Path, date: str, drive: str, out: str | Path, frames: int | None = None,
-                  gray: bool = False) -> dict[str, int]:
+                  gray: bool = False, compress: str | None = None,
+                  stop: StopRequest | None = None) -> dict[str, int]:
     """Write the KITTI raw drive ``<kitti_dir>/<date>/<date>_drive_<drive>_sync`` to the bag ``out``.
 
     Returns messages written per topic. Raises DatasetError / CalibrationError / BagError.
     """
+    stop = stop or StopRequest()
     date_dir = Path(kitti_dir) / date
     drive_dir = date_dir / f"{date}_drive_{int(drive):04d}_sync" if drive.isdigit() else date_dir / drive
     if not drive_dir.is_dir():
@@ -111,13 +130,15 @@ def convert_kitti(kitti_dir: str | Path, date: str, drive: str, out: str | Path,
     counts: dict[str, int] = {}
     with BagWriter(out) as bag:
         for stamp, _, camera, path in events:
+            if stop.requested:
+                break
             base = f"/kitti/{camera.name}"
             image = _read_image(path, camera.colour)
             info = camera_info_msg(infos[camera.index], stamp, camera.name)
             bag.write_msg(f"{base}/camera_info", stamp, info)
-            bag.write_msg(f"{base}/image_raw", stamp,
-                          image_msg(image, "rgb8" if camera.colour else "mono8", stamp, camera.name))
-            for topic in (f"{base}/camera_info", f"{base}/image_raw"):
+            image_topic = _write_image(bag, f"{base}/image_raw", stamp, image,
+                                       "rgb8" if camera.colour else "mono8", camera.name, compress)
+            for topic in (f"{base}/camera_info", image_topic):
                 counts[topic] = counts.get(topic, 0) + 1
     return counts
 
@@ -224,16 +245,22 @@ def _pair_images(pairs: list[tuple[Path, Path]]) -> Iterator[tuple[np.ndarray, n
 
 
 def convert_pairs(folder: str | Path, calib: str | Path, out: str | Path, rate_hz: float = 10.0,
-                  namespace: str = "/stereo") -> int:
-    """Write the image pairs of ``folder`` as a stereo sequence at ``rate_hz``; returns the pair count."""
+                  namespace: str = "/stereo", compress: str | None = None,
+                  stop: StopRequest | None = None) -> int:
+    """Write the image pairs of ``folder`` as a stereo sequence at ``rate_hz``; returns the pair count
+    written (fewer than found when ``stop`` was requested)."""
+    stop = stop or StopRequest()
     if not rate_hz > 0:
         raise DatasetError(f"--rate must be > 0, got {rate_hz}")
     pairs = find_pairs(folder)
     first = _read_image(pairs[0][0], True)
     left_info, right_info = read_pair_calibration(calib, first.shape[1], first.shape[0])
     ns = namespace.rstrip("/")
+    written = 0
     with BagWriter(out) as bag:
         for index, (left, right) in enumerate(_pair_images(pairs)):
+            if stop.requested:
+                break
             if left.shape[:2] != (left_info.height, left_info.width):
                 raise DatasetError(f"{pairs[index][0]}: {left.shape[1]}x{left.shape[0]} image, "
                                    f"calibration is for {left_info.width}x{left_info.height}")
@@ -241,5 +268,6 @@ def convert_pairs(folder: str | Path, calib: str | Path, out: str | Path, rate_h
             for side, image, info in (("left", left, left_info), ("right", right, right_info)):
                 frame = f"{side}_camera"
                 bag.write_msg(f"{ns}/{side}/camera_info", stamp, camera_info_msg(info, stamp, frame))
-                bag.write_msg(f"{ns}/{side}/image_rect", stamp, image_msg(image, "rgb8", stamp, frame))
-    return len(pairs)
+                _write_image(bag, f"{ns}/{side}/image_rect", stamp, image, "rgb8", frame, compress)
+            written += 1
+    return written

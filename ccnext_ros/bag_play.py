@@ -11,7 +11,8 @@ for nodes running with use_sim_time.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import rclpy
 from rclpy.duration import Duration
@@ -21,7 +22,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ccnext_core.bagio import BagReader
 from ccnext_core.errors import BagError
 
-from .bag_process import message_class
+from .bag_process import message_class, report_damage
+from .bag_signals import StopRequest
 
 PUBLISH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -40,6 +42,15 @@ class PlayOptions:
     start_offset_s: float = 0.0
     wait_for_subscribers_s: float = 0.0        # > 0: wait up to this long for every topic to be subscribed
     delay_s: float = 0.0                       # pause after creating the publishers (as ros2 bag play -d)
+    strict: bool = False                       # stop at the first damaged piece instead of skipping it
+
+
+@dataclass
+class PlayResult:
+    """Messages published and the damaged pieces of the bag skipped (bagio ``Damage``, once each)."""
+
+    published: int = 0
+    skipped: list[Any] = field(default_factory=list)
 
 
 def parse_remap(text: str) -> tuple[str, str]:
@@ -50,15 +61,19 @@ def parse_remap(text: str) -> tuple[str, str]:
     return source, target
 
 
-def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | None = None) -> int:
-    """Publish the bag (once, or until interrupted with ``loop``); returns messages published.
+def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | None = None,
+         stop: StopRequest | None = None) -> PlayResult:
+    """Publish the bag (once, or with ``loop`` until ``stop`` is requested or rclpy shuts down).
 
     Needs an initialised rclpy ``context`` (default: the global one). Raises BagError for a
-    missing bag / topic; a damaged bag is played up to the damage, then BagError is raised.
+    missing bag / topic. Damaged pieces are skipped with a ``warning:`` line each (the first
+    time round) and listed in the result; with ``options.strict`` the first one raises BagError.
+    A requested ``stop`` ends the play at the next message.
     """
     if not options.rate > 0:
         raise ValueError(f"--rate must be > 0, got {options.rate}")
-    with BagReader(bag_path) as reader:
+    stop = stop or StopRequest()
+    with (BagReader(bag_path, strict=True) if options.strict else BagReader(bag_path)) as reader:
         if options.topics:
             missing = [t for t in options.topics if reader.topic_type(t) is None]
             if missing:
@@ -80,35 +95,40 @@ def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | N
 
                 clock_pub = node.create_publisher(Clock, "/clock", 10)
             if options.wait_for_subscribers_s > 0:
-                _wait_for_subscribers(node, publishers, options.wait_for_subscribers_s)
+                _wait_for_subscribers(node, publishers, options.wait_for_subscribers_s, stop)
             # Discovery is asymmetric: a publisher can count a subscriber that has not matched the
             # publisher yet, and messages sent meanwhile are lost; a delay gives slow machines time.
-            time.sleep(max(options.delay_s, 0.0))
+            stop.sleep(options.delay_s)
             node.get_logger().info(f"playing {len(publishers)} topics of {bag_path} at rate {options.rate:g}")
-            published = 0
-            while True:
-                published += _play_once(reader, node, publishers, clock_pub, options)
+            result = PlayResult()
+            first_pass = True
+            while not stop.requested:
+                # damage is reported the first time round only (a loop meets the same pieces again)
+                result.published += _play_once(reader, publishers, clock_pub, options, stop,
+                                               result.skipped if first_pass else None)
+                first_pass = False
                 if not options.loop or not rclpy.ok(context=context):
                     break
             # Destroying a reliable writer drops what its readers have not acknowledged yet:
             # without this wait the last messages of a play are sometimes never delivered.
             for publisher in publishers.values():
-                if rclpy.ok(context=context):
+                if rclpy.ok(context=context) and not stop.requested:
                     publisher.wait_for_all_acked(Duration(seconds=_ACK_TIMEOUT_S))
-            return published
+            return result
         finally:
             node.destroy_node()
 
 
-def _wait_for_subscribers(node: Node, publishers: dict, timeout_s: float) -> None:
+def _wait_for_subscribers(node: Node, publishers: dict, timeout_s: float, stop: StopRequest) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if all(p.get_subscription_count() > 0 for p in publishers.values()):
             # The publisher can see a subscriber before that subscriber has matched the publisher;
             # a short settle keeps the first messages from going nowhere.
-            time.sleep(_SETTLE_S)
+            stop.sleep(_SETTLE_S)
             return
-        time.sleep(0.05)
+        if not stop.sleep(0.05):
+            return
     lonely = [p.topic_name for p in publishers.values() if p.get_subscription_count() == 0]
     node.get_logger().warning(
         f"no subscriber after {timeout_s:.1f} s on: {', '.join(lonely)}; playing anyway")
@@ -122,15 +142,18 @@ def _publish_clock(clock_pub, bag_time_ns: int) -> None:
     clock_pub.publish(msg)
 
 
-def _play_once(reader: BagReader, node: Node, publishers: dict, clock_pub, options: PlayOptions) -> int:
+def _play_once(reader: BagReader, publishers: dict, clock_pub, options: PlayOptions, stop: StopRequest,
+               skipped: list | None) -> int:
     first = reader.start_ns + round(options.start_offset_s * 1e9)
     wall_start = time.monotonic()
     published = 0
     for message in reader.messages(list(publishers)):
+        if skipped is not None:
+            report_damage(reader, skipped)
         if message.log_time_ns < first:
             continue
         target = wall_start + (message.log_time_ns - first) / 1e9 / options.rate
-        while True:
+        while not stop.requested:
             remaining = target - time.monotonic()
             if remaining <= 0:
                 break
@@ -138,8 +161,12 @@ def _play_once(reader: BagReader, node: Node, publishers: dict, clock_pub, optio
                 elapsed_bag_ns = (time.monotonic() - wall_start) * options.rate * 1e9
                 _publish_clock(clock_pub, first + round(elapsed_bag_ns))
             time.sleep(min(remaining, _CLOCK_PERIOD_S))
+        if stop.requested:
+            break
         if clock_pub is not None:
             _publish_clock(clock_pub, message.log_time_ns)
         publishers[message.topic].publish(message.data)
         published += 1
+    if skipped is not None:
+        report_damage(reader, skipped)
     return published

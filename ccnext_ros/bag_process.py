@@ -20,9 +20,17 @@ from typing import Any
 
 from rclpy.serialization import deserialize_message, serialize_message
 
-from ccnext_core.bagio import BagReader, BagWriter, StereoTopics, detect_stereo_topics
+from ccnext_core.bagio import (
+    CAMERA_INFO,
+    IMAGE_TYPES,
+    BagReader,
+    BagWriter,
+    StereoTopics,
+    detect_stereo_topics,
+)
 from ccnext_core.errors import BagError
 
+from .bag_signals import StopRequest
 from .params import DepthNodeConfig
 from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 
@@ -63,6 +71,8 @@ class ProcessSummary:
     latencies_s: list[float] = field(default_factory=list)
     compute_s: list[float] = field(default_factory=list)
     damage: str | None = None
+    skipped: list[Any] = field(default_factory=list)   # bagio.Damage of every piece skipped
+    interrupted: str | None = None                     # name of the signal that stopped the run
     output_topics: dict[str, str] = field(default_factory=dict)
     stamps_ns: dict[str, list[int]] = field(default_factory=lambda: {"left": [], "right": []})
 
@@ -119,24 +129,48 @@ class _Progress:
             print(file=sys.stderr)
 
 
+class TopicError(BagError):
+    """An input topic is missing from the bag or has the wrong message type (a user mistake)."""
+
+
+def check_input_topics(reader: BagReader, topics: StereoTopics) -> None:
+    """Raise ``TopicError`` unless both image topics are Image / CompressedImage and both info
+    topics CameraInfo (checked before any output is opened)."""
+    try:
+        reader.require_topics([topics.left_image, topics.right_image, topics.left_info, topics.right_info])
+    except BagError as err:
+        raise TopicError(str(err)) from err
+    wrong = [f"{topic} is {reader.topic_type(topic)}, not {' or '.join(expected)}"
+             for topic, expected in ((topics.left_image, IMAGE_TYPES), (topics.right_image, IMAGE_TYPES),
+                                     (topics.left_info, (CAMERA_INFO,)), (topics.right_info, (CAMERA_INFO,)))
+             if reader.topic_type(topic) not in expected]
+    if wrong:
+        raise TopicError(f"{reader.path}: {'; '.join(wrong)}; {reader.describe_camera_topics()}")
+
+
 def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeConfig,
                 topics: StereoTopics | None = None, outputs: OutputSelection = ALL_OUTPUTS,
                 include_input: bool = False, output_ns: str | None = None, backend: Any = None,
-                progress: bool = True) -> ProcessSummary:
+                progress: bool = True, strict: bool = False, stop: StopRequest | None = None,
+                ) -> ProcessSummary:
     """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
 
     topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
     ``<ns>/depth/camera_info``, ``<ns>/disparity``, ``<ns>/points2`` with ``ns`` =
     ``output_namespace(topics)`` unless given, log time = the completing image's log time.
-    include_input copies the input topics into the output bag. Raises ``BagError`` for a missing
-    bag or topic. A damaged bag ends the run early: the output bag is closed with what was
-    processed and ``summary.damage`` says what happened (the caller reports it).
+    include_input copies the input topics into the output bag. Raises ``TopicError`` for a
+    missing or mistyped topic (before the output exists), ``BagError`` for an unreadable bag.
+    Damaged pieces the reader skips are printed as ``warning:`` lines when found and listed in
+    ``summary.skipped``; with ``strict`` the first damage ends the run (``summary.damage``).
+    A requested ``stop`` ends the run at the next message (``summary.interrupted``). The output
+    bag is closed with what was processed in every case.
     """
     summary = ProcessSummary()
-    with BagReader(bag_path) as reader:
+    stop = stop or StopRequest()
+    with (BagReader(bag_path, strict=True) if strict else BagReader(bag_path)) as reader:
         topics = topics or detect_stereo_topics(reader)
+        check_input_topics(reader, topics)
         input_topics = [topics.left_image, topics.right_image, topics.left_info, topics.right_info]
-        reader.require_topics(input_topics)
         ns = output_namespace(topics) if output_ns is None else output_ns.rstrip("/")
         summary.output_topics = {name: f"{ns}/{name}" for name in OUTPUT_TYPES}
         processor = DepthProcessor(config, backend, {
@@ -157,6 +191,10 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             done = 0
             try:
                 for raw in reader.messages(wanted):
+                    report_damage(reader, summary.skipped)
+                    if stop.requested:
+                        summary.interrupted = stop.name
+                        break
                     done += 1
                     read_at = time.perf_counter()
                     if raw.topic in copied:
@@ -166,10 +204,20 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                     bar.update(done, summary.pairs)
             except BagError as err:
                 summary.damage = str(err)
+            report_damage(reader, summary.skipped)
             bar.finish()
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
     return summary
+
+
+def report_damage(reader: BagReader, reported: list) -> None:
+    """Print ``warning: <Damage.describe()>`` for each piece the reader skipped since the last call
+    (``reader.damage_found`` grows while ``messages`` iterates) and append it to ``reported``."""
+    found = getattr(reader, "damage_found", ())  # absent before bagio's recovering reader
+    for damage in found[len(reported):]:
+        print(f"warning: {damage.describe()}", file=sys.stderr, flush=True)
+        reported.append(damage)
 
 
 def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: float,
@@ -213,4 +261,5 @@ def _warn(summary: ProcessSummary, text: str) -> None:
         print("warning: more unusable messages; counted in the summary", file=sys.stderr)
 
 
-__all__ = ["OUTPUT_TYPES", "ProcessSummary", "message_class", "output_namespace", "process_bag"]
+__all__ = ["OUTPUT_TYPES", "ProcessSummary", "TopicError", "check_input_topics", "message_class",
+           "output_namespace", "process_bag", "report_damage"]

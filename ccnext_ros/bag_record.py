@@ -3,13 +3,15 @@
 Each topic is subscribed (serialized, no deserialization) as soon as it is discovered, with a
 QoS matching its publishers: reliable when every publisher offers reliable (so nothing is lost),
 best-effort otherwise (a reliable subscription would not match a best-effort publisher). Log time
-is the receive time on the system clock. Recording stops on SIGINT/SIGTERM, after ``duration_s``
-or ``max_messages``; the bag is closed (MCAP summary + metadata.yaml written) in every case.
+is the receive time on the system clock. Recording stops when ``stop`` is requested (the CLI's
+SIGINT/SIGTERM), after ``duration_s`` or ``max_messages``; the bag is closed (MCAP summary +
+metadata.yaml written) in every case. The writer puts a chunk on disk at least every
+``chunk_interval_s``, so a recorder killed outright (SIGKILL, power loss) loses at most that much;
+``ccnext-bag reindex`` then makes the bag readable again.
 """
 
 from __future__ import annotations
 
-import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +24,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ccnext_core.bagio import BagWriter
 
 from .bag_process import message_class
+from .bag_signals import StopRequest
 
 _DISCOVERY_PERIOD_S = 0.1
 
@@ -31,6 +34,7 @@ class RecordOptions:
     duration_s: float = 0.0      # 0: until interrupted
     max_messages: int = 0        # 0: unlimited
     compress: bool = True
+    chunk_interval_s: float = 0.5  # longest time a received message waits in memory before the disk
 
 
 def _subscription_qos(node: Node, topic: str) -> QoSProfile:
@@ -41,42 +45,34 @@ def _subscription_qos(node: Node, topic: str) -> QoSProfile:
 
 
 def record(out: str | Path, topics: list[str], options: RecordOptions,
-           context: rclpy.context.Context | None = None) -> dict[str, int]:
-    """Record ``topics`` into the new bag ``out``; returns messages recorded per topic.
+           context: rclpy.context.Context | None = None, stop: StopRequest | None = None) -> dict[str, int]:
+    """Record the absolute ``topics`` into the new bag ``out``; returns messages recorded per topic.
 
     Needs an initialised rclpy ``context`` (default: the global one). Raises BagError when the
     output cannot be created.
     """
-    stop = {"requested": False}
-    previous = {}
-
-    def request_stop(signum: int, frame: object) -> None:
-        stop["requested"] = True
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, request_stop)
+    stop = stop or StopRequest()
     counts = dict.fromkeys(topics, 0)
     node = Node("ccnext_bag_recorder", context=context, start_parameter_services=False)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(node)
-    writer = BagWriter(out, compress=options.compress)
+    writer = BagWriter(out, compress=options.compress, chunk_interval_s=options.chunk_interval_s)
     subscriptions = {}
-    total = {"n": 0}
+    done = {"max_messages": False}
     try:
         def make_callback(topic: str):
             def on_message(data: bytes) -> None:
-                if stop["requested"]:
+                if stop.requested or done["max_messages"]:
                     return
                 writer.write(topic, time.time_ns(), data)
                 counts[topic] += 1
-                total["n"] += 1
-                if options.max_messages and total["n"] >= options.max_messages:
-                    stop["requested"] = True
+                if options.max_messages and sum(counts.values()) >= options.max_messages:
+                    done["max_messages"] = True
             return on_message
 
         start = time.monotonic()
         next_discovery = 0.0
-        while not stop["requested"] and rclpy.ok(context=context):
+        while not stop.requested and not done["max_messages"] and rclpy.ok(context=context):
             now = time.monotonic()
             if options.duration_s and now - start >= options.duration_s:
                 break
@@ -99,6 +95,4 @@ def record(out: str | Path, topics: list[str], options: RecordOptions,
         writer.close()
         executor.shutdown()
         node.destroy_node()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return counts

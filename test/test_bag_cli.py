@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from ccnext_core import bagio
 from ccnext_core.bagio import BagReader, header_stamp_ns, iter_stereo_frames, read_images
 from ccnext_core.geometry import StereoCamera
 from ccnext_ros.bag_cli import main
@@ -103,7 +104,7 @@ def test_process_unknown_topic_lists_camera_topics(tmp_path, capsys):
     code = main(["process", str(SAMPLE), "-o", str(tmp_path / "o"), "--left-image", "/cam/left",
                  "--right-image", "/stereo/right/image_rect", "--left-info", "/stereo/left/camera_info",
                  "--right-info", "/stereo/right/camera_info"])
-    assert code == 1
+    assert code == 2
     line = _error_line(capsys)
     assert "/cam/left not in the bag" in line
     assert "image topics: /stereo/left/depth_gt, /stereo/left/image_rect" in line
@@ -120,7 +121,7 @@ def test_missing_bag_is_one_error_line_without_traceback(tmp_path):
 def test_bad_params_file_is_an_error(tmp_path, capsys):
     params = tmp_path / "p.yaml"
     params.write_text("depth_node:\n  ros__parameters:\n    disparity_range: 100\n")
-    assert main(["process", str(SAMPLE), "-o", str(tmp_path / "o"), "--params-file", str(params)]) == 1
+    assert main(["process", str(SAMPLE), "-o", str(tmp_path / "o"), "--params-file", str(params)]) == 2
     assert "disparity_range" in _error_line(capsys)
 
 
@@ -224,6 +225,199 @@ def test_info_reports_damage(tmp_path, capsys):
     shutil.copytree(SAMPLE, bag)
     mcap = next(bag.glob("*.mcap"))
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 3])
-    assert main(["info", str(bag)]) == 0
+    assert main(["info", str(bag)]) == 1
+    captured = capsys.readouterr()
+    assert "truncated" in captured.out + captured.err and "/stereo/left/image_rect" in captured.out
+    assert captured.err.strip().splitlines()[-1].startswith("error: ")
+
+
+COMPRESSED = REPO / "bags" / "synthetic_stereo_compressed"
+COMPRESSED_TOPICS = ("/stereo/left/image_rect/compressed", "/stereo/right/image_rect/compressed")
+needs_recovery = pytest.mark.skipif(not hasattr(bagio, "Damage"),
+                                    reason="needs bagio's recovering reader (Damage, verify, strict)")
+
+
+@pytest.fixture(scope="module")
+def processed_sample(tmp_path_factory) -> Path:
+    """The undamaged sample bag processed once (depth only): the reference for the runs below."""
+    out = tmp_path_factory.mktemp("reference") / "out"
+    assert main(["process", str(SAMPLE), "-o", str(out), "--params-file", str(PARAMS), "--outputs", "depth",
+                 "--quiet"]) == 0
+    return out
+
+
+def test_param_with_invalid_yaml_is_a_usage_error(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["process", str(SAMPLE), "-o", str(out), "--param", "disparity_range=[64"]) == 2
+    line = _error_line(capsys)
+    assert "--param disparity_range=[64: the value is not valid YAML" in line
+    assert not out.exists()
+
+
+def test_camera_info_given_as_image_is_refused_before_any_output(tmp_path, capsys):
+    out = tmp_path / "o"
+    code = main(["process", str(SAMPLE), "-o", str(out), "--left-image", "/stereo/left/camera_info",
+                 "--right-image", "/stereo/right/image_rect", "--left-info", "/stereo/left/camera_info",
+                 "--right-info", "/stereo/right/image_rect"])
+    assert code == 2
+    line = _error_line(capsys)
+    assert ("/stereo/left/camera_info is sensor_msgs/msg/CameraInfo, not sensor_msgs/msg/Image or "
+            "sensor_msgs/msg/CompressedImage") in line
+    assert "/stereo/right/image_rect is sensor_msgs/msg/Image, not sensor_msgs/msg/CameraInfo" in line
+    assert not out.exists()  # checked before the output bag was created
+
+
+def test_existing_output_is_a_usage_error(tmp_path, capsys):
+    (tmp_path / "o").mkdir()
+    assert main(["process", str(SAMPLE), "-o", str(tmp_path / "o"), "--quiet"]) == 2
+    assert _error_line(capsys) == f"error: {tmp_path / 'o'}: output exists already, not overwriting"
+
+
+def test_info_detects_a_compressed_rig(capsys):
+    assert main(["info", str(COMPRESSED)]) == 0
     out = capsys.readouterr().out
-    assert "damaged:" in out and "truncated" in out and "/stereo/left/image_rect" in out
+    assert "sensor_msgs/msg/CompressedImage" in out
+    assert f"left {COMPRESSED_TOPICS[0]} + /stereo/left/camera_info" in out
+    assert "ground-truth depth /stereo/left/depth_gt" in out
+    # the node's compressed transport subscribes <image>/compressed itself
+    assert ("-r left/image_rect:=/stereo/left/image_rect -r right/image_rect:=/stereo/right/image_rect "
+            in out and "-p image_transport:=compressed" in out)
+
+
+def test_compressed_sample_holds_the_sample_frames_bit_for_bit():
+    """The generator wrote the first frames of the (re-rendered, see test_synthetic) sample sequence
+    as lossless png CompressedImage: decoded, they equal the raw sample's images."""
+    compressed = list(iter_stereo_frames(COMPRESSED))
+    raw = list(iter_stereo_frames(SAMPLE))
+    assert len(compressed) == 6
+    for a, b in zip(compressed, raw[:6], strict=True):
+        assert a.stamp_ns == b.stamp_ns
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+        assert np.array_equal(a.depth, b.depth, equal_nan=True)
+
+
+def test_process_compressed_bag_gives_the_raw_bags_depth(tmp_path, capsys, processed_sample):
+    out = tmp_path / "out"
+    assert main(["process", str(COMPRESSED), "-o", str(out), "--params-file", str(PARAMS), "--outputs",
+                 "depth", "--quiet"]) == 0
+    assert "pairs processed: 6 (from 12 images)" in capsys.readouterr().out
+    depth, reference = read_images(out, "/stereo/depth"), read_images(processed_sample, "/stereo/depth")
+    assert len(depth) == 6
+    for stamp, image in depth.items():
+        assert np.array_equal(image, reference[stamp], equal_nan=True)  # png is lossless
+
+
+@pytest.mark.parametrize("codec", ["png", "jpeg"])
+def test_convert_pairs_compressed(tmp_path, codec, capsys):
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    rows, cols = np.mgrid[0:48, 0:64]
+    smooth = np.stack([rows * 4, cols * 3, (rows + cols) * 2], axis=2).astype(np.uint8)  # jpeg-friendly
+    for i in range(2):
+        for side in ("left", "right"):
+            cv2.imwrite(str(folder / f"{i:03d}_{side}.png"), np.roll(smooth, 3 * i, axis=1))
+    calib = tmp_path / "calib.yaml"
+    calib.write_text("fx: 50.0\ncx: 31.5\ncy: 23.5\nbaseline: 0.12\n")
+    out = tmp_path / "bag"
+    assert main(["convert", "pairs", str(folder), "--calib", str(calib), "-o", str(out),
+                 "--compress", codec]) == 0
+    assert "/stereo/left|right/image_rect/compressed" in capsys.readouterr().out
+    with BagReader(out) as reader:
+        types = {t.topic: t.msgtype for t in reader.topics}
+    assert types[COMPRESSED_TOPICS[0]] == types[COMPRESSED_TOPICS[1]] == "sensor_msgs/msg/CompressedImage"
+    frames = list(iter_stereo_frames(out))  # the rig is detected from the compressed topics
+    assert len(frames) == 2
+    original = cv2.cvtColor(cv2.imread(str(folder / "001_left.png")), cv2.COLOR_BGR2RGB)
+    error = np.abs(frames[1].left.astype(int) - original).mean()
+    assert error == 0 if codec == "png" else 0 < error < 3
+
+
+def test_convert_stops_at_a_requested_stop_with_the_bag_closed(tmp_path):
+    from ccnext_ros.bag_convert import convert_pairs
+    from ccnext_ros.bag_signals import StopRequest
+
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    for i in range(3):
+        for side in ("left", "right"):
+            cv2.imwrite(str(folder / f"{i:03d}_{side}.png"), np.full((8, 8, 3), i, np.uint8))
+    calib = tmp_path / "calib.yaml"
+    calib.write_text("fx: 5.0\ncx: 3.5\ncy: 3.5\nbaseline: 0.1\n")
+    stop = StopRequest()
+    stop.signum = 2  # as if SIGINT had arrived
+    assert convert_pairs(folder, calib, tmp_path / "bag", stop=stop) == 0
+    with BagReader(tmp_path / "bag") as reader:
+        assert reader.topics == [] and reader.damage is None
+
+
+def _flipped_copy(tmp_path: Path, fraction: float) -> tuple[Path, int]:
+    """A copy of the sample bag with one byte flipped at ``fraction`` of its MCAP file."""
+    bag = tmp_path / "flipped"
+    shutil.copytree(SAMPLE, bag)
+    mcap = next(bag.glob("*.mcap"))
+    data = bytearray(mcap.read_bytes())
+    offset = int(len(data) * fraction)
+    data[offset] ^= 0xFF
+    mcap.write_bytes(bytes(data))
+    return bag, offset
+
+
+@needs_recovery
+def test_process_skips_a_damaged_chunk_and_writes_every_intact_pair(tmp_path, capsys, processed_sample):
+    bag, offset = _flipped_copy(tmp_path, 0.5)
+    out = tmp_path / "out"
+    assert main(["process", str(bag), "-o", str(out), "--params-file", str(PARAMS), "--outputs", "depth",
+                 "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    warnings = [line for line in err if line.startswith("warning: skipped")]
+    assert warnings and "bytes" in warnings[0], err
+    assert err[-1].startswith(f"error: {bag}: skipped {len(warnings)} damaged piece")
+    assert not any("Traceback" in line for line in err)
+    depth, reference = read_images(out, "/stereo/depth"), read_images(processed_sample, "/stereo/depth")
+    assert 0 < len(depth) < len(reference)
+    for stamp, image in depth.items():  # what was written is what the undamaged bag gives
+        assert np.array_equal(image, reference[stamp], equal_nan=True)
+    assert f"holds the {len(depth)} intact pairs" in err[-1]
+
+
+@needs_recovery
+def test_strict_stops_at_the_first_damage(tmp_path, capsys):
+    bag, _ = _flipped_copy(tmp_path, 0.5)
+    out = tmp_path / "out"
+    assert main(["process", str(bag), "-o", str(out), "--params-file", str(PARAMS), "--outputs", "depth",
+                 "--quiet", "--strict"]) == 1
+    line = _error_line(capsys)
+    assert "pairs processed before it" in line
+    written = len(read_images(out, "/stereo/depth"))
+    assert written < 12 and f"holds the {written} pairs" in line
+
+
+@needs_recovery
+def test_info_lists_damaged_chunks_with_byte_ranges(tmp_path, capsys):
+    assert main(["info", str(SAMPLE)]) == 0
+    assert "integrity: no damage found" in capsys.readouterr().out
+    bag, offset = _flipped_copy(tmp_path, 0.5)
+    assert main(["info", str(bag)]) == 1
+    captured = capsys.readouterr()
+    assert "integrity: 1 damaged piece" in captured.out
+    line = next(line for line in captured.out.splitlines() if " at bytes " in line)
+    start, end = (int(x) for x in line.split(" at bytes ")[1].split()[0].split("-"))
+    assert start <= offset < end and "messages" in line
+    assert captured.err.strip().startswith(f"error: {bag}: skipped 1 damaged piece")
+
+
+@pytest.mark.skipif(not hasattr(bagio, "reindex_bag"), reason="needs bagio.reindex_bag")
+def test_reindex_makes_a_bag_whose_writer_died_readable(tmp_path, capsys):
+    from rosbags.rosbag2 import Reader
+
+    bag = tmp_path / "died"
+    shutil.copytree(SAMPLE, bag)
+    (bag / "metadata.yaml").unlink()
+    mcap = next(bag.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: int(mcap.stat().st_size * 0.7)])  # no summary, no footer
+    assert main(["reindex", str(bag)]) == 0
+    assert capsys.readouterr().out.strip()  # the one-line summary
+    with Reader(bag) as reader:
+        assert 0 < reader.message_count < 100
+    assert main(["reindex", str(tmp_path / "none")]) in (1, 2)
+    _error_line(capsys)
