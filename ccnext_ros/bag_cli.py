@@ -208,7 +208,8 @@ def _with_rclpy(run) -> int:
 
 
 def cmd_play(args: argparse.Namespace) -> int:
-    from .bag_play import PlayOptions, parse_remap, play
+    from .bag_play import PlayOptions, check_topics, parse_remap, play
+    from .bag_process import TopicError
 
     try:
         remaps = tuple(parse_remap(r) for r in args.remap)
@@ -219,7 +220,11 @@ def cmd_play(args: argparse.Namespace) -> int:
                           clock=args.clock, start_offset_s=args.start_offset,
                           wait_for_subscribers_s=args.wait_for_subscribers, delay_s=args.delay,
                           strict=args.strict)
-    BagReader(args.bag).close()  # fail on a bad bag before starting ROS
+    with BagReader(args.bag) as reader:  # fail on a bad bag or topic before starting ROS
+        try:
+            check_topics(reader, options)
+        except TopicError as err:
+            raise UsageError(str(err)) from err
 
     def run() -> int:
         result = play(args.bag, options, stop=args.stop)

@@ -20,9 +20,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ccnext_core.bagio import BagReader
-from ccnext_core.errors import BagError
 
-from .bag_process import message_class, report_damage
+from .bag_process import TopicError, message_class, report_damage
 from .bag_signals import StopRequest
 
 PUBLISH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -61,29 +60,34 @@ def parse_remap(text: str) -> tuple[str, str]:
     return source, target
 
 
+def check_topics(reader: BagReader, options: PlayOptions) -> None:
+    """Raise ``TopicError`` when a topic of ``--topics`` or a remapped one is not in the bag."""
+    missing = [t for t in options.topics if reader.topic_type(t) is None]
+    if missing:
+        raise TopicError(f"{reader.path}: topic {', '.join(missing)} not in the bag; bag topics: "
+                         f"{', '.join(t.topic for t in reader.topics)}")
+    unknown = [source for source, _ in options.remaps if reader.topic_type(source) is None]
+    if unknown:
+        raise TopicError(f"{reader.path}: remapped topic {', '.join(unknown)} not in the bag")
+
+
 def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | None = None,
          stop: StopRequest | None = None) -> PlayResult:
     """Publish the bag (once, or with ``loop`` until ``stop`` is requested or rclpy shuts down).
 
     Needs an initialised rclpy ``context`` (default: the global one). Raises BagError for a
-    missing bag / topic. Damaged pieces are skipped with a ``warning:`` line each (the first
-    time round) and listed in the result; with ``options.strict`` the first one raises BagError.
+    missing bag, ``TopicError`` for a missing topic. Damaged pieces are skipped with a
+    ``warning:`` line each (the first time round) and listed in the result; with
+    ``options.strict`` the first one raises BagError.
     A requested ``stop`` ends the play at the next message.
     """
     if not options.rate > 0:
         raise ValueError(f"--rate must be > 0, got {options.rate}")
     stop = stop or StopRequest()
     with (BagReader(bag_path, strict=True) if options.strict else BagReader(bag_path)) as reader:
-        if options.topics:
-            missing = [t for t in options.topics if reader.topic_type(t) is None]
-            if missing:
-                raise BagError(f"{bag_path}: topic {', '.join(missing)} not in the bag; bag topics: "
-                               f"{', '.join(t.topic for t in reader.topics)}")
+        check_topics(reader, options)
         infos = [t for t in reader.topics if not options.topics or t.topic in options.topics]
         remap = dict(options.remaps)
-        unknown = [source for source in remap if reader.topic_type(source) is None]
-        if unknown:
-            raise BagError(f"{bag_path}: remapped topic {', '.join(unknown)} not in the bag")
         node = Node("ccnext_bag_player", context=context, start_parameter_services=False)
         try:
             publishers = {t.topic: node.create_publisher(message_class(t.msgtype),

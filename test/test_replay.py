@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ccnext_core import bagio
 from ccnext_core.bagio import BagReader, read_images
 from ccnext_core.metrics import depth_metrics
 from ccnext_ros.bag_process import process_bag
@@ -114,7 +115,7 @@ def test_play_node_record_matches_ground_truth_and_offline_process(tmp_path, ros
         time.sleep(2.0)  # the last pair's depth
         assert node.poll() is None
     finally:
-        assert _stop(recorder) == 0, (tmp_path / "record.log").read_text()
+        assert _stop(recorder) == 130, (tmp_path / "record.log").read_text()
         _stop(node)
 
     # an interrupted record leaves a complete bag
@@ -152,12 +153,12 @@ def test_fast_playback_drops_pairs_and_memory_stays_flat(tmp_path, ros_context):
             samples.append((time.monotonic() - start, _rss_mb(node.pid)))
             time.sleep(0.25)
         assert node.poll() is None, "depth_node died under fast playback"
-        assert _stop(play) == 0
+        assert _stop(play) == 130
         time.sleep(1.5)  # one more status line
     finally:
         if play is not None:
             _stop(play)
-        assert _stop(recorder) == 0
+        assert _stop(recorder) == 130
         _stop(node)
 
     early = np.median([rss for t, rss in samples if 2.0 <= t < 4.0])
@@ -189,7 +190,7 @@ def test_play_remap_and_clock_are_recorded_bit_for_bit(tmp_path, ros_context):
         assert play.returncode == 0, play.stderr
         time.sleep(1.0)
     finally:
-        assert _stop(recorder) == 0, (tmp_path / "record.log").read_text()
+        assert _stop(recorder) == 130, (tmp_path / "record.log").read_text()
     with BagReader(SAMPLE) as reader:
         original = [m.data for m in reader.messages(["/stereo/left/camera_info"])]
         start, end = reader.start_ns, reader.end_ns
@@ -213,7 +214,7 @@ def test_play_errors_are_one_line(tmp_path):
                        (["--remap", "nonsense"], "remap must look like FROM:=TO")):
         result = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE), *args],
                                 cwd=REPO, capture_output=True, text=True, timeout=60)
-        assert result.returncode == 1
+        assert result.returncode == 2
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and text in lines[0]
 
@@ -228,5 +229,67 @@ def test_record_duration_without_publishers_leaves_an_empty_valid_bag(tmp_path):
         assert reader.topics == [] and reader.damage is None
     again = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "record", "-o", str(out), "/nobody"],
                            cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert again.returncode == 1
+    assert again.returncode == 2
     assert again.stderr.strip() == f"error: {out}: output exists already, not overwriting"
+
+
+COMPRESSED = REPO / "bags" / "synthetic_stereo_compressed"
+
+
+def test_compressed_images_pass_through_play_and_record_a_relative_topic(tmp_path):
+    """play publishes CompressedImage as CompressedImage; record resolves a relative name against /."""
+    recorded = tmp_path / "copy"
+    topic = "/stereo/left/image_rect/compressed"
+    recorder = _start(tmp_path, "record", "-m", "ccnext_ros.bag_cli", "record", "-o", str(recorded),
+                      topic.lstrip("/"))
+    try:
+        play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(COMPRESSED), "--rate",
+                               "2", "--topics", topic, "--wait-for-subscribers", "30", "--delay", "1"],
+                              cwd=REPO, capture_output=True, text=True, timeout=120, env=_env())
+        assert play.returncode == 0, play.stderr
+        assert "published 6 messages" in play.stderr
+        time.sleep(1.0)
+    finally:
+        assert _stop(recorder) == 130, (tmp_path / "record.log").read_text()
+    log = (tmp_path / "record.log").read_text()
+    assert f"note: relative topic {topic.lstrip('/')} resolves to {topic}" in log
+    with BagReader(COMPRESSED) as reader:
+        original = [m.data for m in reader.messages([topic])]
+    with BagReader(recorded) as reader:
+        assert reader.topic_type(topic) == "sensor_msgs/msg/CompressedImage"
+        copied = [m.data for m in reader.messages([topic])]
+    assert len(copied) == len(original) == 6, log
+    assert all(c[:len(o)] == o and 0 <= len(c) - len(o) < 4 for c, o in zip(copied, original, strict=True))
+
+
+@pytest.mark.skipif(not hasattr(bagio, "reindex_bag"), reason="needs bagio.reindex_bag")
+def test_killed_recorder_loses_at_most_a_chunk_interval_and_reindex_restores_the_bag(tmp_path):
+    from rosbags.rosbag2 import Reader
+
+    recorded = tmp_path / "killed"
+    topic = "/stereo/left/camera_info"
+    recorder = _start(tmp_path, "record", "-m", "ccnext_ros.bag_cli", "record", "-o", str(recorded), topic,
+                      "--chunk-interval", "0.5")
+    play = _start(tmp_path, "play", "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE), "--loop", "--topics",
+                  topic, "--wait-for-subscribers", "30")
+    try:
+        deadline = time.monotonic() + 60
+        while "recording " + topic not in (tmp_path / "record.log").read_text():
+            assert time.monotonic() < deadline and recorder.poll() is None, "recorder did not start"
+            time.sleep(0.1)
+        time.sleep(3.0)  # 10 messages/s
+        recorder.kill()
+        killed_ns = time.time_ns()
+        recorder.wait()
+    finally:
+        _stop(play)
+        _stop(recorder)
+    assert not (recorded / "metadata.yaml").exists()  # the writer died before closing
+    result = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "reindex", str(recorded)],
+                            cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    with Reader(recorded) as reader:  # rosbags' indexed reader opens it again
+        times = [timestamp for _, timestamp, _ in reader.messages()]
+    assert len(times) >= 10
+    # everything received up to one chunk interval (+ a message gap and scheduling slack) was on disk
+    assert (killed_ns - max(times)) / 1e9 < 0.5 + 0.1 + 0.4, (killed_ns - max(times)) / 1e9
