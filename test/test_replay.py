@@ -59,7 +59,8 @@ def _node_and_recorder(tmp_path: Path, out: Path, *node_args: str):
     return node, recorder
 
 
-def _wait_for_graph(ros_context, node: subprocess.Popen, timeout: float = 60.0) -> None:
+def _wait_for_graph(ros_context, node: subprocess.Popen, timeout: float = 60.0,
+                    input_topic: str = INPUTS[0]) -> None:
     """Until depth_node subscribes its inputs and the recorder subscribes /stereo/depth."""
     import rclpy
 
@@ -68,7 +69,7 @@ def _wait_for_graph(ros_context, node: subprocess.Popen, timeout: float = 60.0) 
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             assert node.poll() is None, "depth_node exited early"
-            if probe.count_subscribers(INPUTS[0]) and probe.count_subscribers("/stereo/depth"):
+            if probe.count_subscribers(input_topic) and probe.count_subscribers("/stereo/depth"):
                 # Seeing the recorder's subscription in the graph does not mean depth_node's
                 # publisher has matched it yet (the node computes nothing without subscribers).
                 time.sleep(1.0)
@@ -293,3 +294,34 @@ def test_killed_recorder_loses_at_most_a_chunk_interval_and_reindex_restores_the
     assert len(times) >= 10
     # everything received up to one chunk interval (+ a message gap and scheduling slack) was on disk
     assert (killed_ns - max(times)) / 1e9 < 0.5 + 0.1 + 0.4, (killed_ns - max(times)) / 1e9
+
+
+def test_compressed_bag_play_node_record_matches_offline_process(tmp_path, ros_context):
+    """play publishes CompressedImage, depth_node reads it with image_transport compressed."""
+    recorded = tmp_path / "recorded"
+    images = ["/stereo/left/image_rect/compressed", "/stereo/right/image_rect/compressed"]
+    node, recorder = _node_and_recorder(tmp_path, recorded, "-p", "image_qos_reliability:=reliable",
+                                        "-p", "image_transport:=compressed")
+    try:
+        _wait_for_graph(ros_context, node, input_topic=images[0])
+        play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(COMPRESSED),
+                               "--rate", "0.5", "--topics", *images, *INPUTS[2:], "--wait-for-subscribers",
+                               "10", "--delay", "1"],
+                              cwd=REPO, capture_output=True, text=True, timeout=120, env=_env())
+        (tmp_path / "play.log").write_text(play.stderr)
+        assert play.returncode == 0, play.stderr
+        assert "published 24 messages" in play.stderr
+        time.sleep(2.0)  # the last pair's depth
+        assert node.poll() is None
+    finally:
+        assert _stop(recorder) == 130, (tmp_path / "record.log").read_text()
+        _stop(node)
+    live = read_images(recorded, "/stereo/depth")
+    assert len(live) >= 5, (tmp_path / "node.log").read_text()[-3000:]
+    offline = tmp_path / "offline"
+    summary = process_bag(COMPRESSED, offline, load_params_file(PARAMS),
+                          outputs=OutputSelection(True, False, False), progress=False)
+    assert summary.pairs == 6
+    processed = read_images(offline, "/stereo/depth")
+    for stamp, depth in live.items():
+        assert np.allclose(depth, processed[stamp], rtol=0, atol=1e-6, equal_nan=True)
