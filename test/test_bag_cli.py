@@ -421,3 +421,19 @@ def test_reindex_makes_a_bag_whose_writer_died_readable(tmp_path, capsys):
         assert 0 < reader.message_count < 100
     assert main(["reindex", str(tmp_path / "none")]) in (1, 2)
     _error_line(capsys)
+
+
+@needs_recovery
+@pytest.mark.parametrize("command", ["info", "process", "play"])
+def test_unreadable_bags_are_one_error_line(tmp_path, command):
+    magic_only = tmp_path / "magic.mcap"
+    magic_only.write_bytes(b"\x89MCAP0\r\n")
+    not_sqlite = tmp_path / "bad.db3"
+    not_sqlite.write_bytes(bytes(range(256)) * 8)
+    for bag in (magic_only, not_sqlite):
+        extra = ["-o", str(tmp_path / f"out_{bag.stem}")] if command == "process" else []
+        result = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", command, str(bag), *extra],
+                                capture_output=True, text=True, cwd=REPO, timeout=60)
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 1 and lines[-1].startswith("error: "), result.stderr
+        assert "Traceback" not in result.stderr

@@ -80,6 +80,19 @@ def _wait_for_graph(ros_context, node: subprocess.Popen, timeout: float = 60.0,
         probe.destroy_node()
 
 
+def _play_into_node(tmp_path: Path, node: subprocess.Popen, bag: Path, topics: list[str],
+                    messages: int) -> None:
+    # half speed: the 2 shared CPU cores must keep up with every pair for the accuracy check
+    play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(bag), "--rate", "0.5",
+                           "--topics", *topics, "--wait-for-subscribers", "10", "--delay", "1"],
+                          cwd=REPO, capture_output=True, text=True, timeout=120, env=_env())
+    (tmp_path / "play.log").write_text(play.stderr)
+    assert play.returncode == 0, play.stderr
+    assert f"published {messages} messages" in play.stderr
+    time.sleep(2.0)  # the last pair's depth
+    assert node.poll() is None
+
+
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -104,17 +117,7 @@ def test_play_node_record_matches_ground_truth_and_offline_process(tmp_path, ros
     node, recorder = _node_and_recorder(tmp_path, recorded, "-p", "image_qos_reliability:=reliable")
     try:
         _wait_for_graph(ros_context, node)
-        # half speed: the 2 shared CPU cores must keep up with every pair for the accuracy check
-        play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE),
-                               "--rate", "0.5", "--topics", *INPUTS, "--wait-for-subscribers", "10",
-                               "--delay", "1"],
-                              cwd=REPO, capture_output=True, text=True, timeout=120,
-                              env=_env())
-        (tmp_path / "play.log").write_text(play.stderr)
-        assert play.returncode == 0, play.stderr
-        assert "published 80 messages" in play.stderr
-        time.sleep(2.0)  # the last pair's depth
-        assert node.poll() is None
+        _play_into_node(tmp_path, node, SAMPLE, INPUTS, 80)
     finally:
         assert _stop(recorder) == 130, (tmp_path / "record.log").read_text()
         _stop(node)
@@ -304,15 +307,7 @@ def test_compressed_bag_play_node_record_matches_offline_process(tmp_path, ros_c
                                         "-p", "image_transport:=compressed")
     try:
         _wait_for_graph(ros_context, node, input_topic=images[0])
-        play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(COMPRESSED),
-                               "--rate", "0.5", "--topics", *images, *INPUTS[2:], "--wait-for-subscribers",
-                               "10", "--delay", "1"],
-                              cwd=REPO, capture_output=True, text=True, timeout=120, env=_env())
-        (tmp_path / "play.log").write_text(play.stderr)
-        assert play.returncode == 0, play.stderr
-        assert "published 24 messages" in play.stderr
-        time.sleep(2.0)  # the last pair's depth
-        assert node.poll() is None
+        _play_into_node(tmp_path, node, COMPRESSED, images + INPUTS[2:], 24)
     finally:
         assert _stop(recorder) == 130, (tmp_path / "record.log").read_text()
         _stop(node)
