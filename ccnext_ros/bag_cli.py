@@ -57,7 +57,7 @@ def _positive(value: float | None, option: str) -> None:
 
 def _report_skipped(skipped: list, bag: str, kept: str) -> int:
     """The closing error line of a run that skipped damaged pieces (each was warned about)."""
-    return _error(f"{bag}: skipped {len(skipped)} damaged piece{'s' * (len(skipped) != 1)} (warnings "
+    return _error(f"{bag}: skipped {len(skipped)} damaged piece{'s' * (len(skipped) != 1)} (listed "
                   f"above); {kept}")
 
 
@@ -70,7 +70,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(f"duration:  {duration:.3f} s (log time {reader.start_ns} .. {reader.end_ns} ns)")
         if reader.damage:
             print(f"damaged:   {reader.damage} (everything before it is readable)")
-        damaged, unchecked = _verify(reader)
+        damaged = _verify(reader)
         width = max((len(t.topic) for t in topics), default=5)
         print("topics:")
         for t in topics:
@@ -103,11 +103,11 @@ def _node_remaps(rig: StereoTopics) -> str:
     return remaps + (" -p image_transport:=compressed" if compressed else "")
 
 
-def _verify(reader: BagReader) -> tuple[list, list]:
-    """Print the bag's integrity check (``BagReader.verify``); returns (damaged, CRC-unchecked) pieces."""
+def _verify(reader: BagReader) -> list:
+    """Print the bag's integrity check (``BagReader.verify``); returns the damaged pieces."""
     verify = getattr(reader, "verify", None)
     if verify is None:  # a reader without CRC checking (before bagio's integrity support)
-        return [], []
+        return []
     found = verify()
     unchecked = [d for d in found if getattr(d, "status", "") == "unchecked"]
     damaged = [d for d in found if d not in unchecked]
@@ -119,7 +119,7 @@ def _verify(reader: BagReader) -> tuple[list, list]:
         print("integrity: no damage found" + (" (some chunks CRC unchecked)" if unchecked else ""))
     for damage in unchecked:
         print(f"  CRC unchecked: {damage.describe()}")
-    return damaged, unchecked
+    return damaged
 
 
 def _param_value(item: str) -> tuple[str, object]:
