@@ -68,8 +68,6 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(f"bag:       {args.bag}")
         print(f"messages:  {reader.message_count}")
         print(f"duration:  {duration:.3f} s (log time {reader.start_ns} .. {reader.end_ns} ns)")
-        if reader.damage:
-            print(f"damaged:   {reader.damage} (everything before it is readable)")
         damaged = _verify(reader)
         width = max((len(t.topic) for t in topics), default=5)
         print("topics:")
@@ -86,8 +84,6 @@ def cmd_info(args: argparse.Namespace) -> int:
             print(f"  depth_node remaps: --ros-args {_node_remaps(rig)}")
     if damaged:
         return _report_skipped(damaged, args.bag, "the other pieces are readable")
-    if reader.damage:
-        return _error(f"{args.bag} is damaged: {reader.damage}")
     return 0
 
 
@@ -104,21 +100,17 @@ def _node_remaps(rig: StereoTopics) -> str:
 
 
 def _verify(reader: BagReader) -> list:
-    """Print the bag's integrity check (``BagReader.verify``); returns the damaged pieces."""
-    verify = getattr(reader, "verify", None)
-    if verify is None:  # a reader without CRC checking (before bagio's integrity support)
-        return []
-    found = verify()
-    unchecked = [d for d in found if getattr(d, "status", "") == "unchecked"]
-    damaged = [d for d in found if d not in unchecked]
-    if damaged:
-        print(f"integrity: {len(damaged)} damaged piece{'s' * (len(damaged) != 1)}")
-        for damage in damaged:
-            print(f"  {damage.describe()}")
-    else:
-        print("integrity: no damage found" + (" (some chunks CRC unchecked)" if unchecked else ""))
+    """Print the bag's integrity check (``BagReader.verify``): a ``damaged:`` line per damaged piece,
+    an ``unchecked:`` line per chunk written without a CRC; returns the damaged pieces."""
+    found = reader.verify()
+    unchecked = [d for d in found if d.status == "unchecked"]
+    damaged = [d for d in found if d.status != "unchecked"]
+    for damage in damaged:
+        print(f"damaged:   {damage.path.name}: {damage.describe()}")
     for damage in unchecked:
-        print(f"  CRC unchecked: {damage.describe()}")
+        print(f"unchecked: {damage.path.name}: {damage.describe()} (CRC unchecked)")
+    if not damaged:
+        print("integrity: no damage found" + (f", {len(unchecked)} chunks without CRC" if unchecked else ""))
     return damaged
 
 

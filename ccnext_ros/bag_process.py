@@ -214,8 +214,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
 def report_damage(reader: BagReader, reported: list) -> None:
     """Print ``warning: <Damage.describe()>`` for each piece the reader skipped since the last call
     (``reader.damage_found`` grows while ``messages`` iterates) and append it to ``reported``."""
-    found = getattr(reader, "damage_found", ())  # absent before bagio's recovering reader
-    for damage in found[len(reported):]:
+    for damage in reader.damage_found[len(reported):]:
         print(f"warning: {damage.describe()}", file=sys.stderr, flush=True)
         reported.append(damage)
 

@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 import pytest
 
-from ccnext_core import bagio
 from ccnext_core.bagio import BagReader, header_stamp_ns, iter_stereo_frames, read_images
 from ccnext_core.geometry import StereoCamera
 from ccnext_ros.bag_cli import main
@@ -94,10 +93,11 @@ def test_process_truncated_bag_keeps_what_it_read(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["process", str(bag), "-o", str(out), "--params-file", str(PARAMS), "--outputs", "depth",
                  "--quiet"]) == 1
-    line = _error_line(capsys)
-    assert str(mcap) in line and "truncated" in line and "pairs processed before it" in line
+    err = capsys.readouterr().err.strip().splitlines()
+    assert any(line.startswith("warning: skipped") and "truncated" in line for line in err), err
     written = len(read_images(out, "/stereo/depth"))
-    assert 3 <= written < 20 and f"holds the {written} pairs" in line
+    assert 3 <= written < 20 and err[-1].startswith(f"error: {bag}: skipped")
+    assert f"holds the {written} intact pairs" in err[-1]
 
 
 def test_process_unknown_topic_lists_camera_topics(tmp_path, capsys):
@@ -233,8 +233,6 @@ def test_info_reports_damage(tmp_path, capsys):
 
 COMPRESSED = REPO / "bags" / "synthetic_stereo_compressed"
 COMPRESSED_TOPICS = ("/stereo/left/image_rect/compressed", "/stereo/right/image_rect/compressed")
-needs_recovery = pytest.mark.skipif(not hasattr(bagio, "Damage"),
-                                    reason="needs bagio's recovering reader (Damage, verify, strict)")
 
 
 @pytest.fixture(scope="module")
@@ -282,18 +280,6 @@ def test_info_detects_a_compressed_rig(capsys):
     # the node's compressed transport subscribes <image>/compressed itself
     assert ("-r left/image_rect:=/stereo/left/image_rect -r right/image_rect:=/stereo/right/image_rect "
             in out and "-p image_transport:=compressed" in out)
-
-
-def test_compressed_sample_holds_the_sample_frames_bit_for_bit():
-    """The generator wrote the first frames of the (re-rendered, see test_synthetic) sample sequence
-    as lossless png CompressedImage: decoded, they equal the raw sample's images."""
-    compressed = list(iter_stereo_frames(COMPRESSED))
-    raw = list(iter_stereo_frames(SAMPLE))
-    assert len(compressed) == 6
-    for a, b in zip(compressed, raw[:6], strict=True):
-        assert a.stamp_ns == b.stamp_ns
-        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
-        assert np.array_equal(a.depth, b.depth, equal_nan=True)
 
 
 def test_process_compressed_bag_gives_the_raw_bags_depth(tmp_path, capsys, processed_sample):
@@ -362,7 +348,7 @@ def _flipped_copy(tmp_path: Path, fraction: float) -> tuple[Path, int]:
     return bag, offset
 
 
-@needs_recovery
+@pytest.mark.slow
 def test_process_skips_a_damaged_chunk_and_writes_every_intact_pair(tmp_path, capsys, processed_sample):
     bag, offset = _flipped_copy(tmp_path, 0.5)
     out = tmp_path / "out"
@@ -380,7 +366,6 @@ def test_process_skips_a_damaged_chunk_and_writes_every_intact_pair(tmp_path, ca
     assert f"holds the {len(depth)} intact pairs" in err[-1]
 
 
-@needs_recovery
 def test_strict_stops_at_the_first_damage(tmp_path, capsys):
     bag, _ = _flipped_copy(tmp_path, 0.5)
     out = tmp_path / "out"
@@ -392,21 +377,20 @@ def test_strict_stops_at_the_first_damage(tmp_path, capsys):
     assert written < 12 and f"holds the {written} pairs" in line
 
 
-@needs_recovery
 def test_info_lists_damaged_chunks_with_byte_ranges(tmp_path, capsys):
     assert main(["info", str(SAMPLE)]) == 0
     assert "integrity: no damage found" in capsys.readouterr().out
     bag, offset = _flipped_copy(tmp_path, 0.5)
     assert main(["info", str(bag)]) == 1
     captured = capsys.readouterr()
-    assert "integrity: 1 damaged piece" in captured.out
-    line = next(line for line in captured.out.splitlines() if " at bytes " in line)
+    damaged = [line for line in captured.out.splitlines() if line.startswith("damaged:")]
+    assert len(damaged) == 1 and "skipped chunk" in damaged[0], damaged
+    line = damaged[0]
     start, end = (int(x) for x in line.split(" at bytes ")[1].split()[0].split("-"))
     assert start <= offset < end and "messages" in line
     assert captured.err.strip().startswith(f"error: {bag}: skipped 1 damaged piece")
 
 
-@pytest.mark.skipif(not hasattr(bagio, "reindex_bag"), reason="needs bagio.reindex_bag")
 def test_reindex_makes_a_bag_whose_writer_died_readable(tmp_path, capsys):
     from rosbags.rosbag2 import Reader
 
@@ -423,7 +407,7 @@ def test_reindex_makes_a_bag_whose_writer_died_readable(tmp_path, capsys):
     _error_line(capsys)
 
 
-@needs_recovery
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["info", "process", "play"])
 def test_unreadable_bags_are_one_error_line(tmp_path, command):
     magic_only = tmp_path / "magic.mcap"

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccnext_core import bagio
 from ccnext_core.bagio import BagReader, read_images
 from ccnext_core.metrics import depth_metrics
 from ccnext_ros.bag_process import process_bag
@@ -266,7 +265,6 @@ def test_compressed_images_pass_through_play_and_record_a_relative_topic(tmp_pat
     assert all(c[:len(o)] == o and 0 <= len(c) - len(o) < 4 for c, o in zip(copied, original, strict=True))
 
 
-@pytest.mark.skipif(not hasattr(bagio, "reindex_bag"), reason="needs bagio.reindex_bag")
 def test_killed_recorder_loses_at_most_a_chunk_interval_and_reindex_restores_the_bag(tmp_path):
     from rosbags.rosbag2 import Reader
 
