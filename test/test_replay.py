@@ -5,6 +5,7 @@ DDS stays on this machine (conftest.py's environment is inherited by every subpr
 
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -293,6 +294,8 @@ def test_killed_recorder_loses_at_most_a_chunk_interval_and_reindex_restores_the
     with Reader(recorded) as reader:  # rosbags' indexed reader opens it again
         times = [timestamp for _, timestamp, _ in reader.messages()]
     assert len(times) >= 10
+    print(f"killed recorder: {len(times)} messages recovered, the last received "
+          f"{(killed_ns - max(times)) / 1e9:.3f} s before the kill")
     # everything received up to one chunk interval (+ a message gap and scheduling slack) was on disk
     assert (killed_ns - max(times)) / 1e9 < 0.5 + 0.1 + 0.4, (killed_ns - max(times)) / 1e9
 
@@ -318,3 +321,25 @@ def test_compressed_bag_play_node_record_matches_offline_process(tmp_path, ros_c
     processed = read_images(offline, "/stereo/depth")
     for stamp, depth in live.items():
         assert np.allclose(depth, processed[stamp], rtol=0, atol=1e-6, equal_nan=True)
+
+
+@pytest.mark.parametrize("strict", [False, True])
+def test_play_skips_a_damaged_chunk_with_a_warning(tmp_path, strict):
+    bag = tmp_path / "flipped"
+    shutil.copytree(SAMPLE, bag)
+    mcap = next(bag.glob("*.mcap"))
+    data = bytearray(mcap.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # inside the chunk of one frame
+    mcap.write_bytes(bytes(data))
+    result = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "play", str(bag), "--rate", "10",
+                             "--topics", "/stereo/left/camera_info", *(["--strict"] if strict else [])],
+                            cwd=REPO, capture_output=True, text=True, timeout=60, env=_env())
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: "), result.stderr
+    if strict:
+        assert "strict: stopping at the first damage" in lines[-1]
+    else:
+        assert sum(line.startswith("warning: skipped chunk at bytes") for line in lines) == 1, lines
+        assert "published 19 messages" in result.stderr  # every message of the 19 intact frames
+        assert lines[-1].startswith(f"error: {bag}: skipped 1 damaged piece")
