@@ -71,11 +71,16 @@ def record(out: str | Path, topics: list[str], options: RecordOptions,
             return on_message
 
         start = time.monotonic()
-        next_discovery = 0.0
+        next_discovery, next_flush = 0.0, start + options.chunk_interval_s
         while not stop.requested and not done["max_messages"] and rclpy.ok(context=context):
             now = time.monotonic()
             if options.duration_s and now - start >= options.duration_s:
                 break
+            if now >= next_flush:
+                # the writer flushes with a message an interval after the last flush; this covers
+                # a stream that paused or stopped, whose last messages would otherwise wait
+                writer.flush()
+                next_flush = now + options.chunk_interval_s
             if len(subscriptions) < len(topics) and now >= next_discovery:
                 next_discovery = now + _DISCOVERY_PERIOD_S
                 known = dict(node.get_topic_names_and_types())

@@ -266,21 +266,27 @@ def test_compressed_images_pass_through_play_and_record_a_relative_topic(tmp_pat
     assert all(c[:len(o)] == o and 0 <= len(c) - len(o) < 4 for c, o in zip(copied, original, strict=True))
 
 
-def test_killed_recorder_loses_at_most_a_chunk_interval_and_reindex_restores_the_bag(tmp_path):
+@pytest.mark.parametrize("stream_ended", [False, True])
+def test_killed_recorder_loses_at_most_a_chunk_interval_and_reindex_restores_the_bag(tmp_path, stream_ended):
+    """SIGKILL while messages arrive (10/s), or a second after the last one (nothing may be lost)."""
     from rosbags.rosbag2 import Reader
 
     recorded = tmp_path / "killed"
     topic = "/stereo/left/camera_info"
     recorder = _start(tmp_path, "record", "-m", "ccnext_ros.bag_cli", "record", "-o", str(recorded), topic,
                       "--chunk-interval", "0.5")
-    play = _start(tmp_path, "play", "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE), "--loop", "--topics",
-                  topic, "--wait-for-subscribers", "30")
+    play = _start(tmp_path, "play", "-m", "ccnext_ros.bag_cli", "play", str(SAMPLE), "--topics", topic,
+                  "--wait-for-subscribers", "30", *([] if stream_ended else ["--loop"]))
     try:
         deadline = time.monotonic() + 60
         while "recording " + topic not in (tmp_path / "record.log").read_text():
             assert time.monotonic() < deadline and recorder.poll() is None, "recorder did not start"
             time.sleep(0.1)
-        time.sleep(3.0)  # 10 messages/s
+        if stream_ended:
+            assert play.wait(60) == 0
+            time.sleep(1.0)  # two chunk intervals without a message
+        else:
+            time.sleep(3.0)
         recorder.kill()
         killed_ns = time.time_ns()
         recorder.wait()
@@ -293,11 +299,14 @@ def test_killed_recorder_loses_at_most_a_chunk_interval_and_reindex_restores_the
     assert result.returncode == 0, result.stderr
     with Reader(recorded) as reader:  # rosbags' indexed reader opens it again
         times = [timestamp for _, timestamp, _ in reader.messages()]
-    assert len(times) >= 10
     print(f"killed recorder: {len(times)} messages recovered, the last received "
           f"{(killed_ns - max(times)) / 1e9:.3f} s before the kill")
-    # everything received up to one chunk interval (+ a message gap and scheduling slack) was on disk
-    assert (killed_ns - max(times)) / 1e9 < 0.5 + 0.1 + 0.4, (killed_ns - max(times)) / 1e9
+    if stream_ended:
+        assert len(times) == 20  # reliable player -> reliable recorder: the whole bag, all on disk
+    else:
+        assert len(times) >= 10
+        # everything received up to one chunk interval (+ a message gap and scheduling slack) was on disk
+        assert (killed_ns - max(times)) / 1e9 < 0.5 + 0.1 + 0.4, (killed_ns - max(times)) / 1e9
 
 
 def test_compressed_bag_play_node_record_matches_offline_process(tmp_path, ros_context):
