@@ -110,7 +110,8 @@ def _verify(reader: BagReader) -> list:
     for damage in unchecked:
         print(f"unchecked: {damage.path.name}: {damage.describe()} (CRC unchecked)")
     if not damaged:
-        print("integrity: no damage found" + (f", {len(unchecked)} chunks without CRC" if unchecked else ""))
+        n = len(unchecked)
+        print("integrity: no damage found" + (f", {n} chunk{'s' * (n != 1)} without CRC" if n else ""))
     return damaged
 
 

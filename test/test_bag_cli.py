@@ -421,3 +421,19 @@ def test_unreadable_bags_are_one_error_line(tmp_path, command):
         lines = result.stderr.strip().splitlines()
         assert result.returncode == 1 and lines[-1].startswith("error: "), result.stderr
         assert "Traceback" not in result.stderr
+
+
+def test_info_lists_chunks_without_crc_as_unchecked(tmp_path, capsys):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from ccnext_core.bagio import TYPESTORE, serialize
+
+    bag = tmp_path / "rosbags_written"  # rosbags' writer leaves every chunk CRC 0
+    with Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=TYPESTORE)
+        writer.write(connection, 1, serialize(TYPESTORE.types["std_msgs/msg/String"](data="hi")))
+    assert main(["info", str(bag)]) == 0
+    out = capsys.readouterr().out
+    unchecked = [line for line in out.splitlines() if line.startswith("unchecked:")]
+    assert len(unchecked) == 1 and unchecked[0].endswith("(CRC unchecked)") and " at bytes " in unchecked[0]
+    assert "integrity: no damage found, 1 chunk without CRC" in out
