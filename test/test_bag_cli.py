@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ccnext_core.bagio import BagReader, header_stamp_ns, iter_stereo_frames, read_images
+from ccnext_core.bagio import BagReader, header_stamp_ns, iter_stereo_frames, read_images, stereo_rigs
 from ccnext_core.geometry import StereoCamera
 from ccnext_ros.bag_cli import main
 
@@ -437,3 +437,24 @@ def test_info_lists_chunks_without_crc_as_unchecked(tmp_path, capsys):
     unchecked = [line for line in out.splitlines() if line.startswith("unchecked:")]
     assert len(unchecked) == 1 and unchecked[0].endswith("(CRC unchecked)") and " at bytes " in unchecked[0]
     assert "integrity: no damage found, 1 chunk without CRC" in out
+
+
+def test_convert_kitti_compressed_keeps_grey_images_raw(tmp_path, capsys):
+    _fake_kitti_drive(tmp_path / "kitti", EMBEDDED_CALIB, None, frames=2)
+    calib = tmp_path / "kitti" / "2011_09_26" / "calib_cam_to_cam.txt"
+    calib.write_text(EMBEDDED_CALIB.replace("_02", "_00").replace("_03", "_01") + EMBEDDED_CALIB)
+    out = tmp_path / "bag"
+    assert main(["convert", "kitti", "--kitti-dir", str(tmp_path / "kitti"), "--date", "2011_09_26",
+                 "--drive", "0001", "-o", str(out), "--gray", "--compress", "png"]) == 0
+    with BagReader(out) as reader:
+        types = {t.topic: t.msgtype for t in reader.topics}
+        rig = stereo_rigs(reader)[0]
+    assert types["/kitti/camera_color_left/image_raw/compressed"] == "sensor_msgs/msg/CompressedImage"
+    assert types["/kitti/camera_gray_left/image_raw"] == "sensor_msgs/msg/Image"
+    assert rig.left_image == "/kitti/camera_color_left/image_raw/compressed"
+    assert rig.left_info == "/kitti/camera_color_left/camera_info"
+    frames = list(iter_stereo_frames(out, rig.left_image, rig.right_image, rig.left_info, rig.right_info,
+                                     approximate=True, slop_s=0.005))
+    source = tmp_path / "kitti" / "2011_09_26" / "2011_09_26_drive_0001_sync" / "image_02" / "data"
+    original = cv2.cvtColor(cv2.imread(str(source / "0000000001.png")), cv2.COLOR_BGR2RGB)
+    assert len(frames) == 2 and np.array_equal(frames[1].left, original)
