@@ -1,8 +1,12 @@
 """depth_node: rectified stereo images in, metric depth, disparity and a point cloud out.
 
-Subscribes left/image_rect, right/image_rect, left/camera_info, right/camera_info (remappable;
-sensor-data QoS by default) and publishes depth, depth/camera_info, disparity and points2
-(reliable, depth 1) stamped like the left image. The executor thread only decodes and pairs
+Subscribes left/image_rect and right/image_rect (remappable; `<topic>/compressed` CompressedImage
+with `image_transport: compressed`) and the camera_info beside each resolved image topic (unless
+left/camera_info, right/camera_info are remapped), and publishes depth, depth/camera_info,
+disparity and points2 (reliable, depth 1) stamped like the left image. Input reliability `auto`
+follows each topic's publishers (a graph poll every second, see qos.py); `qos_overrides.*` win.
+A transport diagnosis every few seconds tells images lost on the way from stamps that differ
+(transport_diagnosis.py). The executor thread only decodes and pairs
 images; one worker thread runs the backend on the newest complete pair (a one-slot mailbox, so
 older pairs are dropped and counted when input outruns inference and latency stays bounded).
 Nothing is computed while no output has a subscriber.
@@ -38,7 +42,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
     qos_policy_name_from_kind,
 )
-from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.qos_overriding_options import InvalidQosOverridesError, QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
@@ -218,7 +222,7 @@ class DepthNode(Node):
         self._pub_points = self.create_publisher(PointCloud2, "points2", output_qos)
 
     def close_outputs(self) -> None:
-        for name in ("_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_points"):
+        for name in ("_pub_points", "_pub_depth", "_pub_depth_info", "_pub_disparity"):  # points: _selection
             publisher = getattr(self, name)
             if publisher is not None:
                 self.destroy_publisher(publisher)
@@ -227,14 +231,15 @@ class DepthNode(Node):
     def open_inputs(self) -> None:
         """Subscribe the images and camera_infos with their QoS; poll the graph for auto reliability."""
         cfg = self.config
+        self._monitor.reset()
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
-        overrides = self._parameter_overrides  # only what the user gave (params files, -p)
+        # rclpy keeps only what the user gave (params files, -p) here; there is no public accessor.
+        overrides = {name: p.value for name, p in self._parameter_overrides.items()}
         for side, names in self.input_topics.items():
             for role, topic, msg_type, callback in (
                     (side, names.subscribed_image, image_type, lambda msg, s=side: self._on_image(s, msg)),
                     (f"{side}_info", names.info, CameraInfo, lambda msg, s=side: self._on_info(s, msg))):
-                given = qos.explicit_override(
-                    {name: p.value for name, p in overrides.items()}, topic, "reliability")
+                given = qos.explicit_override(overrides, topic, "reliability")
                 reliability = qos.initial_reliability(cfg.image_qos_reliability, given)
                 auto = (AutoReliability(topic, reliability)
                         if given is None and cfg.image_qos_reliability == qos.AUTO else None)
@@ -291,10 +296,13 @@ class DepthNode(Node):
         if entry.role in SIDES:
             events["message_lost"] = lambda event, r=role: self._on_message_lost(r, event)
         try:
-            entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
-        except UnsupportedEventTypeError:  # an RMW without message-lost events: the stamp pattern decides
-            events.pop("message_lost")
-            entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+            try:
+                entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+            except UnsupportedEventTypeError:  # an RMW without message-lost events: stamps decide alone
+                events.pop("message_lost")
+                entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+        except (RuntimeError, InvalidQosOverridesError) as err:  # rclpy's errors for a bad qos_override
+            raise ParameterError(f"qos_overrides.{entry.topic}.subscription: {err}") from err
         entry.reliability = qos.policy_name(entry.subscription.qos_profile.reliability)
 
     def _create_input_subscription(self, entry: _Input, profile: QoSProfile, kinds: list[Any],
@@ -344,13 +352,15 @@ class DepthNode(Node):
         entry = self._inputs.get(role)
         if entry is None or entry.auto is not None:
             return  # auto re-decides at the next graph poll
-        policy = qos_policy_name_from_kind(event.last_policy_kind)
+        policy = str(qos_policy_name_from_kind(event.last_policy_kind)).lower()
         self._warn(InputError(entry.topic, f"a publisher offers an incompatible QoS ({policy}); no messages "
                               f"from it reach the {entry.reliability} subscription (image_qos_reliability "
                               "auto follows the publishers)", "qos"), unhealthy=False)
 
     # executor thread -----------------------------------------------------------------------
     def _selection(self) -> OutputSelection:
+        if self._pub_points is None:  # outputs closed
+            return OutputSelection(False, False, False)
         return OutputSelection(
             depth=self._pub_depth.get_subscription_count() > 0
             or self._pub_depth_info.get_subscription_count() > 0,
