@@ -70,7 +70,7 @@ class ProcessSummary:
     wall_s: float = 0.0
     latencies_s: list[float] = field(default_factory=list)
     compute_s: list[float] = field(default_factory=list)
-    damage: str | None = None
+    damage: str | None = None                          # what ended the run early, or the skipped pieces
     skipped: list[Any] = field(default_factory=list)   # bagio.Damage of every piece skipped
     interrupted: str | None = None                     # name of the signal that stopped the run
     output_topics: dict[str, str] = field(default_factory=dict)
@@ -161,7 +161,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     include_input copies the input topics into the output bag. Raises ``TopicError`` for a
     missing or mistyped topic (before the output exists), ``BagError`` for an unreadable bag.
     Damaged pieces the reader skips are printed as ``warning:`` lines when found and listed in
-    ``summary.skipped``; with ``strict`` the first damage ends the run (``summary.damage``).
+    ``summary.skipped`` (and summed up in ``summary.damage``); with ``strict`` the first damage
+    ends the run (``summary.damage`` then says why).
     A requested ``stop`` ends the run at the next message (``summary.interrupted``). The output
     bag is closed with what was processed in every case.
     """
@@ -205,6 +206,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             except BagError as err:
                 summary.damage = str(err)
             report_damage(reader, summary.skipped)
+            if summary.skipped and summary.damage is None:
+                summary.damage = reader.damage
             bar.finish()
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
