@@ -231,13 +231,23 @@ def cmd_play(args: argparse.Namespace) -> int:
 
 def _absolute_topics(topics: list[str]) -> list[str]:
     """Topic names resolved against ``/`` (the recorder runs in the root namespace), with a note
-    for each relative one."""
+    for each relative one; raises UsageError for a name ROS 2 would refuse."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+
     resolved = []
     for topic in topics:
+        if topic.startswith("~"):
+            raise UsageError(f"{topic}: private (~) topic names have no meaning for the recorder; "
+                             "give the full name")
         if not topic.startswith("/"):
-            absolute = "/" + topic.lstrip("~/")
+            absolute = "/" + topic
             print(f"note: relative topic {topic} resolves to {absolute}", file=sys.stderr)
             topic = absolute
+        try:
+            validate_full_topic_name(topic)
+        except InvalidTopicNameException as err:
+            raise UsageError(f"{topic}: not a valid topic name ({str(err).splitlines()[0]})") from err
         resolved.append(topic)
     return resolved
 

@@ -1,4 +1,5 @@
-"""Ctrl-C and SIGTERM on every `ccnext-bag` tool: exit 128 + signal, one note, no traceback, output closed.
+"""Ctrl-C and SIGTERM on every `ccnext-bag` tool: exit 128 + signal, one note, no traceback, output closed;
+and the recorder's refusal of bad arguments before it creates anything.
 
 Each test runs the tool as a subprocess (the DDS environment of conftest.py is inherited), waits
 until it is working, sends the signal and checks the exit code, stderr and the output bag.
@@ -115,4 +116,15 @@ def test_record_refuses_a_non_positive_duration(tmp_path, duration):
                             cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert result.stderr.strip() == f"error: --duration must be > 0, got {float(duration):g}"
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(("topic", "text"), [("/a b", "/a b: not a valid topic name (Invalid topic name:"),
+                                             ("~/x", "~/x: private (~) topic names")])
+def test_record_refuses_invalid_topic_names(tmp_path, topic, text):
+    result = subprocess.run([sys.executable, "-m", "ccnext_ros.bag_cli", "record", "-o", str(tmp_path / "o"),
+                             topic, "--duration", "1"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {text}"), result.stderr
     assert not (tmp_path / "o").exists()
