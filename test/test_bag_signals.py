@@ -84,6 +84,31 @@ def test_process_interrupted_closes_the_output(tmp_path, sig):
     assert 0 < counts["/stereo/depth"] < 20  # stopped in the middle, what was done is kept
 
 
+def test_convert_interrupted_closes_the_output(tmp_path):
+    import cv2
+    import numpy as np
+
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    for i in range(150):
+        for side in ("left", "right"):
+            cv2.imwrite(str(folder / f"{i:03d}_{side}.png"), np.roll(image, i, axis=1))
+    calib = tmp_path / "calib.yaml"
+    calib.write_text("fx: 200.0\ncx: 159.5\ncy: 119.5\nbaseline: 0.1\n")
+    out = tmp_path / "out"
+    process = _start(["convert", "pairs", str(folder), "--calib", str(calib), "-o", str(out),
+                      "--compress", "png"])
+    deadline = time.monotonic() + 60
+    while not any(out.glob("*.mcap")) and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.01)
+    _signal_and_check(process, signal.SIGINT, out, [])
+    with BagReader(out) as reader:
+        written = {t.topic: t.count for t in reader.topics}.get("/stereo/left/image_rect/compressed", 0)
+    assert written < 150
+
+
 @pytest.mark.ros
 @pytest.mark.parametrize(("sig", "ignore_sigint"),
                          [(signal.SIGINT, False), (signal.SIGINT, True), (signal.SIGTERM, False)])
