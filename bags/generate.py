@@ -10,6 +10,7 @@ more ``SAMPLES`` entry: output name, a writer ``(path, config) -> frame count``,
 import argparse
 import shutil
 import sys
+from functools import partial
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -22,6 +23,8 @@ BARE_CONFIG = SceneConfig(frames=8)
 SAMPLES = {
     "synthetic_stereo": (write_sample_bag, SAMPLE_CONFIG),
     "synthetic_kitti_bare.mcap": (write_bare_mcap, BARE_CONFIG),
+    # the first 6 frames of synthetic_stereo, images as lossless png CompressedImage
+    "synthetic_stereo_compressed": (partial(write_sample_bag, image_codec="png"), SceneConfig(frames=6)),
 }
 
 

@@ -20,6 +20,7 @@ from ccnext_core.synthetic import (
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "synthetic_stereo"
 BARE = REPO / "bags" / "synthetic_kitti_bare.mcap"
+COMPRESSED = REPO / "bags" / "synthetic_stereo_compressed"
 SMALL = SceneConfig(width=96, height=32, fx=60.0, fy=60.0, cx=47.5, cy=15.5, supersample=1)
 
 
@@ -80,3 +81,17 @@ def test_bare_mcap_matches_the_generator_with_kitti_stamps():
     assert np.array_equal(frames[3].left, frame.left) and np.array_equal(frames[3].right, frame.right)
     assert frames[3].left_info.p[0, 3] == pytest.approx(SceneConfig().fx * KITTI_LEFT_TX_M)
     assert 2_000_000 <= right_stamp_offset_ns(3) <= 5_000_000
+
+
+def test_compressed_sample_holds_the_sample_frames_bit_for_bit():
+    """The generator wrote the first frames of the sample sequence (re-rendered above) as lossless png
+    CompressedImage: decoded, they equal the raw sample's images."""
+    compressed = list(iter_stereo_frames(COMPRESSED))
+    raw = list(iter_stereo_frames(SAMPLE))
+    assert len(compressed) == 6
+    with BagReader(COMPRESSED) as reader:
+        assert reader.topic_type("/stereo/left/image_rect/compressed") == "sensor_msgs/msg/CompressedImage"
+    for a, b in zip(compressed, raw[:6], strict=True):
+        assert a.stamp_ns == b.stamp_ns
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+        assert np.array_equal(a.depth, b.depth, equal_nan=True)
