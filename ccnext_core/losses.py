@@ -12,6 +12,7 @@ the reference's reprojection (checked numerically in test_warping.py).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -48,22 +49,36 @@ def photometric_error(prediction: torch.Tensor, target: torch.Tensor) -> torch.T
     return SSIM_WEIGHT * dssim + (1 - SSIM_WEIGHT) * l1
 
 
+Generators = torch.Generator | Sequence[torch.Generator] | None
+
+
+def tie_break_noise(like: torch.Tensor, generator: Generators = None) -> torch.Tensor:
+    """Standard normal noise shaped like ``like`` (B,...): from the global RNG (None), one CPU
+    generator, or one CPU generator per sample (a sample's draws then do not depend on its batch)."""
+    if generator is None:
+        return torch.randn(like.shape, dtype=like.dtype, device=like.device)
+    if isinstance(generator, torch.Generator):
+        return torch.randn(like.shape, generator=generator, dtype=like.dtype).to(like.device)
+    if len(generator) != like.shape[0]:
+        raise ValueError(f"need one generator per sample: {len(generator)} for a batch of {like.shape[0]}")
+    return torch.stack([torch.randn(like.shape[1:], generator=g, dtype=like.dtype) for g in generator]
+                       ).to(like.device)
+
+
 def automask(
     reprojection_error: torch.Tensor,
     identity_error: torch.Tensor,
     tie_break_std: float = TIE_BREAK_STD,
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Monodepth2 auto-masking: per-pixel minimum of the reprojection and identity errors.
 
     identity_error: (B,1,H,W) error of the *unwarped* other view against the target; a tiny Gaussian
-    (std ``tie_break_std``, drawn from ``generator`` or the global RNG; 0 disables it) breaks ties as the
+    (std ``tie_break_std``, drawn by :func:`tie_break_noise`; 0 disables it) breaks ties as the
     reference does. Returns ``(min_error (B,1,H,W), identity_selected (B,1,H,W) bool)``.
     """
     if tie_break_std > 0:
-        noise = torch.randn(identity_error.shape, generator=generator, dtype=identity_error.dtype,
-                            device="cpu" if generator is not None else identity_error.device)
-        identity_error = identity_error + tie_break_std * noise.to(identity_error.device)
+        identity_error = identity_error + tie_break_std * tie_break_noise(identity_error, generator)
     identity_selected = identity_error < reprojection_error
     return torch.minimum(identity_error, reprojection_error), identity_selected
 
@@ -104,7 +119,7 @@ def view_loss(
     direction: torch.Tensor | float,
     convention: DisparityConvention,
     tie_break_std: float = TIE_BREAK_STD,
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
 ) -> ViewLoss:
     """Photometric (auto-masked, full resolution) and smoothness (native scale) terms of one view.
 
@@ -134,6 +149,7 @@ class StereoLoss:
     total: torch.Tensor
     photometric: torch.Tensor
     smoothness: torch.Tensor
+    supervised: torch.Tensor | None = None
 
 
 def stereo_loss(
@@ -145,7 +161,7 @@ def stereo_loss(
     convention: DisparityConvention,
     smoothness_weight: float = SMOOTHNESS_WEIGHT,
     tie_break_std: float = TIE_BREAK_STD,
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
 ) -> StereoLoss:
     """Eq. 5 for the dual decoder: both views, all scales, divided by ``2 * m``.
 
@@ -160,3 +176,26 @@ def stereo_loss(
     photometric = (a.photometric + b.photometric) / norm
     smooth = (a.smoothness + b.smoothness) / norm
     return StereoLoss(photometric + smoothness_weight * smooth, photometric, smooth)
+
+
+def supervised_disparity_loss(sigmas: dict[int, torch.Tensor], gt_disparity: torch.Tensor,
+                              convention: DisparityConvention) -> torch.Tensor:
+    """The project's own supervised term (not in the paper), for data with exact ground truth.
+
+    Mean over scales of the mean ``|d_pred - d_gt| / W`` over pixels with finite, positive ground
+    truth: disparity as a fraction of the image width, so the weight does not depend on the training
+    size. sigmas: {scale: (B,1,H/2^s,W/2^s)}, upsampled bilinearly like the photometric term;
+    gt_disparity: (B,1,H,W) px (NaN = none). 0 when no pixel has ground truth.
+    """
+    h, w = gt_disparity.shape[-2:]
+    valid = torch.isfinite(gt_disparity) & (gt_disparity > 0)
+    if not valid.any():
+        return gt_disparity.new_zeros(())
+    gt = torch.where(valid, gt_disparity, torch.zeros_like(gt_disparity))
+    total = gt.new_zeros(())
+    for sigma in sigmas.values():
+        full = sigma if sigma.shape[-2:] == (h, w) else F.interpolate(
+            sigma, size=(h, w), mode="bilinear", align_corners=False)
+        error = (sigmoid_to_disparity(full, w, convention) - gt).abs() / w
+        total = total + error[valid].mean()
+    return total / len(sigmas)
