@@ -75,6 +75,15 @@ def barrier() -> None:
         dist.barrier()
 
 
+def any_rank(flag: bool, device: str) -> bool:
+    """Whether ``flag`` is true on any process (the flag itself in a single-process run)."""
+    if not (dist.is_initialized() and dist.get_world_size() > 1):
+        return flag
+    value = torch.tensor([float(flag)], device=device)
+    dist.all_reduce(value, op=dist.ReduceOp.MAX)
+    return bool(value.item())
+
+
 def sample_generator(seed: int, step: int, index: int) -> torch.Generator:
     """The CPU generator of one sample (dataset ``index``) at one optimisation ``step``."""
     return torch.Generator().manual_seed((seed * 1_000_003 + step) * 1_000_033 + index)
@@ -100,7 +109,8 @@ class _SumOverProcesses(torch.autograd.Function):
 class GlobalBatchNorm2d(nn.BatchNorm2d):
     """BatchNorm2d whose training statistics cover the whole global batch (all processes).
 
-    Per-channel sums and sums of squares are all-reduced (differentiably, :class:`_SumOverProcesses`),
+    Per-channel sums, then centred sums of squares, are all-reduced (differentiably:
+    :class:`_SumOverProcesses`),
     so the result equals one process's BatchNorm over the concatenated batch. Outside a multi-process
     training step it is plain BatchNorm2d.
     """
@@ -109,23 +119,24 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
         if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
         channels = x.shape[1]
-        local = torch.cat((x.sum((0, 2, 3)), (x * x).sum((0, 2, 3)),
-                           x.new_full((1,), x.numel() / channels)))
-        total = _SumOverProcesses.apply(local)
-        count = total[-1]
-        mean = total[:channels] / count
-        var = total[channels:2 * channels] / count - mean * mean
+        # Two passes (mean, then centred squares) like single-process BatchNorm: the variance of a
+        # nearly constant channel stays accurate.
+        local = torch.cat((x.sum((0, 2, 3)), x.new_full((1,), x.numel() / channels)))
+        totals = _SumOverProcesses.apply(local)
+        count = totals[-1]
+        mean = totals[:channels] / count
+        centred = x - mean[None, :, None, None]
+        var = _SumOverProcesses.apply((centred * centred).sum((0, 2, 3))) / count
         if self.track_running_stats:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
                 unbiased = var * count / (count - 1).clamp(min=1)
                 self.running_mean.mul_(1 - self.momentum).add_(self.momentum * mean)
                 self.running_var.mul_(1 - self.momentum).add_(self.momentum * unbiased)
-        scale = torch.rsqrt(var + self.eps)
+        out = centred * torch.rsqrt(var + self.eps)[None, :, None, None]
         if self.affine:
-            scale = scale * self.weight
-        shift = -mean * scale + (self.bias if self.affine else 0)
-        return x * scale[None, :, None, None] + shift[None, :, None, None]
+            out = out * self.weight[None, :, None, None] + self.bias[None, :, None, None]
+        return out
 
 
 def synchronise_batchnorm(model: nn.Module, device: str) -> nn.Module:

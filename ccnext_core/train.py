@@ -92,6 +92,7 @@ class TrainConfig:
     max_steps_per_epoch: int = 0      # 0: the whole dataset every epoch
     log_every: int = 10
     profile_steps: int = 0
+    time_limit_s: float = 0.0         # > 0: stop after the step that passes it (checkpoint + export)
     progress: bool = True
     pictures: bool = True
 
@@ -506,6 +507,7 @@ def train(config: TrainConfig, train_set: Dataset, out_dir: str | Path, val_set:
         print(f"ccnext-train: world_size {context.world_size}, per-process batch {batch} (global "
               f"{config.batch_size}), device {device}, autocast {start['autocast']}", flush=True)
         report.log(start)
+    run_started = time.perf_counter()
     for epoch in range(start_epoch, config.epochs):
         sampler.set_epoch(epoch)
         total = min(len(loader), config.max_steps_per_epoch or len(loader))
@@ -513,6 +515,7 @@ def train(config: TrainConfig, train_set: Dataset, out_dir: str | Path, val_set:
                             enabled=config.progress and context.is_main)
         started = time.perf_counter()
         pairs = 0
+        out_of_time = False
         profiler.start()
         for index, batch_data in enumerate(_batches(loader, config.max_steps_per_epoch)):
             generators = [distributed.sample_generator(config.seed, step, int(i))
@@ -550,6 +553,10 @@ def train(config: TrainConfig, train_set: Dataset, out_dir: str | Path, val_set:
                 report.log(record)
             report.add_step(record)
             progress.update(index + 1, f"loss {record['loss']:.4f}")
+            if config.time_limit_s and distributed.any_rank(
+                    time.perf_counter() - run_started > config.time_limit_s, device):
+                out_of_time = True      # decided together: every rank stops after the same step
+                break
             profiler.start()
         progress.close()
         scheduler.step()
@@ -563,6 +570,10 @@ def train(config: TrainConfig, train_set: Dataset, out_dir: str | Path, val_set:
             save_checkpoint(model, optimizer, scheduler, out_dir / f"epoch_{epoch + 1:03d}.pt", epoch + 1,
                             step, config, scaler, **provenance)
         distributed.barrier()
+        if out_of_time:
+            report.log({"event": "time_limit", "epoch": epoch + 1, "step": step,
+                        "limit_s": config.time_limit_s})
+            break
     single = out_dir / "model_single.pt"
     if context.is_main:
         save_model(to_single_view(model).cpu(), single, source="ccnext-train", epoch=config.epochs, step=step,

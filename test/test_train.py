@@ -129,7 +129,7 @@ def test_dual_to_single_export_is_bit_identical(tmp_path):
 
 
 def test_bf16_autocast_step_is_finite():
-    config = TrainConfig(width=64, height=64, batch_size=1, bf16=True)
+    config = TrainConfig(width=64, height=64, batch_size=1, precision="bf16")
     torch.manual_seed(0)
     model = build_model(config)
     loss = compute_loss(model, torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64), torch.ones(1), config)
