@@ -41,6 +41,7 @@ setup(
             "ccnext-train = ccnext_core.train:main",
             "ccnext-eval = ccnext_core.evaluate:main",
             "ccnext-bench = ccnext_core.bench:main",
+            "ccnext-synth = ccnext_core.synth_scenes:main",
         ],
     },
 )

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -229,23 +230,26 @@ def _scene(config: SynthConfig, rng: np.random.Generator, fx: float, baseline: f
     beta, gamma = rng.uniform(-0.5, 0.5, 2) * alpha / np.array([w / (2 * fx), h / (2 * fx)]) / 2
     normal = np.array([beta, gamma, alpha])
     primitives = [surface(0, normal, np.eye(3), np.zeros(3), 1 / alpha)]
-    d_low, d_high = d_centre * 1.6, config.max_disparity * w
+    # An object's nearest point is at z - radius >= 0.7 z: its disparity stays below max_disparity.
+    d_high = config.max_disparity * w * 0.7
+    d_low = min(d_centre * 1.6, d_high)
     for _ in range(int(rng.integers(config.objects[0], config.objects[1] + 1))):
-        disparity = rng.uniform(min(d_low, d_high), d_high)
+        disparity = rng.uniform(d_low, d_high)
         z = focal_baseline / disparity
         u, v = rng.uniform(-0.1 * w, 1.1 * w), rng.uniform(-0.1 * h, 1.1 * h)
-        radius = min(rng.uniform(*config.object_size) * h / fx * z, 0.6 * z)
+        radius = min(rng.uniform(*config.object_size) * h / fx * z, 0.3 * z)
         centre = np.array([(u - cx) * z / fx, (v - cy) * z / fx, z])
         kind = int(rng.choice([1, 2, 3, 4], p=[0.25, 0.15, 0.3, 0.3]))
         axes = _rotation(rng)
         if kind in (1, 2):
             if abs(axes[2, 2]) < 0.35:       # keep flat shapes from being seen edge-on
                 axes = np.eye(3) @ _rotation_about_x(rng.uniform(-1.0, 1.0))
-            size = np.array([radius * rng.uniform(0.5, 1.0), radius * rng.uniform(0.4, 1.0), 0.0])
+            size = np.array([rng.uniform(0.5, 1.0), rng.uniform(0.4, 1.0), 0.0])
         elif kind == 3:
-            size = np.array([radius * 0.8] * 3)
+            size = np.full(3, 0.8)
         else:
-            size = radius * rng.uniform(0.35, 0.75, 3)
+            size = rng.uniform(0.35, 0.75, 3)
+        size = radius * size / max(1.0, float(np.linalg.norm(size)))     # inside the bounding sphere
         primitives.append(surface(kind, centre, axes, size, z))
     return primitives
 
@@ -560,6 +564,16 @@ def benchmark(config: SynthConfig, pairs: int, seed: int = 0, textures: TextureS
             "pairs_per_cpu_s": pairs / cpu, "atlas_s": atlas_s}
 
 
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
 def _parse_size(text: str) -> tuple[int, int]:
     try:
         width, height = (int(v) for v in text.lower().split("x"))
@@ -597,10 +611,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{args.pairs} pairs {width}x{height} in {out}")
         else:
             result = benchmark(config, args.pairs, args.seed, textures)
-            print(f"{result['pairs']} pairs {width}x{height}: {result['pairs_per_s']:.1f} pairs/s "
-                  f"({1e3 * result['seconds'] / result['pairs']:.1f} ms/pair; "
-                  f"atlas {result['atlas_s']:.2f} s, "
-                  f"{len(textures.paths)} photos)")
+            print(f"{result['pairs']} pairs {width}x{height}: {result['pairs_per_s']:.1f} pairs/s wall, "
+                  f"{result['pairs_per_cpu_s']:.1f} pairs per CPU second (one thread; atlas "
+                  f"{result['atlas_s']:.2f} s, {len(textures.paths)} photos); CPU {_cpu_name()}, "
+                  f"load average {os.getloadavg()[0]:.1f}")
     except (CCNeXtError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

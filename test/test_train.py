@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -222,6 +223,99 @@ def test_cli_user_mistakes(tmp_path, capsys):
                  str(tmp_path / "pico.pth")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: checkpoint file not found")
+
+
+def test_profile_steps_curves_and_error_maps(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["--dataset", "synthetic", "--pairs", "2", "--val-pairs", "1", "--size", "64x64",
+                 "--batch-size", "1", "--epochs", "1", "--profile-steps", "2", "--supervised-weight", "0.5",
+                 "--out", str(out), "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "ccnext-train: world_size 1, per-process batch 1 (global 1), device cpu, autocast none"
+    profile_line = next(line for line in lines if line.startswith("profile over 2 steps:"))
+    assert all(f"{part} " in profile_line for part in ("data", "forward", "backward", "optimizer"))
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert log[0]["event"] == "start" and log[0]["world_size"] == 1 and log[0]["per_process_batch"] == 1
+    profile = next(r for r in log if r.get("event") == "profile")
+    parts = [profile[f"{p}_s"] for p in ("data", "forward", "backward", "optimizer")]
+    assert all(p > 0 for p in parts) and sum(parts) == pytest.approx(profile["total_s"])
+    epoch = next(r for r in log if r.get("event") == "epoch")
+    assert epoch["val_epe"] > 0 and epoch["val_abs_rel"] > 0 and epoch["train_supervised"] > 0
+    curves = cv2.imread(str(out / "train_curves.png"))
+    assert curves is not None and curves.shape[1] > curves.shape[0] and curves.std() > 0
+    picture = cv2.imread(str(out / "val_error_epoch_001.png"))
+    assert picture is not None and picture.shape == (3 * 64, 64, 3)
+
+
+def test_fp16_autocast_uses_a_grad_scaler(tmp_path):
+    config = TrainConfig(width=64, height=64, batch_size=1, epochs=1, max_steps_per_epoch=1, progress=False,
+                         precision="fp16", pictures=False)
+    single = train(config, TinyPairs(), tmp_path)
+    state = torch.load(tmp_path / "epoch_001.optim.pt", weights_only=True)
+    assert "grad_scaler" in state and state["grad_scaler"]["scale"] > 0
+    log = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    assert log[0]["autocast"] == "float16" and math.isfinite(next(r for r in log if "loss" in r)["loss"])
+    assert torch.load(single, weights_only=True)["provenance"]["precision"] == "fp16"
+
+
+def test_channels_last_gives_the_same_loss():
+    torch.manual_seed(0)
+    model = build_model(TrainConfig(width=64, height=64))
+    first, second = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    losses = [compute_loss(model.to(memory_format=memory), first, second, torch.ones(2),
+                           TrainConfig(width=64, height=64, channels_last=flag), tie_break_std=0.0).total
+              for flag, memory in ((False, torch.contiguous_format), (True, torch.channels_last))]
+    torch.testing.assert_close(losses[0], losses[1], rtol=1e-4, atol=1e-6)
+
+
+def test_supervised_term_is_the_width_normalised_disparity_error():
+    from ccnext_core.convention import DisparityConvention, disparity_to_sigmoid
+    from ccnext_core.losses import supervised_disparity_loss
+
+    convention = DisparityConvention()
+    gt = torch.full((2, 1, 32, 64), 10.0)
+    gt[1, 0, :4] = float("nan")                       # no ground truth there: ignored
+    exact = {s: torch.full((2, 1, 32 >> s, 64 >> s), float(disparity_to_sigmoid(10.0, 64, convention)))
+             for s in range(4)}
+    assert float(supervised_disparity_loss(exact, gt, convention)) < 1e-5
+    off = {s: torch.full_like(v, float(disparity_to_sigmoid(12.0, 64, convention))) for s, v in exact.items()}
+    assert float(supervised_disparity_loss(off, gt, convention)) == pytest.approx(2 / 64, rel=1e-4)
+
+
+def test_a_flip_mirrors_the_ground_truth():
+    from ccnext_core.augment import AugmentConfig
+    from ccnext_core.train import prepare_batch
+
+    gt = torch.arange(8.0).reshape(1, 1, 1, 8).expand(1, 1, 2, 8)
+    batch = {"first": torch.rand(1, 3, 2, 8), "second": torch.rand(1, 3, 2, 8),
+             "first_is_left": torch.tensor([True]), "gt_disparity": gt, "gt_disparity_second": gt + 1}
+    flips = AugmentConfig(flip_probability=1.0, jitter_probability=0)
+    always = TrainConfig(width=64, height=64, augment=flips)
+    prepared = prepare_batch(batch, always, [torch.Generator().manual_seed(0)])
+    assert torch.equal(prepared.gt_first, gt.flip(-1)) and torch.equal(prepared.gt_second, gt.flip(-1) + 1)
+    assert torch.equal(prepared.first, batch["first"].flip(-1)) and float(prepared.direction[0]) == -1
+
+
+def test_time_limit_stops_with_a_checkpoint_and_export(tmp_path):
+    config = TrainConfig(width=64, height=64, batch_size=1, epochs=3, progress=False, pictures=False,
+                         time_limit_s=1e-9)
+    single = train(config, TinyPairs(), tmp_path)
+    assert single.is_file() and (tmp_path / "epoch_001.pt").is_file()
+    assert not (tmp_path / "epoch_002.pt").exists()
+    log = [json.loads(line) for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    assert log[-1]["event"] == "time_limit" and log[-1]["step"] == 1
+
+
+def test_supervised_weight_needs_ground_truth(tmp_path, capsys):
+    for side in ("left", "right"):
+        (tmp_path / side).mkdir()
+        cv2.imwrite(str(tmp_path / side / "a.png"), np.zeros((64, 64, 3), np.uint8))
+    code = main(["--dataset", "folder", "--data", str(tmp_path / "left"), str(tmp_path / "right"), "--out",
+                 str(tmp_path / "o"), "--size", "64x64", "--supervised-weight", "1"])
+    assert code == 2
+    assert capsys.readouterr().err.strip() == ("error: --supervised-weight needs ground truth; "
+                                               "--dataset folder has none")
 
 
 if __name__ == "__main__":
