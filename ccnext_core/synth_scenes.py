@@ -322,7 +322,7 @@ def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarr
 def _surface(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray, t: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Texture coordinates s, r (m along the surface) and Lambertian shade of ``p`` at the hit points
-    ``(ox, 0, 0) + t * (xn, yn, 1)`` (1-D arrays)."""
+    ``(ox, 0, 0) + t * (xn, yn, 1)`` (arrays that broadcast together)."""
     o = _ray_origin(p, ox)
     hx, hy, hz = o[0] + t * xn, o[1] + t * yn, o[2] + t       # hit point relative to p
     if p.kind == 0:
@@ -366,26 +366,33 @@ def _render_view(primitives: list[_Primitive], atlas: np.ndarray, size: int, cam
         region_depth, region_owner = depth[region], owner[region]
         region_owner[z < region_depth] = number
         np.minimum(region_depth, z, out=region_depth)
-    flat_owner = owner.ravel()
-    order = np.argsort(flat_owner, kind="stable")
-    ends = np.cumsum(np.bincount(flat_owner, minlength=len(primitives)))
-    columns, rows = np.tile(xn[0], h), np.repeat(yn[:, 0], w)
-    flat_depth = depth.ravel()
-    map_x, map_y = np.empty(h * w, np.float32), np.empty(h * w, np.float32)
-    shade_map = np.empty(h * w, np.float32)
     texture_size = np.float32(size)
-    for number, p in enumerate(primitives):
-        pixels = order[(ends[number - 1] if number else 0):ends[number]]
-        if not pixels.size:
-            continue
-        s, r, shade = _surface(p, camera_x, columns[pixels], rows[pixels], flat_depth[pixels])
+
+    def texel_maps(p: _Primitive, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u, v = s * np.float32(p.density) + p.offset[0], r * np.float32(p.density) + p.offset[1]
         if p.kind == 0:            # the unbounded background tiles its texture; objects fit theirs
             u = u - np.floor(u / texture_size) * texture_size
             v = v - np.floor(v / texture_size) * texture_size
         tile_x, tile_y = tile_origin(p.texture, size)
-        map_x[pixels] = u + np.float32(tile_x)
-        map_y[pixels] = v + np.float32(tile_y)
+        return u + np.float32(tile_x), v + np.float32(tile_y)
+
+    # The background usually owns most pixels: evaluate it over the whole grid (no gathers), then
+    # overwrite the pixels objects own.
+    background = primitives[0]
+    s, r, shade = _surface(background, camera_x, xn, yn, depth)
+    map_x, map_y = (m.astype(np.float32).ravel() for m in texel_maps(background, s, r))
+    shade_map = np.broadcast_to(shade, (h, w)).astype(np.float32).ravel()
+    flat_owner = owner.ravel()
+    order = np.argsort(flat_owner, kind="stable")
+    ends = np.cumsum(np.bincount(flat_owner, minlength=len(primitives)))
+    columns, rows = np.tile(xn[0], h), np.repeat(yn[:, 0], w)
+    flat_depth = depth.ravel()
+    for number, p in enumerate(primitives[1:], 1):
+        pixels = order[ends[number - 1]:ends[number]]
+        if not pixels.size:
+            continue
+        s, r, shade = _surface(p, camera_x, columns[pixels], rows[pixels], flat_depth[pixels])
+        map_x[pixels], map_y[pixels] = texel_maps(p, s, r)
         shade_map[pixels] = shade
     colour = cv2.remap(atlas, map_x.reshape(h, w), map_y.reshape(h, w), cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE)
@@ -553,6 +560,8 @@ def benchmark(config: SynthConfig, pairs: int, seed: int = 0, textures: TextureS
               ) -> dict[str, float]:
     """Render ``pairs`` pairs in this process (one thread of numpy work); pairs/s excluding the atlas."""
     dataset = SyntheticPairs(config, pairs, seed, textures)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)            # one core: numpy is single-threaded here, cv2 need not be
     started = time.perf_counter()
     assert dataset.atlas is not None     # built here, outside the timed loop
     atlas_s = time.perf_counter() - started
@@ -560,6 +569,7 @@ def benchmark(config: SynthConfig, pairs: int, seed: int = 0, textures: TextureS
     for index in range(pairs):
         dataset.render(index)
     elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu
+    cv2.setNumThreads(threads)
     return {"pairs": pairs, "seconds": elapsed, "pairs_per_s": pairs / elapsed, "cpu_seconds": cpu,
             "pairs_per_cpu_s": pairs / cpu, "atlas_s": atlas_s}
 

@@ -134,16 +134,16 @@ def _gradients(model, batch, indices, network=None):
     return {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
 
 
-def _gradient_worker(rank, port, start, synchronise, out):
+def _gradient_worker(rank, store, start, synchronise, out):
     import torch.distributed as dist
     from torch.nn.parallel import DistributedDataParallel
 
     from ccnext_core.checkpoint import load_state_strict
     from ccnext_core.train import build_model
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", rank=rank, world_size=2)
+    # A file store in the test's folder: no port that another process on the machine could share.
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
     model = build_model(TrainConfig(width=64, height=64))
     load_state_strict(model, torch.load(start, weights_only=True)["state_dict"], str(start))
     if synchronise:
@@ -156,8 +156,6 @@ def _gradient_worker(rank, port, start, synchronise, out):
 
 @pytest.mark.slow
 def test_ddp_gradients_equal_one_process_gradients(tmp_path, one_thread):
-    import socket
-
     from ccnext_core.checkpoint import load_state_strict
     from ccnext_core.train import build_model
 
@@ -168,11 +166,8 @@ def test_ddp_gradients_equal_one_process_gradients(tmp_path, one_thread):
     scale = max(float(g.abs().max()) for g in expected.values())
 
     def ddp_gradients(synchronise):
-        with socket.socket() as probe:
-            probe.bind(("127.0.0.1", 0))
-            port = probe.getsockname()[1]
-        out = tmp_path / f"grad_{synchronise}.pt"
-        torch.multiprocessing.spawn(_gradient_worker, args=(port, start, synchronise, out), nprocs=2)
+        out, store = tmp_path / f"grad_{synchronise}.pt", tmp_path / f"store_{synchronise}"
+        torch.multiprocessing.spawn(_gradient_worker, args=(store, start, synchronise, out), nprocs=2)
         return torch.load(out, weights_only=True)
 
     def worst_error(gradients):
