@@ -25,7 +25,9 @@ for candidate in .venv/bin/python python3; do
     if command -v "$candidate" >/dev/null 2>&1 && usable "$candidate"; then python="$candidate"; break; fi
 done
 if [ -z "$python" ]; then
-    echo "gpu_train: no Python with torch/cv2/numpy${smoke:+ (and CUDA)}; running scripts/setup.sh" >&2
+    need="torch/cv2/numpy"
+    [ "$smoke" = 1 ] || need="$need and a CUDA torch"
+    echo "gpu_train: no Python with $need; running scripts/setup.sh" >&2
     if bash scripts/setup.sh >"$out/setup.log" 2>&1 && usable .venv/bin/python; then
         python=.venv/bin/python
     else

@@ -174,9 +174,9 @@ def test_ddp_gradients_equal_one_process_gradients(tmp_path, one_thread):
         assert gradients.keys() == expected.keys()
         return max(float((gradients[k] - expected[k]).abs().max()) for k in expected) / scale
 
-    # Measured: ~2e-4 (float noise, amplified where an auto-mask choice is nearly tied) ...
+    # Measured: 2e-4 to 6e-4 (float noise; auto-mask choices that are nearly tied can flip) ...
     assert worst_error(ddp_gradients(True)) < 2e-3
-    # ... while per-process BatchNorm statistics train a different network (measured: ~1.9).
+    # ... while per-process BatchNorm statistics train a different network (measured: 1.2-1.9).
     assert worst_error(ddp_gradients(False)) > 0.1
 
 
