@@ -358,10 +358,12 @@ def _render_view(primitives: list[_Primitive], atlas: np.ndarray, size: int, cam
     yn = ((np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fx))[:, None]
     depth = _depth(primitives[0], camera_x, xn, yn).astype(np.float32)
     owner = np.zeros((h, w), np.int16)
+    regions = {}
     for number, p in enumerate(primitives[1:], 1):
         region = _bounds(p, camera_x, fx, cx, cy, w, h)
         if region is None:
             continue
+        regions[number] = region
         z = _depth(p, camera_x, xn[:, region[1]], yn[region[0]])
         region_depth, region_owner = depth[region], owner[region]
         region_owner[z < region_depth] = number
@@ -382,16 +384,16 @@ def _render_view(primitives: list[_Primitive], atlas: np.ndarray, size: int, cam
     s, r, shade = _surface(background, camera_x, xn, yn, depth)
     map_x, map_y = (m.astype(np.float32).ravel() for m in texel_maps(background, s, r))
     shade_map = np.broadcast_to(shade, (h, w)).astype(np.float32).ravel()
-    flat_owner = owner.ravel()
-    order = np.argsort(flat_owner, kind="stable")
-    ends = np.cumsum(np.bincount(flat_owner, minlength=len(primitives)))
-    columns, rows = np.tile(xn[0], h), np.repeat(yn[:, 0], w)
-    flat_depth = depth.ravel()
-    for number, p in enumerate(primitives[1:], 1):
-        pixels = order[ends[number - 1]:ends[number]]
-        if not pixels.size:
+    for number, (row_slice, column_slice) in regions.items():
+        # The pixels an object owns lie inside the bounds it was z-buffered over.
+        rows, columns = np.nonzero(owner[row_slice, column_slice] == number)
+        if not rows.size:
             continue
-        s, r, shade = _surface(p, camera_x, columns[pixels], rows[pixels], flat_depth[pixels])
+        rows += row_slice.start
+        columns += column_slice.start
+        pixels = rows * w + columns
+        p = primitives[number]
+        s, r, shade = _surface(p, camera_x, xn[0, columns], yn[rows, 0], depth[rows, columns])
         map_x[pixels], map_y[pixels] = texel_maps(p, s, r)
         shade_map[pixels] = shade
     colour = cv2.remap(atlas, map_x.reshape(h, w), map_y.reshape(h, w), cv2.INTER_LINEAR,
