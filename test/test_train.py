@@ -225,6 +225,7 @@ def test_cli_user_mistakes(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("error: checkpoint file not found")
 
 
+@pytest.mark.slow
 def test_profile_steps_curves_and_error_maps(tmp_path, capsys):
     out = tmp_path / "run"
     code = main(["--dataset", "synthetic", "--pairs", "2", "--val-pairs", "1", "--size", "64x64",
@@ -248,6 +249,7 @@ def test_profile_steps_curves_and_error_maps(tmp_path, capsys):
     assert picture is not None and picture.shape == (3 * 64, 64, 3)
 
 
+@pytest.mark.slow
 def test_fp16_autocast_uses_a_grad_scaler(tmp_path):
     config = TrainConfig(width=64, height=64, batch_size=1, epochs=1, max_steps_per_epoch=1, progress=False,
                          precision="fp16", pictures=False)
