@@ -313,21 +313,22 @@ PROFILE_PARTS = ("data", "forward", "backward", "optimizer")
 
 
 class StepProfiler:
-    """Wall time of the first ``steps`` steps split into :data:`PROFILE_PARTS` (s per step).
+    """Wall time of ``steps`` steps split into :data:`PROFILE_PARTS` (s per step), after ``warmup``
+    steps that are not counted (on CUDA one: cudnn.benchmark tries its algorithms in the first step).
 
     ``data``: waiting for the DataLoader plus augmentation; ``forward``: network and loss; CUDA work
     is synchronised at each boundary while profiling so the split is real (slower for those steps).
     """
 
-    def __init__(self, steps: int, device: torch.device) -> None:
-        self.steps, self.device = steps, device
+    def __init__(self, steps: int, device: torch.device, warmup: int = 0) -> None:
+        self.steps, self.device, self.warmup = steps, device, warmup
         self.totals = dict.fromkeys(PROFILE_PARTS, 0.0)
         self.count = 0
         self._last = 0.0
 
     @property
     def active(self) -> bool:
-        return self.count < self.steps
+        return self.steps > 0 and self.count < self.steps + self.warmup
 
     def start(self) -> None:
         if self.active:
@@ -346,9 +347,11 @@ class StepProfiler:
         if not self.active:
             return None
         self.count += 1
-        if self.count < self.steps:
+        if self.count == self.warmup:
+            self.totals = dict.fromkeys(PROFILE_PARTS, 0.0)
+        if self.count < self.steps + self.warmup:
             return None
-        summary = {part: self.totals[part] / self.count for part in PROFILE_PARTS}
+        summary = {part: self.totals[part] / self.steps for part in PROFILE_PARTS}
         summary["total"] = sum(summary.values())
         return summary
 
@@ -502,7 +505,7 @@ def train(config: TrainConfig, train_set: Dataset, out_dir: str | Path, val_set:
              "autocast": str(dtype).replace("torch.", "") if dtype else "none",
              "channels_last": uses_channels_last(config), "resumed_from_step": step}
     report = TrainingReport(out_dir, enabled=context.is_main, pictures=config.pictures)
-    profiler = StepProfiler(config.profile_steps, torch.device(device))
+    profiler = StepProfiler(config.profile_steps, torch.device(device), warmup=int(device.startswith("cuda")))
     if context.is_main:
         print(f"ccnext-train: world_size {context.world_size}, per-process batch {batch} (global "
               f"{config.batch_size}), device {device}, autocast {start['autocast']}", flush=True)
