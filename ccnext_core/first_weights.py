@@ -3,16 +3,18 @@ honest evaluation on real pairs with ground truth against SGBM.
 
 1. Train the dual CCNeXt at 640x192 on FlyingThings3D-like pairs rendered on the fly by the
    machine's CPUs (``synth_scenes``; textures cropped from the shared KITTI odometry and OAK-D photos,
-   never from the evaluation pairs), autocast
-   bf16 (fp16 + GradScaler where the GPU lacks bf16), with the paper's self-supervised loss plus the
-   project's supervised disparity term (``--supervised-weight``, default 1), until a wall-clock
-   budget is spent.
+   never from the evaluation pairs), autocast bf16 (fp16 + GradScaler where the GPU lacks bf16), with
+   the paper's self-supervised loss plus the project's supervised disparity term
+   (``--supervised-weight``, default 1), until a wall-clock budget is spent.
 2. Evaluate the exported single-view checkpoint and SGBM on KITTI 2015 training pair 000005 (sparse
    disparity ground truth, calibration from ``Calib.txt``) and the FlyingThings3D pairs (dense
    disparity; virtual baseline, so disparity metrics only) of the shared data folder.
-3. Write under ``--out``: ``train/`` (checkpoints, ``train_log.jsonl``, ``train_curves.png``),
-   ``model_single.pt`` (provenance: how it was trained, and the evaluation), ``eval/<set>/<backend>/``
-   (ccnext-eval's metrics.csv, summary.json, pictures) and ``eval_summary.json``.
+3. Write under ``--out`` only what a device run can hand back (at most 8 files of <= 16 MiB):
+   ``eval_summary.json``, ``train_log.jsonl``, ``train_curves.png`` and the fp16 single-view
+   checkpoint (provenance: how it was trained, and the evaluation) in parts of at most 15 MiB,
+   ``model_single_fp16.pt.00``, ``.01``, ... (``cat model_single_fp16.pt.* > model_single_fp16.pt``).
+   Everything else (fp32 checkpoints, the last training checkpoint, ccnext-eval's per-set folders
+   and pictures) goes to ``--work`` (default: a folder in the temporary directory).
 
 ``--smoke`` runs the same steps on the CPU at 64x64 for one step: it checks the plumbing, and its
 weights are marked as untrained in their provenance.
@@ -23,7 +25,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -125,15 +129,43 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _add_provenance(weights: Path, **entries: Any) -> None:
+def _keep_last_checkpoint(folder: Path) -> None:
+    """Delete all but the last ``epoch_NNN.pt`` / ``.optim.pt`` (each dual checkpoint set is ~90 MB)."""
+    checkpoints = sorted(folder.glob("epoch_[0-9][0-9][0-9].pt"))
+    for checkpoint in checkpoints[:-1]:
+        checkpoint.unlink()
+        checkpoint.with_suffix(".optim.pt").unlink(missing_ok=True)
+
+
+PART_BYTES = 15 * 2**20
+
+
+def _half_copy(weights: Path, target: Path, **entries: Any) -> None:
+    """``weights`` with float tensors in fp16 (``load_model`` casts back) and ``entries`` added to
+    the provenance."""
     payload = torch.load(weights, map_location="cpu", weights_only=True)
-    payload["provenance"] = {**payload.get("provenance", {}), **json.loads(json.dumps(entries))}
-    torch.save(payload, weights)
+    state = payload["state_dict"]
+    payload["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    payload["provenance"] = {**payload.get("provenance", {}), **json.loads(json.dumps(entries)),
+                             "stored_as": "fp16"}
+    torch.save(payload, target)
+
+
+def split_file(path: Path, folder: Path, part_bytes: int) -> list[Path]:
+    """Copy ``path`` into ``folder`` as ``<name>.00``, ``.01``, ... of at most ``part_bytes`` each."""
+    data = path.read_bytes()
+    parts = []
+    for number, start in enumerate(range(0, len(data), part_bytes)):
+        part = folder / f"{path.name}.{number:02d}"
+        part.write_bytes(data[start:start + part_bytes])
+        parts.append(part)
+    return parts
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gpu_train.sh", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="output folder (the GPU box's $OUT)")
+    parser.add_argument("--work", help="folder for checkpoints and eval pictures (default: in the temp dir)")
     parser.add_argument("--shared", help="the shared folder (holding data/); default: shared, ../shared, "
                                          "/work/shared")
     parser.add_argument("--smoke", action="store_true", help="CPU, 64x64, one step: plumbing only")
@@ -155,6 +187,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()
     try:
         out = Path(args.out)
+        work = Path(args.work) if args.work else Path(tempfile.gettempdir()) / "ccnext_first_weights"
         shared = find_shared(args.shared)
         cuda = torch.cuda.is_available() and not args.smoke
         if not (cuda or args.smoke):
@@ -172,7 +205,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         folders = [shared / "data" / f for f in TEXTURE_FOLDERS] if shared else []
         textures = synth_scenes.TextureSource([f for f in folders if f.is_dir()])
         synth = synth_scenes.SynthConfig(width=width, height=height)
-        pairs = 2 if args.smoke else 1000
+        pairs = 2 if args.smoke else 4000      # per epoch: a validation point and checkpoint each
         train_set = synth_scenes.SyntheticPairs(synth, pairs, seed=args.seed, textures=textures)
         val_set = synth_scenes.SyntheticPairs(synth, 1 if args.smoke else 16, seed=args.seed + 1_000_000,
                                               textures=textures)
@@ -186,14 +219,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             "loss": f"paper self-supervised Eq. 5 + {args.supervised_weight:g} x supervised disparity L1",
             "device": device_name, "torch": str(torch.__version__),
         }
-        single = train(config, train_set, out / "train", val_set, provenance=provenance)
+        single = train(config, train_set, work / "train", val_set, provenance=provenance)
+        _keep_last_checkpoint(work / "train")
         trained_s = time.perf_counter() - started
         eval_size = (width, height)
-        summary = evaluate_against_sgbm(single, shared, out / "eval", eval_size, config.device,
+        summary = evaluate_against_sgbm(single, shared, work / "eval", eval_size, config.device,
                                         pictures=not args.smoke)
-        summary.update({"weights": str(out / "model_single.pt"), "smoke": args.smoke,
+        summary.update({"weights": "model_single_fp16.pt.* (join with cat)", "smoke": args.smoke,
                         "train_wall_s": trained_s, "total_wall_s": time.perf_counter() - started})
-        log = [json.loads(line) for line in (out / "train" / "train_log.jsonl").read_text().splitlines()]
+        log = [json.loads(line) for line in (work / "train" / "train_log.jsonl").read_text().splitlines()]
         profile = [r for r in log if r.get("event") == "profile"]
         epochs = [r for r in log if r.get("event") == "epoch"]
         if profile:
@@ -207,16 +241,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             # Sec. 4) at 1280x384, batch 8; assumes the step time grows with the pixel count (4x).
             steps = 30 * 22_600 / config.batch_size
             summary["paper_recipe_estimate_h_4x_pixels"] = steps * summary["step_s"] * 4 / 3600
-        final = out / "model_single.pt"
-        final.write_bytes(single.read_bytes())
-        _add_provenance(final, eval=summary.get("sets", summary.get("skipped")))
+        out.mkdir(parents=True, exist_ok=True)
+        final = work / "model_single_fp16.pt"
+        _half_copy(single, final, eval=summary.get("sets", summary.get("skipped")))
+        parts = split_file(final, out, PART_BYTES)
+        summary["weights_parts"] = [p.name for p in parts]
+        for name in ("train_log.jsonl", "train_curves.png"):
+            shutil.copyfile(work / "train" / name, out / name)
         (out / "eval_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     except (CCNeXtError, ValueError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(format_summary(summary))
-    print(f"recipe done in {summary['total_wall_s']:.0f} s; weights {final}; "
-          f"summary {out / 'eval_summary.json'}")
+    print(f"recipe done in {summary['total_wall_s']:.0f} s; weights {final} (in {len(parts)} parts under "
+          f"{out}); summary {out / 'eval_summary.json'}")
     return 0
 
 
