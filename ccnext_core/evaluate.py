@@ -197,7 +197,7 @@ def error_map_picture(left: np.ndarray, pred_depth: np.ndarray, abs_rel: np.ndar
 
 
 def make_backend(name: str, weights: str | None = None, device: str = "cpu",
-                 size: tuple[int, int] = (640, 192), precision: str = "fp32",
+                 size: tuple[int, int] = (640, 192), precision: str = "auto",
                  sgbm: SgbmConfig | None = None) -> Any:
     """'sgbm' (settings ``sgbm``, default SgbmConfig()) or 'ccnext' (needs ``weights``; network input
     ``size`` = (W, H)) backend."""
@@ -305,7 +305,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--weights", help="CCNeXt checkpoint (project file or authors' release dir)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--size", default="640x192", help="network input WxH, multiples of 32")
-    parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
+                        help="auto: fused bf16 where the CPU has native bf16, else fused fp32; fp16 on CUDA")
     parser.add_argument("--left", nargs="+", default=[], help="left image files")
     parser.add_argument("--right", nargs="+", default=[], help="right image files")
     parser.add_argument("--gt", nargs="+", default=[], help="ground truth (.png uint16/256, .pfm, .npy)")

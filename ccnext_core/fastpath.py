@@ -46,21 +46,26 @@ def _onednn_ready(x: torch.Tensor) -> bool:
 # Weights reordered into oneDNN's blocked layout, per (weight, input shape): without it every call
 # re-packs its weight (up to 5x the conv itself on the small deep maps, measured). Keyed by the id of
 # the frozen weight tensor and dropped when that tensor dies; its storage pointer and version are part
-# of the key, so replaced or modified weights are packed afresh.
-_PACKED: dict[int, tuple[tuple, torch.Tensor]] = {}
+# of the key, so replaced or modified weights are packed afresh. A few shapes per weight are kept: a
+# stream has one size, and the row-chunked stem MLP adds one or two chunk shapes.
+_PACKED: dict[int, dict[tuple, torch.Tensor]] = {}
+_SHAPES_PER_WEIGHT = 4
 
 
 def _packed_weight(weight: torch.Tensor, x: torch.Tensor, padding: list[int], stride: list[int],
                    groups: int) -> torch.Tensor:
-    key = (tuple(x.shape), x.dtype, weight.dtype, weight.data_ptr(), weight._version)
+    version = -1 if weight.is_inference() else weight._version  # inference tensors have no counter
+    key = (tuple(x.shape), x.dtype, weight.dtype, weight.data_ptr(), version)
     cached = _PACKED.get(id(weight))
-    if cached is not None and cached[0] == key:
-        return cached[1]
     if cached is None:
+        cached = _PACKED[id(weight)] = {}
         weakref.finalize(weight, _PACKED.pop, id(weight), None)
-    packed = torch._C._nn.mkldnn_reorder_conv2d_weight(
-        weight.to_mkldnn(), padding, stride, [1, 1], groups, list(x.shape))
-    _PACKED[id(weight)] = (key, packed)  # one input shape at a time: a stream has one size
+    packed = cached.get(key)
+    if packed is None:
+        if len(cached) >= _SHAPES_PER_WEIGHT:
+            cached.clear()
+        packed = cached[key] = torch._C._nn.mkldnn_reorder_conv2d_weight(
+            weight.to_mkldnn(), padding, stride, [1, 1], groups, list(x.shape))
     return packed
 
 
@@ -85,6 +90,20 @@ def conv_pointwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
     if unary is None:
         return y
     return {"gelu": F.gelu, "relu": F.relu, "sigmoid": torch.sigmoid}[unary](y)
+
+
+CHUNK_PIXELS = 10240  # pixels per band of the row-chunked stem MLP (best of 2.5k-25k, measured)
+
+
+def _row_chunks(x: torch.Tensor, weight: torch.Tensor) -> list[tuple] | None:
+    """Index tuples of bands of about CHUNK_PIXELS pixels, (1, C, rows, W) each (contiguous in
+    channels_last), where chunking pays: oneDNN, fp32 weights, maps of >= 2 bands per image. Else None."""
+    b, _, h, w = x.shape
+    if not (_onednn_ready(x) and weight.dtype == torch.float32 and h * w >= 2 * CHUNK_PIXELS
+            and x.is_contiguous(memory_format=torch.channels_last)):
+        return None
+    rows = max(1, CHUNK_PIXELS // w)
+    return [(slice(i, i + 1), slice(None), slice(r, r + rows)) for i in range(b) for r in range(0, h, rows)]
 
 
 def _frozen(tensor: torch.Tensor | None, dtype: torch.dtype) -> nn.Parameter | None:
@@ -177,10 +196,27 @@ class FusedStem(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = x.to(self.conv_weight.dtype)
         y = conv_pointwise(x, self.conv_weight, self.conv_bias, padding=3, stride=2)
-        y = _layer_norm_plain(y, self.channels, self.eps).to(self.expand_weight.dtype)
-        y = conv_pointwise(y, self.expand_weight, self.expand_bias, unary="gelu")
-        feature = conv_pointwise(y, self.project_weight, self.project_bias)
+        if _row_chunks(y, self.expand_weight) is not None:
+            feature = self._mlp_by_rows(y)
+        else:
+            y = _layer_norm_plain(y, self.channels, self.eps).to(self.expand_weight.dtype)
+            y = conv_pointwise(y, self.expand_weight, self.expand_bias, unary="gelu")
+            feature = conv_pointwise(y, self.project_weight, self.project_bias)
         return feature, self.pool(feature)
+
+    def _mlp_by_rows(self, y: torch.Tensor) -> torch.Tensor:
+        """LN, expand+GELU, project one band of rows at a time: the 4C-channel hidden map of a band
+        stays in cache instead of a full-resolution round trip through memory (the stem's H/2 maps
+        were memory-bound: 1.75x faster at 640x192, fp32, measured with 1 thread)."""
+        out = torch.zeros_like(y, memory_format=torch.channels_last)
+        for band in _row_chunks(y, self.expand_weight):
+            h = _layer_norm_plain(y[band], self.channels, self.eps)
+            h = conv_pointwise(h, self.expand_weight, self.expand_bias, unary="gelu")
+            weight = _packed_weight(self.project_weight, h, [0, 0], [1, 1], 1)
+            torch.ops.mkldnn._convolution_pointwise_.binary(
+                out[band], h, weight, self.project_bias, [0, 0], [1, 1], [1, 1], 1, "add", None, None, [],
+                None)
+        return out
 
 
 class FusedCrossAttention(nn.Module):
@@ -226,11 +262,33 @@ def _reflect(x: torch.Tensor) -> torch.Tensor:
     return F.pad(x, (1, 1, 1, 1), mode="reflect")
 
 
+# Which 3x3 tap (dim 2) of a conv over reflect-pad(upsample2(x)) lands on which offset (dim 1: rows
+# i-1, i, i+1) of replicate-pad(x), for output phase a (dim 0: even / odd rows); columns alike.
+_PHASE_TAPS = torch.tensor([[[1.0, 0, 0], [0, 1, 1], [0, 0, 0]], [[0, 0, 0], [1, 1, 0], [0, 0, 1]]])
+
+
+def _polyphase(weight: torch.Tensor, bias: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """conv3x3(reflect_pad(nearest_up2(x))) = pixel_shuffle(conv3x3'(replicate_pad(x)), 2): (O, I, 3, 3)
+    -> (4 O, I, 3, 3) at the low resolution, channel o*4 + 2a + b = output phase (a, b) of channel o.
+    Exact: the reflected border row of an upsampled map repeats its edge row, as replicate padding does."""
+    out_channels, in_channels = weight.shape[:2]
+    phases = torch.einsum("apy,bqx,oiyx->oabipq", _PHASE_TAPS, _PHASE_TAPS, weight.detach().float())
+    return (phases.reshape(4 * out_channels, in_channels, 3, 3),
+            None if bias is None else bias.detach().float().repeat_interleave(4))
+
+
 class FusedDecoderBranch(nn.Module):
-    """``DecoderBranch`` without concatenations: every conv over cat[a, b] runs as conv_a(a) + conv_b(b)."""
+    """``DecoderBranch`` without concatenations: every conv over cat[a, b] runs as conv_a(a) + conv_b(b).
+
+    In fp32 the nearest x2 upsampling is never materialised either: the convs that read it (the next
+    level's first upconv and the sigmoid head) run at the low resolution in polyphase form (``_polyphase``)
+    followed by a pixel shuffle, so no upsampled or padded full-resolution map is written (the decoder's
+    H/2 and H maps were memory-bound). bf16 keeps the upsample-then-conv form it was measured with.
+    """
 
     def __init__(self, branch: DecoderBranch, dtype: torch.dtype) -> None:
         super().__init__()
+        self.polyphase = dtype == torch.float32
         self.fusion_left, self.fusion_right = nn.ParameterList(), nn.ParameterList()
         for conv in branch.fusion:
             c = conv.weight.shape[1] // 2
@@ -239,17 +297,31 @@ class FusedDecoderBranch(nn.Module):
         self.up_weights, self.up_biases = nn.ParameterDict(), nn.ParameterDict()
         self.skip_weights = nn.ParameterDict()  # upconv i_1's weights on the fusion feature F_i
         for name, block in branch.upconvs.items():
-            weight = block.conv.weight
+            weight, bias = block.conv.weight, block.conv.bias
             if name.endswith("_1") and name != "4_1":
                 c = DECODER_CHANNELS[int(name[0])]  # input cat[x, F_i]: the decoder channels come first
                 self.skip_weights[name] = _frozen(weight[:, c:], dtype)
                 weight = weight[:, :c]
+            elif name.endswith("_0") and name != "4_0" and self.polyphase:  # reads the upsampled level i+1
+                weight, bias = _polyphase(weight, bias)
             self.up_weights[name] = _frozen(weight, dtype)
-            self.up_biases[name] = _frozen(block.conv.bias, dtype)
+            self.up_biases[name] = _frozen(bias, dtype)
         # Heads (C -> 1, a few % of the decoder's work) stay fp32: a bf16 sigmoid map alone is off by
         # up to 2e-3 (its ulp is 2^-8 near 0.5), and bf16 logits by as much through the slope.
-        self.head_weights = nn.ParameterList(_frozen(h.conv.weight, torch.float32) for h in branch.heads)
-        self.head_biases = nn.ParameterList(_frozen(h.conv.bias, torch.float32) for h in branch.heads)
+        heads = [(h.conv.weight, h.conv.bias) for h in branch.heads]
+        if self.polyphase:
+            heads = [_polyphase(w, b) for w, b in heads]
+        self.head_weights = nn.ParameterList(_frozen(w, torch.float32) for w, _ in heads)
+        self.head_biases = nn.ParameterList(_frozen(b, torch.float32) for _, b in heads)
+
+    def _up_conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                 unary: str | None = None) -> torch.Tensor:
+        """conv3x3(reflect_pad(nearest_up2(x))) (then ``unary``), polyphase in fp32."""
+        if self.polyphase:
+            y = conv_pointwise(F.pad(x, (1, 1, 1, 1), mode="replicate"), weight, bias, unary=unary)
+            return F.pixel_shuffle(y, 2).contiguous(memory_format=torch.channels_last)
+        return conv_pointwise(_reflect(F.interpolate(x, scale_factor=2.0, mode="nearest")), weight, bias,
+                              unary=unary)
 
     def forward(self, left: list[torch.Tensor], right: list[torch.Tensor],
                 skips: nn.ModuleDict) -> dict[int, torch.Tensor]:
@@ -258,9 +330,12 @@ class FusedDecoderBranch(nn.Module):
                                 other=conv_pointwise(l.to(dtype), w_l, None, padding=1), unary="relu")
                  for l, r, w_l, w_r in zip(left, right, self.fusion_left, self.fusion_right, strict=True)]
         out: dict[int, torch.Tensor] = {}
-        x = fused[4]
+        x = fused[4]  # level i's input; levels below 4 read it upsampled x2 (done by _up_conv)
         for i in range(4, -1, -1):
-            x = F.elu(conv_pointwise(_reflect(x), self.up_weights[f"{i}_0"], self.up_biases[f"{i}_0"]))
+            if i == 4:
+                x = F.elu(conv_pointwise(_reflect(x), self.up_weights["4_0"], self.up_biases["4_0"]))
+            else:
+                x = F.elu(self._up_conv(x, self.up_weights[f"{i}_0"], self.up_biases[f"{i}_0"]))
             name = f"{i}_1"
             partial = None  # upconv i_1 over cat[x, F_i] = conv_x(x) + conv_F(F_i)
             if i < 4:
@@ -268,10 +343,8 @@ class FusedDecoderBranch(nn.Module):
             x = F.elu(conv_pointwise(_reflect(x), self.up_weights[name], self.up_biases[name], other=partial))
             if i in SKIP_LEVELS:
                 x = skips[str(i)](x)
-            x = F.interpolate(x, scale_factor=2.0, mode="nearest")
             if i in SCALES:
-                out[i] = conv_pointwise(_reflect(x).float(), self.head_weights[i], self.head_biases[i],
-                                        unary="sigmoid")
+                out[i] = self._up_conv(x.float(), self.head_weights[i], self.head_biases[i], unary="sigmoid")
         return dict(sorted(out.items()))
 
 

@@ -26,7 +26,7 @@ from .sgbm import SgbmConfig, SgbmMatcher
 
 BACKENDS = ("ccnext", "sgbm")
 DEVICES = ("auto", "cpu", "cuda")
-PRECISIONS = ("fp32", "bf16", "fp16")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
 class BackendError(CCNeXtError, ValueError):
@@ -38,7 +38,8 @@ class BackendConfig:
     """Which backend to build and how.
 
     name: "ccnext" or "sgbm". weights: checkpoint file or release directory (ccnext).
-    device: "auto" | "cpu" | "cuda". precision: "fp32" | "bf16" | "fp16" (fp16 on CUDA only).
+    device: "auto" | "cpu" | "cuda". precision: "auto" | "fp32" | "bf16" | "fp16" (fp16 on CUDA only;
+    auto: see ccnext_core.hardware.choose_precision).
     input_width, input_height: network input size px, positive multiples of 32.
     num_threads: CPU threads for torch / OpenCV, 0 leaves the library default.
     """
@@ -46,7 +47,7 @@ class BackendConfig:
     name: str = "sgbm"
     weights: str = ""
     device: str = "auto"
-    precision: str = "fp32"
+    precision: str = "auto"
     input_width: int = 640
     input_height: int = 192
     num_threads: int = 0
@@ -81,7 +82,10 @@ class CCNeXtBackend:
     model(left, right) with (B,3,h,w) float in [0,1] returns {0: sigma_0 (B,1,h,w), ...}.
     input_width, input_height: network size px (multiples of 32). device: "cpu" | "cuda" | "auto".
     precision: "fp32" (the faithful network) | "bf16" (on the CPU: the fused channels_last bf16
-    copy from network.fast_inference_copy; on CUDA: autocast) | "fp16" (autocast, CUDA only).
+    copy from network.fast_inference_copy; on CUDA: autocast) | "fp16" (autocast, CUDA only) |
+    "auto" (hardware.choose_precision: fused bf16 where the CPU has native bf16, else fused fp32;
+    fp16 autocast on CUDA). ``choice`` (hardware.PrecisionChoice) and ``cpu`` (hardware.CpuInfo)
+    say what was picked and why; ``describe()`` is the start-up log line.
     """
 
     name = "ccnext"
@@ -90,8 +94,10 @@ class CCNeXtBackend:
     delta_d = 1.0 / 256.0
 
     def __init__(self, model: Any, input_width: int = 640, input_height: int = 192, device: str = "auto",
-                 precision: str = "fp32") -> None:
+                 precision: str = "auto") -> None:
         import torch
+
+        from .hardware import choose_precision, cpu_info
 
         for name, value in (("input_width", input_width), ("input_height", input_height)):
             if int(value) <= 0 or int(value) % 32:
@@ -105,15 +111,26 @@ class CCNeXtBackend:
             raise BackendError("the model has no `convention` attribute (load it with "
                                "ccnext_core.checkpoint.load_model)")
         self.input_width, self.input_height = int(input_width), int(input_height)
-        self.precision = precision
+        try:
+            self.cpu = cpu_info()
+        except ValueError as err:
+            raise BackendError(str(err)) from err
+        self.choice = choose_precision(precision, self.device, self.cpu, torch.backends.mkldnn.is_available())
+        self.precision = self.choice.precision
         self.model = model.to(self.device).eval()
         # On the CPU the fused copy beats autocast (weights cast and packed once, attention in fp32).
-        self._fused = precision == "bf16" and self.device == "cpu"
+        self._fused = self.choice.fused
         if self._fused:
             from .network import fast_inference_copy
 
-            self.model = fast_inference_copy(self.model)
+            dtype = torch.bfloat16 if self.precision == "bf16" else torch.float32
+            self.model = fast_inference_copy(self.model, dtype)
         self._torch = torch
+
+    def describe(self) -> str:
+        """One line for the start-up log: device, precision choice and, on the CPU, the CPU found."""
+        line = f"{self.device}, {self.choice.describe()}"
+        return line + (f"; {self.cpu.describe()}" if self.device == "cpu" else "")
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         torch = self._torch

@@ -134,10 +134,13 @@ def fast_inference_copy(model: CCNeXt, dtype: torch.dtype = torch.bfloat16) -> C
     outputs as ``model`` (outputs fp32); sigmoid differences against the fp32 model are bf16 rounding
     (measured by ``ccnext-bench model``). ``dtype=torch.float32`` keeps full precision.
     """
-    config = dataclasses.replace(model.config, banded_attention=True)
-    fast = CCNeXt(config, model.convention)
-    fast.load_state_dict(model.state_dict())
-    param = next(model.parameters())
-    fast = fast.to(param.device).eval()
-    fuse_for_inference(fast, dtype)
-    return fast.to(memory_format=torch.channels_last).requires_grad_(False)
+    # Built outside inference mode (also when called inside it): the fused weights must be normal
+    # tensors, whose version counters the packed-weight cache reads.
+    with torch.inference_mode(False), torch.no_grad():
+        config = dataclasses.replace(model.config, banded_attention=True)
+        fast = CCNeXt(config, model.convention)
+        fast.load_state_dict(model.state_dict())  # copies into the new, normal parameters
+        param = next(model.parameters())
+        fast = fast.to(param.device).eval()
+        fuse_for_inference(fast, dtype)
+        return fast.to(memory_format=torch.channels_last).requires_grad_(False)

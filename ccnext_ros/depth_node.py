@@ -161,9 +161,9 @@ class DepthNode(Node):
         backend_line = f"backend {self.processor.backend.name}"
         if cfg.backend.name == "ccnext":
             size = f"{cfg.backend.input_width}x{cfg.backend.input_height}"
-            backend_line += (f" ({cfg.backend.weights}, {size}, "
-                             f"{getattr(self.processor.backend, 'device', cfg.backend.device)}, "
-                             f"{cfg.backend.precision})")
+            describe = getattr(self.processor.backend, "describe", None)  # device, precision choice, CPU
+            detail = describe() if describe else f"{cfg.backend.device}, {cfg.backend.precision}"
+            backend_line += f" ({cfg.backend.weights}, {size}, {detail})"
         self.get_logger().info(f"{backend_line}; sync {'approximate' if cfg.approximate_sync else 'exact'}; "
                                f"image QoS {cfg.image_qos_reliability} depth {cfg.image_qos_depth}")
         if cfg.backend_auto_selected:

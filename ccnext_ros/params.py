@@ -53,10 +53,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "release files (encoder.pth + decoder_reduced.pt / decoder.pth)"),
     ParamSpec("device", "auto", "torch device for ccnext: cpu, cuda or auto (cuda when available)",
               choices=("auto", "cpu", "cuda")),
-    ParamSpec("precision", "fp32",
-              "ccnext arithmetic: fp32 (faithful), bf16 (CPU: fused bf16 fast path; CUDA: autocast) "
-              "or fp16 (CUDA only)",
-              choices=("fp32", "bf16", "fp16")),
+    ParamSpec("precision", "auto",
+              "ccnext arithmetic: auto (CPU: fused bf16 fast path where the CPU has native bf16 "
+              "(AMX/AVX512-BF16), else fused fp32 fast path; CUDA: fp16 autocast), fp32 (faithful "
+              "network), bf16 (CPU: fused bf16 fast path; CUDA: autocast) or fp16 (CUDA only)",
+              choices=("auto", "fp32", "bf16", "fp16")),
     # At 32 px the network's H/32 map is one pixel and the decoder's reflection padding fails.
     ParamSpec("input_width", 640, "network input width px (images are resized to it; multiple of 32, >= 64)",
               min=64, max=4096, multiple_of=32),

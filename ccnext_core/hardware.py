@@ -1,0 +1,130 @@
+"""Which arithmetic the CCNeXt backend runs on this machine (``precision: auto``).
+
+The fused bf16 fast path is only fast where the CPU computes bf16 natively (AMX-BF16 or AVX512-BF16).
+Elsewhere oneDNN emulates bf16 and the bf16 path is *slower* than the faithful fp32 network (measured
+on a Skylake-SP class Xeon, issue 10: 1129-1219 ms vs 665-689 ms at 640x192), so ``auto`` picks the
+fused fp32 path there. On CUDA ``auto`` is fp16 autocast.
+
+``cpu_info()`` reads the CPU model and flags from /proc/cpuinfo and asks torch's cpuinfo probes
+(the ISA torch's kernels and oneDNN dispatch to). ``choose_precision`` is a pure function of a
+``CpuInfo``, so tests simulate any CPU. The environment variable ``CCNEXT_NATIVE_BF16`` (``1`` or
+``0``) overrides the detection, for a CPU the probes misjudge.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+NATIVE_BF16_ENV = "CCNEXT_NATIVE_BF16"
+NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+ISA_FLAGS = ("avx2", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16",
+             "amx_int8")
+
+
+@dataclass(frozen=True)
+class CpuInfo:
+    """model: /proc/cpuinfo "model name" ("unknown" if unreadable); flags: its ISA flags of interest;
+    capability: ``torch.backends.cpu.get_cpu_capability()`` (e.g. "AVX512"); torch_native_bf16: torch's
+    own probe (AVX512-BF16 or AMX tiles), None where torch lacks it; override: CCNEXT_NATIVE_BF16 as
+    True/False, None when unset."""
+
+    model: str = "unknown"
+    flags: frozenset[str] = frozenset()
+    capability: str = "unknown"
+    torch_native_bf16: bool | None = None
+    override: bool | None = None
+
+    @property
+    def native_bf16(self) -> bool:
+        """True where bf16 matmuls/convolutions run natively (the override wins when set)."""
+        if self.override is not None:
+            return self.override
+        return bool(self.torch_native_bf16) or any(f in self.flags for f in NATIVE_BF16_FLAGS)
+
+    def describe(self) -> str:
+        isa = " ".join(f for f in ISA_FLAGS if f in self.flags) or "none of " + "/".join(ISA_FLAGS[:2])
+        source = f"{NATIVE_BF16_ENV}={int(self.override)}" if self.override is not None else "detected"
+        return (f"CPU {self.model}; ISA {isa}; torch capability {self.capability}; "
+                f"native bf16 {'yes' if self.native_bf16 else 'no'} ({source})")
+
+
+@dataclass(frozen=True)
+class PrecisionChoice:
+    """What the backend runs. requested: the parameter value; precision: "fp32" | "bf16" | "fp16";
+    fused: True for the fused CPU copy (network.fast_inference_copy), False for the faithful modules
+    (under autocast when precision is not fp32); reason: one line for the start-up log."""
+
+    requested: str
+    precision: str
+    fused: bool
+    reason: str
+
+    def describe(self) -> str:
+        path = "fused fast path" if self.fused else ("faithful network" if self.precision == "fp32"
+                                                     else "autocast")
+        return f"precision {self.requested} -> {self.precision} {path} ({self.reason})"
+
+
+def _parse_override(value: str | None) -> bool | None:
+    if value is None or value.strip() == "":
+        return None
+    text = value.strip().lower()
+    if text in ("1", "true", "yes"):
+        return True
+    if text in ("0", "false", "no"):
+        return False
+    raise ValueError(f"{NATIVE_BF16_ENV} must be 1 or 0, got {value!r}")
+
+
+def read_cpuinfo(path: str = "/proc/cpuinfo") -> tuple[str, frozenset[str]]:
+    """(model name, flags) of the first processor in ``path``; ("unknown", empty) where unreadable."""
+    model, flags = "unknown", frozenset()
+    try:
+        with open(path) as cpuinfo:
+            for line in cpuinfo:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and model == "unknown":
+                    model = " ".join(value.split())
+                elif key == "flags" and not flags:
+                    flags = frozenset(value.split())
+                if model != "unknown" and flags:
+                    break
+    except OSError:
+        pass
+    return model, flags
+
+
+def cpu_info(environ: dict | None = None) -> CpuInfo:
+    """This machine's CpuInfo (see module docstring); ValueError for a malformed override."""
+    import torch
+
+    model, flags = read_cpuinfo()
+    native = None
+    names = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    probes = [getattr(torch.cpu, name, None) for name in names]
+    if all(callable(p) for p in probes):
+        native = any(bool(p()) for p in probes)
+    env = os.environ if environ is None else environ
+    return CpuInfo(model=model, flags=frozenset(f for f in flags if f in ISA_FLAGS),
+                   capability=torch.backends.cpu.get_cpu_capability(), torch_native_bf16=native,
+                   override=_parse_override(env.get(NATIVE_BF16_ENV)))
+
+
+def choose_precision(requested: str, device: str, cpu: CpuInfo, onednn: bool = True) -> PrecisionChoice:
+    """Resolve the ``precision`` parameter for ``device`` ("cpu" | "cuda", already resolved).
+
+    fp32 stays the faithful network and bf16 the fused bf16 copy on the CPU (what they always were);
+    auto: CUDA -> fp16 autocast; CPU with native bf16 and oneDNN -> fused bf16; else fused fp32.
+    """
+    if requested != "auto":
+        fused = device == "cpu" and requested == "bf16"
+        return PrecisionChoice(requested, requested, fused, "as configured")
+    if device == "cuda":
+        return PrecisionChoice(requested, "fp16", False, "CUDA device")
+    if cpu.native_bf16 and onednn:
+        return PrecisionChoice(requested, "bf16", True, "the CPU computes bf16 natively")
+    why = "no native bf16 on this CPU (bf16 would be emulated, slower than fp32)" if onednn else (
+        "torch has no oneDNN")
+    return PrecisionChoice(requested, "fp32", True, why)
