@@ -110,3 +110,39 @@ def test_packed_weights_follow_the_input_shape():
         pair = _pair(batch=batch, height=height, width=width)
         got, want = fast(*pair), faithful(*pair)
         assert max((got[s] - want[s]).abs().max().item() for s in range(4)) <= 1e-5
+
+
+def test_fast_copy_built_inside_inference_mode():
+    faithful = _randomise(CCNeXt()).eval()
+    pair = _pair(batch=1)
+    with torch.inference_mode():
+        fast = fast_inference_copy(faithful, F32)
+        got, want = fast(*pair), faithful(*pair)
+    assert max((got[s] - want[s]).abs().max().item() for s in range(4)) <= 1e-5
+
+
+@torch.no_grad()
+def test_polyphase_conv_equals_upsample_then_conv():
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(1, 5, 6, 7, generator=gen)
+    weight, bias = torch.randn(3, 5, 3, 3, generator=gen), torch.randn(3, generator=gen)
+    up = torch.nn.functional.interpolate(x, scale_factor=2.0, mode="nearest")
+    want = torch.nn.functional.conv2d(fastpath._reflect(up), weight, bias)
+    poly_w, poly_b = fastpath._polyphase(weight, bias)
+    padded = torch.nn.functional.pad(x, (1, 1, 1, 1), mode="replicate")
+    got = torch.nn.functional.pixel_shuffle(torch.nn.functional.conv2d(padded, poly_w, poly_b), 2)
+    _close(got, want)
+
+
+@torch.no_grad()
+def test_row_chunked_stem_equals_whole_map(monkeypatch):
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("oneDNN not built in")
+    stem = _randomise(BottleneckStem(16)).eval()
+    fused = fastpath.FusedStem(stem, F32)
+    image = torch.randn(2, 3, 32, 48)
+    monkeypatch.setattr(fastpath, "CHUNK_PIXELS", 40)  # 24x16 map: bands of 1 row, 32 bands
+    y = fastpath.conv_pointwise(image, fused.conv_weight, fused.conv_bias, padding=3, stride=2)
+    assert len(fastpath._row_chunks(y, fused.expand_weight)) == 32
+    for got, want in zip(fused(image), stem(image), strict=True):
+        _close(got, want)

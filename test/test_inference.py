@@ -110,3 +110,22 @@ def test_bf16_on_cpu_runs_the_fused_copy_close_to_fp32(random_checkpoint, backen
     scale = convention.virtual_baseline * convention.fx_normalised * NET_W
     span = 1 / convention.min_depth - 1 / convention.max_depth
     assert np.abs(result - reference).max() / (scale * span) < 2e-2
+
+
+def test_auto_precision_follows_the_cpu(random_checkpoint, backend, monkeypatch):
+    from ccnext_core.hardware import NATIVE_BF16_ENV
+
+    left = _texture(NET_H, NET_W, 6)
+    right = np.roll(left, -2, axis=1)
+    monkeypatch.setenv(NATIVE_BF16_ENV, "0")  # simulate a CPU without native bf16
+    auto = CCNeXtBackend(load_model(random_checkpoint), NET_W, NET_H, device="cpu", precision="auto")
+    assert (auto.precision, auto.choice.fused) == ("fp32", True)
+    assert "fp32 fused fast path" in auto.describe() and "CPU " in auto.describe()
+    assert np.abs(auto.compute(left, right) - backend.compute(left, right)).max() < 1e-3  # px
+    monkeypatch.setenv(NATIVE_BF16_ENV, "1")
+    native = CCNeXtBackend(load_model(random_checkpoint), NET_W, NET_H, device="cpu", precision="auto")
+    assert (native.precision, native.choice.fused) == ("bf16", True)
+    assert next(native.model.decoder.parameters()).dtype == torch.bfloat16
+    monkeypatch.setenv(NATIVE_BF16_ENV, "perhaps")
+    with pytest.raises(BackendError, match=NATIVE_BF16_ENV):
+        CCNeXtBackend(load_model(random_checkpoint), NET_W, NET_H, device="cpu", precision="auto")
