@@ -25,7 +25,8 @@ setup(
         "pyyaml>=6",
         "scipy>=1.10",
     ],
-    extras_require={"test": ["pytest>=7", "pytest-timeout", "ruff", "mcap", "mcap-ros2-support"]},
+    extras_require={"test": ["pytest>=7", "pytest-timeout", "ruff", "mcap", "mcap-ros2-support"],
+                    "runtimes": ["onnx", "onnxscript", "onnxruntime", "openvino"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -41,6 +42,7 @@ setup(
             "ccnext-train = ccnext_core.train:main",
             "ccnext-eval = ccnext_core.evaluate:main",
             "ccnext-bench = ccnext_core.bench:main",
+            "ccnext-export = ccnext_core.export:main",
         ],
     },
 )

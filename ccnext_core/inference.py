@@ -42,6 +42,7 @@ class BackendConfig:
     auto: see ccnext_core.hardware.choose_precision).
     input_width, input_height: network input size px, positive multiples of 32.
     num_threads: CPU threads for torch / OpenCV, 0 leaves the library default.
+    runtime: "torch" | "onnxruntime" | "openvino" | "auto" (ccnext; see ccnext_core.runtime).
     """
 
     name: str = "sgbm"
@@ -51,6 +52,7 @@ class BackendConfig:
     input_width: int = 640
     input_height: int = 192
     num_threads: int = 0
+    runtime: str = "torch"
     sgbm: SgbmConfig = field(default_factory=SgbmConfig)
 
 
@@ -86,6 +88,10 @@ class CCNeXtBackend:
     "auto" (hardware.choose_precision: fused bf16 where the CPU has native bf16, else fused fp32;
     fp16 autocast on CUDA). ``choice`` (hardware.PrecisionChoice) and ``cpu`` (hardware.CpuInfo)
     say what was picked and why; ``describe()`` is the start-up log line.
+    runtime: "torch" (the above) | "onnxruntime" | "openvino" (the cached ONNX export, fp32) | "auto"
+    (the fastest of those installed, timed at start-up on the input size, or read from the cache;
+    ``runtime_timings`` holds the medians in seconds). num_threads: for the exported runtimes, 0 =
+    their default.
     """
 
     name = "ccnext"
@@ -94,10 +100,11 @@ class CCNeXtBackend:
     delta_d = 1.0 / 256.0
 
     def __init__(self, model: Any, input_width: int = 640, input_height: int = 192, device: str = "auto",
-                 precision: str = "auto") -> None:
+                 precision: str = "auto", runtime: str = "torch", num_threads: int = 0) -> None:
         import torch
 
         from .hardware import choose_precision, cpu_info
+        from .runtime import RUNTIMES
 
         for name, value in (("input_width", input_width), ("input_height", input_height)):
             if int(value) <= 0 or int(value) % 32:
@@ -107,6 +114,8 @@ class CCNeXtBackend:
         self.device = resolve_device(device)
         if precision == "fp16" and self.device != "cuda":
             raise BackendError("precision fp16 needs a CUDA device; use bf16 or fp32 on the CPU")
+        if runtime not in RUNTIMES:
+            raise BackendError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
         if not hasattr(model, "convention"):
             raise BackendError("the model has no `convention` attribute (load it with "
                                "ccnext_core.checkpoint.load_model)")
@@ -126,10 +135,68 @@ class CCNeXtBackend:
             dtype = torch.bfloat16 if self.precision == "bf16" else torch.float32
             self.model = fast_inference_copy(self.model, dtype)
         self._torch = torch
+        self.runtime, self.runtime_timings = "torch", {}
+        if runtime != "torch":
+            self._use_runtime(model, runtime, num_threads)
+
+    def _use_runtime(self, model: Any, runtime: str, num_threads: int) -> None:
+        """Replace the torch model by the exported runtime asked for, or by the fastest (auto)."""
+        from .export import cache_dir
+        from .runtime import (
+            EXPORTED,
+            build_exported,
+            choice_key,
+            installed,
+            read_choice,
+            time_runners,
+            write_choice,
+        )
+
+        if runtime != "auto" and self.precision != "fp32":
+            raise BackendError(f"runtime {runtime} computes fp32; use precision fp32 or auto "
+                               f"(got {self.choice.requested})")
+        if runtime != "auto":
+            try:
+                self.model = build_exported(runtime, model, self.input_width, self.input_height,
+                                            self.device, num_threads)
+            except CCNeXtError as err:
+                raise BackendError(f"runtime {runtime}: {err}") from err
+            self.runtime = runtime
+            return
+        if self.precision != "fp32":  # the exported runtimes compute fp32 only
+            return
+        directory = cache_dir()
+        key = choice_key(self.cpu.describe(), self.device, self.input_width, self.input_height,
+                         self.choice.describe())
+        cached = read_choice(directory, key)
+        names = [cached] if cached in EXPORTED else [] if cached == "torch" else [
+            n for n in EXPORTED if installed(n)]
+        runners: dict[str, Any] = {"torch": self.model}
+        for name in names:
+            try:
+                runners[name] = build_exported(name, model, self.input_width, self.input_height, self.device,
+                                               num_threads, directory)
+            except CCNeXtError as err:
+                self.runtime_timings[f"{name} unavailable: {err}"] = float("nan")
+        if cached is None:
+            self.runtime_timings.update(time_runners(runners, self.input_width, self.input_height))
+            timed = {n: t for n, t in self.runtime_timings.items() if n in runners}
+            best = min(timed, key=timed.get)
+            write_choice(directory, key, best, timed)
+        else:
+            best = cached if cached in runners else "torch"
+        self.runtime, self.model = best, runners[best]
 
     def describe(self) -> str:
         """One line for the start-up log: device, precision choice and, on the CPU, the CPU found."""
-        line = f"{self.device}, {self.choice.describe()}"
+        if self.runtime == "torch":
+            line = f"{self.device}, {self.choice.describe()}, runtime torch"
+        else:
+            line = (f"{self.device}, runtime {self.runtime} (fp32 ONNX export; "
+                    f"precision {self.choice.requested})")
+        if self.runtime_timings:
+            line += " (" + ", ".join(f"{n} {t * 1e3:.0f} ms" if t == t else n
+                                     for n, t in self.runtime_timings.items()) + ")"
         return line + (f"; {self.cpu.describe()}" if self.device == "cpu" else "")
 
     def _autocast(self) -> contextlib.AbstractContextManager:
@@ -189,4 +256,5 @@ def make_backend(config: BackendConfig) -> CCNeXtBackend | SgbmMatcher:
 
     device = resolve_device(config.device)
     model = load_model(config.weights, device=device)
-    return CCNeXtBackend(model, config.input_width, config.input_height, device, config.precision)
+    return CCNeXtBackend(model, config.input_width, config.input_height, device, config.precision,
+                         config.runtime, config.num_threads)

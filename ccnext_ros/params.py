@@ -58,6 +58,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "(AMX/AVX512-BF16), else fused fp32 fast path; CUDA: fp16 autocast), fp32 (faithful "
               "network), bf16 (CPU: fused bf16 fast path; CUDA: autocast) or fp16 (CUDA only)",
               choices=("auto", "fp32", "bf16", "fp16")),
+    ParamSpec("runtime", "torch",
+              "ccnext inference runtime: torch, onnxruntime or openvino (the ONNX export, fp32, exported on "
+              "the fly and cached by weights hash) or auto (the fastest installed one, timed at start-up "
+              "on the input size; the choice is cached)",
+              choices=("torch", "onnxruntime", "openvino", "auto")),
     # At 32 px the network's H/32 map is one pixel and the decoder's reflection padding fails.
     ParamSpec("input_width", 640, "network input width px (images are resized to it; multiple of 32, >= 64)",
               min=64, max=4096, multiple_of=32),
@@ -213,7 +218,7 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
     backend_config = BackendConfig(
         name=backend, weights=str(Path(weights).expanduser()) if weights else "", device=v["device"],
         precision=v["precision"], input_width=v["input_width"], input_height=v["input_height"],
-        num_threads=v["num_threads"], sgbm=sgbm)
+        num_threads=v["num_threads"], runtime=v["runtime"], sgbm=sgbm)
     return DepthNodeConfig(
         backend=backend_config, backend_auto_selected=auto and backend == "sgbm",
         approximate_sync=v["approximate_sync"], sync_slop=v["sync_slop"], queue_size=v["queue_size"],

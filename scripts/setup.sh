@@ -23,6 +23,9 @@ pip install --upgrade "pip>=24" "setuptools>=70,<80" wheel
 pip install "torch==2.13.0"
 pip install "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces
 pip install -e ".[test]"
+# Optional inference runtimes (runtime: onnxruntime / openvino / auto) and torch's ONNX exporter; the
+# node runs without them (runtime torch). Pinned to versions tested with Python 3.11 and torch 2.13.
+pip install "onnx==1.23.2" "onnxscript==0.7.2" "onnxruntime==1.32.0" "openvino==2026.5.0"
 pip install colcon-common-extensions
 # An editable install leaves out data_files, so the ament index marker, package.xml, config files
 # and lib/ccnext_ros/depth_node (what `ros2 run` looks for) are unpacked from a built wheel.
