@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import gc
 import multiprocessing
+import os
 import resource
 import statistics
 import sys
@@ -94,20 +95,17 @@ def summary(times: list[float]) -> str:
     return f"{statistics.median(times) * 1e3:8.1f} / {min(times) * 1e3:8.1f} ms"
 
 
-def bf16_supported() -> bool:
-    """True where oneDNN is built in and the CPU has native bf16 (AVX512-BF16 or AMX-BF16)."""
-    if not torch.backends.mkldnn.is_available():
-        return False
-    try:
-        with open("/proc/cpuinfo") as cpuinfo:
-            flags = next((line for line in cpuinfo if line.startswith("flags")), "").split()
-    except OSError:
-        flags = []
-    return "avx512_bf16" in flags or "amx_bf16" in flags
+def auto_dtype() -> tuple[torch.dtype, str]:
+    """The fused path's dtype that ``precision: auto`` picks on this CPU, and the CPU's description."""
+    from .hardware import choose_precision, cpu_info
+
+    cpu = cpu_info()
+    choice = choose_precision("auto", "cpu", cpu, torch.backends.mkldnn.is_available())
+    return (torch.bfloat16 if choice.precision == "bf16" else torch.float32), cpu.describe()
 
 
 def build_paths(checkpoint: str | None, seed: int = 0) -> tuple[CCNeXt, CCNeXt]:
-    """(faithful, fast) models with the same weights."""
+    """(faithful, fast) models with the same weights; fast = what precision auto runs here."""
     if checkpoint:
         from .checkpoint import load_model
 
@@ -117,8 +115,7 @@ def build_paths(checkpoint: str | None, seed: int = 0) -> tuple[CCNeXt, CCNeXt]:
         faithful.eval()
     else:
         faithful = randomise_parameters(CCNeXt(CCNeXtConfig(banded_attention=False)), seed).eval()
-    dtype = torch.bfloat16 if bf16_supported() else torch.float32
-    return faithful, fast_inference_copy(faithful, dtype)
+    return faithful, fast_inference_copy(faithful, auto_dtype()[0])
 
 
 def _status_kib(field: str) -> int | None:
@@ -193,48 +190,94 @@ def sgbm_timer(left: np.ndarray, right: np.ndarray, threads: int) -> tuple[str, 
                 lambda: sgbm.compute(left_bgr, right_bgr))
 
 
+def _candidate_paths(faithful: CCNeXt, fast: CCNeXt, width: int, height: int, threads: int,
+                     runtimes: bool) -> tuple[dict[str, Callable], list[str]]:
+    """Every path to time at one size: {label: call(left, right)}, and notes on paths left out."""
+    from .runtime import EXPORTED, build_exported, installed
+
+    fast_dtype = next(fast.decoder.parameters()).dtype
+    other = torch.float32 if fast_dtype == torch.bfloat16 else torch.bfloat16
+    paths: dict[str, Callable] = {"faithful fp32 (dense attn)": faithful,
+                                  f"torch fused {_dtype_name(fast_dtype)} (auto)": fast,
+                                  f"torch fused {_dtype_name(other)}": fast_inference_copy(faithful, other)}
+    notes = []
+    for name in EXPORTED if runtimes else ():
+        if not installed(name):
+            notes.append(f"{name}: not installed")
+            continue
+        try:
+            paths[f"{name} fp32 (ONNX)"] = build_exported(name, faithful, width, height, threads=threads)
+        except CCNeXtError as err:
+            notes.append(f"{name}: {err}")
+    return paths, notes
+
+
+def _dtype_name(dtype: torch.dtype) -> str:
+    return str(dtype).replace("torch.", "").replace("bfloat16", "bf16").replace("float32", "fp32")
+
+
 def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoint: str | None = None,
-                warmup: int = 2, memory: bool = True, profile: bool = False) -> list[dict]:
-    """Print and return one record per size (latencies in seconds, memory in MiB)."""
+                warmup: int = 2, memory: bool = True, profile: bool = False,
+                runtimes: bool = True) -> list[dict]:
+    """Print one table per size (every path interleaved with SGBM) and return one record per size
+    (latencies in seconds, memory in MiB). ``fast`` = the path precision auto picks on this CPU."""
     torch.set_num_threads(threads)
     faithful, fast = build_paths(checkpoint)
-    fast_dtype = next(fast.decoder.parameters()).dtype
-    print(f"threads {threads}, batch 1, weights {'from ' + checkpoint if checkpoint else 'random'}, "
-          f"fast path dtype {fast_dtype}, cpu capability {torch.backends.cpu.get_cpu_capability()}")
+    fast_dtype, cpu = auto_dtype()
+    print(cpu)
+    print(f"precision auto -> torch fused {_dtype_name(fast_dtype)}; threads {threads}, batch 1, weights "
+          f"{'from ' + checkpoint if checkpoint else 'random'}; load average "
+          f"{' '.join(f'{v:.1f}' for v in _load_average())} at start")
     records = []
     for width, height in sizes:
         left_np, right_np = stereo_pair(width, height)
         left, right = to_tensor(left_np), to_tensor(right_np)
         sgbm_name, sgbm_call = sgbm_timer(left_np, right_np, threads)
+        paths, notes = _candidate_paths(faithful, fast, width, height, threads, runtimes)
+        labels = list(paths)
         with torch.inference_mode():
             for _ in range(warmup):
-                faithful(left, right)
-                fast(left, right)
+                for call in paths.values():
+                    call(left, right)
                 sgbm_call()
-            times: dict[str, list[float]] = {"faithful": [], "fast": [], "sgbm": []}
-            for _ in range(runs):  # interleaved: a load spike from elsewhere hits all three alike
-                times["faithful"].append(time_call(faithful, left, right))
-                times["fast"].append(time_call(fast, left, right))
+            times: dict[str, list[float]] = {label: [] for label in [*labels, "sgbm"]}
+            for _ in range(runs):  # interleaved: a load spike from elsewhere hits all paths alike
+                for label, call in paths.items():
+                    times[label].append(time_call(call, left, right))
                 times["sgbm"].append(time_call(sgbm_call))
-            want, got = faithful(left, right), fast(left, right)
-        per_scale = [(want[s] - got[s]).abs().max().item() for s in sorted(want)]
-        diff = max(per_scale)
-        tail = [torch.quantile((want[s] - got[s]).abs().flatten(), 0.999).item() for s in sorted(want)]
-        record = {"size": f"{width}x{height}", "runs": runs, "sigma_max_abs_diff": diff,
+            want = faithful(left, right)
+            diffs = {label: _sigma_differences(want, paths[label](left, right)) for label in labels[1:]}
+        medians = {k: statistics.median(v) for k, v in times.items()}
+        fast_label = labels[1]
+        per_scale, tail = diffs[fast_label]
+        record = {"size": f"{width}x{height}", "runs": runs, "sigma_max_abs_diff": max(per_scale),
                   "sigma_max_abs_diff_per_scale": per_scale, "sigma_p999_abs_diff_per_scale": tail,
-                  **{f"{k}_median_s": statistics.median(v) for k, v in times.items()},
-                  **{f"{k}_min_s": min(v) for k, v in times.items()}}
+                  "faithful_median_s": medians[labels[0]], "fast_median_s": medians[fast_label],
+                  "sgbm_median_s": medians["sgbm"], "faithful_min_s": min(times[labels[0]]),
+                  "fast_min_s": min(times[fast_label]), "sgbm_min_s": min(times["sgbm"]),
+                  "paths": {label: {"median_s": medians[label], "min_s": min(times[label]),
+                                    "sigma_max_abs_diff": max(diffs[label][0]) if label in diffs else 0.0,
+                                    "sigma0_max_abs_diff": diffs[label][0][0] if label in diffs else 0.0}
+                            for label in labels}}
         record["speedup_median"] = record["faithful_median_s"] / record["fast_median_s"]
-        print(f"\n{width}x{height}, {runs} interleaved runs, median / min")
-        print(f"  faithful (dense attn, fp32, contiguous) {summary(times['faithful'])}")
-        print(f"  fast (banded, channels_last, {str(fast_dtype).replace('torch.', '')})"
-              f"{' ' * max(0, 12 - len(str(fast_dtype)))}{summary(times['fast'])}")
-        print(f"  speedup (median faithful / median fast)   {record['speedup_median']:8.2f} x")
-        print(f"  max |sigma_fast - sigma_faithful|        {diff:10.2e} (all 4 scales; per scale 0..3: "
-              + ", ".join(f"{d:.1e}" for d in per_scale) + ")")
-        print("  99.9th percentile |sigma difference|   per scale 0..3: "
-              + ", ".join(f"{d:.1e}" for d in tail))
-        print(f"  SGBM: {sgbm_name}  {summary(times['sgbm'])}")
+        print(f"\n{width}x{height}, {runs} interleaved runs (median / min ms; ratios of medians)")
+        print("| path | median ms | min ms | speed-up vs faithful | time vs SGBM "
+              "| max abs sigma diff (scale 0) |")
+        print("|---|---|---|---|---|---|")
+        for label in [*labels, "sgbm"]:
+            name = f"SGBM: {sgbm_name}" if label == "sgbm" else label
+            diff = "oracle" if label == labels[0] else "-" if label == "sgbm" else (
+                f"{max(diffs[label][0]):.1e} ({diffs[label][0][0]:.1e})")
+            print(f"| {name} | {medians[label] * 1e3:.0f} | {min(times[label]) * 1e3:.0f} | "
+                  f"{medians[labels[0]] / medians[label]:.2f}x | {medians[label] / medians['sgbm']:.1f}x | "
+                  f"{diff} |")
+        print(f"  max |sigma_fast - sigma_faithful| {record['sigma_max_abs_diff']:10.2e} "
+              "for the auto path "
+              "(per scale 0..3: " + ", ".join(f"{d:.1e}" for d in per_scale) + "; 99.9th percentile: "
+              + ", ".join(f"{d:.1e}" for d in tail) + ")")
+        for note in notes:
+            print(f"  left out: {note}")
+        print(f"  load average {' '.join(f'{v:.1f}' for v in _load_average())} after this size")
         if memory:
             for path in ("faithful", "fast"):
                 built, peak = peak_rss_mib(path, width, height, threads, checkpoint)
@@ -247,6 +290,20 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         left, right = (to_tensor(v) for v in stereo_pair(width, height))
         print_profile(fast, left, right, f"fast path at {width}x{height}")
     return records
+
+
+def _sigma_differences(want: dict, got: dict) -> tuple[list[float], list[float]]:
+    """(max |diff| per scale, 99.9th percentile |diff| per scale) of the sigmoid maps present in both."""
+    scales = [s for s in sorted(want) if s in got]
+    diffs = [(want[s] - got[s].float()).abs().flatten() for s in scales]
+    return [d.max().item() for d in diffs], [torch.quantile(d, 0.999).item() for d in diffs]
+
+
+def _load_average() -> tuple[float, float, float]:
+    try:
+        return os.getloadavg()
+    except OSError:
+        return (float("nan"),) * 3
 
 
 def print_profile(model: CCNeXt, left: torch.Tensor, right: torch.Tensor, title: str, rows: int = 15) -> None:
@@ -326,6 +383,8 @@ def main(argv: list[str] | None = None) -> int:
     model.add_argument("--checkpoint", help="weights to time instead of random ones (load_model path)")
     model.add_argument("--no-memory", dest="memory", action="store_false", help="skip the peak-RSS children")
     model.add_argument("--profile", action="store_true", help="torch.profiler table of the fast path")
+    model.add_argument("--no-runtimes", dest="runtimes", action="store_false",
+                       help="skip the exported runtimes (ONNX Runtime, OpenVINO)")
     attention = sub.add_parser("attention", help="dense vs banded cross-attention")
     attention.add_argument("--widths", default="160,320,640")
     attention.add_argument("--runs", type=int, default=10)
@@ -337,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--runs must be >= 1")
         if args.command == "model":
             bench_model(parse_sizes(args.sizes), args.runs, args.threads, args.checkpoint,
-                        memory=args.memory, profile=args.profile)
+                        memory=args.memory, profile=args.profile, runtimes=args.runtimes)
         else:
             bench_attention([int(w) for w in args.widths.split(",")], args.runs, args.threads, args.fraction)
     except (CCNeXtError, ValueError) as err:

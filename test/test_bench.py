@@ -4,12 +4,19 @@ from ccnext_core import bench
 
 
 def test_model_benchmark_runs_and_reports(capsys):
-    records = bench.bench_model([(128, 64)], runs=1, threads=1, memory=False)
+    records = bench.bench_model([(128, 64)], runs=1, threads=1, memory=False, runtimes=False)
     (record,) = records
     assert record["size"] == "128x64"
     assert record["faithful_median_s"] > 0 and record["fast_median_s"] > 0 and record["sgbm_median_s"] > 0
     assert 0 <= record["sigma_max_abs_diff"] < 0.1
-    assert "max |sigma_fast - sigma_faithful|" in capsys.readouterr().out
+    labels = list(record["paths"])
+    assert labels[0].startswith("faithful") and "(auto)" in labels[1]
+    assert {"fp32", "bf16"} <= {label.split()[2] for label in labels[1:]}  # both fused precisions
+    fp32 = next(p for label, p in record["paths"].items() if label.startswith("torch fused fp32"))
+    assert fp32["sigma_max_abs_diff"] <= 1e-4
+    out = capsys.readouterr().out
+    assert "max |sigma_fast - sigma_faithful|" in out and "native bf16" in out
+    assert out.count("| torch fused ") == 2 and "| SGBM: " in out
 
 
 def test_attention_benchmark_runs_and_matches():
