@@ -69,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", default="", help="ccnext checkpoint (default: random, untrained)")
     parser.add_argument("--size", default="640x192", help="image size WxH")
     parser.add_argument("--input-size", default="640x192", help="ccnext network input size WxH")
-    parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"))
+    parser.add_argument("--runtime", default="torch", choices=("torch", "onnxruntime", "openvino", "auto"))
     parser.add_argument("--disparity-range", type=int, default=64, help="sgbm disparity_range")
     parser.add_argument("--rate", type=float, default=10.0, help="input pairs per second")
     parser.add_argument("--seconds", type=float, default=15.0, help="measured time after the warm-up")
@@ -93,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         weights = args.weights or (_random_checkpoint(tmp) if args.backend == "ccnext" else "")
         node_args = ["-p", f"backend:={args.backend}", "-p", f"input_width:={net_w}",
                      "-p", f"input_height:={net_h}", "-p", f"precision:={args.precision}",
+                     "-p", f"runtime:={args.runtime}",
                      "-p", f"disparity_range:={args.disparity_range}", "-p", f"num_threads:={args.threads}",
                      "-p", "image_qos_reliability:=reliable", "-p", "status_period_s:=5.0",
                      "-r", "__node:=depth_node_bench"]
@@ -178,8 +180,8 @@ def main(argv: list[str] | None = None) -> int:
                 _, node_log = process.communicate()
 
     status = [line for line in node_log.splitlines() if "status:" in line]
-    label = f"{args.backend}" + (f" net {net_w}x{net_h} {args.precision}" if args.backend == "ccnext" else
-                                 f" range {args.disparity_range}")
+    network = f" net {net_w}x{net_h} {args.precision} {args.runtime}"
+    label = args.backend + (network if args.backend == "ccnext" else f" range {args.disparity_range}")
     print(f"depth_node bench: {label}, images {width}x{height}, input {args.rate:g} Hz, "
           f"points2 {'off' if args.no_points else 'on'}, {args.seconds:g} s measured")
     if not measured:
