@@ -8,7 +8,7 @@
     backend: auto
     weights: ""
     device: auto
-    precision: fp32
+    precision: auto
     # The authors train and evaluate on KITTI at 1280x384 (aspect 3.33, KITTI 1242x375 is 3.31,
     # both multiples of 32); the windowed attention covers a fixed fraction of the width, so the
     # network sees KITTI at the scale it was trained on. On a CPU, 640x192 is about 4x faster
