@@ -153,14 +153,6 @@ def cached_onnx(model: nn.Module, width: int, height: int, directory: Path | Non
     return path
 
 
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError as err:
-        raise ExportError(f"--size {text!r} is not WIDTHxHEIGHT") from err
-    return width, height
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ccnext-export", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -170,13 +162,17 @@ def main(argv: list[str] | None = None) -> int:
     onnx_cmd.add_argument("-o", "--output", required=True, help="ONNX file to write")
     onnx_cmd.add_argument("--opset", type=int, default=DEFAULT_OPSET)
     args = parser.parse_args(argv)
+    from .bench import parse_sizes
     from .checkpoint import load_model
 
     try:
-        width, height = _parse_size(args.size)
+        sizes = parse_sizes(args.size)
+        if len(sizes) != 1:
+            raise ExportError(f"--size takes one WIDTHxHEIGHT, got {args.size!r}")
+        ((width, height),) = sizes
         model = load_model(args.weights)
         path = export_onnx(model, width, height, args.output, args.opset)
-    except (CCNeXtError, OSError) as err:
+    except (CCNeXtError, OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"wrote {path} ({width}x{height}, opset {args.opset}, weights sha256 "
