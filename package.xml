@@ -7,7 +7,9 @@
   <maintainer email="maintainers@ccnext-ros.invalid">ccnext_ros maintainers</maintainer>
   <license>MIT</license>
 
+  <depend>diagnostic_msgs</depend>
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>stereo_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
@@ -22,6 +24,8 @@
   <!-- rosbags (bag tools) has no rosdep key: `pip install rosbags` (scripts/setup.sh does). -->
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>launch</test_depend>
+  <test_depend>launch_ros</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -30,6 +30,9 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
+        (f"share/{PACKAGE}/bags", sorted(glob("bags/*.params.yaml"))),
+        # `ros2 launch ccnext_ros depth.launch.py` looks in share/ccnext_ros/launch.
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         # `ros2 run ccnext_ros depth_node` runs <prefix>/lib/ccnext_ros/depth_node; pip ignores
         # setup.cfg's install_scripts, so the launcher is shipped as data with its exec bit.
         (f"lib/{PACKAGE}", ["scripts/depth_node"]),

@@ -25,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ccnext_core import pictures as drawing
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.metrics import (
     DEPTH_METRICS,
@@ -35,6 +36,7 @@ from ccnext_core.metrics import (
     depth_valid_mask,
     evaluate_depth,
     evaluate_disparity,
+    garg_crop_mask,
 )
 from ccnext_core.sgbm import SgbmConfig
 from ccnext_core.sync import add_bag_sync_arguments
@@ -114,6 +116,7 @@ class EvalSample:
     right: np.ndarray
     gt: np.ndarray
     gt_kind: str
+    stamp_ns: int | None = None     # bag samples: the left image's stamp (their name is the frame index)
 
 
 @dataclass(frozen=True)
@@ -132,6 +135,13 @@ def disparity_to_depth(disparity: np.ndarray, camera: Camera) -> np.ndarray:
         return np.where(np.isfinite(shifted) & (shifted > 0), camera.fx * camera.baseline / shifted, np.nan)
 
 
+def ground_truth_depth(sample: EvalSample, camera: Camera | None) -> np.ndarray | None:
+    """(H', W') metres of the sample's ground truth; None for disparity ground truth without a camera."""
+    if sample.gt_kind == "depth":
+        return sample.gt
+    return disparity_to_depth(sample.gt, camera) if camera else None
+
+
 def evaluate_prediction(
     sample: EvalSample, disparity: np.ndarray, camera: Camera | None, protocol: DepthProtocol
 ) -> tuple[dict[str, float], np.ndarray | None, np.ndarray | None]:
@@ -146,11 +156,10 @@ def evaluate_prediction(
         scale = gw / disparity.shape[1]
         disparity = cv2.resize(disparity.astype(np.float32), (gw, gh), interpolation=cv2.INTER_LINEAR) * scale
     metrics: dict[str, float] = {}
+    gt_depth = ground_truth_depth(sample, camera)
     if sample.gt_kind == "disparity":
         gt_disparity = sample.gt
-        gt_depth = disparity_to_depth(sample.gt, camera) if camera else None
     else:
-        gt_depth = sample.gt
         gt_disparity = None
         if camera:
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -166,34 +175,59 @@ def evaluate_prediction(
     return metrics, pred_depth, abs_rel_map(gt_depth, clamped, mask)
 
 
-def colourise(values: np.ndarray, vmin: float, vmax: float, colormap: int) -> np.ndarray:
-    """(H,W) float -> (H,W,3) uint8 BGR through a cv2 colormap; NaN pixels are black."""
-    scaled = np.clip((np.nan_to_num(values, nan=vmin) - vmin) / max(vmax - vmin, 1e-9), 0, 1)
-    image = cv2.applyColorMap((scaled * 255).astype(np.uint8), colormap)
-    image[~np.isfinite(values)] = 0
-    return image
+MAX_ABS_REL_SHOWN = 0.3
 
 
 def error_map_picture(left: np.ndarray, pred_depth: np.ndarray, abs_rel: np.ndarray,
-                      max_abs_rel: float = 0.3) -> np.ndarray:
-    """(3H, W, 3) uint8 BGR: input, predicted inverse depth (magma), AbsRel map (jet, blue = low).
+                      gt_depth: np.ndarray | None = None, protocol: DepthProtocol | None = None,
+                      title: str = "", max_abs_rel: float = MAX_ABS_REL_SHOWN) -> np.ndarray:
+    """BGR uint8 figure in the style of the paper's Figure 1, width W of the ground truth:
 
-    Sparse ground truth (KITTI) is dilated so the error points are visible.
+    input | predicted depth (turbo on inverse depth, colour bar in metres; grey = no depth, hatched
+    = the matcher's unsearched margin) | AbsRel map (jet,
+    0 - max_abs_rel, colour bar) | legend. Each panel has a title strip. In the AbsRel panel black
+    is "no ground truth", magenta "ground truth but no prediction", hatched "outside the protocol's
+    crop" (`gt_depth` and `protocol` tell those apart; without them every NaN is black). Sparse
+    ground truth (KITTI) is dilated so the error points are visible.
     """
     h, w = abs_rel.shape
     rgb = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
-    inverse = 1.0 / pred_depth
-    finite = inverse[np.isfinite(inverse)]
-    hi = float(np.percentile(finite, 95)) if finite.size else 1.0
-    depth_picture = colourise(inverse, 0.0, hi, cv2.COLORMAP_MAGMA)
-    error_picture = colourise(abs_rel, 0.0, max_abs_rel, cv2.COLORMAP_JET)
+    near, far = drawing.depth_limits(pred_depth)
+    depth_picture, depth_entries = drawing.depth_panel(pred_depth, near, far)
     has_error = np.isfinite(abs_rel)
-    if has_error.mean() < 0.5:
+    error_picture = drawing.colourise_linear(abs_rel, 0.0, max_abs_rel, cv2.COLORMAP_JET)
+    missing = np.zeros((h, w), bool)
+    outside = np.zeros((h, w), bool)
+    if gt_depth is not None and protocol is not None:
+        missing = depth_valid_mask(gt_depth, protocol) & ~has_error
+        if protocol.garg_crop:
+            outside = ~garg_crop_mask(h, w)
+    error_picture[missing] = drawing.MISSING_BGR
+    if (has_error | missing).mean() < 0.5:
         kernel = np.ones((3, 3), np.uint8)
+        shown = (has_error | missing).astype(np.uint8)
         grown = cv2.dilate(error_picture, kernel)
-        error_picture = np.where(cv2.dilate(has_error.astype(np.uint8), kernel)[..., None] > 0,
-                                 np.where(has_error[..., None], error_picture, grown), 0).astype(np.uint8)
-    return np.vstack([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), depth_picture, error_picture])
+        error_picture = np.where(cv2.dilate(shown, kernel)[..., None] > 0,
+                                 np.where(shown[..., None] > 0, error_picture, grown), 0).astype(np.uint8)
+    drawing.hatch(error_picture, outside & ~(has_error | missing))
+    ticks = [round(max_abs_rel * k / 3, 3) for k in range(4)]
+    entries = [("no ground truth", drawing.NO_DATA_BGR), ("no prediction", drawing.MISSING_BGR)]
+    if outside.any():
+        entries.append((f"outside the {protocol.name} crop", "hatch"))
+    entries += depth_entries
+    prefix = f"{title}: " if title else ""
+    return np.vstack([
+        drawing.title_strip(w, f"{prefix}left input"),
+        cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+        drawing.title_strip(w, f"{prefix}predicted depth"),
+        depth_picture,
+        drawing.depth_colour_bar(w, near, far),
+        drawing.title_strip(w, f"{prefix}AbsRel |pred - gt| / gt, 0 - {max_abs_rel:g} (above: clipped)"),
+        error_picture,
+        drawing.linear_colour_bar(w, 0.0, max_abs_rel, cv2.COLORMAP_JET, ticks,
+                                   f"AbsRel, linear scale 0 - {max_abs_rel:g} (blue = low)"),
+        drawing.legend(w, entries),
+    ])
 
 
 def make_backend(name: str, weights: str | None = None, device: str = "cpu",
@@ -260,8 +294,8 @@ def bag_samples(bag: str, left_topic: str | None = None, right_topic: str | None
     stereo = StereoCamera.from_camera_infos(first.left_info, first.right_info)
 
     def samples() -> Iterator[EvalSample]:
-        for f in itertools.chain([first], frames):
-            yield EvalSample(str(f.stamp_ns), f.left, f.right, f.depth, "depth")
+        for index, f in enumerate(itertools.chain([first], frames)):
+            yield EvalSample(f"frame_{index:04d}", f.left, f.right, f.depth, "depth", f.stamp_ns)
 
     return samples(), Camera(stereo.fx, stereo.baseline, stereo.doffs)
 
@@ -279,8 +313,10 @@ def run_evaluation(samples: Iterator[EvalSample], backend: Any, camera: Camera |
         metrics, pred_depth, abs_rel = evaluate_prediction(sample, disparity, camera, protocol)
         rows.append({"image": sample.name, **metrics})
         if pictures and pred_depth is not None:
-            cv2.imwrite(str(out_dir / f"{sample.name}_error.png"),
-                        error_map_picture(sample.left, pred_depth, abs_rel))
+            title = sample.name if sample.stamp_ns is None else f"{sample.name} (stamp {sample.stamp_ns})"
+            picture = error_map_picture(sample.left, pred_depth, abs_rel, ground_truth_depth(sample, camera),
+                                        protocol, title)
+            cv2.imwrite(str(out_dir / f"{sample.name}_error.png"), picture)
     if not rows:
         raise EvaluationError("no samples to evaluate")
     columns = ["image"] + [k for k in SUMMARY_KEYS if k in rows[0]]

@@ -2,7 +2,8 @@
 
 Runs `ccnext-bag process` (same code as the live node) on bags/synthetic_stereo with its params
 file, then writes into out/demo/:
-    depth_<frame>.png   the left image above its colour-mapped depth (turbo, near = red), with the range
+    depth_<frame>.png   the left image above its depth (turbo on inverse depth, near = red), a colour bar
+                        in metres and a legend for invalid pixels and the matcher's unsearched margin
     depth_bag/          the processed rosbag2 bag (depth, depth/camera_info, disparity, points2)
     summary.txt         pairs, fps, latency, and AbsRel / delta<1.25 against the bag's exact ground truth
 No trained CCNeXt weights ship with the repository, so the default backend is OpenCV SGBM;
@@ -19,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ccnext_core import pictures
 from ccnext_core.bagio import detect_stereo_topics, read_images
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.metrics import depth_metrics
@@ -31,33 +33,22 @@ SAMPLE_BAG = REPO / "bags" / "synthetic_stereo"
 SAMPLE_PARAMS = REPO / "bags" / "synthetic_stereo.params.yaml"
 
 
-def colour_depth(depth: np.ndarray, near: float, far: float) -> np.ndarray:
-    """(H, W) metres (NaN invalid) -> (H, W, 3) uint8 BGR: turbo on inverse depth, invalid black."""
-    inverse = np.clip((1.0 / np.nan_to_num(depth, nan=far) - 1.0 / far) / (1.0 / near - 1.0 / far), 0, 1)
-    image = cv2.applyColorMap(np.rint(255 * inverse).astype(np.uint8), cv2.COLORMAP_TURBO)
-    image[~np.isfinite(depth)] = 0
-    return image
+def depth_figure(left_rgb: np.ndarray, depth: np.ndarray, title: str) -> np.ndarray:
+    """Left image above its colour-mapped depth, a colour bar in metres and a legend (BGR uint8).
 
-
-def depth_figure(left_rgb: np.ndarray, depth: np.ndarray, stamp_text: str) -> np.ndarray:
-    """Left image above the colour-mapped depth and a labelled colour bar (BGR uint8)."""
-    valid = depth[np.isfinite(depth)]
-    near, far = 1.0, 100.0
-    if valid.size:
-        near, far = float(np.percentile(valid, 1)), float(np.percentile(valid, 99))
+    Height: 2 H + 2 title strips + the colour bar + the legend (pictures.py sizes), width W.
+    """
     width = depth.shape[1]
-    bar_depths = 1.0 / np.linspace(1.0 / far, 1.0 / near, width)
-    bar = np.repeat(colour_depth(bar_depths[None, :], near, far), 18, axis=0)
-    legend = np.zeros((22, width, 3), np.uint8)
-    ticks = [near, (near + far) / 4, (near + far) / 2, far]
-    for value in ticks:
-        x = int(np.argmin(np.abs(bar_depths - value)))
-        cv2.putText(legend, f"{value:.1f} m", (min(x, width - 60), 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (255, 255, 255), 1, cv2.LINE_AA)
-    panel = colour_depth(depth, near, far)
-    cv2.putText(panel, f"depth {stamp_text}, black = invalid", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                (255, 255, 255), 1, cv2.LINE_AA)
-    return np.vstack([cv2.cvtColor(left_rgb, cv2.COLOR_RGB2BGR), panel, bar, legend])
+    near, far = pictures.depth_limits(depth)
+    panel, entries = pictures.depth_panel(depth, near, far)
+    return np.vstack([
+        pictures.title_strip(width, f"left image, {title}"),
+        cv2.cvtColor(left_rgb, cv2.COLOR_RGB2BGR),
+        pictures.title_strip(width, f"depth, {title}"),
+        panel,
+        pictures.depth_colour_bar(width, near, far),
+        pictures.legend(width, entries),
+    ])
 
 
 def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS, weights: str | None = None,
@@ -89,7 +80,8 @@ def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS
     index = len(stamps) // 2 if frame is None else min(max(frame, 0), len(stamps) - 1)
     png = out_dir / f"depth_{index:04d}.png"
     stamp = stamps[index]
-    cv2.imwrite(str(png), depth_figure(lefts[stamp], predicted[stamp], f"frame {index}"))
+    figure = depth_figure(lefts[stamp], predicted[stamp], f"frame {index}, backend {config.backend.name}")
+    cv2.imwrite(str(png), figure)
 
     backend = config.backend.name
     lines = [f"ccnext demo on {bag.relative_to(REPO) if bag.is_relative_to(REPO) else bag}"]

@@ -18,6 +18,7 @@ Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`
 from __future__ import annotations
 
 import collections
+import signal
 import statistics
 import sys
 import threading
@@ -287,8 +288,26 @@ class DepthNode(Node):
         super().destroy_node()
 
 
+def ignore_stop_signals() -> None:
+    """Ignore further SIGINT / SIGTERM: shutdown has begun and must finish quietly.
+
+    Ctrl-C under `ros2 launch` reaches the node twice (the terminal's process group and launch
+    itself), and launch escalates to SIGTERM; a second signal must not interrupt the clean-up
+    with a KeyboardInterrupt traceback or kill the process with a non-zero status.
+    """
+    for stop in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(stop, signal.SIG_IGN)
+
+
 def main(args: list[str] | None = None) -> int:
     """Entry point of `ros2 run ccnext_ros depth_node` / `ccnext-depth-node`; returns the exit code."""
+    try:
+        return _run(args)
+    except KeyboardInterrupt:  # a second Ctrl-C before the clean-up could ignore it
+        return 0
+
+
+def _run(args: list[str] | None) -> int:
     try:
         rclpy.init(args=args)
     except _rclpy.RCLError as err:  # e.g. an unreadable --params-file
@@ -309,9 +328,11 @@ def main(args: list[str] | None = None) -> int:
         if rclpy.ok():
             raise
     finally:
+        ignore_stop_signals()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        ignore_stop_signals()   # try_shutdown restores the handlers rclpy replaced
     return 0
 
 

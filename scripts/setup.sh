@@ -21,7 +21,7 @@ pip() { "$VENV/bin/python" -m pip --disable-pip-version-check -q "$@"; }
 pip install --upgrade "pip>=24" "setuptools>=70,<80" wheel
 # The CPU build lies on this machine's disk; an unpinned torch would pull a multi-GB CUDA build.
 pip install "torch==2.13.0"
-pip install "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces
+pip install "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces ros-jazzy-diagnostic-msgs
 pip install -e ".[test]"
 pip install colcon-common-extensions
 # An editable install leaves out data_files, so the ament index marker, package.xml, config files

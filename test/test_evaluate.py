@@ -82,7 +82,7 @@ def test_metrics_from_disparity_ground_truth_and_pictures(tmp_path):
     lines = (tmp_path / "out" / "metrics.csv").read_text().splitlines()
     assert lines[0].startswith("image,epe,d1") and len(lines) == 3
     picture = cv2.imread(str(tmp_path / "out" / "a_error.png"))
-    assert picture.shape == (3 * h, w, 3)
+    assert picture.shape[1] == w and picture.shape[0] > 3 * h     # panels + titles, colour bars, legend
 
 
 def test_depth_ground_truth_gives_disparity_metrics_with_a_camera():

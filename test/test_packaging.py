@@ -59,11 +59,26 @@ def test_fastdds_profile_allows_only_loopback_udp_and_shared_memory():
     assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
 
 
+PARAMS_FILES = ("config/depth_node.yaml", "config/kitti.yaml", "bags/synthetic_stereo.params.yaml")
+LAUNCH_FILES = ("launch/depth.launch.py", "launch/kitti_bag.launch.py")
+TOOLS = ("ccnext-bag", "ccnext-eval", "ccnext-train", "ccnext-bench", "ccnext-depth-node")
+
+
+def test_every_params_and_launch_file_of_the_checkout_is_checked_below():
+    found = {str(p.relative_to(REPO)) for pattern in ("config/*.yaml", "bags/*.params.yaml", "launch/*.py")
+             for p in REPO.glob(pattern)}
+    assert found == set(PARAMS_FILES + LAUNCH_FILES)
+
+
 def _assert_ros2_run_layout(prefix: Path) -> Path:
     marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / "ccnext_ros"
     assert marker.is_file(), f"ament index marker missing under {prefix}"
-    assert (prefix / "share" / "ccnext_ros" / "package.xml").is_file()
-    assert (prefix / "share" / "ccnext_ros" / "config" / "fastdds_localhost.xml").is_file()
+    share = prefix / "share" / "ccnext_ros"
+    assert (share / "package.xml").is_file()
+    assert (share / "config" / "fastdds_localhost.xml").is_file()
+    # `ros2 launch ccnext_ros depth.launch.py` and the params files the README names.
+    for name in PARAMS_FILES + LAUNCH_FILES:
+        assert (share / name).read_bytes() == (REPO / name).read_bytes(), f"{share / name} not installed"
     exe = prefix / "lib" / "ccnext_ros" / "depth_node"
     assert exe.is_file() and os.access(exe, os.X_OK), f"{exe} is not an executable file"
     return exe
@@ -121,6 +136,8 @@ def test_pip_install_into_prefix_gives_what_ros2_run_needs(tmp_path, monkeypatch
         cwd=tmp_path,
     )
     exe = _assert_ros2_run_layout(prefix)
+    # pip puts the console tools on PATH (bin/), not where `ros2 run` looks.
+    assert all((prefix / "bin" / tool).is_file() for tool in TOOLS)
 
     from ament_index_python.packages import get_package_prefix
 
@@ -155,7 +172,7 @@ def test_colcon_build_installs_an_ament_python_package(tmp_path, ros_context):
     prefix = tmp_path / "ws" / "install" / "ccnext_ros"
     exe = _assert_ros2_run_layout(prefix)
     # colcon installs the other console tools beside it, as `ros2 run ccnext_ros <tool>` expects.
-    assert (prefix / "lib" / "ccnext_ros" / "ccnext-bag").is_file()
+    assert all(os.access(prefix / "lib" / "ccnext_ros" / tool, os.X_OK) for tool in TOOLS)
     env = dict(os.environ, AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=str(_site_packages(prefix)))
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
     _start_and_stop(exe, env, ros_context)

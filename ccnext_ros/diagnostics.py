@@ -1,0 +1,101 @@
+"""The depth node's status figures as a `diagnostic_msgs/DiagnosticArray` for /diagnostics.
+
+Follows diagnostic_updater's conventions: one DiagnosticStatus per node named
+`<node name>: <namespace>`, a hardware_id (the camera's frame_id, "none" until an image came),
+the figures as string key/values, and a level with a one-line message:
+
+    ERROR  the backend failed on a pair in this period (and none was published)
+    WARN   no input for a whole period while the input topics have publishers;
+           more than `drop_share_warn` of the period's pairs dropped because the backend was busy;
+           input warnings in this period and nothing published
+    OK     otherwise (also while idle: no subscribers, nothing to compute)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+DEFAULT_DROP_SHARE_WARN = 0.5
+
+
+@dataclass(frozen=True)
+class StatusFigures:
+    """What one status period saw. Rates per second over `period_s`; counts within the period."""
+
+    period_s: float
+    left_images_per_s: float
+    right_images_per_s: float
+    pairs_per_s: float
+    outputs_per_s: float
+    pairs: int                      # complete pairs formed
+    outputs: int                    # pairs published
+    dropped_newer: int              # pairs replaced in the one-slot queue (backend busy)
+    dropped_newer_total: int
+    dropped_unpaired_total: int     # images the pairing discarded without a partner
+    median_latency_s: float | None  # None: nothing published
+    backend: str
+    idle: bool                      # no output has a subscriber
+    input_publishers: int           # publishers on the input image topics
+    input_warnings: int             # input problems (bad image, calibration, stamps, ...) this period
+    backend_failures: int           # backend exceptions this period
+    last_problem: str = ""          # the newest warning text, for the message
+
+
+def level_and_message(figures: StatusFigures,
+                      drop_share_warn: float = DEFAULT_DROP_SHARE_WARN) -> tuple[bytes, str]:
+    """(DiagnosticStatus level, one-line message) of one period, by the rules in the module docstring."""
+    f = figures
+    if f.backend_failures and not f.outputs:
+        return DiagnosticStatus.ERROR, f"backend {f.backend} failed: {f.last_problem}".rstrip(": ")
+    images = f.left_images_per_s + f.right_images_per_s
+    if f.input_publishers and images == 0:
+        return DiagnosticStatus.WARN, (f"no input for {f.period_s:.1f} s although {f.input_publishers} "
+                                       "publisher(s) exist (QoS or transport?)")
+    if f.pairs and f.dropped_newer > drop_share_warn * f.pairs:
+        return DiagnosticStatus.WARN, (f"{f.dropped_newer} of {f.pairs} pairs dropped: the backend is "
+                                       "slower than the input")
+    if f.input_warnings and not f.outputs and not f.idle:
+        return DiagnosticStatus.WARN, f"input problems, nothing published: {f.last_problem}"
+    if f.idle:
+        return DiagnosticStatus.OK, "idle: no subscribers"
+    return DiagnosticStatus.OK, "ok"
+
+
+def _values(figures: StatusFigures) -> list[KeyValue]:
+    f = figures
+    latency = "n/a" if f.median_latency_s is None else f"{1e3 * f.median_latency_s:.0f} ms"
+    pairs = {
+        "input left (img/s)": f"{f.left_images_per_s:.2f}",
+        "input right (img/s)": f"{f.right_images_per_s:.2f}",
+        "pairs (1/s)": f"{f.pairs_per_s:.2f}",
+        "output (1/s)": f"{f.outputs_per_s:.2f}",
+        "dropped pairs, newer arrived (period)": str(f.dropped_newer),
+        "dropped pairs, newer arrived (total)": str(f.dropped_newer_total),
+        "unpaired images (total)": str(f.dropped_unpaired_total),
+        "median latency": latency,
+        "backend": f.backend,
+        "idle (no subscribers)": str(f.idle).lower(),
+        "input publishers": str(f.input_publishers),
+        "input warnings (period)": str(f.input_warnings),
+        "backend failures (period)": str(f.backend_failures),
+        "period (s)": f"{f.period_s:.2f}",
+    }
+    return [KeyValue(key=key, value=value) for key, value in pairs.items()]
+
+
+def diagnostic_name(node_name: str, namespace: str) -> str:
+    """`depth_node: /stereo` (the namespace as the node sees it, "/" at the root)."""
+    return f"{node_name}: {namespace or '/'}"
+
+
+def build_diagnostics(figures: StatusFigures, node_name: str, namespace: str, hardware_id: str,
+                      stamp: object, drop_share_warn: float = DEFAULT_DROP_SHARE_WARN) -> DiagnosticArray:
+    """DiagnosticArray with one status for the node; `stamp` is a builtin_interfaces/Time."""
+    level, message = level_and_message(figures, drop_share_warn)
+    status = DiagnosticStatus(level=level, name=diagnostic_name(node_name, namespace), message=message,
+                              hardware_id=hardware_id or "none", values=_values(figures))
+    array = DiagnosticArray(status=[status])
+    array.header.stamp = stamp
+    return array
