@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
+import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -161,9 +163,26 @@ def _torch_load(path: Path) -> object:
     if not path.is_file():
         raise CheckpointError(f"checkpoint file not found: {path}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": noise before our own error
+            warnings.simplefilter("ignore", UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types (pickle, zip, runtime) for one cause: unreadable
-        raise CheckpointError(f"cannot read {path} as a torch weights file: {err}") from err
+        problem = _load_problem(path, err)
+        raise CheckpointError(f"cannot read {path} as a torch weights file: {problem}") from err
+
+
+def _load_problem(path: Path, err: Exception) -> str:
+    """Why torch.load failed, in one line and without torch's advice to load with weights_only=False:
+    that would run whatever code the file holds, and no weights file this package reads needs it."""
+    with path.open("rb") as file:
+        is_zip_like = file.read(2) == b"PK"
+    if is_zip_like and zipfile.is_zipfile(path) and "Weights only load failed" in str(err):
+        return ("it holds pickled Python objects besides tensors and plain data (not a ccnext_ros "
+                "checkpoint or an authors' release file); refused, as loading them would run code "
+                "from the file")
+    if is_zip_like:
+        return "the zip archive is damaged or truncated"
+    return "it is not a checkpoint (torch.save writes a zip archive)"
 
 
 def _plain_state_dict(obj: object, path: Path) -> StateDict:

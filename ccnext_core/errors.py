@@ -27,3 +27,7 @@ class BagError(CCNeXtError):
 
 class DatasetError(CCNeXtError):
     """A dataset folder or split file is missing or malformed."""
+
+
+class ParamsFileError(CCNeXtError, ValueError):
+    """A ROS 2 parameter file is missing, not YAML, or has no section for the node."""

@@ -17,7 +17,7 @@ import itertools
 import json
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,8 @@ from ccnext_core.metrics import (
     evaluate_depth,
     evaluate_disparity,
 )
+from ccnext_core.params_file import read_params_file
+from ccnext_core.sgbm import PARAMETER_NAMES as SGBM_PARAMETER_NAMES
 from ccnext_core.sgbm import SgbmConfig
 from ccnext_core.sync import add_bag_sync_arguments
 
@@ -304,7 +306,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--backend", default="ccnext", choices=("ccnext", "sgbm"))
     parser.add_argument("--weights", help="CCNeXt checkpoint (project file or authors' release dir)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    parser.add_argument("--size", default="640x192", help="network input WxH, multiples of 32")
+    parser.add_argument("--size", help="network input WxH, multiples of 32 (default: the params file's "
+                        "input_width x input_height, else 640x192)")
+    parser.add_argument("--params-file", help="depth_node ROS 2 params file: its sgbm settings and network "
+                        "size apply (the --sgbm-* and --size options override them)")
     parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
     parser.add_argument("--left", nargs="+", default=[], help="left image files")
     parser.add_argument("--right", nargs="+", default=[], help="right image files")
@@ -340,12 +345,30 @@ def _parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
-def _sgbm_config(args: argparse.Namespace) -> SgbmConfig:
-    changes = {name: value for name, value in (("disparity_range", args.sgbm_disparity_range),
+def _params_file_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The depth_node parameters the --params-file sets ({} without one)."""
+    return read_params_file(args.params_file, "depth_node") if args.params_file else {}
+
+
+def _network_size(args: argparse.Namespace, params: Mapping[str, Any]) -> tuple[int, int]:
+    if args.size is not None:
+        return _parse_size(args.size)
+    size = params.get("input_width", 640), params.get("input_height", 192)
+    if not all(type(side) is int for side in size):
+        raise EvaluationError(
+            f"{args.params_file}: input_width and input_height must be integers, got {size}")
+    return _parse_size(f"{size[0]}x{size[1]}")
+
+
+def _sgbm_config(args: argparse.Namespace, params: Mapping[str, Any] | None = None) -> SgbmConfig:
+    """SgbmConfig of the params file's sgbm parameters, then the --sgbm-* options."""
+    changes = {field: params[name] for name, field in SGBM_PARAMETER_NAMES.items() if name in (params or {})}
+    options = {name: value for name, value in (("disparity_range", args.sgbm_disparity_range),
                                                ("correlation_window_size", args.sgbm_window))
                if value is not None}
-    if changes and args.backend != "sgbm":
+    if options and args.backend != "sgbm":
         raise EvaluationError("--sgbm-disparity-range / --sgbm-window need --backend sgbm")
+    changes.update(options)
     try:
         return SgbmConfig(**changes)
     except ValueError as err:
@@ -353,6 +376,8 @@ def _sgbm_config(args: argparse.Namespace) -> SgbmConfig:
         text = str(err)
         for field_name, flag in option.items():
             text = text.replace(f"SgbmConfig.{field_name}", flag)
+        if args.params_file:
+            text = f"{text} (after reading {args.params_file})"
         raise EvaluationError(text) from err
 
 
@@ -382,7 +407,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.compare:
             _compare(args.compare)
             return 0
-        sgbm = _sgbm_config(args)
+        params = _params_file_values(args)
+        sgbm = _sgbm_config(args, params)
+        size = _network_size(args, params)
         camera = None
         if args.fx is not None or args.baseline is not None:
             if args.fx is None or args.baseline is None or args.fx <= 0 or args.baseline <= 0:
@@ -398,7 +425,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             samples = file_samples(args.left, args.right, args.gt, args.gt_kind)
         else:
             raise EvaluationError("give --left/--right/--gt files or --bag")
-        backend = make_backend(args.backend, args.weights, args.device, _parse_size(args.size),
+        backend = make_backend(args.backend, args.weights, args.device, size,
                                args.precision, sgbm)
         summary = run_evaluation(samples, backend, camera, PROTOCOLS[args.protocol], Path(args.out),
                                  args.pictures)

@@ -236,3 +236,40 @@ def encode_compressed(rgb: np.ndarray, codec: str = "jpeg", quality: int = 95) -
     if not ok:
         raise ImageEncodingError(f"OpenCV could not {codec}-compress a {rgb.shape[1]}x{rgb.shape[0]} image")
     return f"rgb8; {codec} compressed bgr8", buffer.tobytes()
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (baseline, extended, progressive, lossless, ...); not DHT/JPG/DAC.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def compressed_image_size(data: Any) -> tuple[int, int] | None:
+    """(width, height) from the header of png or jpeg bytes, without decoding; None if not found."""
+    raw = _as_bytes(data)
+    head = raw[:24].tobytes()
+    if head.startswith(_PNG_SIGNATURE) and len(head) >= 24 and head[12:16] == b"IHDR":
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if raw.size < 4 or raw[0] != 0xFF or raw[1] != 0xD8:
+        return None
+    i = 2
+    while i + 9 <= raw.size:  # marker segments: FF, marker, 2-byte big-endian length
+        if raw[i] != 0xFF:
+            return None
+        marker = int(raw[i + 1])
+        if marker == 0xFF:            # fill byte
+            i += 1
+            continue
+        if marker in _JPEG_SOF:
+            return int(raw[i + 7]) << 8 | int(raw[i + 8]), int(raw[i + 5]) << 8 | int(raw[i + 6])
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:   # markers without a length
+            i += 2
+            continue
+        i += 2 + (int(raw[i + 2]) << 8 | int(raw[i + 3]))
+    return None
+
+
+def image_message_size(msg: Any) -> tuple[int, int] | None:
+    """(width, height) an Image or CompressedImage message claims, read without decoding (None if unknown)."""
+    if is_compressed_message(msg):
+        return compressed_image_size(msg.data)
+    return int(msg.width), int(msg.height)

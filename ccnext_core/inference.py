@@ -115,6 +115,10 @@ class CCNeXtBackend:
             self.model = fast_inference_copy(self.model)
         self._torch = torch
 
+    def disparity_search_range(self, width: int) -> tuple[float, float]:
+        """(smallest, largest) disparity px the trained convention can produce for images `width` px wide."""
+        return self.model.convention.disparity_range(width)
+
     def _autocast(self) -> contextlib.AbstractContextManager:
         torch = self._torch
         if self.precision == "fp32" or self._fused:

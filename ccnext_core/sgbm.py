@@ -18,6 +18,14 @@ import numpy as np
 
 from .errors import ModelInputError
 
+# stereo_image_proc's parameter names (as in a depth_node params file) -> SgbmConfig fields.
+PARAMETER_NAMES = {"min_disparity": "min_disparity", "disparity_range": "disparity_range",
+                   "correlation_window_size": "correlation_window_size",
+                   "uniqueness_ratio": "uniqueness_ratio",
+                   "speckle_size": "speckle_size", "speckle_range": "speckle_range",
+                   "disp12_max_diff": "disp12_max_diff", "P1": "p1", "P2": "p2", "full_dp": "full_dp",
+                   "prefilter_cap": "prefilter_cap"}
+
 
 @dataclass(frozen=True)
 class SgbmConfig:
@@ -117,10 +125,23 @@ class SgbmMatcher:
             mode=mode,
         )
 
+    def min_width(self) -> int:
+        """Narrowest image px OpenCV's SGBM accepts: wider than max(min_disparity + disparity_range, 0)
+        plus half the window (measured on OpenCV 5.1; narrower images raise there)."""
+        c = self.config
+        return max(c.min_disparity + c.disparity_range, 0) + c.correlation_window_size // 2 + 1
+
+    def disparity_search_range(self, width: int) -> tuple[float, float]:
+        """(first, last) disparity px searched, as stereo_image_proc reports them in DisparityImage:
+        min_disparity .. min_disparity + disparity_range - 1 (any image width)."""
+        c = self.config
+        return float(c.min_disparity), float(c.min_disparity + c.disparity_range - 1)
+
     def compute(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """Left-view disparity of one rectified pair.
 
-        left, right: (H, W, 3) uint8 RGB or (H, W) uint8 grey, same size.
+        left, right: (H, W, 3) uint8 RGB or (H, W) uint8 grey, same size, at least ``min_width()``
+        px wide (else ModelInputError, before OpenCV is called).
         Returns (H, W) float32 px (OpenCV's 1/16 px fixed point divided by 16); NaN where SGBM
         found no match (below min_disparity, filtered by uniqueness / speckle / left-right check,
         or the left border it cannot search) and where the disparity is <= 0 (no finite depth).
@@ -130,6 +151,13 @@ class SgbmMatcher:
             raise ModelInputError(
                 f"sgbm: left and right images differ in size: {left_grey.shape} vs {right_grey.shape}"
             )
+        width, c = left_grey.shape[1], self.config
+        if width < self.min_width():
+            raise ModelInputError(
+                f"sgbm: images {width} px wide are too narrow for min_disparity {c.min_disparity} + "
+                f"disparity_range {c.disparity_range} with correlation_window_size "
+                f"{c.correlation_window_size} "
+                f"(needs at least {self.min_width()} px)")
         raw = self._matcher.compute(left_grey, right_grey)  # int16, disparity * 16
         disparity = raw.astype(np.float32) / np.float32(16.0)
         invalid = (raw < self.config.min_disparity * 16) | (disparity <= 0)

@@ -55,6 +55,10 @@ def cmd_info(args: argparse.Namespace) -> int:
             remaps = (f"-r left/image_rect:={rig.left_image} -r right/image_rect:={rig.right_image} "
                       f"-r left/camera_info:={rig.left_info} -r right/camera_info:={rig.right_info}")
             print(f"  depth_node remaps: --ros-args {remaps}")
+            if any(topic.rstrip("/").endswith("image_raw") for topic in (rig.left_image, rig.right_image)):
+                print("  note: depth_node needs rectified images: remapping image_raw is right only if "
+                      "they are rectified already (KITTI synced+rectified drives are); for a raw camera "
+                      "add -p rectify:=true")
     return 0
 
 
@@ -109,6 +113,10 @@ def cmd_process(args: argparse.Namespace) -> int:
             return _error(f"no stereo pairs were formed from {lefts} left and {rights} right images with "
                           f"exact stamp matching; the stamps differ by up to {1e3 * gap:.1f} ms — try "
                           f"--approximate-sync (and --sync-slop, seconds, at least {gap:.3g})")
+    if summary.pairs == 0:
+        return _error(f"no stereo pair was processed from {summary.images} images "
+                      f"({summary.unpaired} unpaired, {summary.input_errors} unusable messages: see the "
+                      "warnings above)")
     return 0
 
 
@@ -198,7 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", action="store_true", help="publish /clock with the bag time")
     p.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="S",
-                   help="wait up to S seconds until every played topic has a subscriber")
+                   help="wait up to S seconds for subscribers: until some played topic has one and no "
+                   "new topic gets one for 1 s (topics nobody subscribes to are not waited for)")
     p.add_argument("--delay", type=float, default=0.0, metavar="S",
                    help="wait S seconds after creating the publishers (and after --wait-for-subscribers)")
     p.set_defaults(run=cmd_play)

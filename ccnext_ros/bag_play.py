@@ -38,7 +38,7 @@ class PlayOptions:
     remaps: tuple[tuple[str, str], ...] = ()   # (from, to)
     clock: bool = False
     start_offset_s: float = 0.0
-    wait_for_subscribers_s: float = 0.0        # > 0: wait up to this long for every topic to be subscribed
+    wait_for_subscribers_s: float = 0.0        # > 0: wait up to this long for the subscribers (see below)
     delay_s: float = 0.0                       # pause after creating the publishers (as ros2 bag play -d)
 
 
@@ -101,17 +101,29 @@ def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | N
 
 
 def _wait_for_subscribers(node: Node, publishers: dict, timeout_s: float) -> None:
+    """Wait up to `timeout_s` until some played topic has a subscriber and the set of subscribed
+    topics has not changed for _SETTLE_S: topics nobody subscribes to (a ground-truth topic
+    beside the images) are not waited for, only named."""
     deadline = time.monotonic() + timeout_s
+    subscribed: frozenset[str] = frozenset()
+    changed_at = time.monotonic()
     while time.monotonic() < deadline:
-        if all(p.get_subscription_count() > 0 for p in publishers.values()):
-            # The publisher can see a subscriber before that subscriber has matched the publisher;
-            # a short settle keeps the first messages from going nowhere.
-            time.sleep(_SETTLE_S)
-            return
+        now_subscribed = frozenset(p.topic_name for p in publishers.values()
+                                   if p.get_subscription_count() > 0)
+        now = time.monotonic()
+        if now_subscribed != subscribed:
+            subscribed, changed_at = now_subscribed, now
+        # The publisher can see a subscriber before that subscriber has matched the publisher,
+        # and one node's subscriptions are discovered one by one: the settle covers both.
+        if subscribed and now - changed_at >= _SETTLE_S:
+            break
         time.sleep(0.05)
-    lonely = [p.topic_name for p in publishers.values() if p.get_subscription_count() == 0]
-    node.get_logger().warning(
-        f"no subscriber after {timeout_s:.1f} s on: {', '.join(lonely)}; playing anyway")
+    lonely = sorted(p.topic_name for p in publishers.values() if p.topic_name not in subscribed)
+    if not subscribed:
+        node.get_logger().warning(
+            f"no subscriber on any played topic after {timeout_s:.1f} s; playing anyway")
+    elif lonely:
+        node.get_logger().info(f"no subscriber (not waited for) on: {', '.join(lonely)}")
 
 
 def _publish_clock(clock_pub, bag_time_ns: int) -> None:

@@ -4,12 +4,15 @@ Every bag message is deserialized into its rclpy class and handed to the same `D
 the live node uses (add_info / add_image / process), with the same parameters (a params file
 and/or command-line overrides); the outputs are serialized with rclpy and written into a rosbag2
 MCAP bag. Pairs are processed one after another as fast as the machine allows, so nothing is
-dropped for lack of time (only images without a partner are).
+dropped for lack of time (only images without a partner are). A pair whose camera_info comes later
+in the file (some converters write it after its image) is held back until that camera_info has been
+read (`DepthProcessor.calibration_ready`), so the write order of the file loses no pair.
 """
 
 from __future__ import annotations
 
 import bisect
+import collections
 import importlib
 import statistics
 import sys
@@ -22,6 +25,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from ccnext_core.bagio import BagReader, BagWriter, StereoTopics, detect_stereo_topics
 from ccnext_core.errors import BagError
+from ccnext_core.sync import StereoPair
 
 from .params import DepthNodeConfig
 from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
@@ -141,7 +145,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         summary.output_topics = {name: f"{ns}/{name}" for name in OUTPUT_TYPES}
         processor = DepthProcessor(config, backend, {
             "left": topics.left_image, "right": topics.right_image,
-            "left_info": topics.left_info, "right_info": topics.right_info})
+            "left_info": topics.left_info, "right_info": topics.right_info}, notify=_notice)
         side_of = {topics.left_image: ("image", "left"), topics.right_image: ("image", "right"),
                    topics.left_info: ("info", "left"), topics.right_info: ("info", "right")}
         copied = set(t.topic for t in reader.topics) if include_input else set()
@@ -149,7 +153,9 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         total = sum(t.count for t in reader.topics if t.topic in wanted)
         bar = _Progress(total, progress)
         start = time.perf_counter()
+        run = _Run(processor, outputs, summary)
         with BagWriter(out_path) as writer:
+            run.writer = writer
             for name, msgtype in OUTPUT_TYPES.items():
                 if (name.startswith("depth") and outputs.depth or name == "disparity" and outputs.disparity
                         or name == "points2" and outputs.points):
@@ -162,47 +168,84 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                     if raw.topic in copied:
                         writer.write(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
                     if raw.topic in side_of:
-                        _feed(processor, side_of[raw.topic], raw, read_at, outputs, writer, summary)
+                        run.feed(side_of[raw.topic], raw, read_at)
                     bar.update(done, summary.pairs)
             except BagError as err:
                 summary.damage = str(err)
+            run.finish()
             bar.finish()
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
     return summary
 
 
-def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: float,
-          outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary) -> None:
-    kind, side = role
-    try:
-        msg = deserialize_message(raw.data, message_class(raw.msgtype))
-    except (RuntimeError, ValueError, TypeError) as err:  # rclpy: RMWError for undecodable CDR
-        _warn(summary, f"{raw.topic}: cannot deserialize a {raw.msgtype} message: {err}")
-        return
-    try:
-        if kind == "info":
-            processor.add_info(side, msg)
+@dataclass
+class _Pending:
+    """A complete pair waiting for its camera_info; log time and read time of its completing image."""
+
+    pair: StereoPair
+    log_time_ns: int
+    read_at: float
+
+
+class _Run:
+    """Feeds bag messages to the processor and writes the outputs; holds back pairs (in order) whose
+    camera_info has not been read yet, at most queue_size of them."""
+
+    def __init__(self, processor: DepthProcessor, outputs: OutputSelection, summary: ProcessSummary) -> None:
+        self.processor, self.outputs, self.summary = processor, outputs, summary
+        self.writer: BagWriter | None = None
+        self.pending: collections.deque[_Pending] = collections.deque()
+
+    def feed(self, role: tuple[str, str], raw: Any, read_at: float) -> None:
+        kind, side = role
+        try:
+            msg = deserialize_message(raw.data, message_class(raw.msgtype))
+        except (RuntimeError, ValueError, TypeError) as err:  # rclpy: RMWError for undecodable CDR
+            _warn(self.summary, f"{raw.topic}: cannot deserialize a {raw.msgtype} message: {err}")
             return
-        summary.images += 1
-        stamp = msg.header.stamp
-        summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
-        pair = processor.add_image(side, msg, raw.log_time_ns)
-        if pair is None:
+        try:
+            if kind == "info":
+                self.processor.add_info(side, msg)
+            else:
+                self.summary.images += 1
+                stamp = msg.header.stamp
+                self.summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
+                pair = self.processor.add_image(side, msg, raw.log_time_ns)
+                if pair is not None:
+                    self.pending.append(_Pending(pair, raw.log_time_ns, read_at))
+        except InputError as err:
+            _warn(self.summary, str(err))
+        self._release(final=False)
+
+    def finish(self) -> None:
+        """End of the bag: process what is still held back with the camera_infos there are."""
+        self._release(final=True)
+
+    def _release(self, final: bool) -> None:
+        limit = self.processor.config.queue_size
+        while self.pending and (final or len(self.pending) > limit
+                                or self.processor.calibration_ready(self.pending[0].pair)):
+            self._process(self.pending.popleft())
+
+    def _process(self, item: _Pending) -> None:
+        try:
+            out = self.processor.process(item.pair, self.outputs)
+        except InputError as err:
+            _warn(self.summary, str(err))
             return
-        out = processor.process(pair, outputs)
-    except InputError as err:
-        _warn(summary, str(err))
-        return
-    log_time = raw.log_time_ns
-    topics = summary.output_topics
-    for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
-                          ("disparity", out.disparity), ("points2", out.points)):
-        if msg_out is not None:
-            writer.write(topics[name], log_time, serialize_message(msg_out))
-    summary.pairs += 1
-    summary.compute_s.append(out.compute_s)
-    summary.latencies_s.append(time.perf_counter() - read_at)
+        topics = self.summary.output_topics
+        for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
+                              ("disparity", out.disparity), ("points2", out.points)):
+            if msg_out is not None:
+                self.writer.write(topics[name], item.log_time_ns, serialize_message(msg_out))
+        self.summary.pairs += 1
+        self.summary.compute_s.append(out.compute_s)
+        self.summary.latencies_s.append(time.perf_counter() - item.read_at)
+
+
+def _notice(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr)
 
 
 def _warn(summary: ProcessSummary, text: str) -> None:

@@ -41,6 +41,7 @@ from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, OutputSe
 _NS_PER_S = 1e9
 _WORKER_JOIN_S = 10.0
 _LATENCIES_KEPT = 1000   # per status period; bounded even with the status line off
+_INFO_WAIT_MIN_S, _INFO_WAIT_MAX_S = 0.05, 0.5
 
 
 class LatestMailbox:
@@ -141,7 +142,9 @@ class DepthNode(Node):
                 CameraInfo, f"{side}/camera_info", lambda msg, s=side: self._on_info(s, msg), image_qos)
             topics[side], topics[f"{side}_info"] = image_sub.topic_name, info_sub.topic_name
             self._subscriptions_kept += [image_sub, info_sub]
-        self.processor = DepthProcessor(cfg, backend, topics)
+        self.processor = DepthProcessor(cfg, backend, topics, notify=self.get_logger().warning)
+        # A camera_info written after its image (a separate driver thread) is waited for this long.
+        self._info_wait_s = min(max(cfg.sync_slop, _INFO_WAIT_MIN_S), _INFO_WAIT_MAX_S)
 
         self.warnings: collections.deque[str] = collections.deque(maxlen=200)
         self.warning_counts: collections.Counter[str] = collections.Counter()
@@ -151,6 +154,7 @@ class DepthNode(Node):
         self._last_logged: dict[tuple[str, str], float] = {}
         self._suppressed: collections.Counter[tuple[str, str]] = collections.Counter()
         self._unhealthy = False
+        self._last_recovery_log = -float("inf")
         self._stats = _Stats()
         self._mailbox = LatestMailbox()
         self._worker = threading.Thread(target=self._work, name="depth_node_worker", daemon=True)
@@ -240,15 +244,17 @@ class DepthNode(Node):
             pair = self._mailbox.get()
             if pair is None:
                 return
-            selection = self._selection()
-            if not selection.any:
-                continue
             try:
-                out = self.processor.process(pair, selection)
+                selection = self._selection()
+                if not selection.any:
+                    continue
+                out = self.processor.process(pair, selection, self._info_wait_s)
             except InputError as err:
                 self._warn(err)
                 continue
             except Exception as err:  # the worker must outlive any backend failure (e.g. out of memory)
+                if self._shutting_down():  # destroy_node / SIGINT invalidated the publishers
+                    return
                 problem = f"backend failed: {type(err).__name__}: {err}"
                 self._warn(InputError(self.processor.backend.name, problem, "backend"))
                 continue
@@ -257,7 +263,7 @@ class DepthNode(Node):
             try:
                 self._publish(out)
             except Exception as err:  # a shutdown (SIGINT) can invalidate the context mid-publish
-                if self._mailbox.closed or not self.context.ok():
+                if self._shutting_down():
                     return
                 self._warn(InputError("publish", f"{type(err).__name__}: {err}", "publish"))
                 continue
@@ -266,10 +272,20 @@ class DepthNode(Node):
                 self._stats.outputs += 1
                 self._stats.latencies_s.append(latency_s)
             self.published += 1
-            with self._warn_lock:
-                recovered, self._unhealthy = self._unhealthy, False
-            if recovered:
-                self.get_logger().info("input is good again: depth published")
+            self._log_recovery()
+
+    def _shutting_down(self) -> bool:
+        return self._mailbox.closed or not self.context.ok()
+
+    def _log_recovery(self) -> None:
+        """`input is good again` after warnings, throttled like them (a looping bag recovers every loop)."""
+        now = time.monotonic()
+        with self._warn_lock:
+            recovered, self._unhealthy = self._unhealthy, False
+            if not recovered or now - self._last_recovery_log < self.config.warning_throttle_s:
+                return
+            self._last_recovery_log = now
+        self.get_logger().info("input is good again: depth published")
 
     def _publish(self, out: DepthOutputs) -> None:
         if out.depth is not None:

@@ -9,15 +9,17 @@ line naming the parameter and the problem.
 
 from __future__ import annotations
 
+import difflib
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from ccnext_core.errors import ParamsFileError
 from ccnext_core.inference import BackendConfig
+from ccnext_core.params_file import read_params_file
+from ccnext_core.sgbm import PARAMETER_NAMES as SGBM_PARAMETER_NAMES
 from ccnext_core.sgbm import SgbmConfig
 
 _SGBM_DEFAULTS = SgbmConfig()
@@ -81,6 +83,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("publish_colour_cloud", True, "add the packed rgb field (left image colours) to points2"),
     ParamSpec("point_stride", 1, "points2 keeps every point_stride-th pixel in each direction",
               min=1, max=64),
+    # inputs
+    ParamSpec("rectify", False, "rectify both images in the node from their camera_infos (K, D, R, P; "
+              "for a raw stereo camera); false expects rectified images"),
+    ParamSpec("max_image_pixels", 16_777_216, "images with more pixels (width x height) are dropped with "
+              "a warning before decoding", min=1, max=2**31 - 1),
     # QoS and status
     ParamSpec("image_qos_reliability", "best_effort", "reliability of the image and camera_info "
               "subscriptions: best_effort (sensor data, accepts every publisher) or reliable",
@@ -117,14 +124,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 )
 
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
-# Names the ROS tooling itself puts into params files; accepted and ignored.
+# Names the ROS tooling itself puts into params files; accepted and ignored (qos_overrides.* too).
 _ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
-_SGBM_FIELDS = {"min_disparity": "min_disparity", "disparity_range": "disparity_range",
-                "correlation_window_size": "correlation_window_size", "uniqueness_ratio": "uniqueness_ratio",
-                "speckle_size": "speckle_size", "speckle_range": "speckle_range",
-                "disp12_max_diff": "disp12_max_diff", "P1": "p1", "P2": "p2", "full_dp": "full_dp",
-                "prefilter_cap": "prefilter_cap"}
-
 
 @dataclass(frozen=True)
 class DepthNodeConfig:
@@ -145,6 +146,8 @@ class DepthNodeConfig:
     image_qos_depth: int = 5
     status_period_s: float = 5.0
     warning_throttle_s: float = 5.0
+    rectify: bool = False
+    max_image_pixels: int = 16_777_216
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
 
 
@@ -174,11 +177,26 @@ def _check_value(spec: ParamSpec, value: Any) -> Any:
     return value
 
 
+def is_ros_own(name: str) -> bool:
+    """Parameters rclpy / the ROS tooling define themselves (use_sim_time, qos_overrides.<topic>...)."""
+    return name in _ROS_OWN or name.startswith("qos_overrides.")
+
+
+def check_known(names: Iterable[str]) -> None:
+    """Raise ParameterError naming every unknown parameter with the closest valid name."""
+    unknown = sorted(name for name in set(names) if name not in SPECS and not is_ros_own(name))
+    if not unknown:
+        return
+    described = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, list(SPECS), n=1, cutoff=0.6)
+        described.append(f"'{name}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+    raise ParameterError(f"unknown parameter{'s' if len(unknown) > 1 else ''}: {', '.join(described)}")
+
+
 def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
     """Validate `values` (missing names take their defaults) -> DepthNodeConfig; raises ParameterError."""
-    unknown = sorted(set(values) - set(SPECS) - set(_ROS_OWN))
-    if unknown:
-        raise ParameterError(f"unknown parameter(s): {', '.join(unknown)}")
+    check_known(values)
     v = default_values()
     for name, value in values.items():
         if name in SPECS:
@@ -206,7 +224,7 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         raise ParameterError(f"sgbm needs P2 >= P1, got P1={v['P1']} P2={v['P2']}")
 
     try:
-        sgbm = SgbmConfig(**{field_name: v[param] for param, field_name in _SGBM_FIELDS.items()})
+        sgbm = SgbmConfig(**{field_name: v[param] for param, field_name in SGBM_PARAMETER_NAMES.items()})
     except (TypeError, ValueError) as err:
         raise ParameterError(f"sgbm parameters: {err}") from err
     backend_config = BackendConfig(
@@ -220,36 +238,8 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         depth_encoding=v["depth_encoding"], publish_colour_cloud=v["publish_colour_cloud"],
         point_stride=v["point_stride"], image_qos_reliability=v["image_qos_reliability"],
         image_qos_depth=v["image_qos_depth"], status_period_s=v["status_period_s"],
-        warning_throttle_s=v["warning_throttle_s"], values=dict(v))
-
-
-def _node_sections(document: Mapping[str, Any], node_name: str) -> list[Mapping[str, Any]]:
-    """The ros__parameters blocks of a params file that apply to `node_name`, wildcards first."""
-    wildcard, specific = [], []
-    for key, section in document.items():
-        if not isinstance(section, Mapping) or "ros__parameters" not in section:
-            continue
-        name = str(key).strip("/")
-        block = section["ros__parameters"] or {}
-        if not isinstance(block, Mapping):
-            raise ParameterError(f"'{key}: ros__parameters' must be a mapping")
-        if name in ("**", "*"):
-            wildcard.append(block)
-        elif name == node_name or name.split("/")[-1] == node_name:
-            specific.append(block)
-    return wildcard + specific
-
-
-def _flatten(block: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    # Nested mappings are ROS's dotted names (`a: {b: 1}` is parameter a.b).
-    flat = {}
-    for key, value in block.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping) and name not in _ROS_OWN:
-            flat.update(_flatten(value, f"{name}."))
-        else:
-            flat[name] = value
-    return flat
+        warning_throttle_s=v["warning_throttle_s"], rectify=v["rectify"],
+        max_image_pixels=v["max_image_pixels"], values=dict(v))
 
 
 def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNodeConfig:
@@ -258,22 +248,10 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
     Later sections override earlier ones, node-specific ones override wildcards, as with
     `--ros-args --params-file`. Raises ParameterError (missing file, bad YAML, bad values).
     """
-    path = Path(path)
     try:
-        document = yaml.safe_load(path.read_text())
-    except OSError as err:
-        raise ParameterError(f"cannot read params file {path}: {err.strerror}") from err
-    except yaml.YAMLError as err:
-        raise ParameterError(f"params file {path} is not valid YAML: {err}".replace("\n", " ")) from err
-    if not isinstance(document, Mapping):
-        raise ParameterError(f"params file {path} must hold a mapping of node names")
-    sections = _node_sections(document, node_name)
-    if not sections:
-        raise ParameterError(
-            f"params file {path} has no '{node_name}:' or '/**:' section with ros__parameters")
-    values: dict[str, Any] = {}
-    for block in sections:
-        values.update(_flatten(block))
+        values = read_params_file(path, node_name)
+    except ParamsFileError as err:
+        raise ParameterError(str(err)) from err
     try:
         return build_config(values)
     except ParameterError as err:
@@ -283,11 +261,15 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
 def declare_parameters(node) -> DepthNodeConfig:
     """Declare every parameter on the rclpy `node` (descriptions, ranges) and build the config.
 
-    Raises ParameterError for any value rclpy or build_config rejects.
+    Raises ParameterError for any value rclpy or build_config rejects, and for a parameter the
+    user set (params file, `-p`, parameter_overrides) that the node does not have.
     """
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
     from rclpy.exceptions import InvalidParameterTypeException, ParameterException
 
+    # rclpy keeps every override meant for this node (params file sections matching its name, -p)
+    # and silently ignores the undeclared ones; it has no public accessor for them.
+    check_known(getattr(node, "_parameter_overrides", {}))
     values = {}
     for spec in PARAMETERS:
         descriptor = ParameterDescriptor(description=spec.description, read_only=True)

@@ -1,18 +1,31 @@
 """Message-level depth pipeline shared by the live depth_node and offline `ccnext-bag process`.
 
-    add_info(side, CameraInfo)                      caches the newest camera_info per camera
-    add_image(side, Image, receive_time_ns) -> pair  decodes, checks stamps, pairs left/right
-    process(pair, outputs) -> DepthOutputs           backend disparity -> depth, disparity, cloud
+    add_info(side, CameraInfo)                      keeps the last few camera_infos per camera, by stamp
+    add_image(side, Image, receive_time_ns) -> pair  checks size and stamps, decodes, pairs left/right
+    calibration_ready(pair) -> bool                  its camera_infos are here (or known never to come)
+    process(pair, outputs, info_wait_s) -> DepthOutputs
+                                                    [rectify,] backend disparity -> depth, disparity, cloud
 
-No rclpy.Node, executor or threads here: the caller decides when to call what. Every malformed
-input raises `InputError(topic, problem)`; the pipeline keeps its state and works again as soon
-as good data arrives.
+camera_info by stamp: each image is paired with the camera_info of the same stamp. A camera_info
+may arrive after its image (bag write order, a separate driver thread); `process` waits up to
+`info_wait_s` for it (the live node's worker thread), `ccnext-bag process` holds a pair back until
+`calibration_ready`. When an image's camera_info cannot come any more (a newer one arrived, or the
+wait ran out), or a driver stamps its camera_infos differently from its images (detected, said
+once), the newest camera_info is used.
+
+No rclpy.Node or executor here, and no thread of its own: the caller decides when to call what
+(add_info may run in one thread while process waits in another). Every malformed input raises
+`InputError(topic, problem)`; the pipeline keeps its state and works again as soon as good data
+arrives. One-off remarks about the input (unrectified calibration, camera_info stamps that never
+match) go to `notify` (default: kept in `notices`).
 """
 
 from __future__ import annotations
 
+import threading
 import time
-from collections.abc import Mapping
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,10 +33,17 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from ccnext_core.errors import CalibrationError, ImageEncodingError
+from ccnext_core.errors import CalibrationError, ImageEncodingError, ModelInputError
 from ccnext_core.geometry import CameraInfoData, StereoCamera
-from ccnext_core.image_encoding import image_message_to_rgb8
+from ccnext_core.image_encoding import image_message_size, image_message_to_rgb8
 from ccnext_core.inference import make_backend
+from ccnext_core.rectify import (
+    CalibrationKey,
+    Rectifier,
+    calibration_key,
+    rectified_info,
+    unrectified_reasons,
+)
 from ccnext_core.sync import StereoPair, StereoSynchronizer
 
 from .conversions import (
@@ -42,6 +62,9 @@ DEFAULT_TOPICS = {"left": "left/image_rect", "right": "right/image_rect",
 _SGBM_DELTA_D = 1.0 / 16.0     # OpenCV's fixed-point disparity step
 _MM_PER_M = 1000.0
 _UINT16_MAX = 65535
+_INFOS_KEPT_MIN = 10          # camera_infos kept per camera (at least queue_size + 5)
+_CAMERAS_KEPT = 4             # calibrations whose StereoCamera is cached
+_CALIBRATIONS_NOTED = 64      # calibrations remembered for the once-per-calibration remarks
 
 
 class InputError(Exception):
@@ -99,19 +122,36 @@ class DepthProcessor:
     """Pairs, validates and converts stereo messages; computes depth with a disparity backend.
 
     config: DepthNodeConfig. backend: anything with `name` and `compute(left_rgb, right_rgb)`
-    (default: built from config.backend). topics: names used in InputError messages.
+    (default: built from config.backend). topics: names used in InputError messages. notify:
+    called with each one-off remark about the input (they are also kept in `notices`).
     """
 
-    def __init__(self, config: DepthNodeConfig, backend: Any = None,
-                 topics: Mapping[str, str] | None = None) -> None:
+    def __init__(self, config: DepthNodeConfig, backend: Any = None, topics: Mapping[str, str] | None = None,
+                 notify: Callable[[str], None] | None = None) -> None:
         self.config = config
         self.backend = backend if backend is not None else make_backend(config.backend)
         self.topics = {**DEFAULT_TOPICS, **(topics or {})}
-        self._infos: dict[str, tuple[CameraInfo, CameraInfoData] | None] = dict.fromkeys(SIDES)
-        self._camera: tuple[Any, Any, StereoCamera | CalibrationError] | None = None
+        self.notices: list[str] = []
+        self._notify = notify
+        # Per camera: stamp ns -> (message, data), oldest first; guarded by _info_changed.
+        self._infos: dict[str, OrderedDict[int, tuple[Any, CameraInfoData]]] = {
+            side: OrderedDict() for side in SIDES}
+        self._infos_kept = max(_INFOS_KEPT_MIN, config.queue_size + 5)
+        self._info_changed = threading.Condition()
+        self._stamps_matched = dict.fromkeys(SIDES, False)   # some image found its camera_info by stamp
+        self._stamps_differ = dict.fromkeys(SIDES, False)    # ... never, and one could not: said once
+        self._calibrations_noted: OrderedDict[CalibrationKey, None] = OrderedDict()
+        self._cameras: OrderedDict[tuple, StereoCamera | CalibrationError] = OrderedDict()
+        self._rectifier = Rectifier() if config.rectify else None
         self._last_stamp: dict[str, int | None] = dict.fromkeys(SIDES)
         self._sync = StereoSynchronizer(approximate=config.approximate_sync, slop_s=config.sync_slop,
                                         queue_size=config.queue_size)
+        if not config.rectify:
+            for side in SIDES:
+                if self.topics[side].rstrip("/").endswith("image_raw"):
+                    self._note(f"{self.topics[side]}: the node needs rectified images and this topic is "
+                               "named image_raw; fine if they are rectified already (e.g. a KITTI "
+                               "synced+rectified drive), else set the parameter rectify: true")
 
     @property
     def dropped_unpaired(self) -> int:
@@ -123,25 +163,62 @@ class DepthProcessor:
         if side not in SIDES:
             raise ValueError(f"side must be 'left' or 'right', got {side!r}")
 
+    def _note(self, text: str) -> None:
+        self.notices.append(text)
+        if self._notify is not None:
+            self._notify(text)
+
     def add_info(self, side: str, msg: Any) -> None:
-        """Cache the newest camera_info of one camera (checked for sanity when a pair is processed)."""
+        """Keep one camera_info (by its stamp; the last few per camera). A stamp older than the
+        newest one (bag loop) starts the camera's list afresh."""
         self._check_side(side)
         try:
             data = camera_info_to_data(msg)
         except CalibrationError as err:
             raise InputError(self.topics[f"{side}_info"], str(err), "calibration") from err
-        self._infos[side] = (msg, data)
+        stamp = stamp_to_ns(msg.header.stamp)
+        with self._info_changed:
+            infos = self._infos[side]
+            if infos and stamp < next(reversed(infos)):
+                infos.clear()
+            infos.pop(stamp, None)
+            infos[stamp] = (msg, data)
+            while len(infos) > self._infos_kept:
+                infos.popitem(last=False)
+            self._info_changed.notify_all()
+        self._check_rectified(side, data)
+
+    def _check_rectified(self, side: str, data: CameraInfoData) -> None:
+        """Say once per calibration when a camera_info describes an unrectified camera."""
+        key = calibration_key(data)
+        if key in self._calibrations_noted:
+            return
+        self._calibrations_noted[key] = None
+        while len(self._calibrations_noted) > _CALIBRATIONS_NOTED:
+            self._calibrations_noted.popitem(last=False)
+        reasons = unrectified_reasons(data)
+        if reasons and not self.config.rectify:
+            self._note(f"{self.topics[f'{side}_info']}: the calibration is of an unrectified camera "
+                       f"({'; '.join(reasons)}). Depth uses P, which is right only for rectified images: "
+                       "if the images are raw, set the parameter rectify: true (image_proc also publishes "
+                       "this raw calibration beside its image_rect, so rectified input can look like this)")
 
     def add_image(self, side: str, msg: Any, receive_time_ns: int | None = None) -> StereoPair | None:
         """Decode one image and offer it for pairing; returns a complete StereoPair of Frames or None.
 
-        Raises InputError for an undecodable image or a stamp not after the previous one of this
-        camera; a stamp that goes back (bag loop, restarted driver) also clears the pairing queue
-        so the new timeline pairs from the next image on.
+        Raises InputError for an image over `max_image_pixels` (checked before decoding), an
+        undecodable image or a stamp not after the previous one of this camera; a stamp that goes
+        back (bag loop, restarted driver) also clears the pairing queue so the new timeline pairs
+        from the next image on.
         """
         self._check_side(side)
         topic = self.topics[side]
         receive_time_ns = time.monotonic_ns() if receive_time_ns is None else int(receive_time_ns)
+        size = image_message_size(msg)
+        if size is not None and size[0] * size[1] > self.config.max_image_pixels:
+            raise InputError(topic, f"image of {size[0]}x{size[1]} = {size[0] * size[1] / 1e6:.1f} MP is "
+                             f"over max_image_pixels ({self.config.max_image_pixels / 1e6:.1f} MP); "
+                             "image dropped", "size")
         stamp = stamp_to_ns(msg.header.stamp)
         last = self._last_stamp[side]
         if last is not None and stamp <= last:
@@ -160,45 +237,130 @@ class DepthProcessor:
         self._last_stamp[side] = stamp
         return self._sync.add(side, stamp, Frame(copy_header(msg.header), rgb, receive_time_ns))
 
-    def camera(self) -> StereoCamera:
-        """StereoCamera of the newest camera_infos; raises InputError when missing or degenerate."""
-        left, right = self._infos["left"], self._infos["right"]
-        for side, info in (("left", left), ("right", right)):
+    # camera_info by stamp --------------------------------------------------------------------
+    def _lookup(self, side: str, stamp: int, final: bool) -> tuple[Any, CameraInfoData] | None:
+        """The camera_info for an image of `stamp`: the one of that stamp, else the newest once the
+        right one cannot come any more (a newer one is here, the stamps are known to differ, or
+        `final`); None while it is worth waiting. Call with _info_changed held."""
+        infos = self._infos[side]
+        exact = infos.get(stamp)
+        if exact is not None:
+            self._stamps_matched[side] = True
+            return exact
+        if not infos:
+            return None
+        newest_stamp = next(reversed(infos))
+        if not (final or newest_stamp > stamp or self._stamps_differ[side]):
+            return None
+        if not self._stamps_matched[side] and not self._stamps_differ[side]:
+            self._stamps_differ[side] = True
+            self._note(f"{self.topics[f'{side}_info']}: camera_info stamps do not match the image stamps "
+                       f"(image {stamp} ns, newest camera_info {newest_stamp} ns, "
+                       f"{(newest_stamp - stamp) / 1e6:+.1f} ms); each image uses the newest camera_info")
+        return infos[newest_stamp]
+
+    def calibration_ready(self, pair: StereoPair) -> bool:
+        """True when both camera_infos of `pair` are known: here by stamp, or decided (see _lookup)."""
+        with self._info_changed:
+            return all(self._lookup(side, stamp, final=False) is not None
+                       for side, stamp in (("left", pair.left_stamp), ("right", pair.right_stamp)))
+
+    def _calibration(self, pair: StereoPair, wait_s: float) -> tuple[tuple[Any, CameraInfoData], ...]:
+        """((left msg, data), (right msg, data)) of `pair`, waiting up to `wait_s` for late ones."""
+        stamps = (("left", pair.left_stamp), ("right", pair.right_stamp))
+        deadline = time.monotonic() + max(wait_s, 0.0)
+        with self._info_changed:
+            while True:
+                final = time.monotonic() >= deadline
+                found = [self._lookup(side, stamp, final) for side, stamp in stamps]
+                if all(info is not None for info in found) or final:
+                    break
+                self._info_changed.wait(max(deadline - time.monotonic(), 0.0))
+        for (side, _), info in zip(stamps, found, strict=True):
             if info is None:
                 raise InputError(self.topics[f"{side}_info"], "no camera_info received yet", "calibration")
-        cached = self._camera
-        if cached is None or cached[0] is not left[0] or cached[1] is not right[0]:
+        return tuple(found)
+
+    def _stereo_camera(self, left: CameraInfoData, right: CameraInfoData) -> StereoCamera:
+        """StereoCamera of two camera_infos (cached per calibration); raises InputError when degenerate."""
+        key = (calibration_key(left), calibration_key(right))
+        result = self._cameras.get(key)
+        if result is None:
             baseline = self.config.baseline if self.config.baseline > 0 else None
             try:
-                result: StereoCamera | CalibrationError = StereoCamera.from_camera_infos(
-                    left[1], right[1], baseline)
+                result = StereoCamera.from_camera_infos(left, right, baseline)
             except CalibrationError as err:
                 result = err
-            cached = self._camera = (left[0], right[0], result)
-        if isinstance(cached[2], CalibrationError):
+            self._cameras[key] = result
+            while len(self._cameras) > _CAMERAS_KEPT:
+                self._cameras.popitem(last=False)
+        if isinstance(result, CalibrationError):
             topics = f"{self.topics['left_info']} + {self.topics['right_info']}"
-            raise InputError(topics, f"unusable calibration: {cached[2]}", "calibration")
-        return cached[2]
+            raise InputError(topics, f"unusable calibration: {result}", "calibration")
+        return result
 
-    def process(self, pair: StereoPair, outputs: OutputSelection = ALL_OUTPUTS) -> DepthOutputs:
-        """Depth, depth/camera_info, disparity and points2 of one pair (each only if selected)."""
+    def camera(self) -> StereoCamera:
+        """StereoCamera of the newest camera_infos; raises InputError when missing or degenerate."""
+        newest = []
+        with self._info_changed:
+            for side in SIDES:
+                if not self._infos[side]:
+                    raise InputError(self.topics[f"{side}_info"], "no camera_info received yet",
+                                     "calibration")
+                newest.append(next(reversed(self._infos[side].values()))[1])
+        if self._rectifier is not None:
+            newest = [rectified_info(data) for data in newest]
+        return self._stereo_camera(*newest)
+
+    def _disparity_limits(self, camera: StereoCamera, width: int) -> tuple[float, float]:
+        """(min, max) disparity px the backend searches, as stereo_image_proc reports it."""
+        searched = getattr(self.backend, "disparity_search_range", None)
+        if searched is not None:
+            low, high = searched(width)
+            return float(low), float(high)
+        # A backend without a declared range: the disparities of the depth limits.
+        limits = camera.depth_to_disparity(np.array([self.config.max_depth, self.config.min_depth]))
+        return float(limits[0]), float(limits[1])
+
+    def process(self, pair: StereoPair, outputs: OutputSelection = ALL_OUTPUTS,
+                info_wait_s: float = 0.0) -> DepthOutputs:
+        """Depth, depth/camera_info, disparity and points2 of one pair (each only if selected).
+
+        info_wait_s: how long to wait for a camera_info that has not arrived yet (see the module
+        docstring); 0 takes what is here. With `rectify` the images are rectified first and every
+        output is in the rectified geometry (P), depth/camera_info included.
+        """
         left, right = pair.left, pair.right
         if left.rgb.shape != right.rgb.shape:
             raise InputError(f"{self.topics['left']} + {self.topics['right']}",
                              f"left/right size mismatch: {left.rgb.shape[1]}x{left.rgb.shape[0]} vs "
                              f"{right.rgb.shape[1]}x{right.rgb.shape[0]}", "size")
-        camera = self.camera()
+        (left_msg, left_data), (_, right_data) = self._calibration(pair, info_wait_s)
         height, width = left.rgb.shape[:2]
-        if (camera.width, camera.height) != (width, height):
+        if (left_data.width, left_data.height) != (width, height):
             raise InputError(self.topics["left_info"],
-                             f"camera_info is {camera.width}x{camera.height} but the images are "
+                             f"camera_info is {left_data.width}x{left_data.height} but the images are "
                              f"{width}x{height}", "size")
+        left_rgb, right_rgb = left.rgb, right.rgb
+        if self._rectifier is not None:
+            try:
+                left_rgb = self._rectifier.rectify(left_rgb, left_data)
+                right_rgb = self._rectifier.rectify(right_rgb, right_data)
+            except CalibrationError as err:
+                raise InputError(f"{self.topics['left_info']} + {self.topics['right_info']}",
+                                 f"cannot rectify: {err}", "calibration") from err
+            left_data, right_data = rectified_info(left_data), rectified_info(right_data)
+        camera = self._stereo_camera(left_data, right_data)
         receive = max(left.receive_time_ns, right.receive_time_ns)
         if not outputs.any:
             return DepthOutputs(None, None, None, None, receive, 0.0)
 
         start = time.perf_counter()
-        disparity = np.asarray(self.backend.compute(left.rgb, right.rgb), dtype=np.float32)
+        try:
+            disparity = np.asarray(self.backend.compute(left_rgb, right_rgb), dtype=np.float32)
+        except ModelInputError as err:  # e.g. images too small for the backend
+            raise InputError(f"{self.topics['left']} + {self.topics['right']}", f"{err}; pair dropped",
+                             "size") from err
         compute_s = time.perf_counter() - start
         if disparity.shape != (height, width):
             raise RuntimeError(
@@ -213,25 +375,24 @@ class DepthProcessor:
                 depth_msg = array_to_image(depth_to_millimetres(depth), "16UC1", header)
             else:
                 depth_msg = array_to_image(depth, "32FC1", header)
-            info_msg, _ = self._infos["left"]
-            depth_info = _restamped_info(info_msg, header)
+            depth_info = _restamped_info(left_msg, left_data, header)
         if outputs.disparity:
-            # The disparities that pass the depth limits; pixels outside them are NaN like the depth.
-            limits = camera.depth_to_disparity(np.array([cfg.max_depth, cfg.min_depth]))
+            # Pixels outside the depth limits are NaN like the depth; min/max_disparity are the
+            # searched range (stereo_image_proc's meaning).
+            low, high = self._disparity_limits(camera, width)
             shown = np.where(np.isfinite(depth), disparity, np.float32(np.nan))
             disparity_msg = make_disparity_image(
-                shown, camera.fx, camera.baseline, float(limits[0]), float(limits[1]),
+                shown, camera.fx, camera.baseline, low, high,
                 float(getattr(self.backend, "delta_d", _SGBM_DELTA_D)), header)
         if outputs.points:
-            colour = left.rgb if cfg.publish_colour_cloud else None
+            colour = left_rgb if cfg.publish_colour_cloud else None
             points, colours = camera.depth_to_points(depth, colour, cfg.point_stride)
             cloud = points_to_cloud(points, colours, header)
         return DepthOutputs(depth_msg, depth_info, disparity_msg, cloud, receive, compute_s)
 
 
-def _restamped_info(info: Any, header: Any) -> CameraInfo:
-    """A copy of the left camera_info carrying the depth image's header."""
-    data = camera_info_to_data(info)
+def _restamped_info(info: Any, data: CameraInfoData, header: Any) -> CameraInfo:
+    """The left camera_info `data` (of message `info`) carrying the depth image's header."""
     msg = CameraInfo(width=data.width, height=data.height, distortion_model=data.distortion_model,
                      binning_x=int(info.binning_x), binning_y=int(info.binning_y))
     msg.header = copy_header(header)

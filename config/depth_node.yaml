@@ -25,6 +25,9 @@
     depth_encoding: 32FC1   # 32FC1 metres | 16UC1 millimetres
     publish_colour_cloud: true
     point_stride: 1
+    # Inputs: rectify raw images in the node (from K, D, R, P); size guard, checked before decoding.
+    rectify: false
+    max_image_pixels: 16777216   # 4096 x 4096
     # Input QoS: best_effort (sensor data) also connects to reliable publishers.
     image_qos_reliability: best_effort
     image_qos_depth: 5
