@@ -26,6 +26,9 @@
     depth_encoding: 32FC1   # 32FC1 metres | 16UC1 millimetres
     publish_colour_cloud: true
     point_stride: 1
+    # Inputs: rectify raw images in the node (from K, D, R, P); size guard, checked before decoding.
+    rectify: false
+    max_image_pixels: 16777216   # 4096 x 4096
     # Input QoS: auto takes what the publishers offer (reliable when all of them are reliable,
     # else best effort); qos_overrides./<topic>.subscription.reliability|depth|history win.
     image_qos_reliability: auto   # auto | best_effort | reliable

@@ -193,11 +193,14 @@ def test_the_command_kitti_launch_builds_starts_the_node_on_the_kitti_topics(mon
     try:
         deadline = time.monotonic() + 45
         topic = "/kitti/camera_color_left/image_raw"
-        while time.monotonic() < deadline and process.poll() is None and not probe.count_subscribers(topic):
+
+        def up():
+            return (probe.count_subscribers(topic) == 1 and probe.count_publishers("/launched/depth") == 1
+                    and ("depth_node", "/launched") in probe.get_node_names_and_namespaces())
+
+        while time.monotonic() < deadline and process.poll() is None and not up():
             time.sleep(0.2)
-        assert probe.count_subscribers(topic) == 1, process.communicate(timeout=5)
-        assert ("depth_node", "/launched") in probe.get_node_names_and_namespaces()
-        assert probe.count_publishers("/launched/depth") == 1
+        assert up(), (probe.get_node_names_and_namespaces(), process.poll())
         process.send_signal(signal.SIGINT)
         _, stderr = process.communicate(timeout=20)
         assert process.returncode == 0 and "Traceback" not in stderr, stderr
