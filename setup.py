@@ -35,11 +35,12 @@ setup(
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         # `ros2 run ccnext_ros depth_node` runs <prefix>/lib/ccnext_ros/depth_node; pip ignores
         # setup.cfg's install_scripts, so the launcher is shipped as data with its exec bit.
-        (f"lib/{PACKAGE}", ["scripts/depth_node"]),
+        (f"lib/{PACKAGE}", ["scripts/depth_node", "scripts/depth_lifecycle_node"]),
     ],
     entry_points={
         "console_scripts": [
             "ccnext-depth-node = ccnext_ros.depth_node:main",
+            "ccnext-depth-lifecycle-node = ccnext_ros.depth_lifecycle_node:main",
             "ccnext-bag = ccnext_ros.bag_cli:main",
             "ccnext-train = ccnext_core.train:main",
             "ccnext-eval = ccnext_core.evaluate:main",

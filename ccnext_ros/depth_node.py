@@ -7,10 +7,12 @@ images; one worker thread runs the backend on the newest complete pair (a one-sl
 older pairs are dropped and counted when input outruns inference and latency stays bounded).
 Nothing is computed while no output has a subscriber.
 
-Status line (every status_period_s): input images/s per camera and pairs/s, outputs/s, pairs
-dropped because a newer one arrived while the backend was busy, images the pairing discarded,
-the median latency from receiving the image that completed a pair to publishing its outputs,
-and the backend. Input problems are logged as warnings throttled per (topic, problem kind).
+Status line and /diagnostics (every status_period_s): input images/s per camera and pairs/s,
+outputs/s, pairs dropped because a newer one arrived while the backend was busy, images the
+pairing discarded, the median latency from receiving the image that completed a pair to
+publishing its outputs, and the backend; /diagnostics adds a level (diagnostics.py). Input
+problems are logged as warnings throttled per (topic, problem kind). `confidence` (32FC1 in
+[0, 1]) is published while it has subscribers.
 
 Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`.
 """
@@ -27,6 +29,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -45,10 +49,12 @@ from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.inference import make_backend
+from ccnext_core.sgbm import SgbmMatcher
 
 from . import qos
 from .conversions import stamp_to_ns
-from .params import DepthNodeConfig, ParameterError, declare_parameters
+from .diagnostics import StatusFigures, build_diagnostics
+from .params import DepthNodeConfig, ParameterError, declare_parameters, live_update
 from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, OutputSelection
 from .qos import AutoReliability, ReliabilityChange
 from .topics import input_topics
@@ -126,6 +132,22 @@ class _Stats:
         return snapshot
 
 
+class _PeriodProblems:
+    """Warnings of one status period, for /diagnostics (guarded by the node's warning lock)."""
+
+    def __init__(self) -> None:
+        self.input = 0
+        self.backend = 0
+        self.last = ""
+
+    def add(self, err: InputError) -> None:
+        if err.kind == "backend":
+            self.backend += 1
+        else:
+            self.input += 1
+        self.last = str(err)
+
+
 @dataclass
 class _Input:
     """One input subscription: what it reads and the reliability it has now."""
@@ -144,20 +166,39 @@ class DepthNode(Node):
     """The depth node. `backend` replaces the configured one (tests); kwargs go to rclpy Node.
 
     Raises ParameterError for bad parameters and CCNeXtError when the backend cannot be built.
-    The inputs, the outputs and the worker are opened and closed by separate methods
-    (`open_outputs`/`close_outputs`, `open_inputs`/`close_inputs`, `start_worker`/`stop_worker`)
-    so that a lifecycle node can call them from its transitions; this node opens all at start.
+    Its life in four steps, which DepthLifecycleNode calls from its transitions and this node
+    runs at construction: `configure_pipeline` (parameters, backend), `activate_pipeline`
+    (publishers, subscriptions, worker, status), `deactivate_pipeline`, `release_pipeline`.
+    Live parameters (params.LIVE_PARAMETERS) are validated when set and reach the processor
+    between two pairs.
     Test hooks: `warnings` (every input problem, logged or throttled), `warning_counts` (per
     kind), `pairs_total` (complete pairs received), `published` (pairs published),
     `diagnoses` (transport / stamp diagnoses made), `qos_changes` (auto reliability changes).
     """
 
+    # True: the node configures and activates itself at construction; DepthLifecycleNode waits for
+    # its lifecycle transitions instead.
+    _starts_active = True
+
     def __init__(self, node_name: str = "depth_node", backend: Any = None, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        self._given_backend = backend
+        self.processor: DepthProcessor | None = None
+        self._status_timer: Any = None
+        self._pub_diagnostics: Any = None
+        self._parameters_callback: Any = None
+        if self._starts_active:
+            self.configure_pipeline()
+            self.activate_pipeline()
+
+    def configure_pipeline(self) -> None:
+        """Parameters and backend (weights loaded), the processor and the counters; nothing opened.
+
+        Raises ParameterError for bad parameters and CCNeXtError when the backend cannot be built.
+        """
         self.config: DepthNodeConfig = declare_parameters(self)
         cfg = self.config
-        if backend is None:
-            backend = make_backend(cfg.backend)
+        backend = self._given_backend if self._given_backend is not None else make_backend(cfg.backend)
         self.input_topics = {side: input_topics(self.resolve_topic_name, side, cfg.image_transport)
                              for side in SIDES}
         topics = {}
@@ -179,6 +220,10 @@ class DepthNode(Node):
         self._unhealthy = False
         self._last_recovery_log = -float("inf")
         self._stats = _Stats()
+        self._period = _PeriodProblems()
+        self._dropped_reported = 0
+        self._hardware_id = ""
+        self._pending: tuple[DepthNodeConfig, Any] | None = None   # live parameters for the next pair
         self._mailbox = LatestMailbox()
         self._worker: threading.Thread | None = None
         self._inputs: dict[str, _Input] = {}
@@ -188,13 +233,31 @@ class DepthNode(Node):
         self._publishers_offer: str | None = None
         self._image_bytes = 0
         self._pub_depth = self._pub_depth_info = self._pub_disparity = self._pub_points = None
+        self._pub_confidence = None
+        if self._parameters_callback is None:
+            self._parameters_callback = self.add_on_set_parameters_callback(self._on_set_parameters)
 
+    def activate_pipeline(self) -> None:
+        """Publishers, subscriptions, the worker, the status line and /diagnostics: the node works."""
         self.open_outputs()
         self.open_inputs()
         self.start_worker()
-        if cfg.status_period_s > 0:
-            self.create_timer(cfg.status_period_s, self._log_status)
+        self.start_status()
+        self._log_start()
 
+    def deactivate_pipeline(self) -> None:
+        """Undo activate_pipeline: no subscriptions, no worker, no publishers, no status (no work)."""
+        self.stop_status()
+        self.close_inputs()
+        self.stop_worker()
+        self.close_outputs()
+
+    def release_pipeline(self) -> None:
+        """Drop the processor and with it the backend (the network's memory)."""
+        self.processor = None
+
+    def _log_start(self) -> None:
+        cfg = self.config
         backend_line = f"backend {self.processor.backend.name}"
         if cfg.backend.name == "ccnext":
             size = f"{cfg.backend.input_width}x{cfg.backend.input_height}"
@@ -214,16 +277,17 @@ class DepthNode(Node):
 
     # set-up and tear-down (a lifecycle node calls these from its transitions) ----------------
     def open_outputs(self) -> None:
-        """Create the four publishers (reliable, keep last 1)."""
+        """Create the five publishers (reliable, keep last 1)."""
         output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                 reliability=ReliabilityPolicy.RELIABLE)
         self._pub_depth = self.create_publisher(Image, "depth", output_qos)
         self._pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", output_qos)
         self._pub_disparity = self.create_publisher(DisparityImage, "disparity", output_qos)
         self._pub_points = self.create_publisher(PointCloud2, "points2", output_qos)
+        self._pub_confidence = self.create_publisher(Image, "confidence", output_qos)
 
     def close_outputs(self) -> None:
-        for name in ("_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_points"):
+        for name in ("_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_points", "_pub_confidence"):
             publisher = getattr(self, name)
             if publisher is not None:
                 self.destroy_publisher(publisher)
@@ -263,6 +327,7 @@ class DepthNode(Node):
         if self._worker is not None and self._worker.is_alive():
             return
         self._mailbox = LatestMailbox()
+        self._dropped_reported = 0
         self._worker = threading.Thread(target=self._work, name="depth_node_worker", daemon=True)
         self._worker.start()
 
@@ -271,6 +336,52 @@ class DepthNode(Node):
         self._mailbox.close()
         if self._worker is not None and self._worker.is_alive():
             self._worker.join(_WORKER_JOIN_S)
+
+    def start_status(self) -> None:
+        """Status line and /diagnostics every status_period_s (none when it is 0)."""
+        self.stop_status()
+        if self.config.status_period_s > 0:
+            self._pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+            self._status_timer = self.create_timer(self.config.status_period_s, self._log_status)
+
+    def stop_status(self) -> None:
+        if self._status_timer is not None:
+            self.destroy_timer(self._status_timer)
+            self._status_timer = None
+        if self._pub_diagnostics is not None:
+            self.destroy_publisher(self._pub_diagnostics)
+            self._pub_diagnostics = None
+
+    # live parameters ----------------------------------------------------------------------------
+    def _on_set_parameters(self, parameters: list[Any]) -> SetParametersResult:
+        """Accept live parameters that validate (applied from the next pair on); refuse the rest."""
+        if self.processor is None:  # lifecycle node not configured: configure reads and checks them
+            return SetParametersResult(successful=True)
+        try:
+            config = live_update(self.config, {p.name: p.value for p in parameters})
+        except ParameterError as err:
+            self.get_logger().warning(f"parameter change refused: {err}")
+            return SetParametersResult(successful=False, reason=str(err))
+        backend = None
+        sgbm_changed = config.backend.sgbm != self.config.backend.sgbm
+        if sgbm_changed and isinstance(self.processor.backend, SgbmMatcher):
+            backend = SgbmMatcher(config.backend.sgbm)
+        period_changed = config.status_period_s != self.config.status_period_s
+        with self._warn_lock:
+            self._pending = (config, backend)
+            self.config = config
+        if period_changed and self._pub_depth is not None:
+            self.start_status()
+        changed = ", ".join(f"{p.name}={p.value!r}" for p in parameters)
+        self.get_logger().info(f"parameters set: {changed} (applied from the next pair on)")
+        return SetParametersResult(successful=True)
+
+    def _apply_pending(self) -> None:
+        """Worker thread, between two pairs: hand the newest accepted parameters to the processor."""
+        with self._warn_lock:
+            pending, self._pending = self._pending, None
+        if pending is not None:
+            self.processor.reconfigure(*pending)
 
     @property
     def input_reliability(self) -> dict[str, str]:
@@ -356,11 +467,14 @@ class DepthNode(Node):
 
     # executor thread -----------------------------------------------------------------------
     def _selection(self) -> OutputSelection:
+        if self._pub_depth is None:  # outputs closed (lifecycle: inactive)
+            return OutputSelection(False, False, False, False)
         return OutputSelection(
             depth=self._pub_depth.get_subscription_count() > 0
             or self._pub_depth_info.get_subscription_count() > 0,
             disparity=self._pub_disparity.get_subscription_count() > 0,
-            points=self._pub_points.get_subscription_count() > 0)
+            points=self._pub_points.get_subscription_count() > 0,
+            confidence=self._pub_confidence.get_subscription_count() > 0)
 
     def _on_info(self, side: str, msg: CameraInfo) -> None:
         try:
@@ -374,6 +488,8 @@ class DepthNode(Node):
             self._stats.images[side] += 1
         self._monitor.image(side, stamp_to_ns(msg.header.stamp))
         self._image_bytes = len(msg.data)
+        if side == "left":
+            self._hardware_id = msg.header.frame_id
         if not self._selection().any:
             return
         try:
@@ -390,14 +506,33 @@ class DepthNode(Node):
     def _log_status(self) -> None:
         seconds, images, pairs, outputs, latencies = self._stats.take()
         seconds = max(seconds, 1e-9)
-        latency = f"{1e3 * statistics.median(latencies):.0f} ms" if latencies else "n/a"
-        idle = "" if self._selection().any else " (idle: no subscribers)"
+        with self._warn_lock:
+            problems, self._period = self._period, _PeriodProblems()
+        dropped_total = self._mailbox.dropped
+        dropped, self._dropped_reported = max(dropped_total - self._dropped_reported, 0), dropped_total
+        selection = self._selection()
+        figures = StatusFigures(
+            period_s=seconds, left_images_per_s=images["left"] / seconds,
+            right_images_per_s=images["right"] / seconds, pairs_per_s=pairs / seconds,
+            outputs_per_s=outputs / seconds, pairs=pairs, outputs=outputs, dropped_newer=dropped,
+            dropped_newer_total=dropped_total, dropped_unpaired_total=self.processor.dropped_unpaired,
+            median_latency_s=statistics.median(latencies) if latencies else None,
+            backend=self.processor.backend.name, idle=not selection.any,
+            input_publishers=sum(self.count_publishers(self._inputs[side].topic)
+                                 for side in SIDES if side in self._inputs),
+            input_warnings=problems.input, backend_failures=problems.backend, last_problem=problems.last)
+        latency = "n/a" if figures.median_latency_s is None else f"{1e3 * figures.median_latency_s:.0f} ms"
+        idle = " (idle: no subscribers)" if figures.idle else ""
         self.get_logger().info(
-            f"status: input {images['left'] / seconds:.1f}/{images['right'] / seconds:.1f} img/s (L/R), "
-            f"{pairs / seconds:.1f} pairs/s; output {outputs / seconds:.1f}/s; "
-            f"dropped {self._mailbox.dropped} "
-            f"pairs (newer arrived) + {self.processor.dropped_unpaired} unpaired images; median latency "
-            f"{latency}; backend {self.processor.backend.name}{idle}")
+            f"status: input {figures.left_images_per_s:.1f}/{figures.right_images_per_s:.1f} img/s (L/R), "
+            f"{figures.pairs_per_s:.1f} pairs/s; output {figures.outputs_per_s:.1f}/s; "
+            f"dropped {dropped_total} "
+            f"pairs (newer arrived) + {figures.dropped_unpaired_total} unpaired images; median latency "
+            f"{latency}; backend {figures.backend}{idle}")
+        if self._pub_diagnostics is not None:
+            self._pub_diagnostics.publish(build_diagnostics(
+                figures, self.get_name(), self.get_namespace(), self._hardware_id,
+                self.get_clock().now().to_msg()))
 
     # both threads --------------------------------------------------------------------------
     def _warn(self, err: InputError, unhealthy: bool = True) -> None:
@@ -407,6 +542,7 @@ class DepthNode(Node):
         with self._warn_lock:
             self.warnings.append(str(err))
             self.warning_counts[err.kind] += 1
+            self._period.add(err)
             self._unhealthy = self._unhealthy or unhealthy
             # Throttled per (topic, kind): one call site logs many different problems, and
             # rclpy's own throttle (per call site) would let one problem hide another.
@@ -426,6 +562,7 @@ class DepthNode(Node):
             if pair is None:
                 return
             try:
+                self._apply_pending()
                 selection = self._selection()
                 if not selection.any:
                     continue
@@ -476,16 +613,21 @@ class DepthNode(Node):
             self._pub_disparity.publish(out.disparity)
         if out.points is not None:
             self._pub_points.publish(out.points)
+        if out.confidence is not None:
+            self._pub_confidence.publish(out.confidence)
 
     def log_totals(self) -> None:
         """One line with the totals since start (the node logs it when it stops)."""
+        if self.processor is None:
+            return
         self.get_logger().info(
             f"totals: {self.pairs_total} pairs received, {self.published} published, "
             f"{self._mailbox.dropped} dropped (newer arrived), "
             f"{self.processor.dropped_unpaired} unpaired images")
 
     def destroy_node(self) -> None:
-        self.stop_worker()
+        if self.processor is not None:
+            self.stop_worker()
         super().destroy_node()
 
 
@@ -502,13 +644,18 @@ def ignore_stop_signals() -> None:
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of `ros2 run ccnext_ros depth_node` / `ccnext-depth-node`; returns the exit code."""
+    return run_node(DepthNode, args)
+
+
+def run_node(node_class: type[DepthNode], args: list[str] | None = None) -> int:
+    """Spin one `node_class()` until SIGINT / SIGTERM; 0 then, 1 with one `error:` line at start."""
     try:
-        return _run(args)
+        return _run(node_class, args)
     except KeyboardInterrupt:  # a second Ctrl-C before the clean-up could ignore it
         return 0
 
 
-def _run(args: list[str] | None) -> int:
+def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
     try:
         rclpy.init(args=args)
     except _rclpy.RCLError as err:  # e.g. an unreadable --params-file
@@ -516,7 +663,7 @@ def _run(args: list[str] | None) -> int:
         return 1
     node = None
     try:
-        node = DepthNode()
+        node = node_class()
         rclpy.spin(node)
     except (ParameterError, CCNeXtError) as err:
         print(f"error: {err}", file=sys.stderr)

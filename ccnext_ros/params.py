@@ -40,6 +40,7 @@ class ParamSpec:
     min: float | None = None          # inclusive
     max: float | None = None          # inclusive
     multiple_of: int = 1              # ints only
+    live: bool = False                # settable at run time (`ros2 param set`), applied between pairs
 
     @property
     def type(self) -> type:
@@ -74,15 +75,27 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0.0, max=10.0),
     ParamSpec("queue_size", 5, "images kept per camera while waiting for the other camera", min=1, max=1000),
     # depth
-    ParamSpec("min_depth", 0.1, "depths below this (metres) are published as invalid", min=1e-6, max=1e6),
-    ParamSpec("max_depth", 100.0, "depths above this (metres) are published as invalid", min=1e-6, max=1e6),
+    ParamSpec("min_depth", 0.1, "depths below this (metres) are published as invalid", min=1e-6, max=1e6,
+              live=True),
+    ParamSpec("max_depth", 100.0, "depths above this (metres) are published as invalid", min=1e-6, max=1e6,
+              live=True),
     ParamSpec("baseline", 0.0, "stereo baseline in metres; 0 computes it from the camera_info P matrices",
               min=0.0, max=1e3),
     ParamSpec("depth_encoding", "32FC1", "depth image encoding: 32FC1 metres, NaN invalid (REP 118) or "
-              "16UC1 millimetres, 0 invalid", choices=("32FC1", "16UC1")),
-    ParamSpec("publish_colour_cloud", True, "add the packed rgb field (left image colours) to points2"),
+              "16UC1 millimetres, 0 invalid", choices=("32FC1", "16UC1"), live=True),
+    ParamSpec("publish_colour_cloud", True, "add the packed rgb field (left image colours) to points2",
+              live=True),
     ParamSpec("point_stride", 1, "points2 keeps every point_stride-th pixel in each direction",
-              min=1, max=64),
+              min=1, max=64, live=True),
+    # confidence
+    ParamSpec("confidence_method", "lr_check", "per-pixel confidence on the confidence topic: lr_check "
+              "(left-right consistency with the right view's disparity from a second backend pass on the "
+              "mirrored, swapped pair; computed only while confidence has subscribers or min_confidence "
+              "> 0) or none", choices=("lr_check", "none"), live=True),
+    ParamSpec("min_confidence", 0.0, "depth, disparity and points with a confidence below this are "
+              "published as invalid; 0 off (needs confidence_method lr_check)", min=0.0, max=1.0, live=True),
+    ParamSpec("post_process", False, "ccnext: average with the prediction on the mirrored pair "
+              "(monodepth2's flip post-processing; a second network pass)", live=True),
     # inputs
     ParamSpec("rectify", False, "rectify both images in the node from their camera_infos (K, D, R, P; "
               "for a raw stereo camera); false expects rectified images"),
@@ -98,33 +111,37 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("image_transport", "raw", "image transport of the inputs (image_transport's name): raw "
               "(<image topic>, sensor_msgs/Image) or compressed (<image topic>/compressed, jpeg/png "
               "sensor_msgs/CompressedImage)", choices=("raw", "compressed")),
-    ParamSpec("status_period_s", 5.0, "seconds between status lines; 0 turns them off", min=0.0, max=3600.0),
+    ParamSpec("status_period_s", 5.0, "seconds between status lines; 0 turns them off", min=0.0, max=3600.0,
+              live=True),
     ParamSpec("warning_throttle_s", 5.0,
               "a repeated input warning is logged at most once per this many seconds",
-              min=0.0, max=3600.0),
+              min=0.0, max=3600.0, live=True),
     # sgbm (stereo_image_proc names)
     ParamSpec("min_disparity", int(_SGBM_DEFAULTS.min_disparity), "sgbm: smallest disparity searched, px",
-              min=-2048, max=2048),
+              min=-2048, max=2048, live=True),
     ParamSpec("disparity_range", int(_SGBM_DEFAULTS.disparity_range), "sgbm: number of disparities "
-              "searched, px (multiple of 16)", min=16, max=2048, multiple_of=16),
+              "searched, px (multiple of 16)", min=16, max=2048, multiple_of=16, live=True),
     ParamSpec("correlation_window_size", int(_SGBM_DEFAULTS.correlation_window_size),
-              "sgbm: matching block size, px (odd)", min=1, max=255),
+              "sgbm: matching block size, px (odd)", min=1, max=255, live=True),
     ParamSpec("uniqueness_ratio", float(_SGBM_DEFAULTS.uniqueness_ratio),
-              "sgbm: margin in % by which the best cost must beat the second best", min=0.0, max=100.0),
+              "sgbm: margin in % by which the best cost must beat the second best", min=0.0, max=100.0,
+              live=True),
     ParamSpec("speckle_size", int(_SGBM_DEFAULTS.speckle_size),
-              "sgbm: largest disparity blob treated as speckle and removed, px; 0 off", min=0, max=100000),
+              "sgbm: largest disparity blob treated as speckle and removed, px; 0 off", min=0, max=100000,
+              live=True),
     ParamSpec("speckle_range", int(_SGBM_DEFAULTS.speckle_range),
-              "sgbm: largest disparity variation within one connected blob, px", min=0, max=1000),
+              "sgbm: largest disparity variation within one connected blob, px", min=0, max=1000, live=True),
     ParamSpec("disp12_max_diff", int(_SGBM_DEFAULTS.disp12_max_diff),
               "sgbm: largest left-right check difference, px (OpenCV always checks; <= 1 means 1 px)",
-              min=0, max=1000),
+              min=0, max=1000, live=True),
     ParamSpec("P1", float(_SGBM_DEFAULTS.p1), "sgbm: penalty for a disparity change of 1 between neighbours",
-              min=0.0, max=1e8),
+              min=0.0, max=1e8, live=True),
     ParamSpec("P2", float(_SGBM_DEFAULTS.p2), "sgbm: penalty for larger disparity changes (>= P1)",
-              min=0.0, max=1e8),
-    ParamSpec("full_dp", bool(_SGBM_DEFAULTS.full_dp), "sgbm: full 8-direction dynamic programming (slower)"),
+              min=0.0, max=1e8, live=True),
+    ParamSpec("full_dp", bool(_SGBM_DEFAULTS.full_dp), "sgbm: full 8-direction dynamic programming (slower)",
+              live=True),
     ParamSpec("prefilter_cap", int(_SGBM_DEFAULTS.prefilter_cap), "sgbm: clip of the prefiltered image "
-              "derivatives", min=1, max=63),
+              "derivatives", min=1, max=63, live=True),
 )
 
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
@@ -153,6 +170,9 @@ class DepthNodeConfig:
     warning_throttle_s: float = 5.0
     rectify: bool = False
     max_image_pixels: int = 16_777_216
+    confidence_method: str = "lr_check"
+    min_confidence: float = 0.0
+    post_process: bool = False
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
 
 
@@ -227,6 +247,11 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
             f"parameter 'correlation_window_size' must be odd, got {v['correlation_window_size']}")
     if v["P2"] < v["P1"]:
         raise ParameterError(f"sgbm needs P2 >= P1, got P1={v['P1']} P2={v['P2']}")
+    if v["min_confidence"] > 0 and v["confidence_method"] == "none":
+        raise ParameterError("min_confidence > 0 needs confidence_method lr_check")
+    if v["post_process"] and backend != "ccnext":
+        raise ParameterError("post_process needs the ccnext backend (it relies on the network's flip "
+                             "training; sgbm searches the wrong way on a mirrored pair)")
 
     try:
         sgbm = SgbmConfig(**{field_name: v[param] for param, field_name in SGBM_PARAMETER_NAMES.items()})
@@ -245,7 +270,8 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         image_qos_depth=v["image_qos_depth"], image_transport=v["image_transport"],
         status_period_s=v["status_period_s"],
         warning_throttle_s=v["warning_throttle_s"], rectify=v["rectify"],
-        max_image_pixels=v["max_image_pixels"], values=dict(v))
+        max_image_pixels=v["max_image_pixels"], confidence_method=v["confidence_method"],
+        min_confidence=v["min_confidence"], post_process=v["post_process"], values=dict(v))
 
 
 def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNodeConfig:
@@ -267,6 +293,8 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
 def declare_parameters(node) -> DepthNodeConfig:
     """Declare every parameter on the rclpy `node` (descriptions, ranges) and build the config.
 
+    Parameters with `live` are declared writable (see `live_update`), the others read-only. A
+    parameter the node has already is read, not declared again (lifecycle: configure after cleanup).
     Raises ParameterError for any value rclpy or build_config rejects, and for a parameter the
     user set (params file, `-p`, parameter_overrides) that the node does not have.
     """
@@ -278,7 +306,10 @@ def declare_parameters(node) -> DepthNodeConfig:
     check_known(getattr(node, "_parameter_overrides", {}))
     values = {}
     for spec in PARAMETERS:
-        descriptor = ParameterDescriptor(description=spec.description, read_only=True)
+        if node.has_parameter(spec.name):  # a lifecycle node configured again: declared already
+            values[spec.name] = node.get_parameter(spec.name).value
+            continue
+        descriptor = ParameterDescriptor(description=spec.description, read_only=not spec.live)
         if spec.choices:
             descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
         if spec.type is float and spec.min is not None:
@@ -297,3 +328,19 @@ def declare_parameters(node) -> DepthNodeConfig:
         except ParameterException as err:
             raise ParameterError(f"parameter '{spec.name}': {err}") from err
     return build_config(values)
+
+
+LIVE_PARAMETERS = tuple(spec.name for spec in PARAMETERS if spec.live)
+
+
+def live_update(config: DepthNodeConfig, changes: Mapping[str, Any]) -> DepthNodeConfig:
+    """The config with `changes` (name -> value) applied, validated as at start; raises ParameterError.
+
+    Only `live` parameters may change: the rest (backend, weights, device, sizes, QoS, ...) are read
+    at start only.
+    """
+    fixed = sorted(name for name in changes if name in SPECS and not SPECS[name].live)
+    if fixed:
+        raise ParameterError(f"parameter{'s' if len(fixed) > 1 else ''} {', '.join(fixed)} can only be set "
+                             "at start (read-only)")
+    return build_config({**config.values, **{k: v for k, v in changes.items() if k in SPECS}})

@@ -4,7 +4,14 @@
     add_image(side, Image, receive_time_ns) -> pair  checks size and stamps, decodes, pairs left/right
     calibration_ready(pair) -> bool                  its camera_infos are here (or known never to come)
     process(pair, outputs, info_wait_s) -> DepthOutputs
-                                                    [rectify,] backend disparity -> depth, disparity, cloud
+                                                    [rectify,] backend disparity [, post_process]
+                                                    [, confidence] -> depth, disparity, cloud
+    reconfigure(config, backend)                    live parameters, between pairs
+
+Confidence (`confidence_method: lr_check`): the backend runs a second time on the mirrored,
+swapped pair, which gives the right view's disparity; each left pixel's confidence is how well
+the two agree (ccnext_core.confidence). It is computed only when the confidence output is
+selected or `min_confidence` > 0, which invalidates depth, disparity and points below it.
 
 camera_info by stamp: each image is paired with the camera_info of the same stamp. A camera_info
 may arrive after its image (bag write order, a separate driver thread); `process` waits up to
@@ -33,6 +40,7 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
+from ccnext_core.confidence import matcher_lr_confidence, mirrored_prediction, post_process_disparity
 from ccnext_core.errors import CalibrationError, ImageEncodingError, ModelInputError
 from ccnext_core.geometry import CameraInfoData, StereoCamera
 from ccnext_core.image_encoding import image_message_size, image_message_to_rgb8
@@ -44,6 +52,7 @@ from ccnext_core.rectify import (
     rectified_info,
     unrectified_reasons,
 )
+from ccnext_core.sgbm import SgbmMatcher
 from ccnext_core.sync import StereoPair, StereoSynchronizer
 
 from .conversions import (
@@ -82,10 +91,11 @@ class OutputSelection:
     depth: bool = True          # depth image + depth/camera_info
     disparity: bool = True
     points: bool = True
+    confidence: bool = False    # opt-in: lr_check costs a second backend pass
 
     @property
     def any(self) -> bool:
-        return self.depth or self.disparity or self.points
+        return self.depth or self.disparity or self.points or self.confidence
 
 
 ALL_OUTPUTS = OutputSelection()
@@ -109,7 +119,8 @@ class DepthOutputs:
     disparity: DisparityImage | None
     points: PointCloud2 | None
     receive_time_ns: int        # when the pair became complete (the later image's receive time)
-    compute_s: float            # seconds spent in the backend
+    compute_s: float            # seconds spent in the backend (all its passes)
+    confidence: Image | None = None   # 32FC1 in [0, 1], left view, header of depth
 
 
 def depth_to_millimetres(depth: np.ndarray) -> np.ndarray:
@@ -355,17 +366,19 @@ class DepthProcessor:
         if not outputs.any:
             return DepthOutputs(None, None, None, None, receive, 0.0)
 
+        cfg, backend = self.config, self.backend   # reconfigure() runs between pairs, never during one
         start = time.perf_counter()
         try:
-            disparity = np.asarray(self.backend.compute(left_rgb, right_rgb), dtype=np.float32)
+            disparity = self._backend_disparity(backend, left_rgb, right_rgb, cfg.post_process)
+            confidence = None
+            if cfg.confidence_method == "lr_check" and (outputs.confidence or cfg.min_confidence > 0):
+                confidence = self._confidence(backend, left_rgb, right_rgb, disparity)
         except ModelInputError as err:  # e.g. images too small for the backend
             raise InputError(f"{self.topics['left']} + {self.topics['right']}", f"{err}; pair dropped",
                              "size") from err
         compute_s = time.perf_counter() - start
-        if disparity.shape != (height, width):
-            raise RuntimeError(
-                f"backend {self.backend.name} returned {disparity.shape}, expected {(height, width)}")
-        cfg = self.config
+        if cfg.min_confidence > 0:
+            disparity = np.where(confidence >= cfg.min_confidence, disparity, np.float32(np.nan))
         depth = camera.disparity_to_depth(disparity, cfg.min_depth, cfg.max_depth).astype(np.float32)
         header = left.header
 
@@ -388,7 +401,43 @@ class DepthProcessor:
             colour = left_rgb if cfg.publish_colour_cloud else None
             points, colours = camera.depth_to_points(depth, colour, cfg.point_stride)
             cloud = points_to_cloud(points, colours, header)
-        return DepthOutputs(depth_msg, depth_info, disparity_msg, cloud, receive, compute_s)
+        confidence_msg = None
+        if outputs.confidence and confidence is not None:
+            confidence_msg = array_to_image(confidence, "32FC1", header)
+        return DepthOutputs(depth_msg, depth_info, disparity_msg, cloud, receive, compute_s, confidence_msg)
+
+    @staticmethod
+    def _backend_disparity(backend: Any, left: np.ndarray, right: np.ndarray,
+                           post_process: bool) -> np.ndarray:
+        """(H, W) float32 left disparity of one pass, or with `post_process` monodepth2's blend of two."""
+        height, width = left.shape[:2]
+        disparity = np.asarray(backend.compute(left, right), dtype=np.float32)
+        if disparity.shape != (height, width):
+            raise RuntimeError(
+                f"backend {backend.name} returned {disparity.shape}, expected {(height, width)}")
+        if post_process:
+            disparity = post_process_disparity(disparity, mirrored_prediction(backend.compute, left, right))
+        return disparity
+
+    @staticmethod
+    def _confidence(backend: Any, left: np.ndarray, right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        """Left-right consistency of `disparity` against the right view from a mirrored, swapped pass."""
+        # sgbm leaves its first min_disparity + disparity_range columns unsearched; padding the
+        # mirrored pair by as much gives the right view's last columns a disparity too.
+        pad = 0
+        if isinstance(backend, SgbmMatcher):
+            pad = max(backend.config.min_disparity + backend.config.disparity_range, 0)
+        return matcher_lr_confidence(backend.compute, left, right, disparity, pad_px=pad)
+
+    def reconfigure(self, config: DepthNodeConfig, backend: Any = None) -> None:
+        """Take a new config of the same inputs (live parameters) and optionally a new backend.
+
+        Call between pairs (the node's worker does); sync, queue, rectify and size guard settings
+        are those of the first config.
+        """
+        self.config = config
+        if backend is not None:
+            self.backend = backend
 
 
 def _restamped_info(info: Any, data: CameraInfoData, header: Any) -> CameraInfo:

@@ -26,6 +26,10 @@
     depth_encoding: 32FC1   # 32FC1 metres | 16UC1 millimetres
     publish_colour_cloud: true
     point_stride: 1
+    # Confidence (topic `confidence`, 32FC1 in [0, 1]); min_confidence 0 = off.
+    confidence_method: lr_check   # lr_check | none
+    min_confidence: 0.0
+    post_process: false     # ccnext only: flip post-processing (a second network pass)
     # Inputs: rectify raw images in the node (from K, D, R, P); size guard, checked before decoding.
     rectify: false
     max_image_pixels: 16777216   # 4096 x 4096

@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 PYTHON="${PYTHON:-python3.11}"
 VENV=.venv
 STAMP="$VENV/.ccnext-setup-stamp"
-want=$(cat scripts/setup.sh setup.py setup.cfg package.xml resource/* config/* scripts/depth_node | sha256sum | cut -d' ' -f1)
+want=$(cat scripts/setup.sh setup.py setup.cfg package.xml resource/* config/* scripts/depth_node scripts/depth_lifecycle_node launch/* bags/*.params.yaml | sha256sum | cut -d' ' -f1)
 
 if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x "$VENV/bin/python" ]; then
     exit 0

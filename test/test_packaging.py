@@ -61,7 +61,8 @@ def test_fastdds_profile_allows_only_loopback_udp_and_shared_memory():
 
 PARAMS_FILES = ("config/depth_node.yaml", "config/kitti.yaml", "bags/synthetic_stereo.params.yaml")
 LAUNCH_FILES = ("launch/depth.launch.py", "launch/kitti_bag.launch.py")
-TOOLS = ("ccnext-bag", "ccnext-eval", "ccnext-train", "ccnext-bench", "ccnext-depth-node")
+TOOLS = ("ccnext-bag", "ccnext-eval", "ccnext-train", "ccnext-bench", "ccnext-depth-node",
+         "ccnext-depth-lifecycle-node")
 
 
 def test_every_params_and_launch_file_of_the_checkout_is_checked_below():
@@ -81,6 +82,8 @@ def _assert_ros2_run_layout(prefix: Path) -> Path:
         assert (share / name).read_bytes() == (REPO / name).read_bytes(), f"{share / name} not installed"
     exe = prefix / "lib" / "ccnext_ros" / "depth_node"
     assert exe.is_file() and os.access(exe, os.X_OK), f"{exe} is not an executable file"
+    lifecycle = prefix / "lib" / "ccnext_ros" / "depth_lifecycle_node"
+    assert lifecycle.is_file() and os.access(lifecycle, os.X_OK), f"{lifecycle} is not an executable file"
     return exe
 
 

@@ -1,0 +1,102 @@
+"""depth_lifecycle_node: the depth node as a managed (lifecycle) node, for Nav2-style bring-up.
+
+Same parameters, topics, processing and shutdown as depth_node (it *is* DepthNode, run through
+the ROS 2 lifecycle instead of starting at once):
+
+    unconfigured --configure--> inactive   parameters read and checked, backend built (weights
+                                           loaded); an error fails the transition, logged as one
+                                           `configure failed: ...` line, and the node stays
+                                           unconfigured (e.g. put the weights file in place and
+                                           configure again; other parameters are set at start)
+    inactive --activate--> active          publishers, subscriptions, worker, status, /diagnostics
+    active --deactivate--> inactive        all of that closed: no work, no subscriptions
+    inactive --cleanup--> unconfigured     backend released
+    any --shutdown--> finalized            deactivated and released as needed
+
+Drive it with the lifecycle services (`ros2 lifecycle set /depth_lifecycle_node configure`,
+Nav2's lifecycle_manager): <node>/change_state, <node>/get_state. The process keeps running in
+`finalized` until it is stopped (SIGINT / SIGTERM), as rclcpp lifecycle nodes do.
+
+Run: `ros2 run ccnext_ros depth_lifecycle_node --ros-args --params-file config/kitti.yaml`.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+
+from ccnext_core.errors import CCNeXtError
+
+from .depth_node import DepthNode, run_node
+from .params import ParameterError
+
+
+class DepthLifecycleNode(DepthNode, LifecycleNode):
+    """DepthNode whose configure / activate / deactivate / cleanup steps are lifecycle transitions.
+
+    `last_error` holds the one-line cause of the last failed configure ("" when none).
+    """
+
+    _starts_active = False
+
+    def __init__(self, node_name: str = "depth_lifecycle_node", backend: Any = None, **kwargs: Any) -> None:
+        super().__init__(node_name, backend, **kwargs)
+        self.last_error = ""
+        self._active = False
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.configure_pipeline()
+        except (ParameterError, CCNeXtError) as err:
+            self.last_error = str(err).splitlines()[0]
+            self.get_logger().error(f"configure failed: {self.last_error}")
+            self.release_pipeline()
+            return TransitionCallbackReturn.FAILURE
+        self.last_error = ""
+        self.get_logger().info(f"configured: backend {self.processor.backend.name}")
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.activate_pipeline()
+        self._active = True
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._deactivate()
+        self.get_logger().info("deactivated: no subscriptions, no work")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.release_pipeline()
+        self.get_logger().info("cleaned up: backend released")
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._deactivate()
+        self.release_pipeline()
+        return super().on_shutdown(state)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._deactivate()
+        self.release_pipeline()
+        return TransitionCallbackReturn.SUCCESS   # back to unconfigured
+
+    def _deactivate(self) -> None:
+        if self._active:
+            self.deactivate_pipeline()
+            self._active = False
+
+    def destroy_node(self) -> None:
+        self._deactivate()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of `ros2 run ccnext_ros depth_lifecycle_node`; returns the exit code."""
+    return run_node(DepthLifecycleNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
