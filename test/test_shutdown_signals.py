@@ -1,5 +1,6 @@
 """Ctrl-C under `ros2 launch` reaches the node twice (terminal process group + launch's own SIGINT),
-and launch escalates to SIGTERM: the installed depth_node exits 0 without a traceback either way."""
+and launch escalates to SIGTERM: the installed depth_node and depth_lifecycle_node exit 0 without a
+traceback either way. (The ccnext-bag tools' signal handling belongs to bag_cli.py.)"""
 
 import os
 import signal
@@ -23,31 +24,37 @@ def _executable(name):
 
 
 def _started(executable, node_name, ros_context):
+    """Start `executable` and wait until it is up: depth_node subscribed, the lifecycle node serving."""
     import rclpy
 
     process = subprocess.Popen([_executable(executable), "--ros-args", "-r", f"__node:={node_name}",
                                 "-r", f"left/image_rect:=/{node_name}/left"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
     probe = rclpy.create_node(f"{node_name}_probe", context=ros_context)
+
+    def up():
+        if executable == "depth_lifecycle_node":   # unconfigured: no topics, its lifecycle services
+            return any(name == f"/{node_name}/get_state" for name, _ in probe.get_service_names_and_types())
+        return probe.count_subscribers(f"/{node_name}/left") > 0
+
     try:
         deadline = time.monotonic() + 40
-        while not probe.count_subscribers(f"/{node_name}/left") and time.monotonic() < deadline:
-            if process.poll() is not None:
-                break
+        while not up() and time.monotonic() < deadline and process.poll() is None:
             time.sleep(0.1)
-        subscribed = probe.count_subscribers(f"/{node_name}/left") > 0
+        ready = up()
     finally:
         probe.destroy_node()
-    if not subscribed:
+    if not ready:
         process.kill()
-        pytest.fail(f"{executable} never subscribed: {process.communicate()}")
+        pytest.fail(f"{executable} never came up: {process.communicate()}")
     return process
 
 
 @pytest.mark.timeout(90)
+@pytest.mark.parametrize("executable", ["depth_node", "depth_lifecycle_node"])
 @pytest.mark.parametrize("second", [signal.SIGINT, signal.SIGTERM], ids=["sigint-sigint", "sigint-sigterm"])
-def test_depth_node_exits_0_on_two_stop_signals_50_ms_apart(ros_context, second):
-    process = _started("depth_node", f"depth_node_signals_{second.name.lower()}", ros_context)
+def test_node_exits_0_on_two_stop_signals_50_ms_apart(ros_context, executable, second):
+    process = _started(executable, f"{executable}_signals_{second.name.lower()}", ros_context)
     try:
         process.send_signal(signal.SIGINT)
         time.sleep(0.05)
