@@ -163,6 +163,13 @@ def test_depth_launch_arguments_become_namespace_remaps_and_weights(monkeypatch,
                                   ("right/image_rect", "/cam/right/image_raw")]
 
 
+def test_depth_launch_can_start_the_lifecycle_node(monkeypatch):
+    [node] = _evaluate(LAUNCH_DIR / "depth.launch.py", {"lifecycle": "true"}, monkeypatch)
+    assert node["executable"] == "depth_lifecycle_node" and node["name"] == "depth_node"
+    with pytest.raises(ValueError, match="lifecycle must be true or false"):
+        _evaluate(LAUNCH_DIR / "depth.launch.py", {"lifecycle": "maybe"}, monkeypatch)
+
+
 def test_kitti_launch_uses_kitti_yaml_and_the_kitti2mcap_topics(monkeypatch):
     from ccnext_ros.params import load_params_file
 
