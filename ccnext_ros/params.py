@@ -344,3 +344,27 @@ def live_update(config: DepthNodeConfig, changes: Mapping[str, Any]) -> DepthNod
         raise ParameterError(f"parameter{'s' if len(fixed) > 1 else ''} {', '.join(fixed)} can only be set "
                              "at start (read-only)")
     return build_config({**config.values, **{k: v for k, v in changes.items() if k in SPECS}})
+
+
+_TYPE_NAMES = {bool: "bool", int: "int", float: "double", str: "string"}
+
+
+def markdown_table() -> str:
+    """The README's parameter table (name, ROS type, default, allowed, description), one row per spec."""
+    def default(spec: ParamSpec) -> str:
+        value = spec.default
+        if isinstance(value, bool):
+            return "`true`" if value else "`false`"
+        return f"`{value}`" if value != "" else '`""`'
+
+    def allowed(spec: ParamSpec) -> str:
+        if spec.choices:
+            return ", ".join(spec.choices)
+        if spec.min is None:
+            return ""
+        return f"[{spec.min:g}, {spec.max:g}]" + (f" x{spec.multiple_of}" if spec.multiple_of > 1 else "")
+
+    rows = ["| name | type | default | allowed | description |", "|---|---|---|---|---|"]
+    rows += [f"| `{s.name}` | {_TYPE_NAMES[s.type]} | {default(s)} | {allowed(s)} | {s.description} |"
+             for s in PARAMETERS]
+    return "\n".join(rows)

@@ -10,7 +10,7 @@ the last `window` stamps per camera:
   (equal stamps, or `sync_slop` with approximate sync), a partner at an *offset* (nearest other
   stamp closer than half a period but beyond the tolerance: the stamps differ), or no partner
   (it was lost on the other side);
-- message-lost events counted by the RMW.
+- message-lost events counted by the RMW since the previous diagnosis.
 
 `diagnose` returns at most one Diagnosis per kind ("transport", "stamps") with the fix in its
 message. Pure Python on integer nanosecond stamps; no ROS imports.
@@ -75,6 +75,7 @@ class InputMonitor:
         self.tolerance_ns = round(slop_s * 1e9) if approximate else 0
         self._stamps: dict[str, collections.deque[int]] = {s: collections.deque(maxlen=window) for s in SIDES}
         self._lost: dict[str, int] = dict.fromkeys(SIDES, 0)
+        self._news = 0   # images and lost events since the last diagnose()
 
     def image(self, side: str, stamp_ns: int) -> None:
         """Record one received image; a stamp that goes back (bag loop) starts the history afresh."""
@@ -82,10 +83,12 @@ class InputMonitor:
         if stamps and stamp_ns <= stamps[-1]:
             self.reset()
         stamps.append(int(stamp_ns))
+        self._news += 1
 
     def lost(self, side: str, count: int) -> None:
-        """Messages the middleware reported lost on `side`'s image subscription."""
+        """Messages the RMW reported lost on `side`'s image subscription (counted until the next diagnose)."""
         self._lost[side] += int(count)
+        self._news += int(count)
 
     def reset(self) -> None:
         for side in SIDES:
@@ -133,9 +136,17 @@ class InputMonitor:
         return statistics.median(offsets) / 1e6
 
     def diagnose(self, context: InputContext | None = None) -> list[Diagnosis]:
-        """Diagnoses of the recent input, "stamps" before "transport"; empty when nothing is wrong (yet)."""
+        """Diagnoses of the recent input, "stamps" before "transport".
+
+        Empty when nothing is wrong (yet), and when nothing arrived since the last call: a camera
+        that stopped does not repeat its last diagnosis forever.
+        """
+        if not self._news:
+            return []
+        self._news = 0
         context = context or InputContext()
         sides = {side: self.evidence(side) for side in SIDES}
+        self._lost = dict.fromkeys(SIDES, 0)
         found = []
         offset_images = sum(e.offset_partner for e in sides.values())
         considered = sum(e.partnered + e.offset_partner + e.no_partner for e in sides.values())
@@ -145,7 +156,7 @@ class InputMonitor:
         no_partner = sum(e.no_partner for e in sides.values())
         missing = sum(e.missing for e in sides.values())
         expected = sum(e.expected for e in sides.values())
-        if (lost_events > 0
+        if (lost_events >= _MIN_EVIDENCE
                 or no_partner >= _MIN_EVIDENCE and no_partner >= _MIN_FRACTION * max(considered, 1)
                 or missing >= _MIN_EVIDENCE and missing >= _MIN_FRACTION * max(expected, 1)):
             found.append(Diagnosis("transport", _transport_message(sides, context)))
@@ -190,9 +201,10 @@ def _transport_message(sides: dict[str, SideEvidence], context: InputContext) ->
     elif context.publishers_offer == "best_effort":
         fixes.append("a publisher is best effort, so nothing repairs a loss: make the camera driver "
                      "publish reliable if it can")
-    if context.image_bytes > FASTDDS_DEFAULT_SHM_SEGMENT:
-        fixes.append(f"images of {context.image_bytes / 2**20:.1f} MiB exceed Fast DDS's default 512 KiB "
-                     "shared-memory segment: start the camera driver and this node with "
+    # A stereo driver writes both images of a pair into its one segment, back to back.
+    if 2 * context.image_bytes > FASTDDS_DEFAULT_SHM_SEGMENT:
+        fixes.append(f"a stereo pair of {2 * context.image_bytes / 2**20:.1f} MiB exceeds Fast DDS's default "
+                     "512 KiB shared-memory segment: start the camera driver and this node with "
                      "FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA, or give both a Fast DDS profile with a "
                      "larger SHM <segment_size>")
     fixes.append("see the README section 'Large images and DDS'")

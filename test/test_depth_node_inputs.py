@@ -6,6 +6,7 @@ pytest.importorskip("rclpy")
 
 import depth_node_scene as scene  # noqa: E402
 import test_depth_node as base  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage  # noqa: E402
 
@@ -57,6 +58,43 @@ def test_explicit_qos_overrides_win_over_auto(harness_factory):
     assert node._inputs["right"].subscription.qos_profile.depth == 10   # image_qos_depth of the harness
     assert node.get_parameter(f"qos_overrides.{topic}.subscription.reliability").value == "best_effort"
     assert harness.depth_for(2 * SECOND) is not None
+
+
+@pytest.mark.timeout(30)
+def test_qos_overrides_from_a_params_file(ros_context, tmp_path):
+    params = tmp_path / "params.yaml"   # the README example
+    params.write_text("/**/depth_node:\n  ros__parameters:\n    qos_overrides:\n      /left/image_rect:\n"
+                      "        subscription: {reliability: reliable, depth: 2, history: keep_last}\n")
+    node = DepthNode(context=ros_context, cli_args=["--ros-args", "--params-file", str(params)])
+    try:
+        profile = node._inputs["left"].subscription.qos_profile
+        assert (profile.reliability, profile.depth) == (ReliabilityPolicy.RELIABLE, 2)
+        assert node._inputs["left"].auto is None and node._inputs["right"].auto is not None
+        assert node._inputs["right"].subscription.qos_profile.depth == 5
+    finally:
+        node.destroy_node()
+
+
+def test_a_bad_qos_override_is_a_parameter_error(ros_context):
+    from ccnext_ros.params import ParameterError
+
+    bad = [Parameter("qos_overrides./right/camera_info.subscription.reliability", value="sometimes")]
+    message = "qos_overrides./right/camera_info.subscription: .*sometimes"
+    with pytest.raises(ParameterError, match=message) as info:
+        DepthNode(context=ros_context, parameter_overrides=bad)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.timeout(30)
+def test_fixed_reliable_warns_about_a_best_effort_publisher(harness_factory):
+    harness = harness_factory(image_qos_reliability="reliable")
+    sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    extra = harness.io.create_publisher(CameraInfo, "right/camera_info", sensor)
+    assert harness.spin_until(lambda: harness.node.warning_counts["qos"] > 0, timeout=10)
+    assert any("/right/camera_info: a publisher offers an incompatible QoS (reliability" in w
+               for w in harness.node.warnings), list(harness.node.warnings)
+    assert not harness.node.qos_changes
+    harness.io.destroy_publisher(extra)
 
 
 @pytest.mark.timeout(30)
@@ -134,3 +172,21 @@ def test_partners_at_an_offset_warn_once_with_the_offset(harness_factory):
     assert len(stamps) == 1 and stamps[0].offset_ms == pytest.approx(15.0)
     assert "set approximate_sync true and sync_slop >= 0.023" in stamps[0].message
     assert node.pairs_total == 0 and not [d for d in node.diagnoses if d.kind == "transport"]
+
+
+@pytest.mark.timeout(60)
+def test_inputs_outputs_and_worker_close_and_reopen(harness_factory):
+    """What a lifecycle node does on deactivate / cleanup and configure / activate."""
+    harness = harness_factory()
+    node = harness.node
+    assert harness.depth_for(2 * SECOND) is not None
+    node.close_inputs()
+    node.stop_worker()
+    node.close_outputs()
+    assert harness.spin_until(lambda: all(p.get_subscription_count() == 0 for p in harness.pubs.values()))
+    assert not node._selection().any and node.count_publishers("/depth") == 0
+    node.open_outputs()
+    node.open_inputs()
+    node.start_worker()
+    harness.wait_connected()
+    assert harness.depth_for(3 * SECOND) is not None
