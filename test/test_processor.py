@@ -264,6 +264,10 @@ def test_ccnext_backend_through_the_processor(tmp_path):
     depth = image_to_array(out.depth)
     assert depth.shape == (scene.HEIGHT, scene.WIDTH) and np.isfinite(depth).all() and (depth > 0).all()
     assert out.points.width * out.points.height == scene.HEIGHT * scene.WIDTH
+    # DisparityImage reports the range the trained convention can produce at this image width.
+    convention = processor.backend.model.convention
+    assert (out.disparity.min_disparity, out.disparity.max_disparity) == pytest.approx(
+        convention.disparity_range(scene.WIDTH))
 
 
 @pytest.mark.parametrize("reader", ["rclpy", "rosbags"])
@@ -292,3 +296,231 @@ def test_messages_deserialised_from_a_bag(reader):
     out = processor.process(processor.add_image("right", read_back(right), 2))
     assert isinstance(out.depth_info, CameraInfo) and out.depth_info.header.frame_id == scene.FRAME
     assert scene.depth_accuracy(image_to_array(out.depth)) >= 0.9
+
+
+# camera_info by stamp --------------------------------------------------------------------------
+
+def _infos_at(processor, stamp_ns, fx=scene.FX):
+    for side, info in zip(("left", "right"), scene.camera_info_msgs(stamp_ns, fx=fx), strict=True):
+        processor.add_info(side, info)
+
+
+def _pair_at(processor, stamp_ns):
+    left, right = scene.pair_msgs(stamp_ns)
+    assert processor.add_image("left", left, 1) is None
+    return processor.add_image("right", right, 2)
+
+
+def test_each_image_uses_the_camera_info_of_its_stamp():
+    processor = _processor(ConstantDisparity())
+    # Three calibrations told apart by fx, all received before the images.
+    for n, fx in enumerate((100.0, 110.0, 120.0), start=1):
+        _infos_at(processor, n * SECOND, fx)
+    for n, fx in enumerate((100.0, 110.0, 120.0), start=1):
+        out = processor.process(_pair_at(processor, n * SECOND))
+        assert out.depth_info.k[0] == fx and out.disparity.f == fx
+        assert stamp_to_ns(out.depth_info.header.stamp) == n * SECOND
+    assert processor.notices == []
+
+
+def test_late_camera_info_is_waited_for():
+    import threading
+
+    processor = _processor(ConstantDisparity())
+    _infos_at(processor, SECOND, fx=100.0)
+    assert processor.process(_pair_at(processor, SECOND)).depth_info.k[0] == 100.0  # stamps match
+    pair = _pair_at(processor, 3 * SECOND)
+    assert not processor.calibration_ready(pair)              # its camera_info may still come
+    late = threading.Timer(0.2, _infos_at, (processor, 3 * SECOND, 130.0))
+    late.start()
+    try:
+        out = processor.process(pair, info_wait_s=5.0)
+    finally:
+        late.join()
+    assert out.depth_info.k[0] == 130.0
+    # A camera_info that never comes: the wait is bounded and the newest one is used.
+    pair = _pair_at(processor, 4 * SECOND)
+    out = processor.process(pair, info_wait_s=0.05)
+    assert out.depth_info.k[0] == 130.0
+
+
+def test_newer_camera_info_means_the_right_one_will_not_come():
+    processor = _processor(ConstantDisparity())
+    _infos_at(processor, SECOND)
+    processor.process(_pair_at(processor, SECOND))
+    pair = _pair_at(processor, 2 * SECOND)     # its camera_info got lost
+    _infos_at(processor, 3 * SECOND, fx=140.0)
+    assert processor.calibration_ready(pair)
+    assert processor.process(pair).depth_info.k[0] == 140.0
+    assert processor.notices == []             # the stamps did match before: not a driver quirk
+
+
+def test_camera_info_stamped_differently_is_detected_and_said_once():
+    processor = _processor(ConstantDisparity())
+    for n in range(1, 5):
+        _infos_at(processor, n * SECOND - 3_000_000)  # the driver stamps camera_info 3 ms earlier
+        pair = _pair_at(processor, n * SECOND)
+        if n == 1:
+            assert not processor.calibration_ready(pair)  # could still be coming
+            processor.add_info("left", scene.camera_info_msgs(n * SECOND + 7)[0])
+            processor.add_info("right", scene.camera_info_msgs(n * SECOND + 7)[1])
+        assert processor.calibration_ready(pair)
+        assert processor.process(pair).depth is not None
+    stamp_notes = [text for text in processor.notices if "stamps do not match" in text]
+    assert len(stamp_notes) == 2 and "left/camera_info" in stamp_notes[0]  # once per camera
+    assert "right/camera_info" in stamp_notes[1]
+
+
+def test_no_camera_info_after_the_wait():
+    processor = _processor(ConstantDisparity())
+    pair = _pair_at(processor, SECOND)
+    assert not processor.calibration_ready(pair)
+    with pytest.raises(InputError, match="left/camera_info: no camera_info received yet"):
+        processor.process(pair, info_wait_s=0.01)
+
+
+def test_camera_infos_kept_are_bounded_and_a_loop_starts_afresh():
+    processor = _processor(ConstantDisparity(), queue_size=2)
+    for n in range(1, 40):
+        _infos_at(processor, n * SECOND, fx=float(100 + n))
+    assert processor.process(_pair_at(processor, 39 * SECOND)).depth_info.k[0] == 139.0
+    _infos_at(processor, SECOND, fx=90.0)      # bag loop: the camera_info stamps start again
+    _infos_at(processor, 2 * SECOND, fx=91.0)
+    left, right = scene.pair_msgs(2 * SECOND)
+    with pytest.raises(InputError, match="stamp went back"):
+        processor.add_image("left", left, 1)
+    assert processor.add_image("right", right, 2) is None
+    out = processor.process(_pair_at(processor, 3 * SECOND), info_wait_s=0.01)
+    assert out.depth_info.k[0] == 91.0         # the newest of the new timeline, not 139 from before
+
+
+# unrectified input -----------------------------------------------------------------------------
+
+def _raw_info_msgs(stamp_ns=0):
+    """The scene's camera_infos with a distortion and a small rotation: a raw camera's calibration."""
+    left, right = scene.camera_info_msgs(stamp_ns)
+    c, s = np.cos(0.02), np.sin(0.02)
+    for msg in (left, right):
+        msg.d = [-0.2, 0.05, 0.0, 0.0, 0.0]
+        msg.r = [c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c]
+    return left, right
+
+
+def test_unrectified_calibration_is_said_once_per_calibration():
+    processor = _processor(ConstantDisparity())
+    for stamp in (SECOND, 2 * SECOND, 3 * SECOND):
+        for side, info in zip(("left", "right"), _raw_info_msgs(stamp), strict=True):
+            processor.add_info(side, info)
+    notes = [text for text in processor.notices if "unrectified camera" in text]
+    assert len(notes) == 2 and "non-zero distortion" in notes[0] and "R is not the identity" in notes[0]
+    assert "rectify: true" in notes[0]
+    _infos_at(processor, 4 * SECOND)            # rectified calibration: nothing to say
+    assert len(processor.notices) == 2
+
+
+def test_image_raw_topics_are_questioned():
+    config = build_config({})
+    processor = DepthProcessor(config, ConstantDisparity(), {"left": "/cam/left/image_raw",
+                                                             "right": "/cam/right/image_raw"})
+    assert len(processor.notices) == 2 and "named image_raw" in processor.notices[0]
+    quiet = DepthProcessor(build_config({"rectify": True}), ConstantDisparity(),
+                           {"left": "/cam/left/image_raw", "right": "/cam/right/image_raw"})
+    assert quiet.notices == []
+
+
+def _distorted_pair_msgs(stamp_ns, infos):
+    """The scene's pair as a raw camera with `infos` would record it (inverse of rectification)."""
+    import cv2
+
+    from ccnext_ros.conversions import camera_info_to_data
+
+    images = []
+    for rectified, info in zip(scene.stereo_arrays(), infos, strict=True):
+        data = camera_info_to_data(info)
+        v, u = np.mgrid[0:scene.HEIGHT, 0:scene.WIDTH].astype(np.float64)
+        raw_px = np.stack([u.ravel(), v.ravel()], axis=1)[:, None, :]
+        where = cv2.undistortPoints(raw_px, data.k, np.array(data.d), R=data.r, P=data.p[:, :3],
+                                    criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9))
+        where = where.reshape(scene.HEIGHT, scene.WIDTH, 2).astype(np.float32)
+        raw = cv2.remap(rectified, where[..., 0], where[..., 1], cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REFLECT)
+        images.append(scene.image_msg(raw, stamp_ns))
+    return images
+
+
+def test_rectify_true_rectifies_raw_images_before_matching():
+    infos = _raw_info_msgs(SECOND)
+    left, right = _distorted_pair_msgs(SECOND, infos)
+    results = {}
+    for rectify in (False, True):
+        processor = _processor(rectify=rectify)
+        for side, info in zip(("left", "right"), infos, strict=True):
+            processor.add_info(side, info)
+        processor.add_image("left", left, 1)
+        out = processor.process(processor.add_image("right", right, 2))
+        results[rectify] = scene.depth_accuracy(image_to_array(out.depth)[8:-8])
+        if rectify:  # outputs describe the rectified geometry
+            assert list(out.depth_info.d) == [] and out.depth_info.r[0] == 1.0
+            assert out.depth_info.k[0] == scene.FX
+    assert results[True] >= 0.8 and results[True] > results[False] + 0.3
+
+
+# size guards -------------------------------------------------------------------------------------
+
+def test_images_over_max_image_pixels_are_dropped_before_decoding():
+    processor = _processor(ConstantDisparity(), max_image_pixels=1000)
+    huge = scene.image_msg(np.zeros((2, 2, 3), np.uint8), SECOND)
+    huge.width, huge.height = 8000, 6000          # claims 48 MP; its 12 bytes are never decoded
+    with pytest.raises(InputError, match=r"8000x6000 = 48.0 MP is over max_image_pixels \(0.0 MP\)") as err:
+        processor.add_image("left", huge, 1)
+    assert err.value.kind == "size"
+
+
+def test_compressed_images_over_max_image_pixels_are_dropped():
+    from sensor_msgs.msg import CompressedImage
+
+    from ccnext_core.image_encoding import compressed_image_size, encode_compressed
+
+    rgb = scene.texture()
+    for codec in ("png", "jpeg"):
+        fmt, data = encode_compressed(rgb, codec)
+        assert compressed_image_size(data) == (scene.WIDTH, scene.HEIGHT)
+        msg = CompressedImage(header=scene.header(SECOND), format=fmt, data=data)
+        with pytest.raises(InputError, match="max_image_pixels"):
+            _processor(ConstantDisparity(), max_image_pixels=5000).add_image("left", msg, 1)
+        assert _processor(ConstantDisparity()).add_image("left", msg, 1) is None  # under the default
+    assert compressed_image_size(b"not an image") is None
+
+
+def test_images_too_narrow_for_sgbm_give_one_input_error(capfd):
+    width = 40  # OpenCV needs > disparity_range 64 + window 5 // 2
+    processor = _processor(disparity_range=64)
+    for side, info in zip(("left", "right"), scene.camera_info_msgs(SECOND, width=width), strict=True):
+        processor.add_info(side, info)
+    left = scene.image_msg(scene.texture(width=width), SECOND)
+    right = scene.image_msg(scene.texture(1, width=width), SECOND)
+    processor.add_image("left", left, 1)
+    pair = processor.add_image("right", right, 2)
+    with pytest.raises(InputError, match=r"too narrow .* \(needs at least 67 px\); pair dropped") as err:
+        processor.process(pair)
+    assert err.value.kind == "size"
+    assert "OpenCV" not in capfd.readouterr().err
+    # The bound is OpenCV's own: one pixel narrower fails inside OpenCV, the bound itself works.
+    import cv2
+
+    from ccnext_core.errors import ModelInputError
+
+    matcher = processor.backend
+    grey = scene.texture()[:, :, 0]
+    matcher.compute(grey[:, :67], grey[:, :67])
+    with pytest.raises(ModelInputError):
+        matcher.compute(grey[:, :66], grey[:, :66])
+    with pytest.raises(cv2.error):
+        matcher._matcher.compute(grey[:, :66], grey[:, :66])
+
+
+def test_sgbm_disparity_image_reports_the_searched_range():
+    processor = _processor(min_disparity=4, disparity_range=32)
+    out = processor.process(_feed(processor, SECOND))
+    # stereo_image_proc: min_disparity .. min_disparity + disparity_range - 1
+    assert (out.disparity.min_disparity, out.disparity.max_disparity) == (4.0, 35.0)
