@@ -55,7 +55,10 @@ def test_weights_select_ccnext(tmp_path):
     ({"depth_encoding": "8UC1"}, "32FC1, 16UC1"),
     ({"precision": "fp16", "device": "cpu", "backend": "ccnext", "weights": __file__},
      "fp16 needs device cuda"),
-    ({"sync_sloop": 0.1}, "unknown parameter"),
+    ({"sync_sloop": 0.1}, r"unknown parameter: 'sync_sloop' \(did you mean 'sync_slop'\?\)"),
+    ({"rectify": "yes"}, "'rectify' must be bool"),
+    ({"max_image_pixels": 0}, "'max_image_pixels' = 0 is outside"),
+    ({"input_width": 32}, "'input_width' = 32 is outside"),
 ])
 def test_validation_errors_are_one_clear_line(values, message):
     with pytest.raises(ParameterError, match=message) as info:
@@ -188,3 +191,58 @@ def test_kitti_params_file_applies_in_any_namespace(ros_context, namespace):
 def test_network_size_below_64_is_rejected():
     with pytest.raises(ParameterError, match="'input_height' = 32 is outside"):
         build_config({"input_height": 32})
+
+
+def test_unknown_names_are_listed_with_the_closest_valid_name():
+    with pytest.raises(ParameterError) as info:
+        build_config({"dispartiy_range": 64, "zzz": 1, "sync_slop": 0.01})
+    assert str(info.value) == ("unknown parameters: 'dispartiy_range' (did you mean 'disparity_range'?), "
+                               "'zzz'")
+
+
+def test_ros_own_names_are_accepted():
+    values = {"use_sim_time": True, "qos_overrides./left/image_rect.subscription.reliability": "reliable",
+              "qos_overrides": {"/left/image_rect": {"subscription": {"depth": 3}}}}
+    assert build_config(values).backend.name == "sgbm"
+
+
+def test_params_file_with_qos_overrides_and_an_unknown_name(tmp_path):
+    path = tmp_path / "params.yaml"
+    path.write_text("depth_node:\n  ros__parameters:\n    qos_overrides:\n      /left/image_rect:\n"
+                    "        subscription:\n          reliability: reliable\n    rectify: true\n")
+    assert load_params_file(path).rectify
+    path.write_text("depth_node:\n  ros__parameters:\n    max_image_pixel: 100\n")
+    with pytest.raises(ParameterError, match=r"params.yaml: unknown parameter: 'max_image_pixel' "
+                                             r"\(did you mean 'max_image_pixels'\?\)"):
+        load_params_file(path)
+
+
+@pytest.mark.ros
+def test_unknown_overrides_are_refused_when_declaring(ros_context):
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    node = Node("depth_node", context=ros_context,
+                parameter_overrides=[Parameter("queue_sise", value=3), Parameter("use_sim_time", value=False),
+                                     Parameter("qos_overrides./x.subscription.depth", value=2)])
+    try:
+        with pytest.raises(ParameterError, match=r"'queue_sise' \(did you mean 'queue_size'\?\)$"):
+            declare_parameters(node)
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(60)
+def test_node_refuses_unknown_names_from_a_params_file_and_p(tmp_path):
+    params = tmp_path / "params.yaml"
+    params.write_text("/**/depth_node:\n  ros__parameters:\n    aproximate_sync: true\n"
+                      "    qos_overrides:\n      /left/image_rect:\n        subscription:\n"
+                      "          depth: 3\n")
+    result = subprocess.run([sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args", "--params-file",
+                             str(params), "-p", "min_dept:=1.0"],
+                            capture_output=True, text=True, timeout=50, cwd=CONFIG.parent)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert lines == ["error: unknown parameters: 'aproximate_sync' (did you mean 'approximate_sync'?), "
+                     "'min_dept' (did you mean 'min_depth'?)"], result.stderr
