@@ -22,6 +22,7 @@ match) go to `notify` (default: kept in `notices`).
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from collections import OrderedDict
@@ -65,6 +66,7 @@ _UINT16_MAX = 65535
 _INFOS_KEPT_MIN = 10          # camera_infos kept per camera (at least queue_size + 5)
 _CAMERAS_KEPT = 4             # calibrations whose StereoCamera is cached
 _CALIBRATIONS_NOTED = 64      # calibrations remembered for the once-per-calibration remarks
+_NOTICES_KEPT = 100
 
 
 class InputError(Exception):
@@ -131,7 +133,7 @@ class DepthProcessor:
         self.config = config
         self.backend = backend if backend is not None else make_backend(config.backend)
         self.topics = {**DEFAULT_TOPICS, **(topics or {})}
-        self.notices: list[str] = []
+        self.notices: collections.deque[str] = collections.deque(maxlen=_NOTICES_KEPT)
         self._notify = notify
         # Per camera: stamp ns -> (message, data), oldest first; guarded by _info_changed.
         self._infos: dict[str, OrderedDict[int, tuple[Any, CameraInfoData]]] = {
@@ -298,19 +300,6 @@ class DepthProcessor:
             topics = f"{self.topics['left_info']} + {self.topics['right_info']}"
             raise InputError(topics, f"unusable calibration: {result}", "calibration")
         return result
-
-    def camera(self) -> StereoCamera:
-        """StereoCamera of the newest camera_infos; raises InputError when missing or degenerate."""
-        newest = []
-        with self._info_changed:
-            for side in SIDES:
-                if not self._infos[side]:
-                    raise InputError(self.topics[f"{side}_info"], "no camera_info received yet",
-                                     "calibration")
-                newest.append(next(reversed(self._infos[side].values()))[1])
-        if self._rectifier is not None:
-            newest = [rectified_info(data) for data in newest]
-        return self._stereo_camera(*newest)
 
     def _disparity_limits(self, camera: StereoCamera, width: int) -> tuple[float, float]:
         """(min, max) disparity px the backend searches, as stereo_image_proc reports it."""

@@ -320,7 +320,7 @@ def test_each_image_uses_the_camera_info_of_its_stamp():
         out = processor.process(_pair_at(processor, n * SECOND))
         assert out.depth_info.k[0] == fx and out.disparity.f == fx
         assert stamp_to_ns(out.depth_info.header.stamp) == n * SECOND
-    assert processor.notices == []
+    assert not processor.notices
 
 
 def test_late_camera_info_is_waited_for():
@@ -352,7 +352,7 @@ def test_newer_camera_info_means_the_right_one_will_not_come():
     _infos_at(processor, 3 * SECOND, fx=140.0)
     assert processor.calibration_ready(pair)
     assert processor.process(pair).depth_info.k[0] == 140.0
-    assert processor.notices == []             # the stamps did match before: not a driver quirk
+    assert not processor.notices          # the stamps did match before: not a driver quirk
 
 
 def test_camera_info_stamped_differently_is_detected_and_said_once():
@@ -425,7 +425,7 @@ def test_image_raw_topics_are_questioned():
     assert len(processor.notices) == 2 and "named image_raw" in processor.notices[0]
     quiet = DepthProcessor(build_config({"rectify": True}), ConstantDisparity(),
                            {"left": "/cam/left/image_raw", "right": "/cam/right/image_raw"})
-    assert quiet.notices == []
+    assert not quiet.notices
 
 
 def _distorted_pair_msgs(stamp_ns, infos):
