@@ -33,6 +33,7 @@ from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
                 "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2"}
 _WARNINGS_SHOWN = 5
+_PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
 
 
 def message_class(msgtype: str) -> Any:
@@ -190,7 +191,8 @@ class _Pending:
 
 class _Run:
     """Feeds bag messages to the processor and writes the outputs; holds back pairs (in order) whose
-    camera_info has not been read yet, at most queue_size of them."""
+    camera_info has not been read yet, at most _PAIRS_HELD of them (then the oldest goes on with the
+    camera_infos there are)."""
 
     def __init__(self, processor: DepthProcessor, outputs: OutputSelection, summary: ProcessSummary) -> None:
         self.processor, self.outputs, self.summary = processor, outputs, summary
@@ -223,8 +225,7 @@ class _Run:
         self._release(final=True)
 
     def _release(self, final: bool) -> None:
-        limit = self.processor.config.queue_size
-        while self.pending and (final or len(self.pending) > limit
+        while self.pending and (final or len(self.pending) > _PAIRS_HELD
                                 or self.processor.calibration_ready(self.pending[0].pair)):
             self._process(self.pending.popleft())
 

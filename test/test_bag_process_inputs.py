@@ -36,11 +36,14 @@ def _file_order(bag: Path) -> list[str]:
         return [raw.topic for raw in reader.messages()]
 
 
-def test_camera_info_after_its_image_loses_no_pair(tmp_path, capsys):
+@pytest.mark.parametrize("delay_ns", [INFO_DELAY_NS, 10 * 1_000_000_000])  # just after / all at the end
+def test_camera_info_after_its_image_loses_no_pair(tmp_path, capsys, delay_ns):
     bag = tmp_path / "late_infos"
-    _rewrite(SAMPLE, bag)
+    _rewrite(SAMPLE, bag, info_delay_ns=delay_ns)
     order = _file_order(bag)
     assert order.index("/stereo/left/camera_info") > order.index("/stereo/right/image_rect")  # really late
+    if delay_ns > INFO_DELAY_NS:
+        assert order.index("/stereo/left/camera_info") > len(order) - 41
     out = tmp_path / "out"
     assert main(["process", str(bag), "-o", str(out), "--params-file", str(PARAMS), "--outputs", "depth",
                  "--quiet"]) == 0
