@@ -116,3 +116,43 @@ def test_unusable_calibrations_are_refused(info, message):
 def test_image_size_must_match_the_calibration():
     with pytest.raises(CalibrationError, match="camera_info is 320x240 but the image is 100x50"):
         Rectifier().rectify(np.zeros((50, 100, 3), np.uint8), _raw_info())
+
+
+def _kitti_raw_camera(text: str, camera: int) -> CameraInfoData:
+    """Raw camera `camera` of a KITTI calib_cam_to_cam.txt, as a ROS driver would publish it."""
+    records = {}
+    for line in text.splitlines():
+        key, _, values = line.partition(":")
+        try:
+            records[key.strip()] = [float(v) for v in values.split()]
+        except ValueError:
+            continue
+    width, height = (int(v) for v in records[f"S_{camera:02d}"])
+    return CameraInfoData(width, height, records[f"K_{camera:02d}"], records[f"P_rect_{camera:02d}"],
+                          records[f"R_rect_{camera:02d}"], tuple(records[f"D_{camera:02d}"]))
+
+
+def test_kitti_raw_calibration_round_trip_and_baseline(shared_dir):
+    from ccnext_core.geometry import StereoCamera
+
+    text = (shared_dir / "data" / "kitti_calib" / "2011_09_26" / "calib_cam_to_cam.txt").read_text()
+    left, right = _kitti_raw_camera(text, 2), _kitti_raw_camera(text, 3)
+    assert (left.width, left.height) == (1392, 512) and len(unrectified_reasons(left)) == 2
+    rectifier = Rectifier()
+    y, x = np.mgrid[0:512, 0:1392].astype(np.float64)
+    grey = 128 + 60 * np.sin(x / 13.0) * np.cos(y / 17.0) + 40 * np.sin((x + y) / 29.0)
+    scene = np.repeat(np.clip(grey, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    for info in (left, right):
+        v, u = np.mgrid[0:512, 0:1392].astype(np.float64)
+        raw_px = np.stack([u.ravel(), v.ravel()], axis=1)[:, None, :]
+        where = cv2.undistortPoints(raw_px, info.k, np.array(info.d), R=info.r, P=info.p[:, :3],
+                                    criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9))
+        where = where.reshape(512, 1392, 2).astype(np.float32)
+        raw = cv2.remap(scene, where[..., 0], where[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        back = rectifier.rectify(raw, info)
+        # KITTI's rectified crop (1242x375 from the top left), away from its border.
+        error = np.abs(back[40:335, 40:1200].astype(int) - scene[40:335, 40:1200].astype(int))
+        assert error.mean() < 1.5 and np.percentile(error, 99) < 6
+    camera = StereoCamera.from_camera_infos(rectified_info(left), rectified_info(right))
+    expected = (44.85728 + 339.5242) / 721.5377           # P_rect_02 / P_rect_03 x-offsets
+    assert camera.baseline == pytest.approx(expected, rel=1e-4) and camera.fx == pytest.approx(721.5377)
