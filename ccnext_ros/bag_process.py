@@ -173,8 +173,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                     bar.update(done, summary.pairs)
             except BagError as err:
                 summary.damage = str(err)
-            run.finish()
             bar.finish()
+            run.finish()  # pairs still waiting for a camera_info
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
     return summary
