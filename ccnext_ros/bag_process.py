@@ -25,7 +25,6 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from ccnext_core.bagio import BagReader, BagWriter, StereoTopics, detect_stereo_topics
 from ccnext_core.errors import BagError
-from ccnext_core.sync import StereoPair
 
 from .params import DepthNodeConfig
 from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
@@ -70,6 +69,8 @@ class ProcessSummary:
     damage: str | None = None
     output_topics: dict[str, str] = field(default_factory=dict)
     stamps_ns: dict[str, list[int]] = field(default_factory=lambda: {"left": [], "right": []})
+    # pairs waiting for their camera_info, oldest first: (pair, log time, read time of the image)
+    held: collections.deque[tuple[Any, int, float]] = field(default_factory=collections.deque, repr=False)
 
     @property
     def fps(self) -> float:
@@ -154,9 +155,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         total = sum(t.count for t in reader.topics if t.topic in wanted)
         bar = _Progress(total, progress)
         start = time.perf_counter()
-        run = _Run(processor, outputs, summary)
         with BagWriter(out_path) as writer:
-            run.writer = writer
             for name, msgtype in OUTPUT_TYPES.items():
                 if (name.startswith("depth") and outputs.depth or name == "disparity" and outputs.disparity
                         or name == "points2" and outputs.points):
@@ -169,80 +168,64 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                     if raw.topic in copied:
                         writer.write(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
                     if raw.topic in side_of:
-                        run.feed(side_of[raw.topic], raw, read_at)
+                        _feed(processor, side_of[raw.topic], raw, read_at, outputs, writer, summary)
                     bar.update(done, summary.pairs)
             except BagError as err:
                 summary.damage = str(err)
             bar.finish()
-            run.finish()  # pairs still waiting for a camera_info
+            _release(processor, outputs, writer, summary, final=True)  # pairs still held at the end
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
     return summary
 
 
-@dataclass
-class _Pending:
-    """A complete pair waiting for its camera_info; log time and read time of its completing image."""
+def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: float,
+          outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary) -> None:
+    kind, side = role
+    try:
+        msg = deserialize_message(raw.data, message_class(raw.msgtype))
+    except (RuntimeError, ValueError, TypeError) as err:  # rclpy: RMWError for undecodable CDR
+        _warn(summary, f"{raw.topic}: cannot deserialize a {raw.msgtype} message: {err}")
+        return
+    try:
+        if kind == "info":
+            processor.add_info(side, msg)
+        else:
+            summary.images += 1
+            stamp = msg.header.stamp
+            summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
+            pair = processor.add_image(side, msg, raw.log_time_ns)
+            if pair is not None:
+                summary.held.append((pair, raw.log_time_ns, read_at))
+    except InputError as err:
+        _warn(summary, str(err))
+    _release(processor, outputs, writer, summary, final=False)
 
-    pair: StereoPair
-    log_time_ns: int
-    read_at: float
 
-
-class _Run:
-    """Feeds bag messages to the processor and writes the outputs; holds back pairs (in order) whose
-    camera_info has not been read yet, at most _PAIRS_HELD of them (then the oldest goes on with the
-    camera_infos there are)."""
-
-    def __init__(self, processor: DepthProcessor, outputs: OutputSelection, summary: ProcessSummary) -> None:
-        self.processor, self.outputs, self.summary = processor, outputs, summary
-        self.writer: BagWriter | None = None
-        self.pending: collections.deque[_Pending] = collections.deque()
-
-    def feed(self, role: tuple[str, str], raw: Any, read_at: float) -> None:
-        kind, side = role
+def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary,
+             final: bool) -> None:
+    """Process the held pairs, in order, whose camera_infos are known (all of them when `final`;
+    beyond _PAIRS_HELD the oldest goes on with the camera_infos there are)."""
+    held = summary.held
+    while held and (final or len(held) > _PAIRS_HELD or processor.calibration_ready(held[0][0])):
+        pair, log_time, read_at = held.popleft()
         try:
-            msg = deserialize_message(raw.data, message_class(raw.msgtype))
-        except (RuntimeError, ValueError, TypeError) as err:  # rclpy: RMWError for undecodable CDR
-            _warn(self.summary, f"{raw.topic}: cannot deserialize a {raw.msgtype} message: {err}")
-            return
-        try:
-            if kind == "info":
-                self.processor.add_info(side, msg)
-            else:
-                self.summary.images += 1
-                stamp = msg.header.stamp
-                self.summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
-                pair = self.processor.add_image(side, msg, raw.log_time_ns)
-                if pair is not None:
-                    self.pending.append(_Pending(pair, raw.log_time_ns, read_at))
+            out = processor.process(pair, outputs)
         except InputError as err:
-            _warn(self.summary, str(err))
-        self._release(final=False)
+            _warn(summary, str(err))
+            continue
+        _write(out, log_time, read_at, writer, summary)
 
-    def finish(self) -> None:
-        """End of the bag: process what is still held back with the camera_infos there are."""
-        self._release(final=True)
 
-    def _release(self, final: bool) -> None:
-        while self.pending and (final or len(self.pending) > _PAIRS_HELD
-                                or self.processor.calibration_ready(self.pending[0].pair)):
-            self._process(self.pending.popleft())
-
-    def _process(self, item: _Pending) -> None:
-        try:
-            out = self.processor.process(item.pair, self.outputs)
-        except InputError as err:
-            _warn(self.summary, str(err))
-            return
-        topics = self.summary.output_topics
-        for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
-                              ("disparity", out.disparity), ("points2", out.points)):
-            if msg_out is not None:
-                self.writer.write(topics[name], item.log_time_ns, serialize_message(msg_out))
-        self.summary.pairs += 1
-        self.summary.compute_s.append(out.compute_s)
-        self.summary.latencies_s.append(time.perf_counter() - item.read_at)
+def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: ProcessSummary) -> None:
+    topics = summary.output_topics
+    for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
+                          ("disparity", out.disparity), ("points2", out.points)):
+        if msg_out is not None:
+            writer.write(topics[name], log_time, serialize_message(msg_out))
+    summary.pairs += 1
+    summary.compute_s.append(out.compute_s)
+    summary.latencies_s.append(time.perf_counter() - read_at)
 
 
 def _notice(text: str) -> None:
