@@ -50,15 +50,15 @@ def cmd_info(args: argparse.Namespace) -> int:
         for rig in rigs:
             print(f"  left {rig.left_image} + {rig.left_info}")
             print(f"  right {rig.right_image} + {rig.right_info}")
+            if any(topic.rstrip("/").endswith("image_raw") for topic in (rig.left_image, rig.right_image)):
+                print("  note: image_raw topics; depth_node needs rectified images, so the remaps below are "
+                      "right only if they are rectified already (KITTI synced+rectified drives are); for "
+                      "a raw camera add -p rectify:=true")
             if rig.depth:
                 print(f"  ground-truth depth {rig.depth}")
             remaps = (f"-r left/image_rect:={rig.left_image} -r right/image_rect:={rig.right_image} "
                       f"-r left/camera_info:={rig.left_info} -r right/camera_info:={rig.right_info}")
             print(f"  depth_node remaps: --ros-args {remaps}")
-            if any(topic.rstrip("/").endswith("image_raw") for topic in (rig.left_image, rig.right_image)):
-                print("  note: depth_node needs rectified images: remapping image_raw is right only if "
-                      "they are rectified already (KITTI synced+rectified drives are); for a raw camera "
-                      "add -p rectify:=true")
     return 0
 
 
