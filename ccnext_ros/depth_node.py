@@ -41,6 +41,7 @@ from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, OutputSe
 _NS_PER_S = 1e9
 _WORKER_JOIN_S = 10.0
 _LATENCIES_KEPT = 1000   # per status period; bounded even with the status line off
+_INFO_WAIT_MIN_S, _INFO_WAIT_MAX_S = 0.05, 0.5
 
 
 class LatestMailbox:
@@ -141,7 +142,9 @@ class DepthNode(Node):
                 CameraInfo, f"{side}/camera_info", lambda msg, s=side: self._on_info(s, msg), image_qos)
             topics[side], topics[f"{side}_info"] = image_sub.topic_name, info_sub.topic_name
             self._subscriptions_kept += [image_sub, info_sub]
-        self.processor = DepthProcessor(cfg, backend, topics)
+        self.processor = DepthProcessor(cfg, backend, topics, notify=self.get_logger().warning)
+        # A camera_info written after its image (a separate driver thread) is waited for this long.
+        self._info_wait_s = min(max(cfg.sync_slop, _INFO_WAIT_MIN_S), _INFO_WAIT_MAX_S)
 
         self.warnings: collections.deque[str] = collections.deque(maxlen=200)
         self.warning_counts: collections.Counter[str] = collections.Counter()
@@ -152,7 +155,6 @@ class DepthNode(Node):
         self._suppressed: collections.Counter[tuple[str, str]] = collections.Counter()
         self._unhealthy = False
         self._last_recovery_log = -float("inf")
-        self.processor.set_notify(self.get_logger().warning)  # one-off input remarks, as warnings
         self._stats = _Stats()
         self._mailbox = LatestMailbox()
         self._worker = threading.Thread(target=self._work, name="depth_node_worker", daemon=True)
@@ -246,7 +248,7 @@ class DepthNode(Node):
                 selection = self._selection()
                 if not selection.any:
                     continue
-                out = self.processor.process(pair, selection, self.processor.info_wait_s)
+                out = self.processor.process(pair, selection, self._info_wait_s)
             except InputError as err:
                 self._warn(err)
                 continue

@@ -73,11 +73,6 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("sync_slop", 0.02, "approximate sync: largest left/right stamp difference in seconds",
               min=0.0, max=10.0),
     ParamSpec("queue_size", 5, "images kept per camera while waiting for the other camera", min=1, max=1000),
-    # inputs
-    ParamSpec("rectify", False, "rectify both images in the node from their camera_infos (K, D, R, P; "
-              "for a raw stereo camera); false expects rectified images"),
-    ParamSpec("max_image_pixels", 16_777_216, "images with more pixels (width x height) are dropped with "
-              "a warning before decoding", min=1, max=2**31 - 1),
     # depth
     ParamSpec("min_depth", 0.1, "depths below this (metres) are published as invalid", min=1e-6, max=1e6),
     ParamSpec("max_depth", 100.0, "depths above this (metres) are published as invalid", min=1e-6, max=1e6),
@@ -88,6 +83,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("publish_colour_cloud", True, "add the packed rgb field (left image colours) to points2"),
     ParamSpec("point_stride", 1, "points2 keeps every point_stride-th pixel in each direction",
               min=1, max=64),
+    # inputs
+    ParamSpec("rectify", False, "rectify both images in the node from their camera_infos (K, D, R, P; "
+              "for a raw stereo camera); false expects rectified images"),
+    ParamSpec("max_image_pixels", 16_777_216, "images with more pixels (width x height) are dropped with "
+              "a warning before decoding", min=1, max=2**31 - 1),
     # QoS and status
     ParamSpec("image_qos_reliability", "best_effort", "reliability of the image and camera_info "
               "subscriptions: best_effort (sensor data, accepts every publisher) or reliable",
@@ -127,7 +127,6 @@ SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
 # Names the ROS tooling itself puts into params files; accepted and ignored (qos_overrides.* too).
 _ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
 
-
 @dataclass(frozen=True)
 class DepthNodeConfig:
     """Validated node configuration; `backend` is what ccnext_core.inference.make_backend takes."""
@@ -137,8 +136,6 @@ class DepthNodeConfig:
     approximate_sync: bool = False
     sync_slop: float = 0.02
     queue_size: int = 5
-    rectify: bool = False
-    max_image_pixels: int = 16_777_216
     min_depth: float = 0.1
     max_depth: float = 100.0
     baseline: float = 0.0
@@ -149,6 +146,8 @@ class DepthNodeConfig:
     image_qos_depth: int = 5
     status_period_s: float = 5.0
     warning_throttle_s: float = 5.0
+    rectify: bool = False
+    max_image_pixels: int = 16_777_216
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
 
 
@@ -235,12 +234,12 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
     return DepthNodeConfig(
         backend=backend_config, backend_auto_selected=auto and backend == "sgbm",
         approximate_sync=v["approximate_sync"], sync_slop=v["sync_slop"], queue_size=v["queue_size"],
-        rectify=v["rectify"], max_image_pixels=v["max_image_pixels"],
         min_depth=v["min_depth"], max_depth=v["max_depth"], baseline=v["baseline"],
         depth_encoding=v["depth_encoding"], publish_colour_cloud=v["publish_colour_cloud"],
         point_stride=v["point_stride"], image_qos_reliability=v["image_qos_reliability"],
         image_qos_depth=v["image_qos_depth"], status_period_s=v["status_period_s"],
-        warning_throttle_s=v["warning_throttle_s"], values=dict(v))
+        warning_throttle_s=v["warning_throttle_s"], rectify=v["rectify"],
+        max_image_pixels=v["max_image_pixels"], values=dict(v))
 
 
 def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNodeConfig:

@@ -67,7 +67,6 @@ _INFOS_KEPT_MIN = 10          # camera_infos kept per camera (at least queue_siz
 _CAMERAS_KEPT = 4             # calibrations whose StereoCamera is cached
 _CALIBRATIONS_NOTED = 64      # calibrations remembered for the once-per-calibration remarks
 _NOTICES_KEPT = 100
-_INFO_WAIT_MIN_S, _INFO_WAIT_MAX_S = 0.05, 0.5
 
 
 class InputError(Exception):
@@ -127,8 +126,6 @@ class DepthProcessor:
     config: DepthNodeConfig. backend: anything with `name` and `compute(left_rgb, right_rgb)`
     (default: built from config.backend). topics: names used in InputError messages. notify:
     called with each one-off remark about the input (they are also kept in `notices`).
-    info_wait_s: how long a live caller should let `process` wait for a late camera_info:
-    sync_slop, at least 0.05 s and at most 0.5 s.
     """
 
     def __init__(self, config: DepthNodeConfig, backend: Any = None, topics: Mapping[str, str] | None = None,
@@ -138,7 +135,6 @@ class DepthProcessor:
         self.topics = {**DEFAULT_TOPICS, **(topics or {})}
         self.notices: collections.deque[str] = collections.deque(maxlen=_NOTICES_KEPT)
         self._notify = notify
-        self.info_wait_s = min(max(config.sync_slop, _INFO_WAIT_MIN_S), _INFO_WAIT_MAX_S)
         # Per camera: stamp ns -> (message, data), oldest first; guarded by _info_changed.
         self._infos: dict[str, OrderedDict[int, tuple[Any, CameraInfoData]]] = {
             side: OrderedDict() for side in SIDES}
@@ -168,12 +164,6 @@ class DepthProcessor:
     def _check_side(side: str) -> None:
         if side not in SIDES:
             raise ValueError(f"side must be 'left' or 'right', got {side!r}")
-
-    def set_notify(self, notify: Callable[[str], None]) -> None:
-        """Send the remarks to `notify` from now on, and those made so far (e.g. in __init__)."""
-        self._notify = notify
-        for text in self.notices:
-            notify(text)
 
     def _note(self, text: str) -> None:
         self.notices.append(text)

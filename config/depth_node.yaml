@@ -18,9 +18,6 @@
     approximate_sync: false
     sync_slop: 0.02         # seconds
     queue_size: 5
-    # Inputs: rectify raw images in the node (from K, D, R, P); size guard, checked before decoding.
-    rectify: false
-    max_image_pixels: 16777216   # 4096 x 4096
     # Depth: NaN (32FC1) / 0 (16UC1) outside [min_depth, max_depth] metres.
     min_depth: 0.1
     max_depth: 100.0
@@ -28,6 +25,9 @@
     depth_encoding: 32FC1   # 32FC1 metres | 16UC1 millimetres
     publish_colour_cloud: true
     point_stride: 1
+    # Inputs: rectify raw images in the node (from K, D, R, P); size guard, checked before decoding.
+    rectify: false
+    max_image_pixels: 16777216   # 4096 x 4096
     # Input QoS: best_effort (sensor data) also connects to reliable publishers.
     image_qos_reliability: best_effort
     image_qos_depth: 5

@@ -107,9 +107,9 @@ def test_recovery_line_is_throttled_like_the_warnings(ros_context):
 def test_input_remarks_are_logged_and_the_info_wait_is_bounded(ros_context):
     node = _node(ros_context, sync_slop=3.0)
     try:
-        assert node.processor.info_wait_s == 0.5  # sync_slop bounded to half a second
+        assert node._info_wait_s == 0.5           # sync_slop bounded to half a second
         logger = _Logger()
-        node.processor.set_notify(logger.warning)  # what the node did at construction
+        node.processor._notify = logger.warning   # in place of the node's logger
         left, right = scene.camera_info_msgs(SECOND)
         left.d = [0.1, 0.0, 0.0, 0.0, 0.0]
         node._on_info("left", left)
@@ -119,6 +119,6 @@ def test_input_remarks_are_logged_and_the_info_wait_is_bounded(ros_context):
         node.destroy_node()
     quick = _node(ros_context)
     try:
-        assert quick.processor.info_wait_s == 0.05  # default sync_slop 0.02 s: the small fixed floor
+        assert quick._info_wait_s == 0.05         # default sync_slop 0.02 s: the small fixed floor
     finally:
         quick.destroy_node()

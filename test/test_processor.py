@@ -424,8 +424,8 @@ def test_image_raw_topics_are_questioned():
                                                              "right": "/cam/right/image_raw"})
     assert len(processor.notices) == 2 and "named image_raw" in processor.notices[0]
     seen = []
-    processor.set_notify(seen.append)           # a node attaching its logger later still gets them
-    assert seen == list(processor.notices)
+    DepthProcessor(config, ConstantDisparity(), {"left": "/cam/left/image_raw"}, notify=seen.append)
+    assert len(seen) == 1 and seen[0].startswith("/cam/left/image_raw: the node needs rectified images")
     quiet = DepthProcessor(build_config({"rectify": True}), ConstantDisparity(),
                            {"left": "/cam/left/image_raw", "right": "/cam/right/image_raw"})
     assert not quiet.notices
