@@ -247,7 +247,7 @@ class DepthProcessor:
         infos = self._infos[side]
         exact = infos.get(stamp)
         if exact is not None:
-            self._stamps_matched[side] = True
+            self._stamps_matched[side], self._stamps_differ[side] = True, False  # late ones are waited for
             return exact
         if not infos:
             return None

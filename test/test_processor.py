@@ -369,6 +369,10 @@ def test_camera_info_stamped_differently_is_detected_and_said_once():
     stamp_notes = [text for text in processor.notices if "stamps do not match" in text]
     assert len(stamp_notes) == 2 and "left/camera_info" in stamp_notes[0]  # once per camera
     assert "right/camera_info" in stamp_notes[1]
+    # The driver is fixed: stamps match again, so a late camera_info is waited for again.
+    _infos_at(processor, 10 * SECOND)
+    processor.process(_pair_at(processor, 10 * SECOND))
+    assert not processor.calibration_ready(_pair_at(processor, 11 * SECOND))
 
 
 def test_no_camera_info_after_the_wait():
