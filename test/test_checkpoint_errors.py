@@ -40,6 +40,7 @@ def test_not_a_checkpoint_is_one_line_without_weights_only_advice(tmp_path, recw
 
 
 @pytest.mark.ros
+@pytest.mark.slow   # a node process that imports torch: several seconds on 2 loaded cores
 @pytest.mark.timeout(60)
 def test_node_with_a_text_file_as_weights_exits_with_one_error_line(tmp_path):
     weights = tmp_path / "weights.pt"
