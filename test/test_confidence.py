@@ -133,3 +133,29 @@ def test_confidence_is_low_in_occlusions_and_masking_lowers_abs_rel(rendered):
 def test_validity_confidence_marks_what_the_matcher_kept():
     disparity = np.array([[np.nan, 3.0], [0.5, np.nan]], np.float32)
     assert validity_confidence(disparity).tolist() == [[0.0, 1.0], [1.0, 0.0]]
+
+
+@pytest.mark.slow
+def test_masking_low_confidence_lowers_sgbm_errors_on_real_kitti(shared_dir):
+    """KITTI Stereo 2015 frame 000005 (sparse LiDAR disparity ground truth), sgbm at its defaults."""
+    from ccnext_core.evaluate import read_ground_truth, read_rgb
+
+    data = shared_dir / "data" / "kitti_stereo2015_000005"
+    left, right = read_rgb(data / "stereo_left.png"), read_rgb(data / "stereo_right.png")
+    gt = read_ground_truth(data / "gt_disparity.png")
+    config = SgbmConfig(disparity_range=128, correlation_window_size=5)
+    sgbm = SgbmMatcher(config)
+    disparity = sgbm.compute(left, right)
+    confidence = matcher_lr_confidence(sgbm.compute, left, right, disparity,
+                                       pad_px=config.min_disparity + config.disparity_range)
+    valid = np.isfinite(disparity) & np.isfinite(gt)
+    kept = valid & (confidence >= 0.5)
+    error = np.abs(disparity - gt)
+
+    def d1(mask):
+        return np.mean((error[mask] > 3.0) & (error[mask] > 0.05 * gt[mask]))
+
+    print(f"KITTI 000005 sgbm: D1 {d1(valid):.4f} -> {d1(kept):.4f} keeping {kept.sum() / valid.sum():.3f}")
+    assert d1(kept) < 0.75 * d1(valid)
+    assert error[kept].mean() < 0.9 * error[valid].mean()
+    assert kept.sum() > 0.8 * valid.sum()
