@@ -159,6 +159,20 @@ def test_diagnostics_warn_without_input_and_are_ok_with_depth(rig_factory):
     assert good.level == DiagnosticStatus.OK and good.hardware_id == scene.FRAME
 
 
+@pytest.mark.timeout(60)
+def test_status_period_set_live_starts_and_stops_diagnostics(rig_factory):
+    rig = rig_factory()                                   # status_period_s 0: no status, no /diagnostics
+    rig.spin_until(lambda: False, timeout=0.5)
+    assert not rig.received["/diagnostics"]
+    assert _result(rig.node, "status_period_s", 0.2).successful
+    assert rig.spin_until(lambda: len(rig.received["/diagnostics"]) >= 2)
+    assert _result(rig.node, "status_period_s", 0.0).successful
+    rig.spin_until(lambda: False, timeout=0.3)
+    count = len(rig.received["/diagnostics"])
+    rig.spin_until(lambda: False, timeout=0.6)
+    assert len(rig.received["/diagnostics"]) == count
+
+
 class PatchedSgbm(SgbmMatcher):
     """sgbm whose left-view pass gets a wrong patch (rows 20-40, columns 90-120 at 20 px); the
     mirrored pass (the right view) stays right, so only the left-right check can find the patch."""
