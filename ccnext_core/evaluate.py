@@ -195,7 +195,7 @@ def error_map_picture(left: np.ndarray, pred_depth: np.ndarray, abs_rel: np.ndar
     h, w = abs_rel.shape
     rgb = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
     near, far = drawing.depth_limits(pred_depth)
-    depth_picture, depth_entries = drawing.depth_panel(pred_depth, near, far)
+    depth_picture, depth_entries = drawing.depth_panel(pred_depth, near, far, "no depth predicted")
     has_error = np.isfinite(abs_rel)
     error_picture = drawing.colourise_linear(abs_rel, 0.0, max_abs_rel, cv2.COLORMAP_JET)
     missing = np.zeros((h, w), bool)

@@ -201,15 +201,17 @@ def legend(width: int, entries: Sequence[LegendEntry]) -> np.ndarray:
     return strip
 
 
-def depth_panel(depth: np.ndarray, near: float, far: float) -> tuple[np.ndarray, list[LegendEntry]]:
-    """(BGR depth picture, its legend entries): invalid pixels grey, the matcher's unsearched left
-    margin (columns without any depth, e.g. sgbm's search range) hatched."""
+def depth_panel(depth: np.ndarray, near: float, far: float,
+                invalid_text: str = "no depth: no match, or outside min/max_depth",
+                ) -> tuple[np.ndarray, list[LegendEntry]]:
+    """(BGR depth picture, its legend entries): invalid pixels grey (`invalid_text` in the legend),
+    the matcher's unsearched left margin (columns without any depth, e.g. sgbm's search range) hatched."""
     panel = colourise_inverse_depth(depth, near, far)
     margin = leading_empty_columns(depth)
     margin_mask = np.zeros(depth.shape, bool)
     margin_mask[:, :margin] = True
     hatch(panel, margin_mask)
-    entries: list[LegendEntry] = [("no depth: no match, or outside min/max_depth", INVALID_BGR)]
+    entries: list[LegendEntry] = [(invalid_text, INVALID_BGR)]
     if margin:
         entries.append((f"not searched: the matcher's left margin ({margin} px)", "hatch"))
     return panel, entries
