@@ -199,6 +199,10 @@ class CCNeXtBackend:
                                      for n, t in self.runtime_timings.items()) + ")"
         return line + (f"; {self.cpu.describe()}" if self.device == "cpu" else "")
 
+    def disparity_search_range(self, width: int) -> tuple[float, float]:
+        """(smallest, largest) disparity px the trained convention can produce for images `width` px wide."""
+        return self.model.convention.disparity_range(width)
+
     def _autocast(self) -> contextlib.AbstractContextManager:
         torch = self._torch
         if self.precision == "fp32" or self._fused:

@@ -4,12 +4,15 @@ Every bag message is deserialized into its rclpy class and handed to the same `D
 the live node uses (add_info / add_image / process), with the same parameters (a params file
 and/or command-line overrides); the outputs are serialized with rclpy and written into a rosbag2
 MCAP bag. Pairs are processed one after another as fast as the machine allows, so nothing is
-dropped for lack of time (only images without a partner are).
+dropped for lack of time (only images without a partner are). A pair whose camera_info comes later
+in the file (some converters write it after its image) is held back until that camera_info has been
+read (`DepthProcessor.calibration_ready`), so the write order of the file loses no pair.
 """
 
 from __future__ import annotations
 
 import bisect
+import collections
 import importlib
 import statistics
 import sys
@@ -37,6 +40,7 @@ from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
                 "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2"}
 _WARNINGS_SHOWN = 5
+_PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
 
 
 def message_class(msgtype: str) -> Any:
@@ -75,6 +79,8 @@ class ProcessSummary:
     interrupted: str | None = None                     # name of the signal that stopped the run
     output_topics: dict[str, str] = field(default_factory=dict)
     stamps_ns: dict[str, list[int]] = field(default_factory=lambda: {"left": [], "right": []})
+    # pairs waiting for their camera_info, oldest first: (pair, log time, read time of the image)
+    held: collections.deque[tuple[Any, int, float]] = field(default_factory=collections.deque, repr=False)
 
     @property
     def fps(self) -> float:
@@ -176,7 +182,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         summary.output_topics = {name: f"{ns}/{name}" for name in OUTPUT_TYPES}
         processor = DepthProcessor(config, backend, {
             "left": topics.left_image, "right": topics.right_image,
-            "left_info": topics.left_info, "right_info": topics.right_info})
+            "left_info": topics.left_info, "right_info": topics.right_info}, notify=_notice)
         side_of = {topics.left_image: ("image", "left"), topics.right_image: ("image", "right"),
                    topics.left_info: ("info", "left"), topics.right_info: ("info", "right")}
         copied = set(t.topic for t in reader.topics) if include_input else set()
@@ -209,6 +215,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             if summary.skipped and summary.damage is None:
                 summary.damage = reader.damage
             bar.finish()
+            _release(processor, outputs, writer, summary, final=True)  # pairs still held at the end
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
     return summary
@@ -233,18 +240,34 @@ def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: f
     try:
         if kind == "info":
             processor.add_info(side, msg)
-            return
-        summary.images += 1
-        stamp = msg.header.stamp
-        summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
-        pair = processor.add_image(side, msg, raw.log_time_ns)
-        if pair is None:
-            return
-        out = processor.process(pair, outputs)
+        else:
+            summary.images += 1
+            stamp = msg.header.stamp
+            summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
+            pair = processor.add_image(side, msg, raw.log_time_ns)
+            if pair is not None:
+                summary.held.append((pair, raw.log_time_ns, read_at))
     except InputError as err:
         _warn(summary, str(err))
-        return
-    log_time = raw.log_time_ns
+    _release(processor, outputs, writer, summary, final=False)
+
+
+def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary,
+             final: bool) -> None:
+    """Process the held pairs, in order, whose camera_infos are known (all of them when `final`;
+    beyond _PAIRS_HELD the oldest goes on with the camera_infos there are)."""
+    held = summary.held
+    while held and (final or len(held) > _PAIRS_HELD or processor.calibration_ready(held[0][0])):
+        pair, log_time, read_at = held.popleft()
+        try:
+            out = processor.process(pair, outputs)
+        except InputError as err:
+            _warn(summary, str(err))
+            continue
+        _write(out, log_time, read_at, writer, summary)
+
+
+def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: ProcessSummary) -> None:
     topics = summary.output_topics
     for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
                           ("disparity", out.disparity), ("points2", out.points)):
@@ -253,6 +276,10 @@ def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: f
     summary.pairs += 1
     summary.compute_s.append(out.compute_s)
     summary.latencies_s.append(time.perf_counter() - read_at)
+
+
+def _notice(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr)
 
 
 def _warn(summary: ProcessSummary, text: str) -> None:

@@ -9,15 +9,17 @@ line naming the parameter and the problem.
 
 from __future__ import annotations
 
+import difflib
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from ccnext_core.errors import ParamsFileError
 from ccnext_core.inference import BackendConfig
+from ccnext_core.params_file import read_params_file
+from ccnext_core.sgbm import PARAMETER_NAMES as SGBM_PARAMETER_NAMES
 from ccnext_core.sgbm import SgbmConfig
 
 _SGBM_DEFAULTS = SgbmConfig()
@@ -38,6 +40,7 @@ class ParamSpec:
     min: float | None = None          # inclusive
     max: float | None = None          # inclusive
     multiple_of: int = 1              # ints only
+    live: bool = False                # settable at run time (`ros2 param set`), applied between pairs
 
     @property
     def type(self) -> type:
@@ -78,15 +81,32 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0.0, max=10.0),
     ParamSpec("queue_size", 5, "images kept per camera while waiting for the other camera", min=1, max=1000),
     # depth
-    ParamSpec("min_depth", 0.1, "depths below this (metres) are published as invalid", min=1e-6, max=1e6),
-    ParamSpec("max_depth", 100.0, "depths above this (metres) are published as invalid", min=1e-6, max=1e6),
+    ParamSpec("min_depth", 0.1, "depths below this (metres) are published as invalid", min=1e-6, max=1e6,
+              live=True),
+    ParamSpec("max_depth", 100.0, "depths above this (metres) are published as invalid", min=1e-6, max=1e6,
+              live=True),
     ParamSpec("baseline", 0.0, "stereo baseline in metres; 0 computes it from the camera_info P matrices",
               min=0.0, max=1e3),
     ParamSpec("depth_encoding", "32FC1", "depth image encoding: 32FC1 metres, NaN invalid (REP 118) or "
-              "16UC1 millimetres, 0 invalid", choices=("32FC1", "16UC1")),
-    ParamSpec("publish_colour_cloud", True, "add the packed rgb field (left image colours) to points2"),
+              "16UC1 millimetres, 0 invalid", choices=("32FC1", "16UC1"), live=True),
+    ParamSpec("publish_colour_cloud", True, "add the packed rgb field (left image colours) to points2",
+              live=True),
     ParamSpec("point_stride", 1, "points2 keeps every point_stride-th pixel in each direction",
-              min=1, max=64),
+              min=1, max=64, live=True),
+    # confidence
+    ParamSpec("confidence_method", "lr_check", "per-pixel confidence on the confidence topic: lr_check "
+              "(left-right consistency with the right view's disparity from a second backend pass on the "
+              "mirrored, swapped pair; computed only while confidence has subscribers or min_confidence "
+              "> 0) or none", choices=("lr_check", "none"), live=True),
+    ParamSpec("min_confidence", 0.0, "depth, disparity and points with a confidence below this are "
+              "published as invalid; 0 off (needs confidence_method lr_check)", min=0.0, max=1.0, live=True),
+    ParamSpec("post_process", False, "ccnext: average with the prediction on the mirrored pair "
+              "(monodepth2's flip post-processing; a second network pass)", live=True),
+    # inputs
+    ParamSpec("rectify", False, "rectify both images in the node from their camera_infos (K, D, R, P; "
+              "for a raw stereo camera); false expects rectified images"),
+    ParamSpec("max_image_pixels", 16_777_216, "images with more pixels (width x height) are dropped with "
+              "a warning before decoding", min=1, max=2**31 - 1),
     # QoS and status
     ParamSpec("image_qos_reliability", "auto", "reliability of the image and camera_info "
               "subscriptions: auto (each takes what its publishers offer: reliable when all offer "
@@ -97,44 +117,42 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("image_transport", "raw", "image transport of the inputs (image_transport's name): raw "
               "(<image topic>, sensor_msgs/Image) or compressed (<image topic>/compressed, jpeg/png "
               "sensor_msgs/CompressedImage)", choices=("raw", "compressed")),
-    ParamSpec("status_period_s", 5.0, "seconds between status lines; 0 turns them off", min=0.0, max=3600.0),
+    ParamSpec("status_period_s", 5.0, "seconds between status lines; 0 turns them off", min=0.0, max=3600.0,
+              live=True),
     ParamSpec("warning_throttle_s", 5.0,
               "a repeated input warning is logged at most once per this many seconds",
-              min=0.0, max=3600.0),
+              min=0.0, max=3600.0, live=True),
     # sgbm (stereo_image_proc names)
     ParamSpec("min_disparity", int(_SGBM_DEFAULTS.min_disparity), "sgbm: smallest disparity searched, px",
-              min=-2048, max=2048),
+              min=-2048, max=2048, live=True),
     ParamSpec("disparity_range", int(_SGBM_DEFAULTS.disparity_range), "sgbm: number of disparities "
-              "searched, px (multiple of 16)", min=16, max=2048, multiple_of=16),
+              "searched, px (multiple of 16)", min=16, max=2048, multiple_of=16, live=True),
     ParamSpec("correlation_window_size", int(_SGBM_DEFAULTS.correlation_window_size),
-              "sgbm: matching block size, px (odd)", min=1, max=255),
+              "sgbm: matching block size, px (odd)", min=1, max=255, live=True),
     ParamSpec("uniqueness_ratio", float(_SGBM_DEFAULTS.uniqueness_ratio),
-              "sgbm: margin in % by which the best cost must beat the second best", min=0.0, max=100.0),
+              "sgbm: margin in % by which the best cost must beat the second best", min=0.0, max=100.0,
+              live=True),
     ParamSpec("speckle_size", int(_SGBM_DEFAULTS.speckle_size),
-              "sgbm: largest disparity blob treated as speckle and removed, px; 0 off", min=0, max=100000),
+              "sgbm: largest disparity blob treated as speckle and removed, px; 0 off", min=0, max=100000,
+              live=True),
     ParamSpec("speckle_range", int(_SGBM_DEFAULTS.speckle_range),
-              "sgbm: largest disparity variation within one connected blob, px", min=0, max=1000),
+              "sgbm: largest disparity variation within one connected blob, px", min=0, max=1000, live=True),
     ParamSpec("disp12_max_diff", int(_SGBM_DEFAULTS.disp12_max_diff),
               "sgbm: largest left-right check difference, px (OpenCV always checks; <= 1 means 1 px)",
-              min=0, max=1000),
+              min=0, max=1000, live=True),
     ParamSpec("P1", float(_SGBM_DEFAULTS.p1), "sgbm: penalty for a disparity change of 1 between neighbours",
-              min=0.0, max=1e8),
+              min=0.0, max=1e8, live=True),
     ParamSpec("P2", float(_SGBM_DEFAULTS.p2), "sgbm: penalty for larger disparity changes (>= P1)",
-              min=0.0, max=1e8),
-    ParamSpec("full_dp", bool(_SGBM_DEFAULTS.full_dp), "sgbm: full 8-direction dynamic programming (slower)"),
+              min=0.0, max=1e8, live=True),
+    ParamSpec("full_dp", bool(_SGBM_DEFAULTS.full_dp), "sgbm: full 8-direction dynamic programming (slower)",
+              live=True),
     ParamSpec("prefilter_cap", int(_SGBM_DEFAULTS.prefilter_cap), "sgbm: clip of the prefiltered image "
-              "derivatives", min=1, max=63),
+              "derivatives", min=1, max=63, live=True),
 )
 
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
-# Names the ROS tooling itself puts into params files; accepted and ignored.
+# Names the ROS tooling itself puts into params files; accepted and ignored (qos_overrides.* too).
 _ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
-_SGBM_FIELDS = {"min_disparity": "min_disparity", "disparity_range": "disparity_range",
-                "correlation_window_size": "correlation_window_size", "uniqueness_ratio": "uniqueness_ratio",
-                "speckle_size": "speckle_size", "speckle_range": "speckle_range",
-                "disp12_max_diff": "disp12_max_diff", "P1": "p1", "P2": "p2", "full_dp": "full_dp",
-                "prefilter_cap": "prefilter_cap"}
-
 
 @dataclass(frozen=True)
 class DepthNodeConfig:
@@ -156,6 +174,11 @@ class DepthNodeConfig:
     image_transport: str = "raw"
     status_period_s: float = 5.0
     warning_throttle_s: float = 5.0
+    rectify: bool = False
+    max_image_pixels: int = 16_777_216
+    confidence_method: str = "lr_check"
+    min_confidence: float = 0.0
+    post_process: bool = False
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
 
 
@@ -185,11 +208,26 @@ def _check_value(spec: ParamSpec, value: Any) -> Any:
     return value
 
 
+def is_ros_own(name: str) -> bool:
+    """Parameters rclpy / the ROS tooling define themselves (use_sim_time, qos_overrides.<topic>...)."""
+    return name in _ROS_OWN or name.startswith("qos_overrides.")
+
+
+def check_known(names: Iterable[str]) -> None:
+    """Raise ParameterError naming every unknown parameter with the closest valid name."""
+    unknown = sorted(name for name in set(names) if name not in SPECS and not is_ros_own(name))
+    if not unknown:
+        return
+    described = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, list(SPECS), n=1, cutoff=0.6)
+        described.append(f"'{name}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+    raise ParameterError(f"unknown parameter{'s' if len(unknown) > 1 else ''}: {', '.join(described)}")
+
+
 def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
     """Validate `values` (missing names take their defaults) -> DepthNodeConfig; raises ParameterError."""
-    unknown = sorted(set(values) - set(SPECS) - set(_ROS_OWN))
-    if unknown:
-        raise ParameterError(f"unknown parameter(s): {', '.join(unknown)}")
+    check_known(values)
     v = default_values()
     for name, value in values.items():
         if name in SPECS:
@@ -215,9 +253,14 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
             f"parameter 'correlation_window_size' must be odd, got {v['correlation_window_size']}")
     if v["P2"] < v["P1"]:
         raise ParameterError(f"sgbm needs P2 >= P1, got P1={v['P1']} P2={v['P2']}")
+    if v["min_confidence"] > 0 and v["confidence_method"] == "none":
+        raise ParameterError("min_confidence > 0 needs confidence_method lr_check")
+    if v["post_process"] and backend != "ccnext":
+        raise ParameterError("post_process needs the ccnext backend (it relies on the network's flip "
+                             "training; sgbm searches the wrong way on a mirrored pair)")
 
     try:
-        sgbm = SgbmConfig(**{field_name: v[param] for param, field_name in _SGBM_FIELDS.items()})
+        sgbm = SgbmConfig(**{field_name: v[param] for param, field_name in SGBM_PARAMETER_NAMES.items()})
     except (TypeError, ValueError) as err:
         raise ParameterError(f"sgbm parameters: {err}") from err
     backend_config = BackendConfig(
@@ -232,36 +275,9 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         point_stride=v["point_stride"], image_qos_reliability=v["image_qos_reliability"],
         image_qos_depth=v["image_qos_depth"], image_transport=v["image_transport"],
         status_period_s=v["status_period_s"],
-        warning_throttle_s=v["warning_throttle_s"], values=dict(v))
-
-
-def _node_sections(document: Mapping[str, Any], node_name: str) -> list[Mapping[str, Any]]:
-    """The ros__parameters blocks of a params file that apply to `node_name`, wildcards first."""
-    wildcard, specific = [], []
-    for key, section in document.items():
-        if not isinstance(section, Mapping) or "ros__parameters" not in section:
-            continue
-        name = str(key).strip("/")
-        block = section["ros__parameters"] or {}
-        if not isinstance(block, Mapping):
-            raise ParameterError(f"'{key}: ros__parameters' must be a mapping")
-        if name in ("**", "*"):
-            wildcard.append(block)
-        elif name == node_name or name.split("/")[-1] == node_name:
-            specific.append(block)
-    return wildcard + specific
-
-
-def _flatten(block: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    # Nested mappings are ROS's dotted names (`a: {b: 1}` is parameter a.b).
-    flat = {}
-    for key, value in block.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping) and name not in _ROS_OWN:
-            flat.update(_flatten(value, f"{name}."))
-        else:
-            flat[name] = value
-    return flat
+        warning_throttle_s=v["warning_throttle_s"], rectify=v["rectify"],
+        max_image_pixels=v["max_image_pixels"], confidence_method=v["confidence_method"],
+        min_confidence=v["min_confidence"], post_process=v["post_process"], values=dict(v))
 
 
 def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNodeConfig:
@@ -270,22 +286,10 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
     Later sections override earlier ones, node-specific ones override wildcards, as with
     `--ros-args --params-file`. Raises ParameterError (missing file, bad YAML, bad values).
     """
-    path = Path(path)
     try:
-        document = yaml.safe_load(path.read_text())
-    except OSError as err:
-        raise ParameterError(f"cannot read params file {path}: {err.strerror}") from err
-    except yaml.YAMLError as err:
-        raise ParameterError(f"params file {path} is not valid YAML: {err}".replace("\n", " ")) from err
-    if not isinstance(document, Mapping):
-        raise ParameterError(f"params file {path} must hold a mapping of node names")
-    sections = _node_sections(document, node_name)
-    if not sections:
-        raise ParameterError(
-            f"params file {path} has no '{node_name}:' or '/**:' section with ros__parameters")
-    values: dict[str, Any] = {}
-    for block in sections:
-        values.update(_flatten(block))
+        values = read_params_file(path, node_name)
+    except ParamsFileError as err:
+        raise ParameterError(str(err)) from err
     try:
         return build_config(values)
     except ParameterError as err:
@@ -295,14 +299,23 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
 def declare_parameters(node) -> DepthNodeConfig:
     """Declare every parameter on the rclpy `node` (descriptions, ranges) and build the config.
 
-    Raises ParameterError for any value rclpy or build_config rejects.
+    Parameters with `live` are declared writable (see `live_update`), the others read-only. A
+    parameter the node has already is read, not declared again (lifecycle: configure after cleanup).
+    Raises ParameterError for any value rclpy or build_config rejects, and for a parameter the
+    user set (params file, `-p`, parameter_overrides) that the node does not have.
     """
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
     from rclpy.exceptions import InvalidParameterTypeException, ParameterException
 
+    # rclpy keeps every override meant for this node (params file sections matching its name, -p)
+    # and silently ignores the undeclared ones; it has no public accessor for them.
+    check_known(getattr(node, "_parameter_overrides", {}))
     values = {}
     for spec in PARAMETERS:
-        descriptor = ParameterDescriptor(description=spec.description, read_only=True)
+        if node.has_parameter(spec.name):  # a lifecycle node configured again: declared already
+            values[spec.name] = node.get_parameter(spec.name).value
+            continue
+        descriptor = ParameterDescriptor(description=spec.description, read_only=not spec.live)
         if spec.choices:
             descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
         if spec.type is float and spec.min is not None:
@@ -321,6 +334,22 @@ def declare_parameters(node) -> DepthNodeConfig:
         except ParameterException as err:
             raise ParameterError(f"parameter '{spec.name}': {err}") from err
     return build_config(values)
+
+
+LIVE_PARAMETERS = tuple(spec.name for spec in PARAMETERS if spec.live)
+
+
+def live_update(config: DepthNodeConfig, changes: Mapping[str, Any]) -> DepthNodeConfig:
+    """The config with `changes` (name -> value) applied, validated as at start; raises ParameterError.
+
+    Only `live` parameters may change: the rest (backend, weights, device, sizes, QoS, ...) are read
+    at start only.
+    """
+    fixed = sorted(name for name in changes if name in SPECS and not SPECS[name].live)
+    if fixed:
+        raise ParameterError(f"parameter{'s' if len(fixed) > 1 else ''} {', '.join(fixed)} can only be set "
+                             "at start (read-only)")
+    return build_config({**config.values, **{k: v for k, v in changes.items() if k in SPECS}})
 
 
 _TYPE_NAMES = {bool: "bool", int: "int", float: "double", str: "string"}
