@@ -192,8 +192,14 @@ class DepthNode(Node):
         self._pub_diagnostics: Any = None
         self._parameters_callback: Any = None
         if self._starts_active:
-            self.configure_pipeline()
-            self.activate_pipeline()
+            try:
+                self.configure_pipeline()
+                self.activate_pipeline()
+            except BaseException:
+                # A half-built node (e.g. a bad qos_override on the last input) must not keep its
+                # subscriptions on the graph until the context ends.
+                self.destroy_node()
+                raise
 
     def configure_pipeline(self) -> None:
         """Parameters and backend (weights loaded), the processor and the counters; nothing opened.
@@ -242,11 +248,18 @@ class DepthNode(Node):
             self._parameters_callback = self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def activate_pipeline(self) -> None:
-        """Publishers, subscriptions, the worker, the status line and /diagnostics: the node works."""
-        self.open_outputs()
-        self.open_inputs()
-        self.start_worker()
-        self.start_status()
+        """Publishers, subscriptions, the worker, the status line and /diagnostics: the node works.
+
+        On failure whatever was opened is closed again before the error propagates.
+        """
+        try:
+            self.open_outputs()
+            self.open_inputs()
+            self.start_worker()
+            self.start_status()
+        except BaseException:
+            self.deactivate_pipeline()
+            raise
         self._log_start()
 
     def deactivate_pipeline(self) -> None:

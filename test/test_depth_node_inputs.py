@@ -1,11 +1,14 @@
 """depth_node inputs in-process: auto QoS, qos_overrides, remaps, compressed transport, stamp diagnosis."""
 
+import time
+
 import pytest
 
 pytest.importorskip("rclpy")
 
 import depth_node_scene as scene  # noqa: E402
 import test_depth_node as base  # noqa: E402
+from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage  # noqa: E402
@@ -83,6 +86,15 @@ def test_a_bad_qos_override_is_a_parameter_error(ros_context):
     with pytest.raises(ParameterError, match=message) as info:
         DepthNode(context=ros_context, parameter_overrides=bad)
     assert "\n" not in str(info.value)
+    # The half-built node is destroyed: its earlier subscriptions leave the graph.
+    probe = Node("qos_override_probe", context=ros_context)
+    try:
+        deadline = time.monotonic() + 5.0
+        while probe.count_subscribers("/left/image_rect") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert probe.count_subscribers("/left/image_rect") == 0
+    finally:
+        probe.destroy_node()
 
 
 @pytest.mark.timeout(30)
