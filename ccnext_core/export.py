@@ -1,6 +1,10 @@
 """ONNX export of a CCNeXt network, and the on-disk cache of exports keyed by the weights' content.
 
     ccnext-export onnx --weights W --size WxH -o model.onnx [--opset N]
+    ccnext-export onnx --weights W --size WxH --int8 --calibration BAG -o model-int8.onnx
+
+``--int8`` writes the int8 post-training quantization of the export instead (quantize.py), calibrated
+on ``--calibration-pairs`` stereo pairs of the bag.
 
 The exported graph is the single-decoder network in eval mode with the banded attention kernel (the
 band is fixed by the input size, so the graph has a fixed input size): inputs ``left``, ``right``
@@ -24,6 +28,7 @@ import json
 import os
 import sys
 import tempfile
+import types
 from pathlib import Path
 
 import torch
@@ -161,7 +166,13 @@ def main(argv: list[str] | None = None) -> int:
     onnx_cmd.add_argument("--size", default="640x192", help="network input WIDTHxHEIGHT (multiples of 32)")
     onnx_cmd.add_argument("-o", "--output", required=True, help="ONNX file to write")
     onnx_cmd.add_argument("--opset", type=int, default=DEFAULT_OPSET)
+    onnx_cmd.add_argument("--int8", action="store_true",
+                          help="write the int8 static quantization (onnxruntime QDQ) of the export")
+    onnx_cmd.add_argument("--calibration", default="", help="bag whose stereo pairs calibrate --int8")
+    onnx_cmd.add_argument("--calibration-pairs", type=int, default=None,
+                          help="pairs of the bag used for calibration (default 8, spread over the bag)")
     args = parser.parse_args(argv)
+    from . import quantize
     from .bench import parse_sizes
     from .checkpoint import load_model
 
@@ -170,14 +181,29 @@ def main(argv: list[str] | None = None) -> int:
         if len(sizes) != 1:
             raise ExportError(f"--size takes one WIDTHxHEIGHT, got {args.size!r}")
         ((width, height),) = sizes
+        if args.int8 != bool(args.calibration):
+            raise ExportError("--int8 and --calibration BAG go together")
         model = load_model(args.weights)
-        path = export_onnx(model, width, height, args.output, args.opset)
+        if args.int8:
+            path = _export_int8(model, width, height, args, quantize)
+        else:
+            path = export_onnx(model, width, height, args.output, args.opset)
     except (CCNeXtError, OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"wrote {path} ({width}x{height}, opset {args.opset}, weights sha256 "
+    kind = f"int8, calibrated on {args.calibration}" if args.int8 else "fp32"
+    print(f"wrote {path} ({width}x{height}, {kind}, opset {args.opset}, weights sha256 "
           f"{weights_digest(model)[:16]})")
     return 0
+
+
+def _export_int8(model: nn.Module, width: int, height: int, args: argparse.Namespace,
+                 quantize: types.ModuleType) -> Path:
+    count = args.calibration_pairs or quantize.DEFAULT_CALIBRATION_PAIRS
+    feeds = quantize.calibration_inputs(args.calibration, width, height, count)
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32 = export_onnx(model, width, height, Path(tmp) / "fp32.onnx", args.opset)
+        return quantize.quantize_onnx(fp32, args.output, feeds)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,11 @@ average, because on a shared machine the figures move with it.
     python scripts/bench_depth_node.py --backend ccnext --size 640x192        # random weights
     python scripts/bench_depth_node.py --backend ccnext --weights model.pt --size 1242x375
 
+With --backend ccnext the bare backend (the same configuration, `CCNeXtBackend.compute` on the same
+pair, in this process before the node starts) is timed first and printed beside the node's latency,
+so both figures come from one run. --py-spy FILE samples the node during the measured window
+(py-spy from PyPI, collapsed stacks per thread) to show where the node's time goes.
+
 With --backend ccnext and no --weights a randomly initialised, untrained network is saved to a
 temporary checkpoint: its depth is meaningless, its speed is that of any trained weights.
 DDS stays on this machine (the variables of scripts/ros_env.sh are set when missing).
@@ -63,6 +68,72 @@ def _random_checkpoint(directory: str) -> str:
     return path
 
 
+def _bare_backend(args: argparse.Namespace, weights: str, net_w: int, net_h: int) -> object:
+    """The node's ccnext backend built in this process (warmed up by _time_backend), or None."""
+    if args.backend != "ccnext" or args.model_runs <= 0:
+        return None
+    from ccnext_core.inference import BackendConfig, make_backend
+
+    config = BackendConfig(name="ccnext", weights=weights, device="cpu", precision=args.precision,
+                           input_width=net_w, input_height=net_h, num_threads=args.threads,
+                           runtime=args.runtime)
+    return make_backend(config)
+
+
+def _time_backend(backend: object, runs: int, left: np.ndarray, right: np.ndarray) -> list[float]:
+    """Seconds per backend.compute (after three warm-ups: oneDNN creates and packs its primitives
+    over the first calls), or [] without a backend."""
+    if backend is None:
+        return []
+    for _ in range(3):
+        backend.compute(left, right)
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        backend.compute(left, right)
+        times.append(time.perf_counter() - start)
+    return times
+
+
+# Where the node's threads spend their time, from py-spy's collapsed stacks: the first frame of
+# the worker below DepthNode._work that names a stage, or the executor's callbacks.
+_STAGES = (("backend compute", "CCNeXtBackend.compute"), ("sgbm compute", "SgbmMatcher.compute"),
+           ("depth from disparity", "disparity_to_depth"), ("points2 build", "depth_to_points"),
+           ("points2 message", "points_to_cloud"), ("depth message", "array_to_image"),
+           ("disparity message", "make_disparity_image"), ("publish", "DepthNode._publish"),
+           ("mailbox wait", "LatestMailbox.get"), ("image callback (decode, pairing)", "DepthNode._on_image"),
+           ("camera_info callback", "DepthNode._on_info"), ("executor wait", "_wait_for_ready_callbacks"))
+
+
+def _py_spy_breakdown(path: str, seconds: float, outputs: int) -> list[str]:
+    """Lines 'thread: stage share (ms per output)' from py-spy's raw output at --rate 50."""
+    totals: dict[tuple[str, str], int] = {}
+    for line in Path(path).read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        frames = stack.split(";")
+        thread = "worker" if "depth_node_worker" in frames[0] else "executor" if "MainThread" in frames[0] \
+            else "other"
+        stage = next((name for name, marker in _STAGES if any(marker in f for f in frames)), "other")
+        totals[thread, stage] = totals.get((thread, stage), 0) + int(count)
+    per_thread: dict[str, int] = {}
+    for (thread, _), count in totals.items():
+        per_thread[thread] = per_thread.get(thread, 0) + count
+    lines = []
+    for (thread, stage), count in sorted(totals.items(), key=lambda kv: (kv[0][0], -kv[1])):
+        share = count / per_thread[thread]
+        lines.append(f"{thread}: {stage} {100 * share:.1f} % ({1e3 * share * seconds / max(outputs, 1):.0f} "
+                     "ms per depth output)")
+    return lines
+
+
+def _start_py_spy(args: argparse.Namespace, pid: int) -> subprocess.Popen | None:
+    if not args.py_spy:
+        return None
+    return subprocess.Popen(["py-spy", "record", "--pid", str(pid), "--duration", str(int(args.seconds)),
+                             "--format", "raw", "--threads", "--idle", "--rate", "50", "--nonblocking",
+                             "-o", args.py_spy], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backend", choices=("sgbm", "ccnext"), default="sgbm")
@@ -77,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=float, default=4.0)
     parser.add_argument("--threads", type=int, default=0, help="node num_threads (0: library default)")
     parser.add_argument("--no-points", action="store_true", help="subscribe to depth only")
+    parser.add_argument("--model-runs", type=int, default=5, help="timed runs of the bare backend (0: skip)")
+    parser.add_argument("--py-spy", default="", help="write py-spy's collapsed stacks of the node here")
     args = parser.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
     net_w, net_h = (int(v) for v in args.input_size.lower().split("x"))
@@ -92,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory() as tmp:
         weights = args.weights or (_random_checkpoint(tmp) if args.backend == "ccnext" else "")
+        backend = _bare_backend(args, weights, net_w, net_h)
+        scene = _scene(width, height, min(24, width // 8))
+        model_s = _time_backend(backend, args.model_runs, *scene)
         node_args = ["-p", f"backend:={args.backend}", "-p", f"input_width:={net_w}",
                      "-p", f"input_height:={net_h}", "-p", f"precision:={args.precision}",
                      "-p", f"runtime:={args.runtime}",
@@ -105,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
                                    cwd=REPO)
         rclpy.init()
         node = Node("depth_node_bench_driver")
+        spy = None
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
@@ -142,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
                     return 1
                 executor.spin_once(timeout_sec=0.1)
             load_before = os.getloadavg()
+            spy = _start_py_spy(args, process.pid)
             period_ns = int(1e9 / args.rate)
             start = time.monotonic_ns()
             measure_from = start + int(args.warmup * 1e9)
@@ -168,6 +246,9 @@ def main(argv: list[str] | None = None) -> int:
             measured = [lat for received, lat in latencies if measure_from <= received < end]
             load_after = os.getloadavg()
         finally:
+            if spy is not None:
+                spy.wait(timeout=60)
+            model_after_s = _time_backend(backend, args.model_runs, *scene)
             executor.shutdown()
             node.destroy_node()
             rclpy.try_shutdown()
@@ -194,6 +275,16 @@ def main(argv: list[str] | None = None) -> int:
           f"max {1e3 * q[2]:.0f} ms (mean {1e3 * statistics.fmean(measured):.0f} ms)")
     print(f"  load average (1 min) before/after: {load_before[0]:.2f} / {load_after[0]:.2f} on "
           f"{os.cpu_count()} CPUs")
+    if model_s:
+        bare = statistics.median(model_s + model_after_s)
+        print(f"  bare backend in this process (compute() on the same pair), median of {len(model_s)} before "
+              f"the node / {len(model_after_s)} after: {1e3 * statistics.median(model_s):.0f} / "
+              f"{1e3 * statistics.median(model_after_s):.0f} ms; node median minus both's median: "
+              f"{1e3 * (q[0] - bare):+.0f} ms")
+    if args.py_spy and os.path.exists(args.py_spy):
+        print(f"  py-spy breakdown of the node over the measured window ({args.py_spy}):")
+        for line in _py_spy_breakdown(args.py_spy, args.seconds, len(measured)):
+            print(f"    {line}")
     if status:
         print(f"  node's last status line: {status[-1].split('status: ', 1)[-1]}")
     return 0
