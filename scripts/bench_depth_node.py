@@ -80,12 +80,13 @@ def _bare_backend(args: argparse.Namespace, weights: str, net_w: int, net_h: int
     return make_backend(config)
 
 
-def _time_backend(backend: object, runs: int, left: np.ndarray, right: np.ndarray) -> list[float]:
-    """Seconds per backend.compute (after three warm-ups: oneDNN creates and packs its primitives
-    over the first calls), or [] without a backend."""
+def _time_backend(backend: object, runs: int, left: np.ndarray, right: np.ndarray,
+                  warmups: int = 3) -> list[float]:
+    """Seconds per backend.compute after `warmups` untimed calls (oneDNN creates and packs its
+    primitives over the first calls), or [] without a backend."""
     if backend is None:
         return []
-    for _ in range(3):
+    for _ in range(warmups):
         backend.compute(left, right)
     times = []
     for _ in range(runs):
@@ -105,8 +106,11 @@ _STAGES = (("backend compute", "CCNeXtBackend.compute"), ("sgbm compute", "SgbmM
            ("camera_info callback", "DepthNode._on_info"), ("executor wait", "_wait_for_ready_callbacks"))
 
 
-def _py_spy_breakdown(path: str, seconds: float, outputs: int) -> list[str]:
-    """Lines 'thread: stage share (ms per output)' from py-spy's raw output at --rate 50."""
+_SPY_RATE = 50
+
+
+def _py_spy_breakdown(path: str, outputs: int) -> list[str]:
+    """Lines 'thread: stage share (ms per output)' from py-spy's raw output at _SPY_RATE samples/s."""
     totals: dict[tuple[str, str], int] = {}
     for line in Path(path).read_text().splitlines():
         stack, _, count = line.rpartition(" ")
@@ -121,17 +125,19 @@ def _py_spy_breakdown(path: str, seconds: float, outputs: int) -> list[str]:
     lines = []
     for (thread, stage), count in sorted(totals.items(), key=lambda kv: (kv[0][0], -kv[1])):
         share = count / per_thread[thread]
-        lines.append(f"{thread}: {stage} {100 * share:.1f} % ({1e3 * share * seconds / max(outputs, 1):.0f} "
-                     "ms per depth output)")
+        per_output_ms = 1e3 * count / _SPY_RATE / max(outputs, 1)
+        lines.append(f"{thread}: {stage} {100 * share:.1f} % ({per_output_ms:.0f} ms per depth output)")
     return lines
 
 
 def _start_py_spy(args: argparse.Namespace, pid: int) -> subprocess.Popen | None:
     if not args.py_spy:
         return None
-    return subprocess.Popen(["py-spy", "record", "--pid", str(pid), "--duration", str(int(args.seconds)),
-                             "--format", "raw", "--threads", "--idle", "--rate", "50", "--nonblocking",
-                             "-o", args.py_spy], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    duration = args.seconds + (args.rounds * args.model_runs * 2 if args.backend == "ccnext" else 0)
+    return subprocess.Popen(["py-spy", "record", "--pid", str(pid), "--duration", str(int(duration)),
+                             "--format", "raw", "--threads", "--idle", "--rate", str(_SPY_RATE),
+                             "--nonblocking", "-o", args.py_spy],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,7 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=float, default=4.0)
     parser.add_argument("--threads", type=int, default=0, help="node num_threads (0: library default)")
     parser.add_argument("--no-points", action="store_true", help="subscribe to depth only")
-    parser.add_argument("--model-runs", type=int, default=5, help="timed runs of the bare backend (0: skip)")
+    parser.add_argument("--model-runs", type=int, default=3,
+                        help="timed runs of the bare backend after each node window (0: skip)")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="node windows (--seconds split among them), each followed by bare-backend runs")
     parser.add_argument("--py-spy", default="", help="write py-spy's collapsed stacks of the node here")
     args = parser.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -167,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
         weights = args.weights or (_random_checkpoint(tmp) if args.backend == "ccnext" else "")
         backend = _bare_backend(args, weights, net_w, net_h)
         scene = _scene(width, height, min(24, width // 8))
-        model_s = _time_backend(backend, args.model_runs, *scene)
+        model_s: list[float] = []
+        _time_backend(backend, 0, *scene)  # warm-up before the node takes the cores
         node_args = ["-p", f"backend:={args.backend}", "-p", f"input_width:={net_w}",
                      "-p", f"input_height:={net_h}", "-p", f"precision:={args.precision}",
                      "-p", f"runtime:={args.runtime}",
@@ -191,12 +201,14 @@ def main(argv: list[str] | None = None) -> int:
                 ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
             published: dict[int, int] = {}
             latencies: list[tuple[int, float]] = []   # (receive ns, latency s)
+            answered: set[int] = set()                 # send times whose depth arrived
 
             def on_depth(msg: Image) -> None:
                 now = time.monotonic_ns()
                 sent = published.get(stamp_to_ns(msg.header.stamp))
                 if sent is not None:
                     latencies.append((now, (now - sent) / 1e9))
+                    answered.add(sent)
 
             node.create_subscription(Image, "depth", on_depth, 5)
             if not args.no_points:
@@ -219,36 +231,53 @@ def main(argv: list[str] | None = None) -> int:
                     return 1
                 executor.spin_once(timeout_sec=0.1)
             load_before = os.getloadavg()
-            spy = _start_py_spy(args, process.pid)
             period_ns = int(1e9 / args.rate)
-            start = time.monotonic_ns()
-            measure_from = start + int(args.warmup * 1e9)
-            end = measure_from + int(args.seconds * 1e9)
-            next_send, count = start, 0
-            while time.monotonic_ns() < end:
-                now = time.monotonic_ns()
-                if now >= next_send:
-                    stamp = 1_000_000_000 + count * period_ns
-                    for msg in (*infos, *images):
-                        msg.header.stamp = ns_to_stamp(stamp)
-                        msg.header.frame_id = "bench_left"
-                    published[stamp] = time.monotonic_ns()
-                    for name, msg in zip(("left/camera_info", "right/camera_info", "left/image_rect",
-                                          "right/image_rect"), (*infos, *images), strict=True):
-                        pubs[name].publish(msg)
-                    count += 1
-                    next_send += period_ns
-                executor.spin_once(timeout_sec=max(0.0, min(0.005, (next_send - now) / 1e9)))
-            drain = time.monotonic() + 3.0
-            while time.monotonic() < drain:
-                executor.spin_once(timeout_sec=0.05)
-            sent_measured = sum(1 for s, t in published.items() if measure_from <= t < end)
-            measured = [lat for received, lat in latencies if measure_from <= received < end]
+            sent_at: list[int] = []
+
+            def send_for(seconds: float) -> None:
+                """Publish a pair every period for `seconds`, then wait for the last depth (<= 3 s)."""
+                end = time.monotonic_ns() + int(seconds * 1e9)
+                next_send = time.monotonic_ns()
+                while time.monotonic_ns() < end:
+                    if time.monotonic_ns() >= next_send:
+                        stamp = 1_000_000_000 + len(sent_at) * period_ns
+                        for msg in (*infos, *images):
+                            msg.header.stamp = ns_to_stamp(stamp)
+                            msg.header.frame_id = "bench_left"
+                        published[stamp] = time.monotonic_ns()
+                        sent_at.append(published[stamp])
+                        for name, msg in zip(("left/camera_info", "right/camera_info", "left/image_rect",
+                                              "right/image_rect"), (*infos, *images), strict=True):
+                            pubs[name].publish(msg)
+                        next_send += period_ns
+                    # Sleep until the next pair is due: spin_once returns early for a depth message,
+                    # and a short poll here would wake this process hundreds of times a second,
+                    # taking CPU from the node's two oneDNN threads on a 2-core machine.
+                    wait_ns = min(next_send, end) - time.monotonic_ns()
+                    executor.spin_once(timeout_sec=max(0.0, wait_ns / 1e9))
+                drain = time.monotonic() + 3.0
+                while time.monotonic() < drain and sent_at[-1] not in answered:
+                    executor.spin_once(timeout_sec=0.05)
+
+            send_for(args.warmup)
+            spy = _start_py_spy(args, process.pid)
+            # Node windows alternate with bare-backend runs (the node idle meanwhile), so both see the
+            # same load from elsewhere on a shared machine.
+            rounds = max(1, args.rounds) if backend is not None else 1
+            windows = []
+            for _ in range(rounds):
+                window_start = time.monotonic_ns()
+                send_for(args.seconds / rounds)
+                windows.append((window_start, time.monotonic_ns()))
+                model_s += _time_backend(backend, args.model_runs, *scene, warmups=0)
+            window_sent = [t for t in sent_at if any(a <= t < b for a, b in windows)]
+            sent_measured = len(window_sent)
+            measured = [lat for received, lat in latencies
+                        if any(a <= received - lat * 1e9 < b for a, b in windows)]
             load_after = os.getloadavg()
         finally:
             if spy is not None:
                 spy.wait(timeout=60)
-            model_after_s = _time_backend(backend, args.model_runs, *scene)
             executor.shutdown()
             node.destroy_node()
             rclpy.try_shutdown()
@@ -276,14 +305,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  load average (1 min) before/after: {load_before[0]:.2f} / {load_after[0]:.2f} on "
           f"{os.cpu_count()} CPUs")
     if model_s:
-        bare = statistics.median(model_s + model_after_s)
-        print(f"  bare backend in this process (compute() on the same pair), median of {len(model_s)} before "
-              f"the node / {len(model_after_s)} after: {1e3 * statistics.median(model_s):.0f} / "
-              f"{1e3 * statistics.median(model_after_s):.0f} ms; node median minus both's median: "
-              f"{1e3 * (q[0] - bare):+.0f} ms")
+        bare = np.percentile(model_s, [50, 90, 100])
+        print(f"  bare backend in this process (compute() on the same pair, {len(model_s)} runs between the "
+              f"node's windows): median {1e3 * bare[0]:.0f} ms, p90 {1e3 * bare[1]:.0f} ms, max "
+              f"{1e3 * bare[2]:.0f} ms; node median minus bare median: {1e3 * (q[0] - bare[0]):+.0f} ms")
     if args.py_spy and os.path.exists(args.py_spy):
-        print(f"  py-spy breakdown of the node over the measured window ({args.py_spy}):")
-        for line in _py_spy_breakdown(args.py_spy, args.seconds, len(measured)):
+        print(f"  py-spy breakdown of the node over the measured windows and the bare runs between them "
+              f"({args.py_spy}; the node idles in 'mailbox wait' during the bare runs):")
+        for line in _py_spy_breakdown(args.py_spy, len(measured)):
             print(f"    {line}")
     if status:
         print(f"  node's last status line: {status[-1].split('status: ', 1)[-1]}")
