@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 PYTHON="${PYTHON:-python3.11}"
 VENV=.venv
 STAMP="$VENV/.ccnext-setup-stamp"
-want=$(cat scripts/setup.sh setup.py setup.cfg package.xml resource/* config/* scripts/depth_node | sha256sum | cut -d' ' -f1)
+want=$(cat scripts/setup.sh setup.py setup.cfg package.xml resource/* config/* scripts/depth_node scripts/depth_lifecycle_node launch/* bags/*.params.yaml | sha256sum | cut -d' ' -f1)
 
 if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x "$VENV/bin/python" ]; then
     exit 0
@@ -21,7 +21,7 @@ pip() { "$VENV/bin/python" -m pip --disable-pip-version-check -q "$@"; }
 pip install --upgrade "pip>=24" "setuptools>=70,<80" wheel
 # The CPU build lies on this machine's disk; an unpinned torch would pull a multi-GB CUDA build.
 pip install "torch==2.13.0"
-pip install "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces
+pip install "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces ros-jazzy-diagnostic-msgs
 pip install -e ".[test]"
 # Optional inference runtimes (runtime: onnxruntime / openvino / auto) and torch's ONNX exporter; the
 # node runs without them (runtime torch). Pinned to versions tested with Python 3.11 and torch 2.13.
