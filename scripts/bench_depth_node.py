@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -160,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="node windows (--seconds split among them), each followed by bare-backend runs")
     parser.add_argument("--py-spy", default="", help="write py-spy's collapsed stacks of the node here")
     args = parser.parse_args(argv)
+    if args.py_spy and shutil.which("py-spy") is None:
+        print("error: --py-spy needs py-spy on PATH (pip install py-spy)", file=sys.stderr)
+        return 2
     width, height = (int(v) for v in args.size.lower().split("x"))
     net_w, net_h = (int(v) for v in args.input_size.lower().split("x"))
 
