@@ -27,6 +27,7 @@ from .errors import CCNeXtError
 
 QUANTIZED_OPS = ("Conv", "MatMul")
 DEFAULT_CALIBRATION_PAIRS = 8
+FALLBACK_SLOP_S = 0.02   # per-camera stamps (KITTI raw): nearest partner within this, as the node's sync_slop
 QUANTIZATION_NOTE = ("int8 QDQ (onnxruntime static, per-channel int8 weights with reduce_range, uint8 "
                      "activations, min/max calibration); ops: " + ", ".join(QUANTIZED_OPS))
 
@@ -47,8 +48,10 @@ def calibration_inputs(bag: str | os.PathLike, width: int, height: int,
                        count: int = DEFAULT_CALIBRATION_PAIRS) -> list[dict[str, np.ndarray]]:
     """Up to ``count`` stereo pairs of ``bag`` spread over its length, as {"left", "right"} arrays.
 
-    The pairs are the bag's detected rig (bagio.iter_stereo_frames); when the bag holds more than
-    ``count`` pairs every k-th is taken so the calibration sees the whole recording.
+    The pairs are the bag's detected rig (bagio.iter_stereo_frames), paired by equal stamps, or by
+    the nearest stamp within FALLBACK_SLOP_S when no stamps are equal (cameras stamped one by one);
+    when the bag holds more than ``count`` pairs every k-th is taken so the calibration sees the
+    whole recording.
     Raises QuantizationError when the bag has no stereo pair.
     """
     from .bagio import iter_stereo_frames
@@ -58,6 +61,9 @@ def calibration_inputs(bag: str | os.PathLike, width: int, height: int,
         raise QuantizationError(f"calibration pairs must be positive, got {count}")
     try:
         frames = [(f.left, f.right) for f in iter_stereo_frames(bag)]
+        if not frames:
+            frames = [(f.left, f.right) for f in iter_stereo_frames(bag, approximate=True,
+                                                                   slop_s=FALLBACK_SLOP_S)]
     except (BagError, OSError) as err:
         raise QuantizationError(f"calibration bag {bag}: {err}") from err
     if not frames:

@@ -11,7 +11,8 @@ from ccnext_core import export, quantize
 from ccnext_core.bench import randomise_parameters
 from ccnext_core.network import CCNeXt
 
-BAG = Path(__file__).resolve().parents[1] / "bags" / "synthetic_stereo"
+BAGS = Path(__file__).resolve().parents[1] / "bags"
+BAG = BAGS / "synthetic_stereo"
 W, H = 128, 64
 
 
@@ -31,6 +32,12 @@ def test_calibration_pairs_are_spread_over_the_bag():
         assert set(feed) == {"left", "right"} and feed["left"].shape == (1, 3, H, W)
     assert not np.array_equal(feeds[0]["left"], feeds[-1]["left"])  # first and last pairs differ
     assert len(quantize.calibration_inputs(BAG, W, H, count=10_000)) < 10_000  # all there are
+
+
+def test_calibration_pairs_per_camera_stamps_by_nearest_stamp():
+    # the KITTI-layout sample stamps each camera on its own: no equal stamps, pairs within 20 ms
+    feeds = quantize.calibration_inputs(BAGS / "synthetic_kitti_bare.mcap", W, H, count=4)
+    assert len(feeds) == 4 and feeds[0]["right"].shape == (1, 3, H, W)
 
 
 def test_calibration_errors_are_clear(tmp_path):
