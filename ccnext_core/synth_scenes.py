@@ -27,7 +27,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -180,7 +180,8 @@ def build_atlas(config: SynthConfig, seed: int, textures: TextureSource | None =
 class _Primitive:
     """kind 0 plane (background, unbounded), 1 quad, 2 ellipse, 3 sphere, 4 box. ``centre`` (3,) m;
     ``axes`` (3,3) orthonormal columns (planes: e1, e2, normal); ``size`` (3,) half extents / radius;
-    texture id, texels per metre, texture offset (2,) texels."""
+    texture id, texels per metre, texture offset (2,) texels. ``corners``: the corners (x, y, z) m of
+    a quad's or box's bounding rectangle or box, as floats (derived, for the screen bounds)."""
 
     kind: int
     centre: np.ndarray
@@ -189,6 +190,16 @@ class _Primitive:
     texture: int
     density: float
     offset: np.ndarray
+    corners: tuple[tuple[float, float, float], ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        corners = ()
+        if self.kind in (1, 2, 4):
+            depths = (-1, 1) if self.kind == 4 else (0,)
+            signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in depths], np.float64)
+            points = self.centre.astype(np.float64) + (signs * self.size) @ self.axes.astype(np.float64).T
+            corners = tuple(tuple(float(c) for c in point) for point in points)
+        object.__setattr__(self, "corners", corners)
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:
@@ -261,16 +272,25 @@ def _rotation_about_x(angle: float) -> np.ndarray:
 
 def _bounds(p: _Primitive, camera_x: float, fx: float, cx: float, cy: float, w: int, h: int
             ) -> tuple[slice, slice] | None:
-    """Pixel rows/columns that can see ``p`` (projection of its bounding box), None when none."""
-    rho = float(np.linalg.norm(p.size)) if p.kind != 3 else float(p.size[0])
-    x, y, z = p.centre[0] - camera_x, p.centre[1], p.centre[2]
-    near, far = z - rho, z + rho
-    if near <= 1e-3:
+    """Pixel rows/columns that can see ``p``, None when none: the bounds of its silhouette (sphere:
+    the tangent planes through the camera; quads, ellipses, boxes: the projected corners of the
+    shape or of its bounding rectangle), with a hundredth of a pixel to spare for rounding."""
+    x_c, y_c, z = float(p.centre[0]) - camera_x, float(p.centre[1]), float(p.centre[2])
+    rho = math.hypot(*(float(v) for v in p.size)) if p.kind != 3 else float(p.size[0])
+    if z - rho <= 1e-3:            # the bounding sphere must lie in front of the camera
         return None
-    us = [cx + fx * a / b for a in (x - rho, x + rho) for b in (near, far)]
-    vs = [cy + fx * a / b for a in (y - rho, y + rho) for b in (near, far)]
-    u0, u1 = max(int(math.floor(min(us))), 0), min(int(math.ceil(max(us))) + 1, w)
-    v0, v1 = max(int(math.floor(min(vs))), 0), min(int(math.ceil(max(vs))) + 1, h)
+    if p.kind == 3:
+        # Planes x = k z through the camera touch the sphere where (x_c - k z_c)^2 = r^2 (1 + k^2).
+        squared = rho * rho
+        (x_low, x_high), (y_low, y_high) = (
+            ((a * z - rho * math.sqrt(a * a + z * z - squared)) / (z * z - squared),
+             (a * z + rho * math.sqrt(a * a + z * z - squared)) / (z * z - squared)) for a in (x_c, y_c))
+    else:
+        xs = [(x - camera_x) / depth for x, _, depth in p.corners]
+        ys = [y / depth for _, y, depth in p.corners]
+        x_low, x_high, y_low, y_high = min(xs), max(xs), min(ys), max(ys)
+    u0, u1 = max(math.floor(cx + fx * x_low - 0.01), 0), min(math.ceil(cx + fx * x_high + 0.01) + 1, w)
+    v0, v1 = max(math.floor(cy + fx * y_low - 0.01), 0), min(math.ceil(cy + fx * y_high + 0.01) + 1, h)
     if u0 >= u1 or v0 >= v1:
         return None
     return slice(v0, v1), slice(u0, u1)
@@ -278,15 +298,16 @@ def _bounds(p: _Primitive, camera_x: float, fx: float, cx: float, cy: float, w: 
 
 def _ray_origin(p: _Primitive, ox: float) -> np.ndarray:
     """The camera centre (ox, 0, 0) relative to ``p`` (planes: the camera centre itself)."""
-    camera = np.array([ox, 0.0, 0.0], np.float32)
-    return camera if p.kind == 0 else camera - p.centre
+    if p.kind == 0:
+        return np.array([ox, 0.0, 0.0], np.float32)
+    return np.array([ox - p.centre[0], -p.centre[1], -p.centre[2]], np.float32)
 
 
 def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
     """Depth z m (= ray parameter, the rays are (xn, yn, 1)) where the rays from (ox, 0, 0) hit ``p``,
     inf where they miss; xn, yn broadcast together."""
     o = _ray_origin(p, ox)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):    # misses give inf / nan, masked below
         if p.kind == 0:                                  # the plane n . X = 1, n stored as centre
             n = p.centre
             return (1 - n[0] * ox) / (n[0] * xn + n[1] * yn + n[2])
@@ -320,86 +341,124 @@ def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarr
 
 
 def _surface(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray, t: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | float]:
     """Texture coordinates s, r (m along the surface) and Lambertian shade of ``p`` at the hit points
-    ``(ox, 0, 0) + t * (xn, yn, 1)`` (arrays that broadcast together)."""
+    ``(ox, 0, 0) + t * (xn, yn, 1)`` (arrays that broadcast together); flat shapes' shade is one
+    float."""
     o = _ray_origin(p, ox)
     hx, hy, hz = o[0] + t * xn, o[1] + t * yn, o[2] + t       # hit point relative to p
     if p.kind == 0:
         n = p.centre / np.linalg.norm(p.centre)
-        return hx, hy, np.full(t.shape, 0.55 + 0.45 * abs(float(n @ _LIGHT)), np.float32)
+        return hx, hy, 0.55 + 0.45 * abs(float(n @ _LIGHT))
     if p.kind in (1, 2):
         e1, e2, n = p.axes[:, 0], p.axes[:, 1], p.axes[:, 2]
         s = e1[0] * hx + e1[1] * hy + e1[2] * hz
         r = e2[0] * hx + e2[1] * hy + e2[2] * hz
-        return s, r, np.full(t.shape, 0.55 + 0.45 * abs(float(n @ _LIGHT)), np.float32)
+        return s, r, 0.55 + 0.45 * abs(float(n @ _LIGHT))
     if p.kind == 3:
         radius = float(p.size[0])
         nx, ny, nz = hx / radius, hy / radius, hz / radius
         shade = 0.55 + 0.45 * np.abs(nx * _LIGHT[0] + ny * _LIGHT[1] + nz * _LIGHT[2]).astype(np.float32)
         lx, ly, lz = (p.axes[0, i] * nx + p.axes[1, i] * ny + p.axes[2, i] * nz for i in range(3))
         return np.arctan2(lx, lz) * radius, np.arcsin(np.clip(ly, -1, 1)) * radius, shade
-    local = np.stack([p.axes[0, k] * hx + p.axes[1, k] * hy + p.axes[2, k] * hz for k in range(3)])
-    axis = np.argmax(np.abs(local) / p.size[:, None], axis=0)            # the face that was hit
-    s = np.choose(axis, (local[1], local[0], local[0]))
-    r = np.choose(axis, (local[2], local[2], local[1]))
-    facing = np.array([0.55 + 0.45 * abs(float(p.axes[:, k] @ _LIGHT)) for k in range(3)], np.float32)
-    return s, r, facing[axis]
+    local = [p.axes[0, k] * hx + p.axes[1, k] * hy + p.axes[2, k] * hz for k in range(3)]
+    reach = [np.abs(local[k]) * np.float32(1 / p.size[k]) for k in range(3)]
+    on_x = (reach[0] >= reach[1]) & (reach[0] >= reach[2])       # the face that was hit: x, y or z
+    on_y = ~on_x & (reach[1] >= reach[2])
+    on_xy = on_x | on_y
+    facing = [np.float32(0.55 + 0.45 * abs(float(p.axes[:, k] @ _LIGHT))) for k in range(3)]
+    shade = np.where(on_x, facing[0], np.where(on_y, facing[1], facing[2]))
+    return np.where(on_x, local[1], local[0]), np.where(on_xy, local[2], local[1]), shade
+
+
+def _texels(p: _Primitive, s: np.ndarray, r: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Atlas coordinates (px) of the surface coordinates s, r (m) of object ``p`` (inside its tile)."""
+    tile_x, tile_y = tile_origin(p.texture, size)
+    density = np.float32(p.density)
+    return (s * density + np.float32(p.offset[0] + tile_x), r * density + np.float32(p.offset[1] + tile_y))
+
+
+def background_homography(p: _Primitive, camera_x: float, fx: float, cx: float, cy: float) -> np.ndarray:
+    """(3,3) float64 map from pixel (x, y, 1) to the background plane's texel coordinates (u, v, 1)
+    (homogeneous, before tiling), for the camera at (camera_x, 0, 0): exact, because a ray's hit point on
+    a plane is a projective function of the pixel. The hit point is (ox + t xn, t yn, t) with
+    t = (1 - n_x ox) / (n . (xn, yn, 1)), and u = density s + offset_u, v = density r + offset_v."""
+    n = p.centre.astype(np.float64)
+    k = 1 - n[0] * camera_x
+    density = float(p.density)
+    offset_u, offset_v = (float(o) for o in p.offset)
+    texels = np.stack([density * (camera_x * n + k * np.array([1.0, 0, 0])) + offset_u * n,
+                       density * k * np.array([0, 1.0, 0]) + offset_v * n,
+                       n])
+    to_ray = np.array([[1 / fx, 0, -cx / fx], [0, 1 / fx, -cy / fx], [0, 0, 1]])
+    return texels @ to_ray
+
+
+def _background_image(p: _Primitive, atlas: np.ndarray, size: int, camera_x: float, fx: float, cx: float,
+                      cy: float, w: int, h: int) -> np.ndarray:
+    """(H,W,3) uint8: the background plane alone, one perspective warp of its texture repeated over
+    the texel range the image sees (the same as wrapping each texel coordinate into the tile)."""
+    texels = background_homography(p, camera_x, fx, cx, cy)
+    # A plane seen from in front maps the image to a convex quadrilateral: its corners bound the range.
+    corners = texels @ np.array([[0, w - 1, 0, w - 1], [0, 0, h - 1, h - 1], [1, 1, 1, 1]], np.float64)
+    u, v = corners[:2] / corners[2]
+    first = np.floor(np.array([u.min(), v.min()]) / size)
+    count = (np.floor(np.array([u.max(), v.max()]) / size) - first + 2).astype(int)
+    shift = np.array([[1, 0, -first[0] * size], [0, 1, -first[1] * size], [0, 0, 1]])
+    tile_x, tile_y = tile_origin(p.texture, size)
+    # The background's shade is constant: shading the tile once equals shading every pixel.
+    shade = 0.55 + 0.45 * abs(float(p.centre @ _LIGHT) / float(np.linalg.norm(p.centre)))
+    tile = cv2.convertScaleAbs(atlas[tile_y:tile_y + size, tile_x:tile_x + size], alpha=shade)
+    return cv2.warpPerspective(np.tile(tile, (count[1], count[0], 1)), shift @ texels, (w, h),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _render_view(primitives: list[_Primitive], atlas: np.ndarray, size: int, camera_x: float, fx: float,
                  cx: float, cy: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     """(H,W,3) uint8 image and (H,W) float32 depth m of the camera at (camera_x, 0, 0).
 
-    Pass 1 z-buffers every primitive's depth over its screen bounds; pass 2 computes texture
-    coordinates and shading once per pixel, for the primitive that owns it.
+    Pass 1 z-buffers every primitive's depth over its screen bounds. The background plane's colour is
+    one perspective warp of its (pre-shaded) texture tile, wrapping at the tile border; then each
+    object's texture coordinates and shading are computed only for the pixels it owns, sampled from
+    the atlas and written over the background.
     """
     xn = ((np.arange(w, dtype=np.float32) - np.float32(cx)) / np.float32(fx))[None, :]
     yn = ((np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fx))[:, None]
-    depth = _depth(primitives[0], camera_x, xn, yn).astype(np.float32)
+    background = primitives[0]
+    depth = _depth(background, camera_x, xn, yn).astype(np.float32)
     owner = np.zeros((h, w), np.int16)
     regions = {}
     for number, p in enumerate(primitives[1:], 1):
         region = _bounds(p, camera_x, fx, cx, cy, w, h)
         if region is None:
             continue
-        regions[number] = region
         z = _depth(p, camera_x, xn[:, region[1]], yn[region[0]])
-        region_depth, region_owner = depth[region], owner[region]
-        region_owner[z < region_depth] = number
-        np.minimum(region_depth, z, out=region_depth)
-    texture_size = np.float32(size)
-
-    def texel_maps(p: _Primitive, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u, v = s * np.float32(p.density) + p.offset[0], r * np.float32(p.density) + p.offset[1]
-        if p.kind == 0:            # the unbounded background tiles its texture; objects fit theirs
-            u = u - np.floor(u / texture_size) * texture_size
-            v = v - np.floor(v / texture_size) * texture_size
-        tile_x, tile_y = tile_origin(p.texture, size)
-        return u + np.float32(tile_x), v + np.float32(tile_y)
-
-    # The background usually owns most pixels: evaluate it over the whole grid (no gathers), then
-    # overwrite the pixels objects own.
-    background = primitives[0]
-    s, r, shade = _surface(background, camera_x, xn, yn, depth)
-    map_x, map_y = (m.astype(np.float32).ravel() for m in texel_maps(background, s, r))
-    shade_map = np.broadcast_to(shade, (h, w)).astype(np.float32).ravel()
-    for number, (row_slice, column_slice) in regions.items():
-        # The pixels an object owns lie inside the bounds it was z-buffered over.
-        rows, columns = np.nonzero(owner[row_slice, column_slice] == number)
-        if not rows.size:
+        region_depth = depth[region]
+        nearer = z < region_depth
+        if not nearer.any():
             continue
-        rows += row_slice.start
-        columns += column_slice.start
-        pixels = rows * w + columns
+        regions[number] = region
+        owner[region][nearer] = number
+        np.minimum(region_depth, z, out=region_depth)
+
+    image = _background_image(background, atlas, size, camera_x, fx, cx, cy, w, h)
+    for number, region in regions.items():
+        # The pixels an object owns lie inside the bounds it was z-buffered over.
+        owned = owner[region] == number
+        if not owned.any():
+            continue
         p = primitives[number]
-        s, r, shade = _surface(p, camera_x, xn[0, columns], yn[rows, 0], depth[rows, columns])
-        map_x[pixels], map_y[pixels] = texel_maps(p, s, r)
-        shade_map[pixels] = shade
-    colour = cv2.remap(atlas, map_x.reshape(h, w), map_y.reshape(h, w), cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE)
-    shading = cv2.cvtColor(shade_map.reshape(h, w), cv2.COLOR_GRAY2RGB)
-    return cv2.multiply(colour, shading, dtype=cv2.CV_8U), depth
+        shape = owned.shape
+        s, r, shade = _surface(p, camera_x, np.broadcast_to(xn[:, region[1]], shape)[owned],
+                               np.broadcast_to(yn[region[0]], shape)[owned], depth[region][owned])
+        map_x, map_y = _texels(p, s, r, size)
+        colour = cv2.remap(atlas, map_x[None], map_y[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if isinstance(shade, float):
+            image[region][owned] = cv2.convertScaleAbs(colour[0], alpha=shade)
+        else:
+            image[region][owned] = cv2.multiply(colour[0], cv2.cvtColor(shade[None], cv2.COLOR_GRAY2RGB)[0],
+                                                dtype=cv2.CV_8U)
+    return image, depth
 
 
 ATLAS_COLUMNS = 16
