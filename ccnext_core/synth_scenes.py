@@ -296,27 +296,32 @@ def _bounds(p: _Primitive, camera_x: float, fx: float, cx: float, cy: float, w: 
     return slice(v0, v1), slice(u0, u1)
 
 
-def _ray_origin(p: _Primitive, ox: float) -> np.ndarray:
-    """The camera centre (ox, 0, 0) relative to ``p`` (planes: the camera centre itself)."""
+def _ray_origin(p: _Primitive, ox: float | np.ndarray) -> tuple:
+    """The camera centre (ox, 0, 0) relative to ``p`` as (x, y, z) (planes: the camera centre itself);
+    ``ox`` may be an array of camera positions (one per view), broadcasting against the pixels."""
     if p.kind == 0:
-        return np.array([ox, 0.0, 0.0], np.float32)
-    return np.array([ox - p.centre[0], -p.centre[1], -p.centre[2]], np.float32)
+        return ox, np.float32(0), np.float32(0)
+    return ox - p.centre[0], -p.centre[1], -p.centre[2]
 
 
-def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
+def _dot(o: tuple, v: np.ndarray) -> np.ndarray | float:
+    return o[0] * v[0] + o[1] * v[1] + o[2] * v[2]
+
+
+def _depth(p: _Primitive, ox: float | np.ndarray, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
     """Depth z m (= ray parameter, the rays are (xn, yn, 1)) where the rays from (ox, 0, 0) hit ``p``,
-    inf where they miss; xn, yn broadcast together."""
+    inf where they miss; ox (camera positions), xn, yn broadcast together."""
     o = _ray_origin(p, ox)
-    with np.errstate(divide="ignore", invalid="ignore"):    # misses give inf / nan, masked below
+    with np.errstate(divide="ignore", invalid="ignore"):
         if p.kind == 0:                                  # the plane n . X = 1, n stored as centre
             n = p.centre
             return (1 - n[0] * ox) / (n[0] * xn + n[1] * yn + n[2])
         if p.kind in (1, 2):
             n = p.axes[:, 2]
-            t = -(o @ n) / (n[0] * xn + n[1] * yn + n[2])
+            t = -_dot(o, n) / (n[0] * xn + n[1] * yn + n[2])
             e1, e2 = p.axes[:, 0], p.axes[:, 1]
-            local_s = e1 @ o + t * (e1[0] * xn + e1[1] * yn + e1[2])
-            local_r = e2 @ o + t * (e2[0] * xn + e2[1] * yn + e2[2])
+            local_s = _dot(o, e1) + t * (e1[0] * xn + e1[1] * yn + e1[2])
+            local_r = _dot(o, e2) + t * (e2[0] * xn + e2[1] * yn + e2[2])
             if p.kind == 1:
                 inside = (np.abs(local_s) < p.size[0]) & (np.abs(local_r) < p.size[1])
             else:
@@ -326,10 +331,10 @@ def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarr
             radius = p.size[0]
             b = xn * o[0] + yn * o[1] + o[2]
             a = xn * xn + yn * yn + 1
-            disc = b * b - a * (o @ o - radius * radius)
+            disc = b * b - a * (_dot(o, o) - radius * radius)
             t = (-b - np.sqrt(disc)) / a
             return np.where((disc > 0) & (t > 0), t, np.inf)
-        local_o = p.axes.T @ o
+        local_o = [_dot(o, p.axes[:, k]) for k in range(3)]
         near = far = None
         for k in range(3):
             inverse = 1 / (p.axes[0, k] * xn + p.axes[1, k] * yn + p.axes[2, k])
@@ -340,7 +345,7 @@ def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarr
         return np.where((near < far) & (near > 0), near, np.inf)
 
 
-def _surface(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray, t: np.ndarray
+def _surface(p: _Primitive, ox: float | np.ndarray, xn: np.ndarray, yn: np.ndarray, t: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | float]:
     """Texture coordinates s, r (m along the surface) and Lambertian shade of ``p`` at the hit points
     ``(ox, 0, 0) + t * (xn, yn, 1)`` (arrays that broadcast together); flat shapes' shade is one
@@ -395,7 +400,7 @@ def background_homography(p: _Primitive, camera_x: float, fx: float, cx: float, 
 
 
 def _background_image(p: _Primitive, atlas: np.ndarray, size: int, camera_x: float, fx: float, cx: float,
-                      cy: float, w: int, h: int) -> np.ndarray:
+                      cy: float, w: int, h: int, out: np.ndarray | None = None) -> np.ndarray:
     """(H,W,3) uint8: the background plane alone, one perspective warp of its texture repeated over
     the texel range the image sees (the same as wrapping each texel coordinate into the tile)."""
     texels = background_homography(p, camera_x, fx, cx, cy)
@@ -409,56 +414,65 @@ def _background_image(p: _Primitive, atlas: np.ndarray, size: int, camera_x: flo
     # The background's shade is constant: shading the tile once equals shading every pixel.
     shade = 0.55 + 0.45 * abs(float(p.centre @ _LIGHT) / float(np.linalg.norm(p.centre)))
     tile = cv2.convertScaleAbs(atlas[tile_y:tile_y + size, tile_x:tile_x + size], alpha=shade)
-    return cv2.warpPerspective(np.tile(tile, (count[1], count[0], 1)), shift @ texels, (w, h),
+    return cv2.warpPerspective(np.tile(tile, (count[1], count[0], 1)), shift @ texels, (w, h), dst=out,
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
 
 
-def _render_view(primitives: list[_Primitive], atlas: np.ndarray, size: int, camera_x: float, fx: float,
-                 cx: float, cy: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
-    """(H,W,3) uint8 image and (H,W) float32 depth m of the camera at (camera_x, 0, 0).
+def _render_views(primitives: list[_Primitive], atlas: np.ndarray, size: int, cameras: Sequence[float],
+                  fx: float, cx: float, cy: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """(V,H,W,3) uint8 images and (V,H,W) float32 depths m of the cameras at (camera_x, 0, 0) for
+    camera_x in ``cameras``, all views evaluated together (one numpy call per step for all views).
 
-    Pass 1 z-buffers every primitive's depth over its screen bounds. The background plane's colour is
-    one perspective warp of its (pre-shaded) texture tile, wrapping at the tile border; then each
+    Pass 1 z-buffers every primitive's depth over its screen bounds (the union over the views). Each
+    view's background is one perspective warp of the background's (pre-shaded) texture; then each
     object's texture coordinates and shading are computed only for the pixels it owns, sampled from
     the atlas and written over the background.
     """
-    xn = ((np.arange(w, dtype=np.float32) - np.float32(cx)) / np.float32(fx))[None, :]
-    yn = ((np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fx))[:, None]
+    ox = np.array(cameras, np.float32)[:, None, None]
+    xn_row = (np.arange(w, dtype=np.float32) - np.float32(cx)) / np.float32(fx)
+    yn_column = (np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fx)
+    xn, yn = xn_row[None, None, :], yn_column[None, :, None]
     background = primitives[0]
-    depth = _depth(background, camera_x, xn, yn).astype(np.float32)
-    owner = np.zeros((h, w), np.int16)
-    regions = {}
-    for number, p in enumerate(primitives[1:], 1):
-        region = _bounds(p, camera_x, fx, cx, cy, w, h)
-        if region is None:
-            continue
-        z = _depth(p, camera_x, xn[:, region[1]], yn[region[0]])
-        region_depth = depth[region]
-        nearer = z < region_depth
-        if not nearer.any():
-            continue
-        regions[number] = region
-        owner[region][nearer] = number
-        np.minimum(region_depth, z, out=region_depth)
+    images = np.empty((len(cameras), h, w, 3), np.uint8)
+    for view, camera_x in enumerate(cameras):
+        _background_image(background, atlas, size, camera_x, fx, cx, cy, w, h, out=images[view])
+    with np.errstate(divide="ignore", invalid="ignore"):       # misses give inf / nan, masked below
+        depth = _depth(background, ox, xn, yn).astype(np.float32, copy=False)
+        owner = np.zeros(depth.shape, np.int16)
+        regions = {}
+        for number, p in enumerate(primitives[1:], 1):
+            bounds = [b for b in (_bounds(p, camera_x, fx, cx, cy, w, h) for camera_x in cameras) if b]
+            if not bounds:
+                continue
+            rows = slice(min(b[0].start for b in bounds), max(b[0].stop for b in bounds))
+            columns = slice(min(b[1].start for b in bounds), max(b[1].stop for b in bounds))
+            z = _depth(p, ox, xn[..., columns], yn[:, rows])
+            region_depth = depth[:, rows, columns]
+            nearer = z < region_depth
+            if not nearer.any():
+                continue
+            regions[number] = rows, columns
+            owner[:, rows, columns][nearer] = number
+            np.minimum(region_depth, z, out=region_depth)
 
-    image = _background_image(background, atlas, size, camera_x, fx, cx, cy, w, h)
-    for number, region in regions.items():
-        # The pixels an object owns lie inside the bounds it was z-buffered over.
-        owned = owner[region] == number
-        if not owned.any():
-            continue
-        p = primitives[number]
-        shape = owned.shape
-        s, r, shade = _surface(p, camera_x, np.broadcast_to(xn[:, region[1]], shape)[owned],
-                               np.broadcast_to(yn[region[0]], shape)[owned], depth[region][owned])
-        map_x, map_y = _texels(p, s, r, size)
-        colour = cv2.remap(atlas, map_x[None], map_y[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        if isinstance(shade, float):
-            image[region][owned] = cv2.convertScaleAbs(colour[0], alpha=shade)
-        else:
-            image[region][owned] = cv2.multiply(colour[0], cv2.cvtColor(shade[None], cv2.COLOR_GRAY2RGB)[0],
-                                                dtype=cv2.CV_8U)
-    return image, depth
+        for number, (rows, columns) in regions.items():
+            # The pixels an object owns lie inside the bounds it was z-buffered over.
+            owned = owner[:, rows, columns] == number
+            view, row, column = np.nonzero(owned)
+            if not view.size:
+                continue
+            p = primitives[number]
+            s, r, shade = _surface(p, ox[view, 0, 0], xn_row[column + columns.start],
+                                   yn_column[row + rows.start], depth[:, rows, columns][owned])
+            map_x, map_y = _texels(p, s, r, size)
+            colour = cv2.remap(atlas, map_x[None], map_y[None], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)[0]
+            if isinstance(shade, float):
+                colour = cv2.convertScaleAbs(colour, alpha=shade)
+            else:
+                colour = cv2.multiply(colour, cv2.cvtColor(shade[None], cv2.COLOR_GRAY2RGB)[0], dtype=cv2.CV_8U)
+            images.reshape(-1, 3)[(view * h + row + rows.start) * w + column + columns.start] = colour
+    return images, depth
 
 
 ATLAS_COLUMNS = 16
@@ -494,8 +508,8 @@ def render_pair(config: SynthConfig, seed: int, index: int, atlas: np.ndarray) -
     cx, cy = (w - 1) / 2 + rng.uniform(-0.02, 0.02) * w, (h - 1) / 2 + rng.uniform(-0.05, 0.05) * h
     primitives = _scene(config, rng, fx, baseline, cx, cy)
     size = config.texture_size
-    left, depth_left = _render_view(primitives, atlas, size, 0.0, fx, cx, cy, w, h)
-    right, depth_right = _render_view(primitives, atlas, size, baseline, fx, cx, cy, w, h)
+    (left, right), (depth_left, depth_right) = _render_views(primitives, atlas, size, (0.0, baseline), fx,
+                                                             cx, cy, w, h)
     scale = np.float32(fx * baseline)
     return StereoSample(left, right, scale / depth_left, scale / depth_right, float(fx), float(baseline),
                         float(cx), float(cy))
