@@ -470,7 +470,8 @@ def _render_views(primitives: list[_Primitive], atlas: np.ndarray, size: int, ca
             if isinstance(shade, float):
                 colour = cv2.convertScaleAbs(colour, alpha=shade)
             else:
-                colour = cv2.multiply(colour, cv2.cvtColor(shade[None], cv2.COLOR_GRAY2RGB)[0], dtype=cv2.CV_8U)
+                shading = cv2.cvtColor(shade[None], cv2.COLOR_GRAY2RGB)[0]
+                colour = cv2.multiply(colour, shading, dtype=cv2.CV_8U)
             images.reshape(-1, 3)[(view * h + row + rows.start) * w + column + columns.start] = colour
     return images, depth
 
