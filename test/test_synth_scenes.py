@@ -62,6 +62,61 @@ def test_sphere_depth_is_exact():
     assert np.isinf(ss._depth(sphere, 0.0, np.array([[1.0]], np.float32), yn))[0, 0]
 
 
+def _scene_and_rays(index, camera_x=0.0):
+    config = ss.SynthConfig()
+    rng = np.random.default_rng([0, index, 11])
+    fx, baseline = rng.uniform(*config.fx_range) * config.width, rng.uniform(*config.baseline_range)
+    cx, cy = 321.7, 97.2
+    primitives = ss._scene(config, rng, fx, baseline, cx, cy)
+    xn = ((np.arange(config.width, dtype=np.float32) - cx) / fx)[None]
+    yn = ((np.arange(config.height, dtype=np.float32) - cy) / fx)[:, None]
+    return config, primitives, fx, baseline, cx, cy, xn, yn
+
+
+@pytest.mark.parametrize("index", [0, 1])
+def test_background_homography_matches_the_ray_cast_texels(index):
+    config, primitives, fx, baseline, cx, cy, xn, yn = _scene_and_rays(index)
+    background = primitives[0]
+    for camera_x in (0.0, baseline):
+        # The oracle: cast every pixel's ray onto the plane, texel = density * surface coordinate + offset.
+        with np.errstate(divide="ignore"):
+            depth = ss._depth(background, camera_x, xn, yn).astype(np.float64)
+        s, r, _ = ss._surface(background, camera_x, xn, yn, depth)
+        u, v = s * background.density + background.offset[0], r * background.density + background.offset[1]
+        y, x = np.mgrid[0:config.height, 0:config.width]
+        mapped = ss.background_homography(background, camera_x, fx, cx, cy) @ np.stack(
+            [x.ravel(), y.ravel(), np.ones(x.size)])
+        assert np.abs(mapped[0] / mapped[2] - u.ravel()).max() < 2e-3       # texels
+        assert np.abs(mapped[1] / mapped[2] - v.ravel()).max() < 2e-3
+
+
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_screen_bounds_contain_every_hit_and_are_tight(index):
+    config, primitives, fx, baseline, cx, cy, xn, yn = _scene_and_rays(index)
+    covered = bounded = 0
+    for camera_x in (0.0, baseline):
+        for p in primitives[1:]:
+            hits = np.isfinite(ss._depth(p, camera_x, xn, yn))
+            region = ss._bounds(p, camera_x, fx, cx, cy, config.width, config.height)
+            if region is None:
+                assert not hits.any()
+                continue
+            assert hits[region].sum() == hits.sum()           # no pixel that sees p lies outside
+            covered, bounded = covered + hits.sum(), bounded + hits[region].size
+    assert covered > 0.4 * bounded          # far tighter than the bounding sphere's 25-55 % fill
+
+
+def test_views_rendered_together_equal_views_rendered_alone():
+    config, primitives, fx, baseline, cx, cy, _, _ = _scene_and_rays(3)
+    atlas = ss.build_atlas(dataclasses.replace(config, atlas_textures=256), 0)
+    size, w, h = config.texture_size, config.width, config.height
+    images, depths = ss._render_views(primitives, atlas, size, (0.0, baseline), fx, cx, cy, w, h)
+    for view, camera_x in enumerate((0.0, baseline)):
+        image, depth = ss._render_views(primitives, atlas, size, (camera_x,), fx, cx, cy, w, h)
+        assert np.array_equal(image[0], images[view]) and np.array_equal(depth[0], depths[view])
+    assert not np.array_equal(images[0], images[1])
+
+
 def test_rendering_is_deterministic_by_seed_and_index():
     atlas = ss.build_atlas(SMALL, 5)
     assert np.array_equal(atlas, ss.build_atlas(SMALL, 5))
