@@ -40,6 +40,8 @@ from ccnext_core.errors import CCNeXtError, DatasetError
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 FORMAT = "ccnext-synth-1"
 _LIGHT = np.array([0.35, -0.6, -0.72]) / np.linalg.norm([0.35, -0.6, -0.72])
+_KINDS = (1, 2, 3, 4)                                # quad, ellipse, sphere, box
+_KIND_CDF = np.cumsum([0.25, 0.15, 0.3, 0.3]) / np.sum([0.25, 0.15, 0.3, 0.3])
 
 
 class SynthError(CCNeXtError, ValueError):
@@ -250,7 +252,7 @@ def _scene(config: SynthConfig, rng: np.random.Generator, fx: float, baseline: f
         u, v = rng.uniform(-0.1 * w, 1.1 * w), rng.uniform(-0.1 * h, 1.1 * h)
         radius = min(rng.uniform(*config.object_size) * h / fx * z, 0.3 * z)
         centre = np.array([(u - cx) * z / fx, (v - cy) * z / fx, z])
-        kind = int(rng.choice([1, 2, 3, 4], p=[0.25, 0.15, 0.3, 0.3]))
+        kind = _KINDS[int(np.searchsorted(_KIND_CDF, rng.random(), side="right"))]    # = rng.choice(p=...)
         axes = _rotation(rng)
         if kind in (1, 2):
             if abs(axes[2, 2]) < 0.35:       # keep flat shapes from being seen edge-on
