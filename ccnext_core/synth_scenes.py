@@ -457,15 +457,19 @@ def _render_views(primitives: list[_Primitive], atlas: np.ndarray, size: int, ca
             owner[:, rows, columns][nearer] = number
             np.minimum(region_depth, z, out=region_depth)
 
+        # Per pixel of all views: its camera, ray and flat index, gathered by one mask per object.
+        shape = depth.shape
+        pixel_ox, pixel_xn, pixel_yn = (np.broadcast_to(a, shape) for a in (ox, xn, yn))
+        pixel_index = np.arange(depth.size).reshape(shape)
         for number, (rows, columns) in regions.items():
             # The pixels an object owns lie inside the bounds it was z-buffered over.
             owned = owner[:, rows, columns] == number
-            view, row, column = np.nonzero(owned)
-            if not view.size:
+            index = pixel_index[:, rows, columns][owned]
+            if not index.size:
                 continue
             p = primitives[number]
-            s, r, shade = _surface(p, ox[view, 0, 0], xn_row[column + columns.start],
-                                   yn_column[row + rows.start], depth[:, rows, columns][owned])
+            s, r, shade = _surface(p, pixel_ox[:, rows, columns][owned], pixel_xn[:, rows, columns][owned],
+                                   pixel_yn[:, rows, columns][owned], depth[:, rows, columns][owned])
             map_x, map_y = _texels(p, s, r, size)
             colour = cv2.remap(atlas, map_x[None], map_y[None], cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_REPLICATE)[0]
@@ -474,7 +478,7 @@ def _render_views(primitives: list[_Primitive], atlas: np.ndarray, size: int, ca
             else:
                 shading = cv2.cvtColor(shade[None], cv2.COLOR_GRAY2RGB)[0]
                 colour = cv2.multiply(colour, shading, dtype=cv2.CV_8U)
-            images.reshape(-1, 3)[(view * h + row + rows.start) * w + column + columns.start] = colour
+            images.reshape(-1, 3)[index] = colour
     return images, depth
 
 
