@@ -7,11 +7,13 @@ shading (view independent, so both views agree). Cameras: a rectified pair with 
 length ``fx = U(fx_range) * width`` and baseline ``U(baseline_range)`` m, both in the range of real
 rigs (OAK-D 7.5 cm .. KITTI 54 cm; fx 0.45-1.1 x width).
 
-Both views are ray cast analytically over the whole pixel grid (vectorised numpy, one z-buffer per
-view): the right view is the same scene seen from ``(baseline, 0, 0)``, so occlusions and
-disocclusions are exact, and every pixel's ground truth is exact: ``disparity = fx * baseline / z``
-(px, positive; a left pixel ``u`` appears at ``u - d`` in the right view). Textures are functions of
-the 3D surface point, sampled bilinearly, so a surface point has the same colour in both views.
+Both views are ray cast analytically (vectorised numpy, one z-buffer per view, the two views
+evaluated together, each primitive only over its silhouette's screen bounds): the right view is the
+same scene seen from ``(baseline, 0, 0)``, so occlusions and disocclusions are exact, and every
+pixel's ground truth is exact: ``disparity = fx * baseline / z`` (px, positive; a left pixel ``u``
+appears at ``u - d`` in the right view). Textures are functions of the 3D surface point, sampled
+bilinearly, so a surface point has the same colour in both views; the background plane's texture
+coordinates are a homography of the pixel, so its colour is one exact ``cv2.warpPerspective``.
 
 Everything is a pure function of (config, seed, pair index): :class:`SyntheticPairs` renders on the
 fly (in DataLoader workers), ``ccnext-synth generate`` writes pairs to a folder that
