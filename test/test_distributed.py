@@ -39,7 +39,8 @@ def _assert_close(a, b, steps, loose_share, lr=1e-4):
     ~lr * sign(gradient), so an element whose gradient is ~0 moves by +-lr on float noise alone, and
     later steps amplify such differences: every element must stay within 2 * lr * steps, and all but
     ``loose_share`` of the elements within 1e-6. The gradients themselves are compared tightly by
-    test_ddp_gradients_equal_one_process_gradients."""
+    test_ddp_gradients_equal_one_process_gradients, parameters after plain SGD steps by
+    test_ddp_sgd_parameters_equal_one_process_parameters_to_float_tolerance."""
     assert a.keys() == b.keys()
     loose, total = 0, 0
     for key in a:
@@ -178,6 +179,69 @@ def test_ddp_gradients_equal_one_process_gradients(tmp_path, one_thread):
     assert worst_error(ddp_gradients(True)) < 2e-3
     # ... while per-process BatchNorm statistics train a different network (measured: 1.2-1.9).
     assert worst_error(ddp_gradients(False)) > 0.1
+
+
+def _sgd_steps(model, batch, indices, steps, lr, network=None):
+    """``steps`` plain SGD steps on the pairs ``indices`` of ``batch`` (step k uses step k's draws); the
+    update is lr x gradient, continuous in the gradient, so float noise stays float-noise sized."""
+    from ccnext_core.train import compute_loss
+
+    config = TrainConfig(width=64, height=64, batch_size=4)
+    optimizer = torch.optim.SGD(model.parameters(), lr=lr)
+    part = {k: v[indices] for k, v in batch.items()}
+    for step in range(steps):
+        optimizer.zero_grad()
+        generators = [distributed.sample_generator(3, step, int(i)) for i in part["index"]]
+        prepared = prepare_batch(part, config, generators)
+        compute_loss(network or model, prepared.first, prepared.second, prepared.direction, config,
+                     generators).total.backward()
+        optimizer.step()
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def _sgd_worker(rank, store, start, steps, lr, out):
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel
+
+    from ccnext_core.checkpoint import load_state_strict
+    from ccnext_core.train import build_model
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    model = build_model(TrainConfig(width=64, height=64))
+    load_state_strict(model, torch.load(start, weights_only=True)["state_dict"], str(start))
+    distributed.synchronise_batchnorm(model, "cpu")
+    state = _sgd_steps(model, _pairs(), [rank, rank + 2], steps, lr, DistributedDataParallel(model))
+    if rank == 0:
+        torch.save(state, out)
+    dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_ddp_sgd_parameters_equal_one_process_parameters_to_float_tolerance(tmp_path, one_thread):
+    """The issue's check, tight: with an update continuous in the gradient (plain SGD; Adam's first step
+    is ~lr * sign(gradient) and turns float noise on near-zero gradients into lr-sized moves), 2
+    processes on halves of the global batch end where 1 process on the whole batch does."""
+    from ccnext_core.checkpoint import load_state_strict
+    from ccnext_core.train import build_model
+
+    steps, lr = 3, 1e-2
+    start = _start_checkpoint(tmp_path / "epoch_000.pt")
+    model = build_model(TrainConfig(width=64, height=64))
+    initial = torch.load(start, weights_only=True)["state_dict"]
+    load_state_strict(model, initial, str(start))
+    expected = _sgd_steps(model, _pairs(), [0, 1, 2, 3], steps, lr)
+    out, store = tmp_path / "sgd.pt", tmp_path / "store_sgd"
+    torch.multiprocessing.spawn(_sgd_worker, args=(store, start, steps, lr, out), nprocs=2)
+    got = torch.load(out, weights_only=True)
+    assert got.keys() == expected.keys()
+    moved = max(float((expected[k] - initial[k]).abs().max()) for k in expected
+                if expected[k].is_floating_point())
+    worst = max(float((got[k].double() - expected[k].double()).abs().max()) for k in expected)
+    assert moved > 1e-4                       # the steps moved the parameters ...
+    # ... and both runs moved them alike: measured 9e-7 of a 0.47 move (float noise); a process that
+    # stepped on its half of the batch alone would differ by a sizeable share of the move.
+    assert worst < 1e-4 * moved, (worst, moved)
 
 
 def test_global_batch_must_divide_by_the_processes(tmp_path, monkeypatch, capsys):
