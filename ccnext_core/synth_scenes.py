@@ -7,11 +7,13 @@ shading (view independent, so both views agree). Cameras: a rectified pair with 
 length ``fx = U(fx_range) * width`` and baseline ``U(baseline_range)`` m, both in the range of real
 rigs (OAK-D 7.5 cm .. KITTI 54 cm; fx 0.45-1.1 x width).
 
-Both views are ray cast analytically over the whole pixel grid (vectorised numpy, one z-buffer per
-view): the right view is the same scene seen from ``(baseline, 0, 0)``, so occlusions and
-disocclusions are exact, and every pixel's ground truth is exact: ``disparity = fx * baseline / z``
-(px, positive; a left pixel ``u`` appears at ``u - d`` in the right view). Textures are functions of
-the 3D surface point, sampled bilinearly, so a surface point has the same colour in both views.
+Both views are ray cast analytically (vectorised numpy, one z-buffer per view, the two views
+evaluated together, each primitive only over its silhouette's screen bounds): the right view is the
+same scene seen from ``(baseline, 0, 0)``, so occlusions and disocclusions are exact, and every
+pixel's ground truth is exact: ``disparity = fx * baseline / z`` (px, positive; a left pixel ``u``
+appears at ``u - d`` in the right view). Textures are functions of the 3D surface point, sampled
+bilinearly, so a surface point has the same colour in both views; the background plane's texture
+coordinates are a homography of the pixel, so its colour is one exact ``cv2.warpPerspective``.
 
 Everything is a pure function of (config, seed, pair index): :class:`SyntheticPairs` renders on the
 fly (in DataLoader workers), ``ccnext-synth generate`` writes pairs to a folder that
@@ -27,7 +29,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -40,6 +42,8 @@ from ccnext_core.errors import CCNeXtError, DatasetError
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 FORMAT = "ccnext-synth-1"
 _LIGHT = np.array([0.35, -0.6, -0.72]) / np.linalg.norm([0.35, -0.6, -0.72])
+_KINDS = (1, 2, 3, 4)                                # quad, ellipse, sphere, box
+_KIND_CDF = np.cumsum([0.25, 0.15, 0.3, 0.3]) / np.sum([0.25, 0.15, 0.3, 0.3])
 
 
 class SynthError(CCNeXtError, ValueError):
@@ -180,7 +184,8 @@ def build_atlas(config: SynthConfig, seed: int, textures: TextureSource | None =
 class _Primitive:
     """kind 0 plane (background, unbounded), 1 quad, 2 ellipse, 3 sphere, 4 box. ``centre`` (3,) m;
     ``axes`` (3,3) orthonormal columns (planes: e1, e2, normal); ``size`` (3,) half extents / radius;
-    texture id, texels per metre, texture offset (2,) texels."""
+    texture id, texels per metre, texture offset (2,) texels. ``corners``: the corners (x, y, z) m of
+    a quad's or box's bounding rectangle or box, as floats (derived, for the screen bounds)."""
 
     kind: int
     centre: np.ndarray
@@ -189,6 +194,16 @@ class _Primitive:
     texture: int
     density: float
     offset: np.ndarray
+    corners: tuple[tuple[float, float, float], ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        corners = ()
+        if self.kind in (1, 2, 4):
+            depths = (-1, 1) if self.kind == 4 else (0,)
+            signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in depths], np.float64)
+            points = self.centre.astype(np.float64) + (signs * self.size) @ self.axes.astype(np.float64).T
+            corners = tuple(tuple(float(c) for c in point) for point in points)
+        object.__setattr__(self, "corners", corners)
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:
@@ -239,7 +254,7 @@ def _scene(config: SynthConfig, rng: np.random.Generator, fx: float, baseline: f
         u, v = rng.uniform(-0.1 * w, 1.1 * w), rng.uniform(-0.1 * h, 1.1 * h)
         radius = min(rng.uniform(*config.object_size) * h / fx * z, 0.3 * z)
         centre = np.array([(u - cx) * z / fx, (v - cy) * z / fx, z])
-        kind = int(rng.choice([1, 2, 3, 4], p=[0.25, 0.15, 0.3, 0.3]))
+        kind = _KINDS[int(np.searchsorted(_KIND_CDF, rng.random(), side="right"))]    # = rng.choice(p=...)
         axes = _rotation(rng)
         if kind in (1, 2):
             if abs(axes[2, 2]) < 0.35:       # keep flat shapes from being seen edge-on
@@ -261,30 +276,45 @@ def _rotation_about_x(angle: float) -> np.ndarray:
 
 def _bounds(p: _Primitive, camera_x: float, fx: float, cx: float, cy: float, w: int, h: int
             ) -> tuple[slice, slice] | None:
-    """Pixel rows/columns that can see ``p`` (projection of its bounding box), None when none."""
-    rho = float(np.linalg.norm(p.size)) if p.kind != 3 else float(p.size[0])
-    x, y, z = p.centre[0] - camera_x, p.centre[1], p.centre[2]
-    near, far = z - rho, z + rho
-    if near <= 1e-3:
+    """Pixel rows/columns that can see ``p``, None when none: the bounds of its silhouette (sphere:
+    the tangent planes through the camera; quads, ellipses, boxes: the projected corners of the
+    shape or of its bounding rectangle), with a hundredth of a pixel to spare for rounding."""
+    x_c, y_c, z = float(p.centre[0]) - camera_x, float(p.centre[1]), float(p.centre[2])
+    rho = math.hypot(*(float(v) for v in p.size)) if p.kind != 3 else float(p.size[0])
+    if z - rho <= 1e-3:            # the bounding sphere must lie in front of the camera
         return None
-    us = [cx + fx * a / b for a in (x - rho, x + rho) for b in (near, far)]
-    vs = [cy + fx * a / b for a in (y - rho, y + rho) for b in (near, far)]
-    u0, u1 = max(int(math.floor(min(us))), 0), min(int(math.ceil(max(us))) + 1, w)
-    v0, v1 = max(int(math.floor(min(vs))), 0), min(int(math.ceil(max(vs))) + 1, h)
+    if p.kind == 3:
+        # Planes x = k z through the camera touch the sphere where (x_c - k z_c)^2 = r^2 (1 + k^2).
+        squared = rho * rho
+        (x_low, x_high), (y_low, y_high) = (
+            ((a * z - rho * math.sqrt(a * a + z * z - squared)) / (z * z - squared),
+             (a * z + rho * math.sqrt(a * a + z * z - squared)) / (z * z - squared)) for a in (x_c, y_c))
+    else:
+        xs = [(x - camera_x) / depth for x, _, depth in p.corners]
+        ys = [y / depth for _, y, depth in p.corners]
+        x_low, x_high, y_low, y_high = min(xs), max(xs), min(ys), max(ys)
+    u0, u1 = max(math.floor(cx + fx * x_low - 0.01), 0), min(math.ceil(cx + fx * x_high + 0.01) + 1, w)
+    v0, v1 = max(math.floor(cy + fx * y_low - 0.01), 0), min(math.ceil(cy + fx * y_high + 0.01) + 1, h)
     if u0 >= u1 or v0 >= v1:
         return None
     return slice(v0, v1), slice(u0, u1)
 
 
-def _ray_origin(p: _Primitive, ox: float) -> np.ndarray:
-    """The camera centre (ox, 0, 0) relative to ``p`` (planes: the camera centre itself)."""
-    camera = np.array([ox, 0.0, 0.0], np.float32)
-    return camera if p.kind == 0 else camera - p.centre
+def _ray_origin(p: _Primitive, ox: float | np.ndarray) -> tuple:
+    """The camera centre (ox, 0, 0) relative to ``p`` as (x, y, z) (planes: the camera centre itself);
+    ``ox`` may be an array of camera positions (one per view), broadcasting against the pixels."""
+    if p.kind == 0:
+        return ox, np.float32(0), np.float32(0)
+    return ox - p.centre[0], -p.centre[1], -p.centre[2]
 
 
-def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
+def _dot(o: tuple, v: np.ndarray) -> np.ndarray | float:
+    return o[0] * v[0] + o[1] * v[1] + o[2] * v[2]
+
+
+def _depth(p: _Primitive, ox: float | np.ndarray, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
     """Depth z m (= ray parameter, the rays are (xn, yn, 1)) where the rays from (ox, 0, 0) hit ``p``,
-    inf where they miss; xn, yn broadcast together."""
+    inf where they miss; ox (camera positions), xn, yn broadcast together."""
     o = _ray_origin(p, ox)
     with np.errstate(divide="ignore", invalid="ignore"):
         if p.kind == 0:                                  # the plane n . X = 1, n stored as centre
@@ -292,10 +322,10 @@ def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarr
             return (1 - n[0] * ox) / (n[0] * xn + n[1] * yn + n[2])
         if p.kind in (1, 2):
             n = p.axes[:, 2]
-            t = -(o @ n) / (n[0] * xn + n[1] * yn + n[2])
+            t = -_dot(o, n) / (n[0] * xn + n[1] * yn + n[2])
             e1, e2 = p.axes[:, 0], p.axes[:, 1]
-            local_s = e1 @ o + t * (e1[0] * xn + e1[1] * yn + e1[2])
-            local_r = e2 @ o + t * (e2[0] * xn + e2[1] * yn + e2[2])
+            local_s = _dot(o, e1) + t * (e1[0] * xn + e1[1] * yn + e1[2])
+            local_r = _dot(o, e2) + t * (e2[0] * xn + e2[1] * yn + e2[2])
             if p.kind == 1:
                 inside = (np.abs(local_s) < p.size[0]) & (np.abs(local_r) < p.size[1])
             else:
@@ -305,10 +335,10 @@ def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarr
             radius = p.size[0]
             b = xn * o[0] + yn * o[1] + o[2]
             a = xn * xn + yn * yn + 1
-            disc = b * b - a * (o @ o - radius * radius)
+            disc = b * b - a * (_dot(o, o) - radius * radius)
             t = (-b - np.sqrt(disc)) / a
             return np.where((disc > 0) & (t > 0), t, np.inf)
-        local_o = p.axes.T @ o
+        local_o = [_dot(o, p.axes[:, k]) for k in range(3)]
         near = far = None
         for k in range(3):
             inverse = 1 / (p.axes[0, k] * xn + p.axes[1, k] * yn + p.axes[2, k])
@@ -319,87 +349,139 @@ def _depth(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarr
         return np.where((near < far) & (near > 0), near, np.inf)
 
 
-def _surface(p: _Primitive, ox: float, xn: np.ndarray, yn: np.ndarray, t: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _surface(p: _Primitive, ox: float | np.ndarray, xn: np.ndarray, yn: np.ndarray, t: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | float]:
     """Texture coordinates s, r (m along the surface) and Lambertian shade of ``p`` at the hit points
-    ``(ox, 0, 0) + t * (xn, yn, 1)`` (arrays that broadcast together)."""
+    ``(ox, 0, 0) + t * (xn, yn, 1)`` (arrays that broadcast together); flat shapes' shade is one
+    float."""
     o = _ray_origin(p, ox)
     hx, hy, hz = o[0] + t * xn, o[1] + t * yn, o[2] + t       # hit point relative to p
     if p.kind == 0:
         n = p.centre / np.linalg.norm(p.centre)
-        return hx, hy, np.full(t.shape, 0.55 + 0.45 * abs(float(n @ _LIGHT)), np.float32)
+        return hx, hy, 0.55 + 0.45 * abs(float(n @ _LIGHT))
     if p.kind in (1, 2):
         e1, e2, n = p.axes[:, 0], p.axes[:, 1], p.axes[:, 2]
         s = e1[0] * hx + e1[1] * hy + e1[2] * hz
         r = e2[0] * hx + e2[1] * hy + e2[2] * hz
-        return s, r, np.full(t.shape, 0.55 + 0.45 * abs(float(n @ _LIGHT)), np.float32)
+        return s, r, 0.55 + 0.45 * abs(float(n @ _LIGHT))
     if p.kind == 3:
         radius = float(p.size[0])
         nx, ny, nz = hx / radius, hy / radius, hz / radius
         shade = 0.55 + 0.45 * np.abs(nx * _LIGHT[0] + ny * _LIGHT[1] + nz * _LIGHT[2]).astype(np.float32)
         lx, ly, lz = (p.axes[0, i] * nx + p.axes[1, i] * ny + p.axes[2, i] * nz for i in range(3))
         return np.arctan2(lx, lz) * radius, np.arcsin(np.clip(ly, -1, 1)) * radius, shade
-    local = np.stack([p.axes[0, k] * hx + p.axes[1, k] * hy + p.axes[2, k] * hz for k in range(3)])
-    axis = np.argmax(np.abs(local) / p.size[:, None], axis=0)            # the face that was hit
-    s = np.choose(axis, (local[1], local[0], local[0]))
-    r = np.choose(axis, (local[2], local[2], local[1]))
-    facing = np.array([0.55 + 0.45 * abs(float(p.axes[:, k] @ _LIGHT)) for k in range(3)], np.float32)
-    return s, r, facing[axis]
+    local = [p.axes[0, k] * hx + p.axes[1, k] * hy + p.axes[2, k] * hz for k in range(3)]
+    reach = [np.abs(local[k]) * np.float32(1 / p.size[k]) for k in range(3)]
+    on_x = (reach[0] >= reach[1]) & (reach[0] >= reach[2])       # the face that was hit: x, y or z
+    on_y = ~on_x & (reach[1] >= reach[2])
+    on_xy = on_x | on_y
+    facing = [np.float32(0.55 + 0.45 * abs(float(p.axes[:, k] @ _LIGHT))) for k in range(3)]
+    shade = np.where(on_x, facing[0], np.where(on_y, facing[1], facing[2]))
+    return np.where(on_x, local[1], local[0]), np.where(on_xy, local[2], local[1]), shade
 
 
-def _render_view(primitives: list[_Primitive], atlas: np.ndarray, size: int, camera_x: float, fx: float,
-                 cx: float, cy: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
-    """(H,W,3) uint8 image and (H,W) float32 depth m of the camera at (camera_x, 0, 0).
+def _texels(p: _Primitive, s: np.ndarray, r: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Atlas coordinates (px) of the surface coordinates s, r (m) of object ``p`` (inside its tile)."""
+    tile_x, tile_y = tile_origin(p.texture, size)
+    density = np.float32(p.density)
+    return (s * density + np.float32(p.offset[0] + tile_x), r * density + np.float32(p.offset[1] + tile_y))
 
-    Pass 1 z-buffers every primitive's depth over its screen bounds; pass 2 computes texture
-    coordinates and shading once per pixel, for the primitive that owns it.
+
+def background_homography(p: _Primitive, camera_x: float, fx: float, cx: float, cy: float) -> np.ndarray:
+    """(3,3) float64 map from pixel (x, y, 1) to the background plane's texel coordinates (u, v, 1)
+    (homogeneous, before tiling), for the camera at (camera_x, 0, 0): exact, because a ray's hit point on
+    a plane is a projective function of the pixel. The hit point is (ox + t xn, t yn, t) with
+    t = (1 - n_x ox) / (n . (xn, yn, 1)), and u = density s + offset_u, v = density r + offset_v."""
+    n = p.centre.astype(np.float64)
+    k = 1 - n[0] * camera_x
+    density = float(p.density)
+    offset_u, offset_v = (float(o) for o in p.offset)
+    texels = np.stack([density * (camera_x * n + k * np.array([1.0, 0, 0])) + offset_u * n,
+                       density * k * np.array([0, 1.0, 0]) + offset_v * n,
+                       n])
+    to_ray = np.array([[1 / fx, 0, -cx / fx], [0, 1 / fx, -cy / fx], [0, 0, 1]])
+    return texels @ to_ray
+
+
+def _background_image(p: _Primitive, atlas: np.ndarray, size: int, camera_x: float, fx: float, cx: float,
+                      cy: float, w: int, h: int, out: np.ndarray | None = None) -> np.ndarray:
+    """(H,W,3) uint8: the background plane alone, one perspective warp of its texture repeated over
+    the texel range the image sees (the same as wrapping each texel coordinate into the tile)."""
+    texels = background_homography(p, camera_x, fx, cx, cy)
+    # A plane seen from in front maps the image to a convex quadrilateral: its corners bound the range.
+    corners = texels @ np.array([[0, w - 1, 0, w - 1], [0, 0, h - 1, h - 1], [1, 1, 1, 1]], np.float64)
+    u, v = corners[:2] / corners[2]
+    first = np.floor(np.array([u.min(), v.min()]) / size)
+    count = (np.floor(np.array([u.max(), v.max()]) / size) - first + 2).astype(int)
+    shift = np.array([[1, 0, -first[0] * size], [0, 1, -first[1] * size], [0, 0, 1]])
+    tile_x, tile_y = tile_origin(p.texture, size)
+    # The background's shade is constant: shading the tile once equals shading every pixel.
+    shade = 0.55 + 0.45 * abs(float(p.centre @ _LIGHT) / float(np.linalg.norm(p.centre)))
+    tile = cv2.convertScaleAbs(atlas[tile_y:tile_y + size, tile_x:tile_x + size], alpha=shade)
+    return cv2.warpPerspective(np.tile(tile, (count[1], count[0], 1)), shift @ texels, (w, h), dst=out,
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _render_views(primitives: list[_Primitive], atlas: np.ndarray, size: int, cameras: Sequence[float],
+                  fx: float, cx: float, cy: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """(V,H,W,3) uint8 images and (V,H,W) float32 depths m of the cameras at (camera_x, 0, 0) for
+    camera_x in ``cameras``, all views evaluated together (one numpy call per step for all views).
+
+    Pass 1 z-buffers every primitive's depth over its screen bounds (the union over the views). Each
+    view's background is one perspective warp of the background's (pre-shaded) texture; then each
+    object's texture coordinates and shading are computed only for the pixels it owns, sampled from
+    the atlas and written over the background.
     """
-    xn = ((np.arange(w, dtype=np.float32) - np.float32(cx)) / np.float32(fx))[None, :]
-    yn = ((np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fx))[:, None]
-    depth = _depth(primitives[0], camera_x, xn, yn).astype(np.float32)
-    owner = np.zeros((h, w), np.int16)
-    regions = {}
-    for number, p in enumerate(primitives[1:], 1):
-        region = _bounds(p, camera_x, fx, cx, cy, w, h)
-        if region is None:
-            continue
-        regions[number] = region
-        z = _depth(p, camera_x, xn[:, region[1]], yn[region[0]])
-        region_depth, region_owner = depth[region], owner[region]
-        region_owner[z < region_depth] = number
-        np.minimum(region_depth, z, out=region_depth)
-    texture_size = np.float32(size)
-
-    def texel_maps(p: _Primitive, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u, v = s * np.float32(p.density) + p.offset[0], r * np.float32(p.density) + p.offset[1]
-        if p.kind == 0:            # the unbounded background tiles its texture; objects fit theirs
-            u = u - np.floor(u / texture_size) * texture_size
-            v = v - np.floor(v / texture_size) * texture_size
-        tile_x, tile_y = tile_origin(p.texture, size)
-        return u + np.float32(tile_x), v + np.float32(tile_y)
-
-    # The background usually owns most pixels: evaluate it over the whole grid (no gathers), then
-    # overwrite the pixels objects own.
+    ox = np.array(cameras, np.float32)[:, None, None]
+    xn_row = (np.arange(w, dtype=np.float32) - np.float32(cx)) / np.float32(fx)
+    yn_column = (np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fx)
+    xn, yn = xn_row[None, None, :], yn_column[None, :, None]
     background = primitives[0]
-    s, r, shade = _surface(background, camera_x, xn, yn, depth)
-    map_x, map_y = (m.astype(np.float32).ravel() for m in texel_maps(background, s, r))
-    shade_map = np.broadcast_to(shade, (h, w)).astype(np.float32).ravel()
-    for number, (row_slice, column_slice) in regions.items():
-        # The pixels an object owns lie inside the bounds it was z-buffered over.
-        rows, columns = np.nonzero(owner[row_slice, column_slice] == number)
-        if not rows.size:
-            continue
-        rows += row_slice.start
-        columns += column_slice.start
-        pixels = rows * w + columns
-        p = primitives[number]
-        s, r, shade = _surface(p, camera_x, xn[0, columns], yn[rows, 0], depth[rows, columns])
-        map_x[pixels], map_y[pixels] = texel_maps(p, s, r)
-        shade_map[pixels] = shade
-    colour = cv2.remap(atlas, map_x.reshape(h, w), map_y.reshape(h, w), cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE)
-    shading = cv2.cvtColor(shade_map.reshape(h, w), cv2.COLOR_GRAY2RGB)
-    return cv2.multiply(colour, shading, dtype=cv2.CV_8U), depth
+    images = np.empty((len(cameras), h, w, 3), np.uint8)
+    for view, camera_x in enumerate(cameras):
+        _background_image(background, atlas, size, camera_x, fx, cx, cy, w, h, out=images[view])
+    with np.errstate(divide="ignore", invalid="ignore"):       # misses give inf / nan, masked below
+        depth = _depth(background, ox, xn, yn).astype(np.float32, copy=False)
+        owner = np.zeros(depth.shape, np.int16)
+        regions = {}
+        for number, p in enumerate(primitives[1:], 1):
+            bounds = [b for b in (_bounds(p, camera_x, fx, cx, cy, w, h) for camera_x in cameras) if b]
+            if not bounds:
+                continue
+            rows = slice(min(b[0].start for b in bounds), max(b[0].stop for b in bounds))
+            columns = slice(min(b[1].start for b in bounds), max(b[1].stop for b in bounds))
+            z = _depth(p, ox, xn[..., columns], yn[:, rows])
+            region_depth = depth[:, rows, columns]
+            nearer = z < region_depth
+            if not nearer.any():
+                continue
+            regions[number] = rows, columns
+            owner[:, rows, columns][nearer] = number
+            np.minimum(region_depth, z, out=region_depth)
+
+        # Per pixel of all views: its camera, ray and flat index, gathered by one mask per object.
+        shape = depth.shape
+        pixel_ox, pixel_xn, pixel_yn = (np.broadcast_to(a, shape) for a in (ox, xn, yn))
+        pixel_index = np.arange(depth.size).reshape(shape)
+        for number, (rows, columns) in regions.items():
+            # The pixels an object owns lie inside the bounds it was z-buffered over.
+            owned = owner[:, rows, columns] == number
+            index = pixel_index[:, rows, columns][owned]
+            if not index.size:
+                continue
+            p = primitives[number]
+            s, r, shade = _surface(p, pixel_ox[:, rows, columns][owned], pixel_xn[:, rows, columns][owned],
+                                   pixel_yn[:, rows, columns][owned], depth[:, rows, columns][owned])
+            map_x, map_y = _texels(p, s, r, size)
+            colour = cv2.remap(atlas, map_x[None], map_y[None], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)[0]
+            if isinstance(shade, float):
+                colour = cv2.convertScaleAbs(colour, alpha=shade)
+            else:
+                shading = cv2.cvtColor(shade[None], cv2.COLOR_GRAY2RGB)[0]
+                colour = cv2.multiply(colour, shading, dtype=cv2.CV_8U)
+            images.reshape(-1, 3)[index] = colour
+    return images, depth
 
 
 ATLAS_COLUMNS = 16
@@ -435,8 +517,8 @@ def render_pair(config: SynthConfig, seed: int, index: int, atlas: np.ndarray) -
     cx, cy = (w - 1) / 2 + rng.uniform(-0.02, 0.02) * w, (h - 1) / 2 + rng.uniform(-0.05, 0.05) * h
     primitives = _scene(config, rng, fx, baseline, cx, cy)
     size = config.texture_size
-    left, depth_left = _render_view(primitives, atlas, size, 0.0, fx, cx, cy, w, h)
-    right, depth_right = _render_view(primitives, atlas, size, baseline, fx, cx, cy, w, h)
+    (left, right), (depth_left, depth_right) = _render_views(primitives, atlas, size, (0.0, baseline), fx,
+                                                             cx, cy, w, h)
     scale = np.float32(fx * baseline)
     return StereoSample(left, right, scale / depth_left, scale / depth_right, float(fx), float(baseline),
                         float(cx), float(cy))
