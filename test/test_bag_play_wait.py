@@ -10,6 +10,7 @@ from rclpy.node import Node  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
 from ccnext_ros.bag_play import _SETTLE_S, _wait_for_subscribers  # noqa: E402
+from ccnext_ros.bag_signals import StopRequest  # noqa: E402
 
 pytestmark = [pytest.mark.ros]
 
@@ -38,7 +39,7 @@ def test_waits_only_for_subscribed_topics(ros_context):
         logger = _Logger()
         player.get_logger = lambda: logger
         start = time.monotonic()
-        _wait_for_subscribers(player, publishers, timeout_s=20.0)
+        _wait_for_subscribers(player, publishers, 20.0, StopRequest())
         waited = time.monotonic() - start
         assert _SETTLE_S <= waited < 10.0                       # not the full 20 s
         assert all(publishers[n].get_subscription_count() > 0 for n in
@@ -58,7 +59,7 @@ def test_no_subscriber_at_all_waits_the_timeout_and_warns(ros_context):
         logger = _Logger()
         player.get_logger = lambda: logger
         start = time.monotonic()
-        _wait_for_subscribers(player, publishers, timeout_s=1.0)
+        _wait_for_subscribers(player, publishers, 1.0, StopRequest())
         assert time.monotonic() - start >= 1.0
         assert logger.lines == [("warning", "no subscriber on any played topic after 1.0 s; playing anyway")]
     finally:

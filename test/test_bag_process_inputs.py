@@ -78,7 +78,8 @@ def test_no_pair_processed_is_an_error(tmp_path, capsys):
 def test_unknown_parameter_suggests_the_closest_name(tmp_path, capsys):
     code = main(["process", str(SAMPLE), "-o", str(tmp_path / "out"), "--param", "sync_sloop=0.1", "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 1 and err == ["error: unknown parameter: 'sync_sloop' (did you mean 'sync_slop'?)"]
+    # a user mistake: exit 2 (bags/README.md, exit codes)
+    assert code == 2 and err == ["error: unknown parameter: 'sync_sloop' (did you mean 'sync_slop'?)"]
 
 
 @pytest.mark.parametrize(("bag", "noted"), [(BARE, True), (SAMPLE, False)])

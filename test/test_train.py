@@ -246,7 +246,8 @@ def test_profile_steps_curves_and_error_maps(tmp_path, capsys):
     curves = cv2.imread(str(out / "train_curves.png"))
     assert curves is not None and curves.shape[1] > curves.shape[0] and curves.std() > 0
     picture = cv2.imread(str(out / "val_error_epoch_001.png"))
-    assert picture is not None and picture.shape == (3 * 64, 64, 3)
+    # ccnext-eval's figure: three 64x64 panels (input, depth, AbsRel) plus title strips, colour bars, legend
+    assert picture is not None and picture.shape[1] == 64 and picture.shape[0] > 3 * 64 and picture.std() > 0
 
 
 @pytest.mark.slow
