@@ -11,7 +11,7 @@ the sigmoid heads and the disparity arithmetic stay fp32. ``reduce_range`` (7-bi
 because CPUs without VNNI run u8 x s8 products with VPMADDUBSW, whose int16 sums can saturate at
 8 bits. The result keeps the ``ccnext.*`` metadata of the fp32 export plus ``ccnext.quantization``.
 
-How it compares with fp32, in speed and in disparity, is measured (README, Benchmarks), not assumed.
+How it compares with fp32, in speed and in disparity, is measured (docs/BENCHMARKS.md), not assumed.
 """
 
 from __future__ import annotations

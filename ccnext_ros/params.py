@@ -356,7 +356,8 @@ _TYPE_NAMES = {bool: "bool", int: "int", float: "double", str: "string"}
 
 
 def markdown_table() -> str:
-    """The README's parameter table (name, ROS type, default, allowed, description), one row per spec."""
+    """The parameter table of docs/DEPTH_NODE.md (name, ROS type, default, allowed, description),
+    one row per spec."""
     def default(spec: ParamSpec) -> str:
         value = spec.default
         if isinstance(value, bool):

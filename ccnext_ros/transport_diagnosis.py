@@ -207,5 +207,5 @@ def _transport_message(sides: dict[str, SideEvidence], context: InputContext) ->
                      "512 KiB shared-memory segment: start the camera driver and this node with "
                      "FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA, or give both a Fast DDS profile with a "
                      "larger SHM <segment_size>")
-    fixes.append("see the README section 'Large images and DDS'")
+    fixes.append("see docs/DEPTH_NODE.md, section 'Large images and DDS'")
     return f"images lost in transport ({'; '.join(parts)}): " + "; ".join(fixes)

@@ -65,7 +65,7 @@ def test_explicit_qos_overrides_win_over_auto(harness_factory):
 
 @pytest.mark.timeout(30)
 def test_qos_overrides_from_a_params_file(ros_context, tmp_path):
-    params = tmp_path / "params.yaml"   # the README example
+    params = tmp_path / "params.yaml"   # the docs/DEPTH_NODE.md example (QoS)
     params.write_text("/**/depth_node:\n  ros__parameters:\n    qos_overrides:\n      /left/image_rect:\n"
                       "        subscription: {reliability: reliable, depth: 2, history: keep_last}\n")
     node = DepthNode(context=ros_context, cli_args=["--ros-args", "--params-file", str(params)])

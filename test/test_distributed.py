@@ -313,5 +313,8 @@ def test_synchronised_batchnorm_keeps_the_state_and_is_plain_batchnorm_in_one_pr
 
 
 def test_multi_gpu_command_is_documented():
+    # the ccnext-train reference (linked from the README) lives in docs/TRAINING.md
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "TRAINING.md").read_text()
+    assert "torchrun --nproc_per_node" in doc and "--dataset kitti" in doc
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert "torchrun --nproc_per_node" in readme and "--dataset kitti" in readme
+    assert "](docs/TRAINING.md)" in readme
