@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .errors import ImageEncodingError
+from .image_header import compressed_size
 
 
 class _Layout(NamedTuple):
@@ -158,14 +159,23 @@ def decode_image_message(msg: Any) -> np.ndarray:
     return decode_image(msg.height, msg.width, msg.encoding, msg.step, msg.data, bool(msg.is_bigendian))
 
 
-def image_message_to_rgb8(msg: Any) -> np.ndarray:
+def image_message_to_rgb8(msg: Any, max_pixels: int | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB from a sensor_msgs/Image- or sensor_msgs/CompressedImage-like object.
 
-    A message with a ``format`` field and no ``encoding`` is taken as a CompressedImage.
+    A message with a ``format`` field and no ``encoding`` is taken as a CompressedImage, decoded
+    only within ``max_pixels`` (default ``DEFAULT_MAX_PIXELS``; see ``decode_compressed``).
     """
     if is_compressed_message(msg):
-        return decode_compressed(msg.format, msg.data)
+        return decode_compressed(msg.format, msg.data, max_pixels)
     return to_rgb8(decode_image_message(msg), msg.encoding)
+
+
+# The node's max_image_pixels default: 4096 x 4096. Decoding a compressed image never goes beyond a bound.
+DEFAULT_MAX_PIXELS = 16_777_216
+
+
+class ImageTooLargeError(ImageEncodingError):
+    """A compressed image's header announces more pixels than the decoder is allowed to allocate."""
 
 
 # sensor_msgs/CompressedImage: image_transport's compressed plugin writes ``format`` as
@@ -193,11 +203,16 @@ def compressed_codec(format_string: str) -> str:
         f"unsupported compressed image format {format_string!r}; supported: jpeg, png")
 
 
-def decode_compressed(format_string: str, data: Any) -> np.ndarray:
+def decode_compressed(format_string: str, data: Any, max_pixels: int | None = None) -> np.ndarray:
     """CompressedImage ``format`` + ``data`` (jpeg or png bytes) -> (H, W, 3) uint8 RGB.
 
+    The size is read from the header first (``image_header.compressed_size``, as libjpeg / libpng
+    read it); data whose size cannot be read, of any other format, or of more than ``max_pixels``
+    (width x height; default ``DEFAULT_MAX_PIXELS``) is refused before OpenCV allocates anything:
+    ImageTooLargeError for the size, ImageEncodingError naming the problem otherwise (format, empty,
+    malformed header, undecodable data, a decoded size other than the header's).
     Grey images are replicated to three channels; 16-bit png is scaled to 8 bit by ``>> 8`` like
-    ``to_rgb8``. Raises ImageEncodingError naming the problem (format, empty or undecodable data).
+    ``to_rgb8``.
     """
     import cv2  # OpenCV is needed only for compressed transport
 
@@ -205,10 +220,18 @@ def decode_compressed(format_string: str, data: Any) -> np.ndarray:
     flat = _as_bytes(data)
     if flat.size == 0:
         raise ImageEncodingError(f"compressed image ({format_string}) has no data")
+    width, height = compressed_size(flat.tobytes())
+    limit = DEFAULT_MAX_PIXELS if max_pixels is None else int(max_pixels)
+    if width * height > limit:
+        raise ImageTooLargeError(f"compressed image of {width}x{height} = {width * height / 1e6:.1f} MP is "
+                                 f"over max_image_pixels ({limit / 1e6:.1f} MP); refused without decoding")
     image = cv2.imdecode(flat, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ImageEncodingError(
             f"compressed image ({format_string}, {flat.size} bytes) could not be decoded")
+    if image.shape[:2] != (height, width):
+        raise ImageEncodingError(f"compressed image decoded to {image.shape[1]}x{image.shape[0]}, its header "
+                                 f"says {width}x{height}")
     if image.dtype == np.uint16:
         image = (image >> 8).astype(np.uint8)
     if image.ndim == 2:
@@ -238,34 +261,13 @@ def encode_compressed(rgb: np.ndarray, codec: str = "jpeg", quality: int = 95) -
     return f"rgb8; {codec} compressed bgr8", buffer.tobytes()
 
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# JPEG start-of-frame markers (baseline, extended, progressive, lossless, ...); not DHT/JPG/DAC.
-_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-
-
 def compressed_image_size(data: Any) -> tuple[int, int] | None:
-    """(width, height) from the header of png or jpeg bytes, without decoding; None if not found."""
-    raw = _as_bytes(data)
-    head = raw[:24].tobytes()
-    if head.startswith(_PNG_SIGNATURE) and len(head) >= 24 and head[12:16] == b"IHDR":
-        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-    if raw.size < 4 or raw[0] != 0xFF or raw[1] != 0xD8:
+    """(width, height) from the header of png or jpeg bytes, without decoding; None if it cannot be read
+    (``image_header.compressed_size`` says why)."""
+    try:
+        return compressed_size(_as_bytes(data).tobytes())
+    except ImageEncodingError:
         return None
-    i = 2
-    while i + 9 <= raw.size:  # marker segments: FF, marker, 2-byte big-endian length
-        if raw[i] != 0xFF:
-            return None
-        marker = int(raw[i + 1])
-        if marker == 0xFF:            # fill byte
-            i += 1
-            continue
-        if marker in _JPEG_SOF:
-            return int(raw[i + 7]) << 8 | int(raw[i + 8]), int(raw[i + 5]) << 8 | int(raw[i + 6])
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:   # markers without a length
-            i += 2
-            continue
-        i += 2 + (int(raw[i + 2]) << 8 | int(raw[i + 3]))
-    return None
 
 
 def image_message_size(msg: Any) -> tuple[int, int] | None:

@@ -44,7 +44,7 @@ from stereo_msgs.msg import DisparityImage
 from ccnext_core.confidence import matcher_lr_confidence, mirrored_prediction, post_process_disparity
 from ccnext_core.errors import CalibrationError, ImageEncodingError, ModelInputError
 from ccnext_core.geometry import CameraInfoData, StereoCamera
-from ccnext_core.image_encoding import image_message_size, image_message_to_rgb8
+from ccnext_core.image_encoding import ImageTooLargeError, image_message_size, image_message_to_rgb8
 from ccnext_core.inference import make_backend
 from ccnext_core.rectify import (
     CalibrationKey,
@@ -244,7 +244,10 @@ class DepthProcessor:
                 problem = f"repeated stamp {stamp} ns; image dropped"
             raise InputError(topic, f"non-monotonic stamps: {problem}", "stamp")
         try:
-            rgb = image_message_to_rgb8(msg)  # sensor_msgs/Image or CompressedImage
+            # CompressedImage: refused unless its header gives a size within max_image_pixels
+            rgb = image_message_to_rgb8(msg, self.config.max_image_pixels)
+        except ImageTooLargeError as err:
+            raise InputError(topic, str(err), "size") from err
         except ImageEncodingError as err:
             raise InputError(topic, str(err), "encoding") from err
         self._last_stamp[side] = stamp

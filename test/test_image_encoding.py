@@ -210,8 +210,10 @@ def test_compressed_errors_name_the_problem():
         decode_compressed("16UC1; compressedDepth png", data)
     with pytest.raises(ImageEncodingError, match="no data"):
         decode_compressed("png", b"")
-    with pytest.raises(ImageEncodingError, match="could not be decoded"):
+    with pytest.raises(ImageEncodingError, match=r"data is unknown \(first bytes 00 00.*not jpeg or png"):
         decode_compressed("jpeg", b"\x00" * 100)
+    with pytest.raises(ImageEncodingError, match="could not be decoded"):
+        decode_compressed("png", data[:40])  # IHDR intact, the pixels cut off
 
 
 def test_compressed_grey_png_is_replicated():
