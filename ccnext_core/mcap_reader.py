@@ -8,14 +8,17 @@ any of its messages is handed out; a chunk that fails (CRC mismatch, decompressi
 record length, truncated) is reported as a ``Damage`` and skipped, and reading goes on with the
 next one. Chunks written with CRC 0 (rosbags, older versions of this project) are read unchecked.
 
-Every length field is bounded by the file size before it is used; the file is memory-mapped, so
-nothing larger than one chunk is ever copied.
+Every length field is bounded by the file size before it is used. The file is read with
+``os.pread`` (no memory map: a mapped file that shrinks under the reader, e.g. a bag being
+rewritten or truncated, kills the process with SIGBUS); a read that comes back shorter than the
+size the file had when opened raises ``FileShrankError``, a ``BagError``. Nothing larger than one
+chunk is ever held in memory.
 """
 
 from __future__ import annotations
 
 import heapq
-import mmap
+import os
 import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -30,7 +33,77 @@ from .mcap_records import ChannelRecord, ChunkHeader, Cursor, MessageRecord, Rec
 from .zstd_compat import zstd
 
 _MAX_UNCOMPRESSED = 1 << 34          # no chunk of a real bag is near this; a larger size is a flipped bit
+_CHUNK_HEADER_MAX = 9 + 8 + 8 + 8 + 4 + 4 + 8 + 8
 _DECOMPRESS_ERRORS = (zstd.ZstdError, RuntimeError, ValueError, EOFError, MemoryError)
+
+
+class FileShrankError(BagError):
+    """The file became shorter while it was read (truncated or rewritten by another process)."""
+
+
+class FileBytes:
+    """Read-only byte ranges of a file by ``os.pread``, indexed like ``bytes``.
+
+    ``view[i]`` is an int, ``view[a:b]`` bytes clipped to the size the file had when opened (as a
+    memory map would be); a read that the file can no longer satisfy raises ``FileShrankError``.
+    """
+
+    _FIND_BLOCK = 1 << 20
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._fd = os.open(path, os.O_RDONLY)
+        self.size = os.fstat(self._fd).st_size
+
+    @property
+    def closed(self) -> bool:
+        return self._fd < 0
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def __len__(self) -> int:
+        return self.size
+
+    def read(self, start: int, stop: int) -> bytes:
+        """Bytes [start, stop) clipped to the opening size; FileShrankError when the file is shorter now."""
+        start, stop = max(0, start), min(stop, self.size)
+        if stop <= start:
+            return b""
+        data = os.pread(self._fd, stop - start, start)
+        if len(data) < stop - start:
+            now = os.fstat(self._fd).st_size
+            raise FileShrankError(f"{self.path}: the file shrank while it was read ({self.size} bytes when "
+                                  f"opened, {now} now): another process truncated or rewrote it")
+        return data
+
+    def __getitem__(self, key: int | slice) -> int | bytes:
+        if isinstance(key, slice):
+            start, stop, step = key.indices(self.size)
+            if step != 1:
+                raise ValueError("FileBytes slices take no step")
+            return self.read(start, stop)
+        index = key + self.size if key < 0 else key
+        if not 0 <= index < self.size:
+            raise IndexError("FileBytes index out of range")
+        return self.read(index, index + 1)[0]
+
+    def unpack(self, fmt: str, pos: int) -> tuple:
+        """``struct.unpack_from(fmt, file, pos)``; struct.error when the file ends inside it."""
+        return struct.unpack(fmt, self.read(pos, pos + struct.calcsize(fmt)))
+
+    def find(self, sub: bytes, start: int = 0) -> int:
+        """Offset of the first ``sub`` at or after ``start``; -1 when none."""
+        pos = max(0, start)
+        while pos < self.size:
+            block = self.read(pos, pos + self._FIND_BLOCK + len(sub) - 1)
+            found = block.find(sub)
+            if found >= 0:
+                return pos + found
+            pos += self._FIND_BLOCK
+        return -1
 
 
 class ChunkDamage(Exception):
@@ -93,11 +166,11 @@ class McapFile:
         self.data_end = 0               # offset of the DataEnd record (0: none found)
         self._reported: set[int] = set()       # start offsets of the damage reported
         self._reported_ends: set[int] = set()
-        self._size = path.stat().st_size
+        self._mm = FileBytes(path)
+        self._size = self._mm.size
         if self._size < len(rec.MAGIC):
+            self._mm.close()
             raise BagError(f"{path}: not an MCAP file ({self._size} bytes, no MCAP magic)")
-        with path.open("rb") as f:
-            self._mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         try:
             self._open()
         except BaseException:
@@ -149,7 +222,7 @@ class McapFile:
         footer_at = size - rec.FOOTER_SIZE
         if footer_at < 8 or mm[size - 8:] != rec.MAGIC:
             return ()                   # no footer: truncated or still being written (the scan says which)
-        op, length, summary_start, offsets_start, crc = struct.unpack_from("<BQQQI", mm, footer_at)
+        op, length, summary_start, offsets_start, crc = mm.unpack("<BQQQI", footer_at)
         if op != rec.OP_FOOTER or length != 20:
             return footer_at, "bad footer record"
         if summary_start == 0:
@@ -179,7 +252,7 @@ class McapFile:
         for index in chunks:
             if not (8 < index.offset and rec.RECORD_HEAD < index.length <= data_end - index.offset):
                 return summary_start, "chunk index points outside the data section"
-            at_offset = struct.unpack_from("<BQ", mm, index.offset)
+            at_offset = mm.unpack("<BQ", index.offset)
             if not crc and at_offset != (rec.OP_CHUNK, index.length - rec.RECORD_HEAD):
                 return summary_start, "chunk index does not point at a chunk"
         self.schemas, self.channels = schemas, channels
@@ -196,22 +269,23 @@ class McapFile:
 
     def _chunk_header(self, pos: int, length: int) -> ChunkHeader:
         end = pos + rec.RECORD_HEAD + length
-        head = Cursor(self._mm, pos + rec.RECORD_HEAD, end)
+        # only the header fields (opcode, length, 4 numbers, a name of <= 8 bytes, a size), not the data
+        head = Cursor(self._mm.read(pos, min(end, pos + _CHUNK_HEADER_MAX)), rec.RECORD_HEAD, end - pos)
         start_ns, end_ns, usize, crc = head.unpack("QQQI")
         (n,) = head.unpack("I")
         if n > 8:
             raise RecordError("bad compression name length")
         compression = head.take(n).decode("utf-8", errors="replace")
         (csize,) = head.unpack("Q")
-        if csize != end - head.pos or compression not in rec.CHUNK_COMPRESSIONS or usize > _MAX_UNCOMPRESSED \
-                or start_ns > end_ns:
+        if csize != head.end - head.pos or compression not in rec.CHUNK_COMPRESSIONS \
+                or usize > _MAX_UNCOMPRESSED or start_ns > end_ns:
             raise RecordError("chunk header fields disagree with its length")
-        return ChunkHeader(start_ns, end_ns, usize, crc, compression, head.pos - pos, csize)
+        return ChunkHeader(start_ns, end_ns, usize, crc, compression, head.pos, csize)
 
     def _plausible_chunk(self, pos: int) -> bool:
         if pos + rec.RECORD_HEAD + 40 > self._size:
             return False
-        op, length = struct.unpack_from("<BQ", self._mm, pos)
+        op, length = self._mm.unpack("<BQ", pos)
         if op != rec.OP_CHUNK or length > self._size - pos - rec.RECORD_HEAD:
             return False
         try:
@@ -238,7 +312,7 @@ class McapFile:
             if pos + rec.RECORD_HEAD > size:
                 self._damage(pos, size, "truncated (file ends inside a record header)", "records")
                 return
-            op, length = struct.unpack_from("<BQ", mm, pos)
+            op, length = mm.unpack("<BQ", pos)
             end = pos + rec.RECORD_HEAD + length
             if op == rec.OP_FOOTER or op == rec.OP_DATA_END:
                 self.data_end = pos if op == rec.OP_DATA_END else self.data_end
@@ -249,7 +323,7 @@ class McapFile:
                 reason = "truncated (file ends inside a record)" if truncated else "bad record length"
                 first = last = None
                 if op == rec.OP_CHUNK and pos + rec.RECORD_HEAD + 16 <= size:
-                    first, last = struct.unpack_from("<QQ", mm, pos + rec.RECORD_HEAD)
+                    first, last = mm.unpack("<QQ", pos + rec.RECORD_HEAD)
                 self._damage(pos, target, reason, "chunk" if op == rec.OP_CHUNK else "records",
                              first_ns=first, last_ns=last)
                 pos = target
@@ -259,11 +333,11 @@ class McapFile:
                     header = self._chunk_header(pos, length)
                     self.chunks.append(ChunkRef(pos, end - pos, header.start_ns, header.end_ns))
                 elif op == rec.OP_SCHEMA:
-                    self._add_schema(rec.parse_schema(Cursor(mm, pos + rec.RECORD_HEAD, end)))
+                    self._add_schema(rec.parse_schema(Cursor(mm.read(pos, end), rec.RECORD_HEAD)))
                 elif op == rec.OP_CHANNEL:
-                    self._add_channel(rec.parse_channel(Cursor(mm, pos + rec.RECORD_HEAD, end)))
+                    self._add_channel(rec.parse_channel(Cursor(mm.read(pos, end), rec.RECORD_HEAD)))
                 elif op == rec.OP_MESSAGE:
-                    rec.parse_message(Cursor(mm, pos + rec.RECORD_HEAD, end))
+                    rec.parse_message(Cursor(mm.read(pos, end), rec.RECORD_HEAD))
                     self.loose.append((pos, end - pos))
             except (RecordError, struct.error) as err:
                 target = self._resync(pos + 1)
@@ -300,7 +374,7 @@ class McapFile:
         if chunk.offset + chunk.length > size:
             raise ChunkDamage("truncated")
         try:
-            op, length = struct.unpack_from("<BQ", mm, chunk.offset)
+            op, length = mm.unpack("<BQ", chunk.offset)
             if op != rec.OP_CHUNK or rec.RECORD_HEAD + length != chunk.length:
                 raise ChunkDamage("bad record length (chunk index and record disagree)")
             header = self._chunk_header(chunk.offset, length)
@@ -332,7 +406,7 @@ class McapFile:
 
     def loose_messages(self) -> list[MessageRecord]:
         """Messages written outside any chunk (unchunked MCAP files), in file order."""
-        return [rec.parse_message(Cursor(self._mm, offset + rec.RECORD_HEAD, offset + length))
+        return [rec.parse_message(Cursor(self._mm.read(offset, offset + length), rec.RECORD_HEAD))
                 for offset, length in self.loose]
 
     def chunk_record(self, chunk: ChunkRef) -> bytes:
@@ -394,7 +468,7 @@ class McapFile:
                                         chunk.end_ns, "written without a CRC, read unchecked", "chunk",
                                         UNCHECKED))
         if self.summary_ok and self.data_end and not unchecked and len(self._reported) == damaged_before == 0:
-            (stored,) = struct.unpack_from("<I", self._mm, self.data_end + rec.RECORD_HEAD)
+            (stored,) = self._mm.unpack("<I", self.data_end + rec.RECORD_HEAD)
             if stored and rec.crc32(self._mm[:self.data_end]) != stored:
                 self._damage(0, self.data_end, "data section CRC mismatch outside the chunks "
                              "(every chunk verified, no message lost)", "data section", RECOVERED)
