@@ -404,8 +404,20 @@ class BagWriter:
         """Append raw CDR ``data`` on ``topic`` (declared now if ``msgtype`` is given)."""
         if msgtype is not None:
             self.add_topic(topic, msgtype)
-        self._mcap.write_message(self._channels[topic][0], int(log_time_ns), bytes(data))
+        try:
+            self._mcap.write_message(self._channels[topic][0], int(log_time_ns), bytes(data))
+        except OSError as err:
+            raise self._write_error(err) from err
         self.count += 1
+
+    def _write_error(self, err: OSError) -> BagError:
+        """A write that failed (full disk, I/O error), naming the file; the file is let go of."""
+        try:
+            self._mcap.abandon()
+        except OSError:
+            pass  # the buffered rest cannot be written either; the file is closed all the same
+        return BagError(f"{self.path / self._file_name}: cannot write the bag: {err.strerror or err}; "
+                        f"it holds what was written before (reindex it: ccnext-bag reindex {self.path})")
 
     def write_msg(self, topic: str, log_time_ns: int, msg: Any) -> None:
         """Serialize and append a rosbags message object."""
@@ -413,18 +425,28 @@ class BagWriter:
 
     def flush(self) -> None:
         """Close the open chunk and hand it to the OS (a crash after this loses none of it)."""
-        self._mcap.flush()
+        try:
+            self._mcap.flush()
+        except OSError as err:
+            raise self._write_error(err) from err
 
     def close(self) -> None:
+        """Write the summary and metadata.yaml; BagError naming the file when that fails (full disk)."""
         if self._mcap.closed:
             return
-        self._mcap.close()
+        try:
+            self._mcap.close()
+        except OSError as err:
+            raise self._write_error(err) from err
         counts = self._mcap.counts
         topics = [TopicRecord(topic, msgtype, counts[cid], TYPESTORE.hash_rihs01(msgtype))
                   for topic, (cid, msgtype) in self._channels.items()]
         start, end = self._mcap.start_ns or 0, self._mcap.end_ns or 0
-        write_metadata(self.path, metadata_yaml("mcap", [FileRecord(self._file_name, self.count, start, end)],
-                                                topics))
+        files = [FileRecord(self._file_name, self.count, start, end)]
+        try:
+            write_metadata(self.path, metadata_yaml("mcap", files, topics))
+        except OSError as err:
+            raise BagError(f"{self.path / 'metadata.yaml'}: cannot write it: {err.strerror or err}") from err
 
     def __enter__(self) -> BagWriter:
         return self

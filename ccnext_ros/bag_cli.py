@@ -172,7 +172,9 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from err
     for line in summary.lines():
         print(line)
-    written = ", ".join(summary.output_topics[n] for n in ("depth", "disparity", "points2"))
+    chosen = (("depth", outputs.depth), ("depth/camera_info", outputs.depth),
+              ("disparity", outputs.disparity), ("points2", outputs.points))
+    written = ", ".join(summary.output_topics[name] for name, wanted in chosen if wanted)
     print(f"output: {args.out} ({written})")
     if summary.interrupted:
         return 0  # main reports the interruption

@@ -97,7 +97,9 @@ def record(out: str | Path, topics: list[str], options: RecordOptions,
                     node.get_logger().info(f"recording {topic} ({msgtype})")
             executor.spin_once(timeout_sec=0.05)
     finally:
-        writer.close()
-        executor.shutdown()
-        node.destroy_node()
+        try:
+            writer.close()  # BagError naming the file when the disk is full
+        finally:
+            executor.shutdown()
+            node.destroy_node()
     return counts

@@ -34,7 +34,7 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -58,7 +58,7 @@ from ccnext_core.sgbm import SgbmMatcher
 from . import qos
 from .conversions import stamp_to_ns
 from .diagnostics import StatusFigures, build_diagnostics
-from .params import DepthNodeConfig, ParameterError, declare_parameters, live_update
+from .params import DepthNodeConfig, ParameterError, declare_parameters, is_ros_own, live_update
 from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, OutputSelection
 from .qos import AutoReliability, ReliabilityChange
 from .topics import input_topics
@@ -214,6 +214,9 @@ class DepthNode(Node):
         topics = {}
         for side, names in self.input_topics.items():
             topics[side], topics[f"{side}_info"] = names.subscribed_image, names.info
+        problems = qos.override_problems(self._given_overrides(), topics.values())
+        if problems:
+            raise ParameterError("; ".join(problems))
         self.processor = DepthProcessor(cfg, backend, topics, notify=self.get_logger().warning)
         # A camera_info written after its image (a separate driver thread) is waited for this long.
         self._info_wait_s = min(max(cfg.sync_slop, _INFO_WAIT_MIN_S), _INFO_WAIT_MAX_S)
@@ -316,21 +319,40 @@ class DepthNode(Node):
         cfg = self.config
         self._monitor.reset()
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
-        # rclpy keeps only what the user gave (params files, -p) here; there is no public accessor.
-        overrides = {name: p.value for name, p in self._parameter_overrides.items()}
+        overrides = self._given_overrides()
         for side, names in self.input_topics.items():
             for role, topic, msg_type, callback in (
                     (side, names.subscribed_image, image_type, lambda msg, s=side: self._on_image(s, msg)),
                     (f"{side}_info", names.info, CameraInfo, lambda msg, s=side: self._on_info(s, msg))):
                 given = qos.explicit_override(overrides, topic, "reliability")
-                reliability = qos.initial_reliability(cfg.image_qos_reliability, given)
-                auto = (AutoReliability(topic, reliability)
-                        if given is None and cfg.image_qos_reliability == qos.AUTO else None)
+                mode = cfg.image_qos_reliability
+                if given is not None and qos.policy_name(given) == qos.AUTO:
+                    given, mode = None, qos.AUTO
+                if given is None:
+                    self._declare_reliability(topic, mode)
+                reliability = qos.initial_reliability(mode, given)
+                auto = AutoReliability(topic, reliability) if given is None and mode == qos.AUTO else None
                 entry = _Input(role, topic, msg_type, callback, reliability, auto, given is not None)
                 self._inputs[role] = entry
                 self._subscribe(entry)
         self._input_timers = [self.create_timer(_GRAPH_POLL_S, self._poll_publishers),
                               self.create_timer(_DIAGNOSIS_PERIOD_S, self._diagnose)]
+
+    def _given_overrides(self) -> dict[str, Any]:
+        """The qos_overrides.* values the user gave (params files, -p)."""
+        # rclpy keeps only what the user gave here; there is no public accessor.
+        return {name: p.value for name, p in self._parameter_overrides.items()
+                if name.startswith("qos_overrides.")}
+
+    def _declare_reliability(self, topic: str, mode: str) -> None:
+        """Declare qos_overrides.<topic>.subscription.reliability when the user gave none, so that
+        `ros2 param list` shows it can be overridden; it holds the mode (auto follows the publishers).
+        Not declared through rclpy's QoS options: rclpy would pin the first reliability auto chose."""
+        name = qos.override_name(topic, "reliability")
+        if not self.has_parameter(name):
+            self.declare_parameter(name, mode, ParameterDescriptor(
+                description=f"reliability for subscription `{topic}`: {mode} (image_qos_reliability); "
+                            "give reliable or best_effort at start to fix it", read_only=True))
 
     def close_inputs(self) -> None:
         for timer in self._input_timers:
@@ -374,7 +396,8 @@ class DepthNode(Node):
     # live parameters ----------------------------------------------------------------------------
     def _on_set_parameters(self, parameters: list[Any]) -> SetParametersResult:
         """Accept live parameters that validate (applied from the next pair on); refuse the rest."""
-        if self.processor is None:  # lifecycle node not configured: configure reads and checks them
+        parameters = [p for p in parameters if not is_ros_own(p.name)]  # qos_overrides: declared at start
+        if self.processor is None or not parameters:  # not configured: configure reads and checks them
             return SetParametersResult(successful=True)
         try:
             config = live_update(self.config, {p.name: p.value for p in parameters})

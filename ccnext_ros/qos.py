@@ -15,6 +15,7 @@ Pure functions on the policy names "reliable" / "best_effort"; the node polls th
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +24,8 @@ AUTO, BEST_EFFORT, RELIABLE = "auto", "best_effort", "reliable"
 RELIABILITY_CHOICES = (AUTO, BEST_EFFORT, RELIABLE)
 # Policies a subscription of the node takes from the qos_overrides parameters.
 OVERRIDABLE_POLICIES = ("history", "depth", "reliability")
+_POLICY_VALUES = {"history": ("keep_last", "keep_all", "system_default"),
+                  "reliability": (AUTO, RELIABLE, BEST_EFFORT, "system_default")}
 
 
 def override_name(topic: str, policy: str) -> str:
@@ -36,6 +39,41 @@ def override_name(topic: str, policy: str) -> str:
 def explicit_override(overrides: Mapping[str, Any], topic: str, policy: str) -> Any:
     """The value the user gave for `policy` of `topic` (params file or -p), or None."""
     return overrides.get(override_name(topic, policy))
+
+
+def override_problems(overrides: Mapping[str, Any], topics: Iterable[str]) -> list[str]:
+    """What is wrong with the `qos_overrides.*` entries the user gave, for a node subscribing `topics`.
+
+    One line per bad entry: a topic the node does not subscribe (with the closest one it does),
+    a publisher entry (outputs take no overrides), a policy other than history / depth /
+    reliability, or a value rclpy would refuse with a C-level dump (depth < 1, unknown names).
+    """
+    topics = sorted(set(topics))
+    problems = []
+    for name, value in sorted(overrides.items()):
+        if not name.startswith("qos_overrides."):
+            continue
+        parts = name.removeprefix("qos_overrides.").split(".")
+        if len(parts) != 3:
+            problems.append(f"{name}: not of the form qos_overrides.<topic>.subscription.<policy>")
+            continue
+        topic, entity, policy = parts
+        if topic not in topics:
+            closest = difflib.get_close_matches(topic, topics, n=1, cutoff=0.0)
+            hint = f"did you mean {closest[0]}? " if closest else ""
+            problems.append(f"{name}: the node subscribes no topic {topic} ({hint}it subscribes "
+                            f"{', '.join(topics)})")
+        elif entity != "subscription":
+            problems.append(f"{name}: only subscriptions take qos_overrides (the outputs' QoS is fixed)")
+        elif policy not in OVERRIDABLE_POLICIES:
+            problems.append(f"{name}: the node takes {', '.join(OVERRIDABLE_POLICIES)} overrides, "
+                            f"not {policy}")
+        elif policy == "depth" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            problems.append(f"qos_overrides.{topic}.subscription: depth = {value!r} must be an integer >= 1")
+        elif policy in _POLICY_VALUES and str(value).lower() not in _POLICY_VALUES[policy]:
+            problems.append(f"qos_overrides.{topic}.subscription: {policy} = {value!r} is not one of "
+                            f"{', '.join(_POLICY_VALUES[policy])}")
+    return problems
 
 
 def policy_name(policy: Any) -> str:
