@@ -18,6 +18,7 @@ zstd chunk compression and CRCs (``ccnext_core.mcap_writer``), readable by ``ros
 from __future__ import annotations
 
 import bisect
+import contextlib
 import heapq
 import re
 import struct
@@ -614,6 +615,13 @@ def header_stamp_ns(message: RawMessage) -> int:
                        f"{len(data)} bytes is not a CDR message with a header")
     sec, nanosec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
     return sec * 1_000_000_000 + nanosec
+
+
+def read_rgb_images(bag: BagReader | str | Path, topic: str) -> dict[int, np.ndarray]:
+    """Every image of ``topic`` (Image or CompressedImage) as (H, W, 3) uint8 RGB, keyed by header stamp."""
+    with BagReader(bag) if not isinstance(bag, BagReader) else contextlib.nullcontext(bag) as reader:
+        reader.require_topics([topic])
+        return {header_stamp_ns(m): rgb_from_msg(deserialize(m)) for m in reader.messages([topic])}
 
 
 def read_images(bag: BagReader | str | Path, topic: str) -> dict[int, np.ndarray]:

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from ccnext_core import pictures
-from ccnext_core.bagio import detect_stereo_topics, read_images
+from ccnext_core.bagio import detect_stereo_topics, read_images, read_rgb_images
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.metrics import depth_metrics
 
@@ -52,11 +52,17 @@ def depth_figure(left_rgb: np.ndarray, depth: np.ndarray, title: str) -> np.ndar
 
 
 def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS, weights: str | None = None,
-             frame: int | None = None, progress: bool = True) -> list[str]:
-    """Process ``bag`` into ``out_dir`` and evaluate it; returns the summary lines (also in summary.txt)."""
+             frame: int | None = None, progress: bool = True, sync_slop: float | None = None) -> list[str]:
+    """Process ``bag`` into ``out_dir`` and evaluate it; returns the summary lines (also in summary.txt).
+
+    ``sync_slop`` (s): pair by approximate sync within it (bags whose cameras stamp separately).
+    Raises CCNeXtError when no pair was processed, saying why.
+    """
     values = dict(load_params_file(params).values) if params else {}
     if weights:
         values.update(backend="ccnext", weights=weights)
+    if sync_slop is not None:
+        values.update(approximate_sync=True, sync_slop=sync_slop)
     config = build_config(values)
     out_dir.mkdir(parents=True, exist_ok=True)
     processed = out_dir / "depth_bag"
@@ -65,10 +71,15 @@ def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS
     summary = process_bag(bag, processed, config, topics, progress=progress)
     if summary.damage:
         raise CCNeXtError(summary.damage)
+    if summary.pairs == 0:
+        gap = summary.largest_stamp_gap_s()
+        hint = (f"; the left and right stamps differ by up to {1e3 * gap:.1f} ms: add --approximate-sync"
+                if gap and not config.approximate_sync else "")
+        raise CCNeXtError(f"no stereo pair was processed from {summary.images} images of {bag}{hint}")
 
     predicted = read_images(processed, summary.output_topics["depth"])
     truth = read_images(bag, topics.depth) if topics.depth else {}
-    lefts = read_images(bag, topics.left_image)
+    lefts = read_rgb_images(bag, topics.left_image)   # Image or CompressedImage
     stamps = sorted(predicted)
     gt_all, pred_all = [], []
     for stamp in stamps:
@@ -114,9 +125,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--params-file", type=Path, default=SAMPLE_PARAMS, help="depth_node params file")
     parser.add_argument("--weights", help="CCNeXt weights (checkpoint file or the authors' release folder)")
     parser.add_argument("--frame", type=int, help="which processed frame to draw (default: the middle one)")
+    parser.add_argument("--approximate-sync", action="store_true",
+                        help="pair images by nearest stamps (bags whose cameras stamp separately, e.g. "
+                             "bags/synthetic_kitti_bare.mcap)")
+    parser.add_argument("--sync-slop", type=float, default=0.01,
+                        help="with --approximate-sync, s (default 0.01)")
     args = parser.parse_args(argv)
     try:
-        lines = run_demo(args.out_dir, args.bag, args.params_file, args.weights, args.frame)
+        lines = run_demo(args.out_dir, args.bag, args.params_file, args.weights, args.frame,
+                         sync_slop=args.sync_slop if args.approximate_sync else None)
     except (CCNeXtError, ParameterError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -137,6 +137,8 @@ def test_crafted_image_through_bag_process(tmp_path, case):
     assert result.returncode == 0, result.stderr
     assert "pairs processed: 2 (from 6 images)" in result.stdout      # the frames before and after
     assert "1 unusable messages" in result.stdout
+    # The summary names what was written (it used to list disparity and points2 whatever --outputs said).
+    assert f"output: {tmp_path / 'out'} (/stereo/depth, /stereo/depth/camera_info)" in result.stdout
     with BagReader(tmp_path / "out") as out:
         assert {t.topic: t.count for t in out.topics}["/stereo/depth"] == 2
 
