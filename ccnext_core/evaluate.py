@@ -314,6 +314,9 @@ def run_evaluation(samples: Iterator[EvalSample], backend: Any, camera: Camera |
         disparity = backend.compute(sample.left, sample.right)
         metrics, pred_depth, abs_rel = evaluate_prediction(sample, disparity, camera, protocol)
         rows.append({"image": sample.name, **metrics})
+        if pictures and pred_depth is None and len(rows) == 1:
+            print("note: no error pictures: they show depth error, and without a camera (--fx and --baseline,"
+                  " or a bag's camera_info) disparities cannot be turned into depth", file=sys.stderr)
         if pictures and pred_depth is not None:
             title = sample.name if sample.stamp_ns is None else f"{sample.name} (stamp {sample.stamp_ns})"
             picture = error_map_picture(sample.left, pred_depth, abs_rel, ground_truth_depth(sample, camera),

@@ -85,6 +85,16 @@ def test_metrics_from_disparity_ground_truth_and_pictures(tmp_path):
     assert picture.shape[1] == w and picture.shape[0] > 3 * h     # panels + titles, colour bars, legend
 
 
+def test_without_a_camera_it_says_once_why_there_is_no_error_picture(tmp_path, capsys):
+    gt = np.full((40, 100), 20.0, np.float32)
+    left = np.zeros((40, 100, 3), np.uint8)
+    samples = iter([EvalSample(name, left, left, gt, "disparity") for name in ("a", "b")])
+    summary = run_evaluation(samples, ConstantBackend(22.0), None, KITTI_EIGEN, tmp_path / "out")
+    assert summary["images"] == 2 and not list((tmp_path / "out").glob("*_error.png"))
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "no error pictures" in err[0] and "--fx and --baseline" in err[0]
+
+
 def test_depth_ground_truth_gives_disparity_metrics_with_a_camera():
     gt_depth = np.full((30, 60), 5.0, np.float32)
     image = np.zeros((30, 60, 3), np.uint8)
