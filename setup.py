@@ -30,7 +30,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
+        (f"share/{PACKAGE}/config",
+         sorted(glob("config/*.yaml") + glob("config/*.xml") + glob("config/*.rviz"))),
         (f"share/{PACKAGE}/bags", sorted(glob("bags/*.params.yaml"))),
         # `ros2 launch ccnext_ros depth.launch.py` looks in share/ccnext_ros/launch.
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),

@@ -77,6 +77,7 @@ def _assert_ros2_run_layout(prefix: Path) -> Path:
     share = prefix / "share" / "ccnext_ros"
     assert (share / "package.xml").is_file()
     assert (share / "config" / "fastdds_localhost.xml").is_file()
+    assert (share / "config" / "depth.rviz").read_bytes() == (REPO / "config" / "depth.rviz").read_bytes()
     # `ros2 launch ccnext_ros depth.launch.py` and the params files the README and docs/DEPTH_NODE.md name.
     for name in PARAMS_FILES + LAUNCH_FILES:
         assert (share / name).read_bytes() == (REPO / name).read_bytes(), f"{share / name} not installed"
