@@ -181,6 +181,34 @@ def test_a_bag_that_shrinks_while_process_reads_it(tmp_path):
         assert not out.verify()
 
 
+_SHRINK_PLAY = textwrap.dedent("""
+    import os, sys
+    from rclpy.publisher import Publisher
+    from ccnext_ros import bag_cli
+    source = sys.argv[1]
+    publish = Publisher.publish
+    def publish_then_truncate(self, msg):
+        publish(self, msg)
+        if os.path.getsize(source) > 2_000_000:
+            os.truncate(source, os.path.getsize(source) // 3)
+    Publisher.publish = publish_then_truncate
+    sys.exit(bag_cli.main(["play", source, "--rate", "20"]))
+""")
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(120)
+def test_a_bag_that_shrinks_while_play_reads_it(tmp_path):
+    source = tmp_path / "copy.mcap"
+    source.write_bytes((SAMPLE_RAW / "synthetic_stereo.mcap").read_bytes())
+    result = subprocess.run([sys.executable, "-c", _SHRINK_PLAY, str(source)], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 1, (result.returncode, result.stderr)     # old mmap reader: -7 (SIGBUS)
+    _no_traceback(result.stderr)
+    errors = [line for line in result.stderr.splitlines() if line.startswith(("error:", "warning:"))]
+    assert len(errors) == 1 and "shrank while it was read" in errors[0], result.stderr
+
+
 # -- a full disk -----------------------------------------------------------------------------------
 
 _FULL_DISK = textwrap.dedent("""
