@@ -89,3 +89,24 @@ def test_input_topics_follow_the_image_remap_unless_info_is_remapped():
     remaps = {"/ns/left/image_rect": "/cam/left/image_raw", "/ns/left/camera_info": "/calib/left"}
     topics = input_topics(_resolver(remaps), "left")
     assert topics.info == "/calib/left" and topics.info_remapped
+
+
+def test_override_problems_name_the_entry_and_the_closest_topic():
+    from ccnext_ros.qos import override_problems
+
+    topics = ["/left/image_rect", "/right/image_rect", "/left/camera_info", "/right/camera_info"]
+    good = {"qos_overrides./left/image_rect.subscription.depth": 2,
+            "qos_overrides./left/image_rect.subscription.history": "keep_last",
+            "qos_overrides./right/image_rect.subscription.reliability": "auto",
+            "qos_overrides./left/camera_info.subscription.reliability": "best_effort"}
+    assert override_problems(good, topics) == []
+    (typo,) = override_problems({"qos_overrides./rigth/image_rect.subscription.depth": 2}, topics)
+    assert typo.startswith("qos_overrides./rigth/image_rect.subscription.depth: the node subscribes no topic")
+    assert "did you mean /right/image_rect?" in typo
+    assert override_problems({"qos_overrides./left/image_rect.subscription.depth": 0}, topics) == [
+        "qos_overrides./left/image_rect.subscription: depth = 0 must be an integer >= 1"]
+    assert "must be an integer" in override_problems(
+        {"qos_overrides./left/image_rect.subscription.depth": True}, topics)[0]
+    assert "only subscriptions" in override_problems(
+        {"qos_overrides./left/image_rect.publisher.depth": 2}, topics)[0]
+    assert "not of the form" in override_problems({"qos_overrides./left/image_rect.depth": 2}, topics)[0]
