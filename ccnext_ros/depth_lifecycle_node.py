@@ -7,10 +7,15 @@ the ROS 2 lifecycle instead of starting at once):
                                            loaded); an error fails the transition, logged as one
                                            `configure failed: ...` line, and the node stays
                                            unconfigured (e.g. put the weights file in place and
-                                           configure again; other parameters are set at start)
+                                           configure again)
     inactive --activate--> active          publishers, subscriptions, worker, status, /diagnostics
     active --deactivate--> inactive        all of that closed: no work, no subscriptions
-    inactive --cleanup--> unconfigured     backend released
+    inactive --cleanup--> unconfigured     backend released, its memory given back
+
+Every parameter can be set while unconfigured (weights, backend, sizes, QoS: read at the next
+configure); once configured only the live ones can, as in depth_node. A transition requested
+by id that the current state does not have gets a failed reply and a warning (rclpy 7.1 would
+raise in the service callback and end the process: rclpy issue #1209).
     any --shutdown--> finalized            deactivated and released as needed
 
 Drive it with the lifecycle services (`ros2 lifecycle set /depth_lifecycle_node configure`,
@@ -25,12 +30,13 @@ from __future__ import annotations
 import sys
 from typing import Any
 
+from lifecycle_msgs.srv import ChangeState
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from ccnext_core.errors import CCNeXtError
 
 from .depth_node import DepthNode, run_node
-from .params import ParameterError
+from .params import ParameterError, declare_parameters
 
 
 class DepthLifecycleNode(DepthNode, LifecycleNode):
@@ -40,11 +46,40 @@ class DepthLifecycleNode(DepthNode, LifecycleNode):
     """
 
     _starts_active = False
+    _fixed_parameters_when = "while unconfigured (cleanup, set, configure)"
 
     def __init__(self, node_name: str = "depth_lifecycle_node", backend: Any = None, **kwargs: Any) -> None:
         super().__init__(node_name, backend, **kwargs)
         self.last_error = ""
         self._active = False
+        self._guard_change_state()
+        try:  # declared now, so that they can be set before the first configure
+            declare_parameters(self, configure_time_writable=True)
+        except ParameterError as err:  # configure reports it (and fails) again
+            self.last_error = str(err).splitlines()[0]
+
+    def _guard_change_state(self) -> None:
+        """Answer a transition id the current state does not have with success False."""
+        service = getattr(self, "_service_change_state", None)
+        if service is None:  # no communication interface
+            return
+        handle = service.callback
+
+        def change_state(request: ChangeState.Request,
+                         response: ChangeState.Response) -> ChangeState.Response:
+            transition = request.transition
+            if not transition.label:
+                available = {t[0]: t[1] for t in self._state_machine.available_transitions}
+                if transition.id not in available:
+                    state = self._state_machine.current_state[1]
+                    self.get_logger().warning(
+                        f"transition id {transition.id} refused: state {state} has only "
+                        + ", ".join(f"{label} ({tid})" for tid, label in sorted(available.items())))
+                    response.success = False
+                    return response
+            return handle(request, response)
+
+        service.callback = change_state
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:

@@ -35,6 +35,7 @@ from typing import Any
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -53,6 +54,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.inference import make_backend
+from ccnext_core.memory import release_freed_memory
 from ccnext_core.sgbm import SgbmMatcher
 
 from . import qos
@@ -183,12 +185,15 @@ class DepthNode(Node):
     # True: the node configures and activates itself at construction; DepthLifecycleNode waits for
     # its lifecycle transitions instead.
     _starts_active = True
+    # When the parameters that are not live can be set (the refusal says it).
+    _fixed_parameters_when = "at start (read-only)"
 
     def __init__(self, node_name: str = "depth_node", backend: Any = None, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._given_backend = backend
         self.processor: DepthProcessor | None = None
         self._status_timer: Any = None
+        self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._pub_diagnostics: Any = None
         self._parameters_callback: Any = None
         if self._starts_active:
@@ -206,7 +211,7 @@ class DepthNode(Node):
 
         Raises ParameterError for bad parameters and CCNeXtError when the backend cannot be built.
         """
-        self.config: DepthNodeConfig = declare_parameters(self)
+        self.config: DepthNodeConfig = declare_parameters(self, not self._starts_active)
         cfg = self.config
         backend = self._given_backend if self._given_backend is not None else make_backend(cfg.backend)
         self.input_topics = {side: input_topics(self.resolve_topic_name, side, cfg.image_transport)
@@ -233,7 +238,7 @@ class DepthNode(Node):
         self._period = _PeriodProblems()
         self._dropped_reported = 0
         self._hardware_id = ""
-        self._pending: tuple[DepthNodeConfig, Any] | None = None   # live parameters for the next pair
+        self._pending: DepthNodeConfig | None = None   # live parameters for the next pair
         self._mailbox = LatestMailbox()
         self._worker: threading.Thread | None = None
         self._inputs: dict[str, _Input] = {}
@@ -270,8 +275,11 @@ class DepthNode(Node):
         self.close_outputs()
 
     def release_pipeline(self) -> None:
-        """Drop the processor and with it the backend (the network's memory)."""
+        """Drop the processor and with it the backend; the freed memory goes back to the system."""
         self.processor = None
+        self._pending = None
+        self._mailbox = LatestMailbox()   # a pair left in the old one holds images
+        release_freed_memory()
 
     def _log_start(self) -> None:
         cfg = self.config
@@ -329,8 +337,8 @@ class DepthNode(Node):
                 entry = _Input(role, topic, msg_type, callback, reliability, auto, given is not None)
                 self._inputs[role] = entry
                 self._subscribe(entry)
-        self._input_timers = [self.create_timer(_GRAPH_POLL_S, self._poll_publishers),
-                              self.create_timer(_DIAGNOSIS_PERIOD_S, self._diagnose)]
+        self._input_timers = [self._housekeeping_timer(_GRAPH_POLL_S, self._poll_publishers),
+                              self._housekeeping_timer(_DIAGNOSIS_PERIOD_S, self._diagnose)]
 
     def close_inputs(self) -> None:
         for timer in self._input_timers:
@@ -361,7 +369,21 @@ class DepthNode(Node):
         self.stop_status()
         if self.config.status_period_s > 0:
             self._pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-            self._status_timer = self.create_timer(self.config.status_period_s, self._log_status)
+            self._status_timer = self._housekeeping_timer(self.config.status_period_s, self._log_status)
+
+    def _housekeeping_timer(self, period_s: float, callback: Any) -> Any:
+        """A timer on the steady clock (it runs with use_sim_time and no /clock) whose callback
+        cannot stop the executor: an unexpected exception is logged (throttled) and the node goes on."""
+        def guarded() -> None:
+            try:
+                callback()
+            except Exception as err:  # a housekeeping bug must not kill the node
+                if not self.context.ok():
+                    return
+                name = getattr(callback, "__name__", "timer").lstrip("_")
+                self._warn(InputError(name, f"internal error, skipped: {type(err).__name__}: {err}",
+                                      "internal"), unhealthy=False)
+        return self.create_timer(period_s, guarded, clock=self._steady_clock)
 
     def stop_status(self) -> None:
         if self._status_timer is not None:
@@ -377,17 +399,16 @@ class DepthNode(Node):
         if self.processor is None:  # lifecycle node not configured: configure reads and checks them
             return SetParametersResult(successful=True)
         try:
-            config = live_update(self.config, {p.name: p.value for p in parameters})
+            config = live_update(self.config, {p.name: p.value for p in parameters},
+                                 self._fixed_parameters_when)
         except ParameterError as err:
             self.get_logger().warning(f"parameter change refused: {err}")
             return SetParametersResult(successful=False, reason=str(err))
-        backend = None
-        sgbm_changed = config.backend.sgbm != self.config.backend.sgbm
-        if sgbm_changed and isinstance(self.processor.backend, SgbmMatcher):
-            backend = SgbmMatcher(config.backend.sgbm)
         period_changed = config.status_period_s != self.config.status_period_s
         with self._warn_lock:
-            self._pending = (config, backend)
+            # The worker compares with what the processor runs, so a later set before the next pair
+            # (rclpy sets the parameters of one request one at a time) cannot hide an sgbm change.
+            self._pending = config
             self.config = config
         if period_changed and self._pub_depth is not None:
             self.start_status()
@@ -399,8 +420,13 @@ class DepthNode(Node):
         """Worker thread, between two pairs: hand the newest accepted parameters to the processor."""
         with self._warn_lock:
             pending, self._pending = self._pending, None
-        if pending is not None:
-            self.processor.reconfigure(*pending)
+        if pending is None:
+            return
+        backend = None
+        running = self.processor.backend
+        if isinstance(running, SgbmMatcher) and running.config != pending.backend.sgbm:
+            backend = SgbmMatcher(pending.backend.sgbm)
+        self.processor.reconfigure(pending, backend)
 
     @property
     def input_reliability(self) -> dict[str, str]:
@@ -468,6 +494,11 @@ class DepthNode(Node):
             approximate_sync=cfg.approximate_sync, sync_slop_s=cfg.sync_slop)
         topics = f"{self.processor.topics['left']} + {self.processor.topics['right']}"
         for diagnosis in self._monitor.diagnose(context):
+            if diagnosis.kind == "one_camera":
+                self.diagnoses.append(diagnosis)
+                self._warn(InputError(self.processor.topics[diagnosis.side], diagnosis.message, "one_camera"),
+                           unhealthy=True)
+                continue
             if diagnosis.kind == "stamps":
                 if self._stamps_warned:
                     continue

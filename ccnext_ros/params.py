@@ -23,6 +23,7 @@ from ccnext_core.sgbm import PARAMETER_NAMES as SGBM_PARAMETER_NAMES
 from ccnext_core.sgbm import SgbmConfig
 
 _SGBM_DEFAULTS = SgbmConfig()
+MIN_STATUS_PERIOD_S = 0.1   # a shorter period floods the log and takes a core (0.001: 800 lines/s)
 
 
 class ParameterError(ValueError):
@@ -117,8 +118,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("image_transport", "raw", "image transport of the inputs (image_transport's name): raw "
               "(<image topic>, sensor_msgs/Image) or compressed (<image topic>/compressed, jpeg/png "
               "sensor_msgs/CompressedImage)", choices=("raw", "compressed")),
-    ParamSpec("status_period_s", 5.0, "seconds between status lines; 0 turns them off", min=0.0, max=3600.0,
-              live=True),
+    ParamSpec("status_period_s", 5.0, f"seconds between status lines (>= {MIN_STATUS_PERIOD_S:g}); 0 turns "
+              "them off", min=0.0, max=3600.0, live=True),
     ParamSpec("warning_throttle_s", 5.0,
               "a repeated input warning is logged at most once per this many seconds",
               min=0.0, max=3600.0, live=True),
@@ -246,6 +247,9 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
             raise ParameterError(f"parameter 'weights': {weights} does not exist")
         if v["precision"] == "fp16" and v["device"] == "cpu":
             raise ParameterError("precision fp16 needs device cuda; use bf16 or fp32 on the CPU")
+    if 0 < v["status_period_s"] < MIN_STATUS_PERIOD_S:
+        raise ParameterError(f"parameter 'status_period_s' must be 0 (off) or >= {MIN_STATUS_PERIOD_S:g} s, "
+                             f"got {v['status_period_s']}")
     if v["min_depth"] >= v["max_depth"]:
         raise ParameterError(f"min_depth ({v['min_depth']}) must be < max_depth ({v['max_depth']})")
     if v["correlation_window_size"] % 2 == 0:
@@ -296,11 +300,13 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
         raise ParameterError(f"{path}: {err}") from err
 
 
-def declare_parameters(node) -> DepthNodeConfig:
+def declare_parameters(node, configure_time_writable: bool = False) -> DepthNodeConfig:
     """Declare every parameter on the rclpy `node` (descriptions, ranges) and build the config.
 
-    Parameters with `live` are declared writable (see `live_update`), the others read-only. A
-    parameter the node has already is read, not declared again (lifecycle: configure after cleanup).
+    Parameters with `live` are declared writable (see `live_update`), the others read-only unless
+    `configure_time_writable` (a lifecycle node: they are set while unconfigured and read at
+    configure; the node refuses them while configured). A parameter the node has already is read,
+    not declared again (lifecycle: configure after cleanup).
     Raises ParameterError for any value rclpy or build_config rejects, and for a parameter the
     user set (params file, `-p`, parameter_overrides) that the node does not have.
     """
@@ -315,7 +321,8 @@ def declare_parameters(node) -> DepthNodeConfig:
         if node.has_parameter(spec.name):  # a lifecycle node configured again: declared already
             values[spec.name] = node.get_parameter(spec.name).value
             continue
-        descriptor = ParameterDescriptor(description=spec.description, read_only=not spec.live)
+        descriptor = ParameterDescriptor(description=spec.description,
+                                         read_only=not (spec.live or configure_time_writable))
         if spec.choices:
             descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
         if spec.type is float and spec.min is not None:
@@ -339,16 +346,17 @@ def declare_parameters(node) -> DepthNodeConfig:
 LIVE_PARAMETERS = tuple(spec.name for spec in PARAMETERS if spec.live)
 
 
-def live_update(config: DepthNodeConfig, changes: Mapping[str, Any]) -> DepthNodeConfig:
+def live_update(config: DepthNodeConfig, changes: Mapping[str, Any],
+                fixed_when: str = "at start (read-only)") -> DepthNodeConfig:
     """The config with `changes` (name -> value) applied, validated as at start; raises ParameterError.
 
     Only `live` parameters may change: the rest (backend, weights, device, sizes, QoS, ...) are read
-    at start only.
+    at start only; `fixed_when` says when they can be set, in the error.
     """
     fixed = sorted(name for name in changes if name in SPECS and not SPECS[name].live)
     if fixed:
         raise ParameterError(f"parameter{'s' if len(fixed) > 1 else ''} {', '.join(fixed)} can only be set "
-                             "at start (read-only)")
+                             f"{fixed_when}")
     return build_config({**config.values, **{k: v for k, v in changes.items() if k in SPECS}})
 
 

@@ -12,8 +12,10 @@ the last `window` stamps per camera:
   (it was lost on the other side);
 - message-lost events counted by the RMW since the previous diagnosis.
 
-`diagnose` returns at most one Diagnosis per kind ("transport", "stamps") with the fix in its
-message. Pure Python on integer nanosecond stamps; no ROS imports.
+`diagnose` returns at most one Diagnosis per kind ("transport", "stamps", "one_camera") with the
+fix in its message; "one_camera": one camera sends images and the other none (a dead or not yet
+started driver, or an incompatible QoS), its `side` is the silent camera.
+Pure Python on integer nanosecond stamps; no ROS imports.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ SIDES = ("left", "right")
 FASTDDS_DEFAULT_SHM_SEGMENT = 512 * 1024   # bytes, Fast DDS's default shared-memory segment
 _MIN_EVIDENCE = 3                         # images before a diagnosis is made
 _MIN_FRACTION = 0.1                       # share of images that must be affected
+_SILENT_EVIDENCE = 5                      # images of one camera while the other sent none
 
 
 @dataclass(frozen=True)
@@ -50,11 +53,13 @@ class SideEvidence:
 
 @dataclass(frozen=True)
 class Diagnosis:
-    """kind: "transport" (images lost on the way) or "stamps" (partners at an offset); message: the fix."""
+    """kind: "transport" (images lost on the way), "stamps" (partners at an offset) or "one_camera"
+    (`side` sent no image); message: the fix."""
 
     kind: str
     message: str
     offset_ms: float | None = None
+    side: str | None = None
 
 
 @dataclass(frozen=True)
@@ -106,7 +111,7 @@ class InputMonitor:
         other = sorted(self._stamps["right" if side == "left" else "left"])
         period = self.period_ns()
         expected = len(own)
-        if period is not None:
+        if period is not None and own:
             expected = max(expected, round((own[-1] - own[0]) / period) + 1)
         partnered = offset = none = 0
         if other:
@@ -145,6 +150,14 @@ class InputMonitor:
             return []
         self._news = 0
         context = context or InputContext()
+        silent = [side for side in SIDES if not self._stamps[side]]
+        if len(silent) == 1:
+            heard = "right" if silent[0] == "left" else "left"
+            if len(self._stamps[heard]) >= _SILENT_EVIDENCE:
+                self._lost = dict.fromkeys(SIDES, 0)
+                return [Diagnosis("one_camera", f"no images from the {silent[0]} camera while the {heard} "
+                                  f"one sent {len(self._stamps[heard])}: no pairs, no depth. Is its driver "
+                                  "running, and does its QoS match the subscription?", side=silent[0])]
         sides = {side: self.evidence(side) for side in SIDES}
         self._lost = dict.fromkeys(SIDES, 0)
         found = []
