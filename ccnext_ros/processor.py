@@ -153,6 +153,11 @@ class DepthProcessor:
         self._info_changed = threading.Condition()
         self._stamps_matched = dict.fromkeys(SIDES, False)   # some image found its camera_info by stamp
         self._stamps_differ = dict.fromkeys(SIDES, False)    # ... never, and one could not: said once
+        # Images that took an older camera_info since none of theirs had come: (image stamp, lag ns),
+        # judged by the next camera_info (late: it has such an image's stamp; else stamped differently).
+        self._undecided: dict[str, tuple[int, int] | None] = dict.fromkeys(SIDES)
+        self._looked_up: dict[str, collections.deque[int]] = {
+            side: collections.deque(maxlen=_INFOS_KEPT_MIN + config.queue_size) for side in SIDES}
         self._calibrations_noted: OrderedDict[CalibrationKey, None] = OrderedDict()
         self._cameras: OrderedDict[tuple, StereoCamera | CalibrationError] = OrderedDict()
         self._rectifier = Rectifier() if config.rectify else None
@@ -191,6 +196,7 @@ class DepthProcessor:
             raise InputError(self.topics[f"{side}_info"], str(err), "calibration") from err
         stamp = stamp_to_ns(msg.header.stamp)
         with self._info_changed:
+            self._judge_undecided(side, stamp)
             infos = self._infos[side]
             if infos and stamp < next(reversed(infos)):
                 infos.clear()
@@ -200,6 +206,28 @@ class DepthProcessor:
                 infos.popitem(last=False)
             self._info_changed.notify_all()
         self._check_rectified(side, data)
+
+    def _judge_undecided(self, side: str, info_stamp: int) -> None:
+        """A camera_info after images used an older one: late, or stamped unlike the images."""
+        undecided = self._undecided[side]
+        if undecided is None:
+            return
+        image_stamp, lag = undecided
+        topic = self.topics[f"{side}_info"]
+        if info_stamp in self._looked_up[side]:
+            self._undecided[side] = None
+            self._note(f"{topic}: camera_info arrives late: the one of image stamp {info_stamp} ns came "
+                       f"after that image was processed (the newest camera_info was {lag / 1e6:.0f} ms "
+                       "older than the image); each image uses the newest camera_info. Publish camera_info "
+                       "with its image, not after it")
+        elif info_stamp > image_stamp:
+            self._undecided[side] = None
+            self._note_stamps_differ(side, image_stamp, info_stamp)
+
+    def _note_stamps_differ(self, side: str, stamp: int, newest_stamp: int) -> None:
+        self._note(f"{self.topics[f'{side}_info']}: camera_info stamps do not match the image stamps "
+                   f"(image {stamp} ns, newest camera_info {newest_stamp} ns, "
+                   f"{(newest_stamp - stamp) / 1e6:+.1f} ms); each image uses the newest camera_info")
 
     def _check_rectified(self, side: str, data: CameraInfoData) -> None:
         """Say once per calibration when a camera_info describes an unrectified camera."""
@@ -256,9 +284,12 @@ class DepthProcessor:
         right one cannot come any more (a newer one is here, the stamps are known to differ, or
         `final`); None while it is worth waiting. Call with _info_changed held."""
         infos = self._infos[side]
+        if not self._looked_up[side] or self._looked_up[side][-1] != stamp:
+            self._looked_up[side].append(stamp)
         exact = infos.get(stamp)
         if exact is not None:
             self._stamps_matched[side], self._stamps_differ[side] = True, False  # late ones are waited for
+            self._undecided[side] = None
             return exact
         if not infos:
             return None
@@ -267,9 +298,10 @@ class DepthProcessor:
             return None
         if not self._stamps_matched[side] and not self._stamps_differ[side]:
             self._stamps_differ[side] = True
-            self._note(f"{self.topics[f'{side}_info']}: camera_info stamps do not match the image stamps "
-                       f"(image {stamp} ns, newest camera_info {newest_stamp} ns, "
-                       f"{(newest_stamp - stamp) / 1e6:+.1f} ms); each image uses the newest camera_info")
+            if newest_stamp > stamp:
+                self._note_stamps_differ(side, stamp, newest_stamp)
+            else:  # theirs may still come (late): the next camera_info tells
+                self._undecided[side] = (stamp, stamp - newest_stamp)
         return infos[newest_stamp]
 
     def calibration_ready(self, pair: StereoPair) -> bool:

@@ -531,3 +531,18 @@ def test_sgbm_disparity_image_reports_the_searched_range():
     out = processor.process(_feed(processor, SECOND))
     # stereo_image_proc: min_disparity .. min_disparity + disparity_range - 1
     assert (out.disparity.min_disparity, out.disparity.max_disparity) == (4.0, 35.0)
+
+
+def test_camera_info_that_comes_late_is_told_from_stamps_that_differ():
+    processor = _processor(ConstantDisparity())
+    frame = SECOND // 10
+    _infos_at(processor, SECOND - 2 * frame)
+    _infos_at(processor, SECOND - frame)
+    for n in range(6):                                  # each camera_info comes one frame after its image
+        stamp = SECOND + n * frame
+        assert processor.process(_pair_at(processor, stamp)).depth is not None
+        if n:
+            _infos_at(processor, stamp - frame)
+    assert not [text for text in processor.notices if "stamps do not match" in text], list(processor.notices)
+    late = [text for text in processor.notices if "camera_info arrives late" in text]
+    assert len(late) == 2 and "left/camera_info" in late[0] and "right/camera_info" in late[1]

@@ -95,3 +95,16 @@ def test_few_images_and_a_loop_give_no_verdict():
     monitor.image("left", 5)             # the stamps went back (bag loop): history starts afresh
     assert monitor.evidence("left").received == 1 and monitor.evidence("right").received == 0
     assert monitor.diagnose() == []
+
+
+@pytest.mark.parametrize("silent", ["left", "right"])
+def test_one_camera_only_is_its_own_diagnosis(silent):
+    monitor = InputMonitor()
+    heard = "right" if silent == "left" else "left"
+    for n in range(10):
+        monitor.image(heard, n * PERIOD)
+    assert monitor.evidence(silent).received == 0      # no IndexError on the empty side
+    found = monitor.diagnose()
+    assert [(d.kind, d.side) for d in found] == [("one_camera", silent)]
+    assert f"no images from the {silent} camera" in found[0].message
+    assert monitor.diagnose() == []                    # nothing new, nothing repeated
