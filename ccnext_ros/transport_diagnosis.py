@@ -81,6 +81,7 @@ class InputMonitor:
         self._stamps: dict[str, collections.deque[int]] = {s: collections.deque(maxlen=window) for s in SIDES}
         self._lost: dict[str, int] = dict.fromkeys(SIDES, 0)
         self._news = 0   # images and lost events since the last diagnose()
+        self._images_new: dict[str, int] = dict.fromkeys(SIDES, 0)   # images per camera since then
 
     def image(self, side: str, stamp_ns: int) -> None:
         """Record one received image; a stamp that goes back (bag loop) starts the history afresh."""
@@ -89,6 +90,7 @@ class InputMonitor:
             self.reset()
         stamps.append(int(stamp_ns))
         self._news += 1
+        self._images_new[side] += 1
 
     def lost(self, side: str, count: int) -> None:
         """Messages the RMW reported lost on `side`'s image subscription (counted until the next diagnose)."""
@@ -99,6 +101,7 @@ class InputMonitor:
         for side in SIDES:
             self._stamps[side].clear()
             self._lost[side] = 0
+            self._images_new[side] = 0
 
     def period_ns(self) -> int | None:
         """The publishers' period (ns): the shorter median stamp spacing of the two cameras."""
@@ -150,13 +153,14 @@ class InputMonitor:
             return []
         self._news = 0
         context = context or InputContext()
-        silent = [side for side in SIDES if not self._stamps[side]]
-        if len(silent) == 1:
+        images_new, self._images_new = self._images_new, dict.fromkeys(SIDES, 0)
+        silent = [side for side in SIDES if not images_new[side]]
+        if len(silent) == 1:  # a camera not started yet, dead, or behind an incompatible QoS
             heard = "right" if silent[0] == "left" else "left"
-            if len(self._stamps[heard]) >= _SILENT_EVIDENCE:
+            if images_new[heard] >= _SILENT_EVIDENCE:
                 self._lost = dict.fromkeys(SIDES, 0)
                 return [Diagnosis("one_camera", f"no images from the {silent[0]} camera while the {heard} "
-                                  f"one sent {len(self._stamps[heard])}: no pairs, no depth. Is its driver "
+                                  f"one sent {images_new[heard]}: no pairs, no depth. Is its driver "
                                   "running, and does its QoS match the subscription?", side=silent[0])]
         sides = {side: self.evidence(side) for side in SIDES}
         self._lost = dict.fromkeys(SIDES, 0)

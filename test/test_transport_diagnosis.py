@@ -108,3 +108,14 @@ def test_one_camera_only_is_its_own_diagnosis(silent):
     assert [(d.kind, d.side) for d in found] == [("one_camera", silent)]
     assert f"no images from the {silent} camera" in found[0].message
     assert monitor.diagnose() == []                    # nothing new, nothing repeated
+
+
+def test_a_camera_that_stops_is_one_camera_only():
+    monitor = InputMonitor()
+    for n in range(10):
+        monitor.image("left", n * PERIOD)
+        monitor.image("right", n * PERIOD)
+    assert monitor.diagnose() == []
+    for n in range(10, 20):                            # the right driver died
+        monitor.image("left", n * PERIOD)
+    assert [(d.kind, d.side) for d in monitor.diagnose()] == [("one_camera", "right")]
