@@ -72,6 +72,7 @@ DEFAULT_TOPICS = {"left": "left/image_rect", "right": "right/image_rect",
 _SGBM_DELTA_D = 1.0 / 16.0     # OpenCV's fixed-point disparity step
 _MM_PER_M = 1000.0
 _UINT16_MAX = 65535
+_USED_OTHER_KEPT = 100        # stamps of images that took another camera_info (2 s of late ones at 50 Hz)
 _INFOS_KEPT_MIN = 10          # camera_infos kept per camera (at least queue_size + 5)
 _CAMERAS_KEPT = 4             # calibrations whose StereoCamera is cached
 _CALIBRATIONS_NOTED = 64      # calibrations remembered for the once-per-calibration remarks
@@ -153,11 +154,13 @@ class DepthProcessor:
         self._info_changed = threading.Condition()
         self._stamps_matched = dict.fromkeys(SIDES, False)   # some image found its camera_info by stamp
         self._stamps_differ = dict.fromkeys(SIDES, False)    # ... never, and one could not: said once
-        # Images that took an older camera_info since none of theirs had come: (image stamp, lag ns),
-        # judged by the next camera_info (late: it has such an image's stamp; else stamped differently).
+        # The first image that took an older camera_info since none of its own had come, (stamp, lag
+        # ns), until the next camera_info tells late (it has such an image's stamp) from stamped
+        # differently; the stamps of the images that took another camera_info; late said already.
         self._undecided: dict[str, tuple[int, int] | None] = dict.fromkeys(SIDES)
-        self._looked_up: dict[str, collections.deque[int]] = {
-            side: collections.deque(maxlen=_INFOS_KEPT_MIN + config.queue_size) for side in SIDES}
+        self._used_other: dict[str, collections.deque[int]] = {
+            side: collections.deque(maxlen=_USED_OTHER_KEPT) for side in SIDES}
+        self._late_said = dict.fromkeys(SIDES, False)
         self._calibrations_noted: OrderedDict[CalibrationKey, None] = OrderedDict()
         self._cameras: OrderedDict[tuple, StereoCamera | CalibrationError] = OrderedDict()
         self._rectifier = Rectifier() if config.rectify else None
@@ -210,17 +213,19 @@ class DepthProcessor:
     def _judge_undecided(self, side: str, info_stamp: int) -> None:
         """A camera_info after images used an older one: late, or stamped unlike the images."""
         undecided = self._undecided[side]
+        if info_stamp in self._used_other[side]:
+            self._undecided[side] = None
+            if not self._late_said[side]:
+                self._late_said[side] = True
+                lag = f" (the newest camera_info was {undecided[1] / 1e6:.0f} ms older)" if undecided else ""
+                self._note(f"{self.topics[f'{side}_info']}: camera_info arrives late: the one of image stamp "
+                           f"{info_stamp} ns came after that image was processed{lag}; each image uses the "
+                           "newest camera_info. Publish camera_info with its image, not after it")
+            return
         if undecided is None:
             return
-        image_stamp, lag = undecided
-        topic = self.topics[f"{side}_info"]
-        if info_stamp in self._looked_up[side]:
-            self._undecided[side] = None
-            self._note(f"{topic}: camera_info arrives late: the one of image stamp {info_stamp} ns came "
-                       f"after that image was processed (the newest camera_info was {lag / 1e6:.0f} ms "
-                       "older than the image); each image uses the newest camera_info. Publish camera_info "
-                       "with its image, not after it")
-        elif info_stamp > image_stamp:
+        image_stamp = undecided[0]
+        if info_stamp > image_stamp:
             self._undecided[side] = None
             self._note_stamps_differ(side, image_stamp, info_stamp)
 
@@ -284,12 +289,10 @@ class DepthProcessor:
         right one cannot come any more (a newer one is here, the stamps are known to differ, or
         `final`); None while it is worth waiting. Call with _info_changed held."""
         infos = self._infos[side]
-        if not self._looked_up[side] or self._looked_up[side][-1] != stamp:
-            self._looked_up[side].append(stamp)
         exact = infos.get(stamp)
         if exact is not None:
             self._stamps_matched[side], self._stamps_differ[side] = True, False  # late ones are waited for
-            self._undecided[side] = None
+            self._undecided[side], self._late_said[side] = None, False
             return exact
         if not infos:
             return None
@@ -302,6 +305,8 @@ class DepthProcessor:
                 self._note_stamps_differ(side, stamp, newest_stamp)
             else:  # theirs may still come (late): the next camera_info tells
                 self._undecided[side] = (stamp, stamp - newest_stamp)
+        if not self._used_other[side] or self._used_other[side][-1] != stamp:
+            self._used_other[side].append(stamp)
         return infos[newest_stamp]
 
     def calibration_ready(self, pair: StereoPair) -> bool:

@@ -546,3 +546,17 @@ def test_camera_info_that_comes_late_is_told_from_stamps_that_differ():
     assert not [text for text in processor.notices if "stamps do not match" in text], list(processor.notices)
     late = [text for text in processor.notices if "camera_info arrives late" in text]
     assert len(late) == 2 and "left/camera_info" in late[0] and "right/camera_info" in late[1]
+
+
+def test_camera_info_that_becomes_late_after_matching_is_said_once():
+    processor = _processor(ConstantDisparity())
+    frame = SECOND // 10
+    _infos_at(processor, SECOND)
+    processor.process(_pair_at(processor, SECOND))      # matched by stamp
+    for n in range(1, 25):                              # now each camera_info comes 2 s after its image
+        stamp = SECOND + n * frame
+        assert processor.process(_pair_at(processor, stamp)).depth is not None
+        if n > 20:
+            _infos_at(processor, stamp - 20 * frame)
+    late = [text for text in processor.notices if "camera_info arrives late" in text]
+    assert len(late) == 2, list(processor.notices)
