@@ -203,6 +203,10 @@ class StereoRig:
         disparity = [m for _, m in self.disparity if stamp_to_ns(m.header.stamp) >= start_stamp]
         return depth, disparity
 
+    def arrived_after(self, since: float) -> tuple[list[Image], list[DisparityImage]]:
+        """Outputs that arrived after monotonic time `since` (whatever their stamps)."""
+        return ([m for t, m in self.depth if t >= since], [m for t, m in self.disparity if t >= since])
+
     def set_parameters(self, node_fqn: str, values: dict, timeout: float = 10.0) -> list:
         """One SetParameters request with all of `values`; the results (one per parameter)."""
         client = self.node.create_client(SetParameters, f"{node_fqn}/set_parameters")
