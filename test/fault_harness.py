@@ -120,7 +120,7 @@ class NodeProcess:
 class StereoRig:
     """The cameras and the consumer of one node under `namespace`, in the test's rclpy context."""
 
-    def __init__(self, context, namespace: str, name: str = "fault_rig") -> None:
+    def __init__(self, context, namespace: str, name: str = "fault_rig", outputs: bool = True) -> None:
         self.namespace = namespace.rstrip("/")
         self.node = Node(name, context=context)
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -129,11 +129,12 @@ class StereoRig:
                                                                     ("camera_info", CameraInfo))}
         self.depth: list[tuple[float, Image]] = []         # (monotonic arrival, message)
         self.disparity: list[tuple[float, DisparityImage]] = []
-        self._subs = [
+        self._subs = [  # none: the node is idle (nothing computed)
             self.node.create_subscription(Image, f"{self.namespace}/depth",
                                           lambda m: self.depth.append((time.monotonic(), m)), qos),
             self.node.create_subscription(DisparityImage, f"{self.namespace}/disparity",
-                                          lambda m: self.disparity.append((time.monotonic(), m)), qos)]
+                                          lambda m: self.disparity.append((time.monotonic(), m)), qos),
+        ] if outputs else []
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
         self.stamp = 1000 * SECOND   # the next pair's stamp

@@ -207,6 +207,31 @@ def test_input_fault(plain, fault):
     assert process.alive() and not process.tracebacks(mark)
 
 
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize(("side", "outputs"), [("left", True), ("right", False)],
+                         ids=["left_only", "right_idle"])
+def test_one_camera_from_the_start(context, side, outputs):
+    """A driver that starts before the other one (or a dead camera): no image ever from one side."""
+    ns = f"/faults_one_{side}"
+    process = NodeProcess(f"depth_node_one_{side}", ns, PARAMS)
+    rig = StereoRig(context, ns, name=f"fault_rig_{side}", outputs=outputs)
+    silent = "right" if side == "left" else "left"
+    try:
+        assert rig.spin_until(lambda: all(p.get_subscription_count() > 0 for p in rig.pubs.values())
+                              or not process.alive(), 60.0), process.output()[-3000:]
+        _one_side(side)(rig)
+        assert process.alive(), process.output()[-3000:]
+        assert not process.tracebacks(), process.output()[-3000:]
+        named = process.warnings_since(0, f"{ns}/{silent}/image_rect: no images from the {silent} camera")
+        assert 1 <= len(named) <= 1 + _DIAGNOSIS_S / THROTTLE_S, process.output()[-3000:]
+        if outputs:
+            recovery = rig.recovery_s()
+            assert recovery is not None and recovery <= 1.0, process.output()[-3000:]
+    finally:
+        rig.close()
+        process.stop()
+
+
 # live parameters -----------------------------------------------------------------------------
 def _settings_follow(rig: StereoRig, process: NodeProcess, values: dict, max_disparity: int,
                      all_invalid: bool) -> None:
@@ -322,16 +347,15 @@ def test_lifecycle_node_survives_ids_parameters_and_one_camera(context, tmp_path
         assert process.warnings_since(mark, "refused: state unconfigured has only configure (1)")
         assert not process.tracebacks(mark), _tail(process, mark)
 
-        # Active: status lines on the steady clock although use_sim_time has no /clock.
+        # Active, one camera only from the start.
         assert rig.wait_connected(process), _tail(process, mark)
-        assert rig.recovery_s(timeout=10.0) is not None, _tail(process, mark)
-        assert process.wait_line("status: input", mark, 3.0), _tail(process, mark)
-        # One camera only, in the lifecycle node.
         mark = process.mark()
         _one_side("left")(rig)
         assert process.alive() and not process.tracebacks(mark), _tail(process, mark)
         assert process.warnings_since(mark, f"{LIFECYCLE_NS}/right/image_rect: no images from the right")
         assert rig.recovery_s() is not None
+        # Status lines on the steady clock although use_sim_time has no /clock.
+        assert process.wait_line("status: input", mark, 3.0), _tail(process, mark)
     finally:
         rig.close()
         code = process.stop()
