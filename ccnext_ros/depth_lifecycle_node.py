@@ -125,6 +125,10 @@ class DepthLifecycleNode(DepthNode, LifecycleNode):
 
     def destroy_node(self) -> None:
         self._deactivate()
+        # The state machine holds the node's handle: destroyed with its services (in
+        # super().destroy_node), it lets the node go, and with it the node's /rosout entry, so that
+        # the totals line after it does not try a publisher a SIGINT has invalidated.
+        self._state_machine.destroy_when_not_in_use()
         super().destroy_node()
 
 

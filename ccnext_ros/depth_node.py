@@ -669,14 +669,13 @@ class DepthNode(Node):
         if out.confidence is not None:
             self._pub_confidence.publish(out.confidence)
 
-    def log_totals(self) -> None:
-        """One line with the totals since start (the node logs it when it stops)."""
+    def totals_line(self) -> str | None:
+        """One line with the totals since start (the node logs it when it stops); None unconfigured."""
         if self.processor is None:
-            return
-        self.get_logger().info(
-            f"totals: {self.pairs_total} pairs received, {self.published} published, "
-            f"{self._mailbox.dropped} dropped (newer arrived), "
-            f"{self.processor.dropped_unpaired} unpaired images")
+            return None
+        return (f"totals: {self.pairs_total} pairs received, {self.published} published, "
+                f"{self._mailbox.dropped} dropped (newer arrived), "
+                f"{self.processor.dropped_unpaired} unpaired images")
 
     def destroy_node(self) -> None:
         if self.processor is not None:
@@ -731,8 +730,12 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
     finally:
         ignore_stop_signals()
         if node is not None:
-            node.log_totals()
+            totals, logger = node.totals_line(), node.get_logger()
             node.destroy_node()
+            # After destroy_node the logger no longer feeds /rosout, whose publisher a SIGINT has
+            # already invalidated (rcl would print "Failed to publish log message to rosout").
+            if totals:
+                logger.info(totals)
         rclpy.try_shutdown()
         ignore_stop_signals()   # try_shutdown restores the handlers rclpy replaced
     return 0

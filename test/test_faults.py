@@ -276,6 +276,17 @@ def test_a_status_period_that_floods_the_log_is_refused_live(plain):
     assert not [line for line in process.since(mark) if "status:" in line]
 
 
+@pytest.mark.timeout(60)
+def test_node_stops_cleanly_after_the_faults(plain):
+    process, rig = plain
+    rig.stream(0.5)                 # stopped while pairs flow
+    mark = process.mark()
+    assert process.stop() == 0, _tail(process, mark)
+    assert not process.tracebacks(), process.output()[-3000:]
+    assert not [line for line in process.since(mark) if "Failed to publish log message" in line], \
+        _tail(process, mark)
+
+
 # lifecycle -----------------------------------------------------------------------------------
 LIFECYCLE_NS = "/faults_lc"
 _TRANSITION_IDS = sorted({getattr(Transition, n) for n in dir(Transition) if n.startswith("TRANSITION_")}
@@ -312,52 +323,81 @@ _AVAILABLE = {   # state -> transition ids it has (lifecycle_msgs' state machine
 }
 
 
-@pytest.mark.timeout(150)
-def test_lifecycle_node_survives_ids_parameters_and_one_camera(context, tmp_path):
+@pytest.fixture(scope="module")
+def lifecycle(context):
     params = {**PARAMS, "use_sim_time": True, "status_period_s": 0.5}   # and no /clock
     process = NodeProcess("depth_lifecycle_faults", LIFECYCLE_NS, params, program="depth_lifecycle_node")
     rig = StereoRig(context, LIFECYCLE_NS, name="fault_rig_lifecycle")
     try:
-        lifecycle = _Lifecycle(rig, process)
-        # Configure-time parameters are set while unconfigured, the lifecycle way.
-        results = rig.set_parameters(process.fqn, {"backend": "ccnext", "weights": str(tmp_path / "none.pt")})
-        assert all(r.successful for r in results), [r.reason for r in results]
-        mark = process.mark()
-        assert not lifecycle.by_id(Transition.TRANSITION_CONFIGURE)
-        assert process.wait_line("does not exist", mark, 10.0), _tail(process, mark)
-        assert all(r.successful for r in rig.set_parameters(process.fqn, {"backend": "sgbm", "weights": ""}))
-
-        # Every transition id in every state: the available ones are not sent here; the others fail.
-        mark = process.mark()
-        for state, drive in ((State.PRIMARY_STATE_UNCONFIGURED, None),
-                             (State.PRIMARY_STATE_INACTIVE, Transition.TRANSITION_CONFIGURE),
-                             (State.PRIMARY_STATE_ACTIVE, Transition.TRANSITION_ACTIVATE)):
-            if drive is not None:
-                assert lifecycle.by_id(drive), _tail(process, mark)
-            assert lifecycle.state() == state
-            for transition_id in _TRANSITION_IDS:
-                if transition_id in _AVAILABLE[state]:
-                    continue
-                assert not lifecycle.by_id(transition_id), (state, transition_id)
-                assert process.alive(), (state, transition_id, _tail(process, mark))
-                assert lifecycle.state() == state, (state, transition_id)
-            if state == State.PRIMARY_STATE_INACTIVE:   # configured: configure-time parameters refused
-                [result] = rig.set_parameters(process.fqn, {"queue_size": 7})
-                assert not result.successful and "while unconfigured" in result.reason
-        assert process.warnings_since(mark, "refused: state unconfigured has only configure (1)")
-        assert not process.tracebacks(mark), _tail(process, mark)
-
-        # Active, one camera only from the start.
-        assert rig.wait_connected(process), _tail(process, mark)
-        mark = process.mark()
-        _one_side("left")(rig)
-        assert process.alive() and not process.tracebacks(mark), _tail(process, mark)
-        assert process.warnings_since(mark, f"{LIFECYCLE_NS}/right/image_rect: no images from the right")
-        assert rig.recovery_s() is not None
-        # Status lines on the steady clock although use_sim_time has no /clock.
-        assert process.wait_line("status: input", mark, 3.0), _tail(process, mark)
+        yield process, rig, _Lifecycle(rig, process)
     finally:
         rig.close()
-        code = process.stop()
-    assert code == 0, process.output()[-3000:]
-    assert "Traceback" not in process.output()
+        process.stop()
+
+
+def _drive(client: _Lifecycle, state: int) -> None:
+    """Up the lifecycle by id from unconfigured/inactive to `state`."""
+    steps = {State.PRIMARY_STATE_UNCONFIGURED: Transition.TRANSITION_CONFIGURE,
+             State.PRIMARY_STATE_INACTIVE: Transition.TRANSITION_ACTIVATE}
+    while (now := client.state()) != state:
+        assert now in steps and client.by_id(steps[now]), client.process.output()[-3000:]
+
+
+@pytest.mark.timeout(90)
+def test_lifecycle_configure_time_parameters_are_set_while_unconfigured(lifecycle, tmp_path):
+    process, rig, client = lifecycle
+    assert client.state() == State.PRIMARY_STATE_UNCONFIGURED
+    results = rig.set_parameters(process.fqn, {"backend": "ccnext", "weights": str(tmp_path / "none.pt")})
+    assert all(r.successful for r in results), [r.reason for r in results]
+    mark = process.mark()
+    assert not client.by_id(Transition.TRANSITION_CONFIGURE)      # the wrong path, read at configure
+    assert process.wait_line("does not exist", mark, 10.0), _tail(process, mark)
+    # The path is put right without a restart.
+    assert all(r.successful for r in rig.set_parameters(process.fqn, {"backend": "sgbm", "weights": ""}))
+    assert client.by_id(Transition.TRANSITION_CONFIGURE)
+    [result] = rig.set_parameters(process.fqn, {"queue_size": 7})  # configured: refused
+    assert not result.successful and "while unconfigured" in result.reason
+    assert client.by_id(Transition.TRANSITION_CLEANUP)
+    assert all(r.successful for r in rig.set_parameters(process.fqn, {"queue_size": 7}))
+    assert process.alive() and not process.tracebacks(mark), _tail(process, mark)
+
+
+@pytest.mark.timeout(120)
+def test_lifecycle_every_transition_id_in_every_state(lifecycle):
+    """Ids a state does not have get success False (rclpy 7.1 raised in the service: exit 1)."""
+    process, rig, client = lifecycle
+    mark = process.mark()
+    for state in (State.PRIMARY_STATE_UNCONFIGURED, State.PRIMARY_STATE_INACTIVE, State.PRIMARY_STATE_ACTIVE):
+        _drive(client, state)
+        for transition_id in _TRANSITION_IDS:
+            if transition_id in _AVAILABLE[state]:
+                continue
+            assert not client.by_id(transition_id), (state, transition_id)
+            assert process.alive(), (state, transition_id, _tail(process, mark))
+            assert client.state() == state, (state, transition_id)
+    assert process.warnings_since(mark, "refused: state unconfigured has only configure (1)")
+    assert not process.tracebacks(mark), _tail(process, mark)
+
+
+@pytest.mark.timeout(90)
+def test_lifecycle_one_camera_and_status_without_clock(lifecycle):
+    process, rig, client = lifecycle
+    _drive(client, State.PRIMARY_STATE_ACTIVE)
+    assert rig.wait_connected(process), process.output()[-3000:]
+    mark = process.mark()
+    _one_side("left")(rig)
+    assert process.alive() and not process.tracebacks(mark), _tail(process, mark)
+    assert process.warnings_since(mark, f"{LIFECYCLE_NS}/right/image_rect: no images from the right")
+    assert rig.recovery_s() is not None
+    # use_sim_time and no /clock: the status line still comes (housekeeping runs on the steady clock).
+    assert process.wait_line("status: input", mark, 3.0), _tail(process, mark)
+
+
+@pytest.mark.timeout(60)
+def test_lifecycle_node_stops_cleanly(lifecycle):
+    process, _, _ = lifecycle
+    mark = process.mark()
+    assert process.stop() == 0, _tail(process, mark)
+    assert not process.tracebacks(), process.output()[-3000:]
+    assert not [line for line in process.since(mark) if "Failed to publish log message" in line], \
+        _tail(process, mark)
