@@ -247,3 +247,11 @@ def test_node_refuses_unknown_names_from_a_params_file_and_p(tmp_path):
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert lines == ["error: unknown parameters: 'aproximate_sync' (did you mean 'approximate_sync'?), "
                      "'min_dept' (did you mean 'min_depth'?)"], result.stderr
+
+
+@pytest.mark.parametrize("period", [0.001, 0.05])
+def test_a_status_period_that_floods_the_log_is_refused_at_start(period):
+    with pytest.raises(ParameterError, match="status_period_s.*>= 0.1"):
+        build_config({"status_period_s": period})
+    assert build_config({"status_period_s": 0.0}).status_period_s == 0.0    # off
+    assert build_config({"status_period_s": 0.1}).status_period_s == 0.1
