@@ -6,7 +6,9 @@ initialised, untrained checkpoint (saved to a temporary file: its depth is meani
 is that of any weights of this configuration), then drives it by id through --cycles rounds of
 configure, activate, --pairs stereo pairs computed, deactivate, cleanup, and prints the process's
 VmRSS (from /proc) unconfigured at start, configured, and after each cleanup, with the last one as a
-percentage of the unconfigured figure (the goal: within 10 %). Prints the load average too: the
+percentage of the unconfigured figure (the goal: within 10 %) and of the first cleanup's figure
+(torch's libraries, loaded at the first configure, stay mapped: no cleanup can unload them).
+Prints the load average too: the
 figures move on a shared machine. DDS stays on this machine (the variables of scripts/ros_env.sh
 are set when missing).
 
@@ -144,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
             last = after_cleanup[-1]
             print(f"after {args.cycles} cycles: {last:.0f} MiB = {100 * last / unconfigured:.0f} % of the "
                   f"unconfigured {unconfigured:.0f} MiB (goal: <= 110 %); {len(depth)} depth images received")
+            print(f"after {args.cycles} cycles vs after the first cleanup (torch's libraries loaded, which "
+                  f"no cleanup can unload): {100 * last / after_cleanup[0]:.0f} %")
             print(f"load average: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
         finally:
             node.destroy_node()
