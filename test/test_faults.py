@@ -31,6 +31,8 @@ from sensor_msgs.msg import Image  # noqa: E402
 
 from ccnext_ros.conversions import image_to_array, stamp_to_ns  # noqa: E402
 
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
 NS = "/faults"
 THROTTLE_S = 1.0
 RANGE = scene.SGBM_RANGE
