@@ -2,6 +2,7 @@
 remarks logged, the camera_info wait bound."""
 
 import threading
+import time
 
 import pytest
 
@@ -122,3 +123,38 @@ def test_input_remarks_are_logged_and_the_info_wait_is_bounded(ros_context):
         assert quick._info_wait_s == 0.05         # default sync_slop 0.02 s: the small fixed floor
     finally:
         quick.destroy_node()
+
+
+class _BrokenPoll(DepthNode):
+    """A node whose graph poll (a housekeeping timer, every second) has a bug."""
+
+    calls = 0
+
+    def _poll_publishers(self):
+        type(self).calls += 1
+        raise RuntimeError("a bug in the graph poll")
+
+
+@pytest.mark.timeout(60)
+def test_an_exception_in_a_timer_is_logged_throttled_and_the_node_goes_on(ros_context):
+    from rclpy.executors import SingleThreadedExecutor
+
+    backend = SgbmMatcher(SgbmConfig(disparity_range=scene.SGBM_RANGE, correlation_window_size=5))
+    node = _BrokenPoll(context=ros_context, backend=backend, parameter_overrides=[
+        Parameter("status_period_s", value=0.0), Parameter("warning_throttle_s", value=60.0),
+        Parameter("use_sim_time", value=True)])   # and no /clock: the timers run all the same
+    logger = _Logger()
+    node.get_logger = lambda: logger
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 3.5
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)   # the exception must not come out here
+        assert _BrokenPoll.calls >= 3
+        internal = [w for w in logger.warnings if "internal error" in w]
+        assert len(internal) == 1 and "RuntimeError: a bug in the graph poll" in internal[0]
+        assert node.warning_counts["internal"] == _BrokenPoll.calls
+    finally:
+        executor.shutdown()
+        node.destroy_node()
