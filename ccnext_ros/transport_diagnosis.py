@@ -31,6 +31,7 @@ FASTDDS_DEFAULT_SHM_SEGMENT = 512 * 1024   # bytes, Fast DDS's default shared-me
 _MIN_EVIDENCE = 3                         # images before a diagnosis is made
 _MIN_FRACTION = 0.1                       # share of images that must be affected
 _SILENT_EVIDENCE = 5                      # images of one camera while the other sent none
+_OUTAGE_PERIODS = 10                      # a gap this long in both cameras: they stopped (restart)
 
 
 @dataclass(frozen=True)
@@ -84,9 +85,11 @@ class InputMonitor:
         self._images_new: dict[str, int] = dict.fromkeys(SIDES, 0)   # images per camera since then
 
     def image(self, side: str, stamp_ns: int) -> None:
-        """Record one received image; a stamp that goes back (bag loop) starts the history afresh."""
+        """Record one received image; a stamp that goes back (bag loop) starts the history afresh,
+        and so does a gap of both cameras (the publishers stopped and restarted: nothing was lost
+        on the way, nothing was sent)."""
         stamps = self._stamps[side]
-        if stamps and stamp_ns <= stamps[-1]:
+        if stamps and (stamp_ns <= stamps[-1] or self._both_stopped(side, stamp_ns)):
             self.reset()
         stamps.append(int(stamp_ns))
         self._news += 1
@@ -96,6 +99,14 @@ class InputMonitor:
         """Messages the RMW reported lost on `side`'s image subscription (counted until the next diagnose)."""
         self._lost[side] += int(count)
         self._news += int(count)
+
+    def _both_stopped(self, side: str, stamp_ns: int) -> bool:
+        period = self.period_ns()
+        last = self._stamps[side][-1]
+        if period is None or stamp_ns - last <= _OUTAGE_PERIODS * period:
+            return False
+        other = self._stamps["right" if side == "left" else "left"]
+        return not other or other[-1] <= last + period
 
     def reset(self) -> None:
         for side in SIDES:

@@ -202,3 +202,28 @@ def test_inputs_outputs_and_worker_close_and_reopen(harness_factory):
     node.start_worker()
     harness.wait_connected()
     assert harness.depth_for(3 * SECOND) is not None
+
+
+@pytest.mark.timeout(90)
+def test_an_auto_qos_switch_is_not_reported_as_lost_in_transport(harness_factory):
+    harness = harness_factory()   # reliable publishers; the node is reliable
+    node = harness.node
+    left_topic = harness.pubs["left/image_rect"].topic_name
+    stamp = 100 * SECOND
+
+    def stream(seconds):
+        nonlocal stamp
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            harness.publish_infos(stamp)      # spins 0.1 s: 10 Hz
+            harness.publish_pair(stamp)
+            stamp += SECOND // 10
+
+    stream(2.5)
+    # A camera driver restarted best effort: the left subscription is made again, best effort.
+    sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    extra = harness.io.create_publisher(type(scene.pair_msgs(0)[0]), "left/image_rect", sensor)
+    stream(5.0)
+    assert node.input_reliability[left_topic] == "best_effort"
+    assert not [d for d in node.diagnoses if d.kind == "transport"], [d.message for d in node.diagnoses]
+    harness.io.destroy_publisher(extra)

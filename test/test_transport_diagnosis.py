@@ -119,3 +119,17 @@ def test_a_camera_that_stops_is_one_camera_only():
     for n in range(10, 20):                            # the right driver died
         monitor.image("left", n * PERIOD)
     assert [(d.kind, d.side) for d in monitor.diagnose()] == [("one_camera", "right")]
+
+
+def test_cameras_that_restart_together_lost_nothing_in_transport():
+    monitor = InputMonitor()
+    for n in list(range(20)) + list(range(50, 70)):   # both drivers down for 6 s, then back
+        monitor.image("left", n * PERIOD)
+        monitor.image("right", n * PERIOD)
+    assert monitor.diagnose() == []
+    lossy = InputMonitor()                             # the same gap in one camera only is a loss
+    for n in range(70):
+        if not 20 <= n < 50:
+            lossy.image("left", n * PERIOD)
+        lossy.image("right", n * PERIOD)
+    assert [d.kind for d in lossy.diagnose()] == ["transport"]
