@@ -718,6 +718,8 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
         node = node_class()
         rclpy.spin(node)
     except (ParameterError, CCNeXtError) as err:
+        if not rclpy.ok():  # SIGINT / SIGTERM during start-up ended the context: a stop, not an error
+            return 0
         print(f"error: {err}", file=sys.stderr)
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):

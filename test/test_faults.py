@@ -397,8 +397,14 @@ def test_lifecycle_one_camera_and_status_without_clock(lifecycle):
 
 @pytest.mark.timeout(60)
 def test_lifecycle_node_stops_cleanly(lifecycle):
-    process, _, _ = lifecycle
+    process, _, client = lifecycle
     mark = process.mark()
+    _drive(client, State.PRIMARY_STATE_ACTIVE)
+    assert client.by_id(Transition.TRANSITION_ACTIVE_SHUTDOWN)
+    assert client.state() == State.PRIMARY_STATE_FINALIZED
+    for transition_id in _TRANSITION_IDS:                 # finalized has no transition at all
+        assert not client.by_id(transition_id) and process.alive(), transition_id
+    assert client.state() == State.PRIMARY_STATE_FINALIZED
     assert process.stop() == 0, _tail(process, mark)
     assert not process.tracebacks(), process.output()[-3000:]
     assert not [line for line in process.since(mark) if "Failed to publish log message" in line], \
