@@ -35,6 +35,7 @@ from typing import Any
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -53,6 +54,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.inference import make_backend
+from ccnext_core.memory import release_freed_memory
 from ccnext_core.sgbm import SgbmMatcher
 
 from . import qos
@@ -183,12 +185,15 @@ class DepthNode(Node):
     # True: the node configures and activates itself at construction; DepthLifecycleNode waits for
     # its lifecycle transitions instead.
     _starts_active = True
+    # When the parameters that are not live can be set (the refusal says it).
+    _fixed_parameters_when = "at start (read-only)"
 
     def __init__(self, node_name: str = "depth_node", backend: Any = None, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._given_backend = backend
         self.processor: DepthProcessor | None = None
         self._status_timer: Any = None
+        self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._pub_diagnostics: Any = None
         self._parameters_callback: Any = None
         if self._starts_active:
@@ -206,7 +211,7 @@ class DepthNode(Node):
 
         Raises ParameterError for bad parameters and CCNeXtError when the backend cannot be built.
         """
-        self.config: DepthNodeConfig = declare_parameters(self)
+        self.config: DepthNodeConfig = declare_parameters(self, not self._starts_active)
         cfg = self.config
         backend = self._given_backend if self._given_backend is not None else make_backend(cfg.backend)
         self.input_topics = {side: input_topics(self.resolve_topic_name, side, cfg.image_transport)
@@ -236,7 +241,7 @@ class DepthNode(Node):
         self._period = _PeriodProblems()
         self._dropped_reported = 0
         self._hardware_id = ""
-        self._pending: tuple[DepthNodeConfig, Any] | None = None   # live parameters for the next pair
+        self._pending: DepthNodeConfig | None = None   # live parameters for the next pair
         self._mailbox = LatestMailbox()
         self._worker: threading.Thread | None = None
         self._inputs: dict[str, _Input] = {}
@@ -273,8 +278,11 @@ class DepthNode(Node):
         self.close_outputs()
 
     def release_pipeline(self) -> None:
-        """Drop the processor and with it the backend (the network's memory)."""
+        """Drop the processor and with it the backend; the freed memory goes back to the system."""
         self.processor = None
+        self._pending = None
+        self._mailbox = LatestMailbox()   # a pair left in the old one holds images
+        release_freed_memory()
 
     def _log_start(self) -> None:
         cfg = self.config
@@ -335,8 +343,8 @@ class DepthNode(Node):
                 entry = _Input(role, topic, msg_type, callback, reliability, auto, given is not None)
                 self._inputs[role] = entry
                 self._subscribe(entry)
-        self._input_timers = [self.create_timer(_GRAPH_POLL_S, self._poll_publishers),
-                              self.create_timer(_DIAGNOSIS_PERIOD_S, self._diagnose)]
+        self._input_timers = [self._housekeeping_timer(_GRAPH_POLL_S, self._poll_publishers),
+                              self._housekeeping_timer(_DIAGNOSIS_PERIOD_S, self._diagnose)]
 
     def _given_overrides(self) -> dict[str, Any]:
         """The qos_overrides.* values the user gave (params files, -p)."""
@@ -383,7 +391,21 @@ class DepthNode(Node):
         self.stop_status()
         if self.config.status_period_s > 0:
             self._pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-            self._status_timer = self.create_timer(self.config.status_period_s, self._log_status)
+            self._status_timer = self._housekeeping_timer(self.config.status_period_s, self._log_status)
+
+    def _housekeeping_timer(self, period_s: float, callback: Any) -> Any:
+        """A timer on the steady clock (it runs with use_sim_time and no /clock) whose callback
+        cannot stop the executor: an unexpected exception is logged (throttled) and the node goes on."""
+        def guarded() -> None:
+            try:
+                callback()
+            except Exception as err:  # a housekeeping bug must not kill the node
+                if not self.context.ok():
+                    return
+                name = getattr(callback, "__name__", "timer").lstrip("_")
+                self._warn(InputError(name, f"internal error, skipped: {type(err).__name__}: {err}",
+                                      "internal"), unhealthy=False)
+        return self.create_timer(period_s, guarded, clock=self._steady_clock)
 
     def stop_status(self) -> None:
         if self._status_timer is not None:
@@ -400,17 +422,16 @@ class DepthNode(Node):
         if self.processor is None or not parameters:  # not configured: configure reads and checks them
             return SetParametersResult(successful=True)
         try:
-            config = live_update(self.config, {p.name: p.value for p in parameters})
+            config = live_update(self.config, {p.name: p.value for p in parameters},
+                                 self._fixed_parameters_when)
         except ParameterError as err:
             self.get_logger().warning(f"parameter change refused: {err}")
             return SetParametersResult(successful=False, reason=str(err))
-        backend = None
-        sgbm_changed = config.backend.sgbm != self.config.backend.sgbm
-        if sgbm_changed and isinstance(self.processor.backend, SgbmMatcher):
-            backend = SgbmMatcher(config.backend.sgbm)
         period_changed = config.status_period_s != self.config.status_period_s
         with self._warn_lock:
-            self._pending = (config, backend)
+            # The worker compares with what the processor runs, so a later set before the next pair
+            # (rclpy sets the parameters of one request one at a time) cannot hide an sgbm change.
+            self._pending = config
             self.config = config
         if period_changed and self._pub_depth is not None:
             self.start_status()
@@ -422,8 +443,13 @@ class DepthNode(Node):
         """Worker thread, between two pairs: hand the newest accepted parameters to the processor."""
         with self._warn_lock:
             pending, self._pending = self._pending, None
-        if pending is not None:
-            self.processor.reconfigure(*pending)
+        if pending is None:
+            return
+        backend = None
+        running = self.processor.backend
+        if isinstance(running, SgbmMatcher) and running.config != pending.backend.sgbm:
+            backend = SgbmMatcher(pending.backend.sgbm)
+        self.processor.reconfigure(pending, backend)
 
     @property
     def input_reliability(self) -> dict[str, str]:
@@ -491,6 +517,11 @@ class DepthNode(Node):
             approximate_sync=cfg.approximate_sync, sync_slop_s=cfg.sync_slop)
         topics = f"{self.processor.topics['left']} + {self.processor.topics['right']}"
         for diagnosis in self._monitor.diagnose(context):
+            if diagnosis.kind == "one_camera":
+                self.diagnoses.append(diagnosis)
+                self._warn(InputError(self.processor.topics[diagnosis.side], diagnosis.message, "one_camera"),
+                           unhealthy=True)
+                continue
             if diagnosis.kind == "stamps":
                 if self._stamps_warned:
                     continue
@@ -661,14 +692,13 @@ class DepthNode(Node):
         if out.confidence is not None:
             self._pub_confidence.publish(out.confidence)
 
-    def log_totals(self) -> None:
-        """One line with the totals since start (the node logs it when it stops)."""
+    def totals_line(self) -> str | None:
+        """One line with the totals since start (the node logs it when it stops); None unconfigured."""
         if self.processor is None:
-            return
-        self.get_logger().info(
-            f"totals: {self.pairs_total} pairs received, {self.published} published, "
-            f"{self._mailbox.dropped} dropped (newer arrived), "
-            f"{self.processor.dropped_unpaired} unpaired images")
+            return None
+        return (f"totals: {self.pairs_total} pairs received, {self.published} published, "
+                f"{self._mailbox.dropped} dropped (newer arrived), "
+                f"{self.processor.dropped_unpaired} unpaired images")
 
     def destroy_node(self) -> None:
         if self.processor is not None:
@@ -711,6 +741,8 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
         node = node_class()
         rclpy.spin(node)
     except (ParameterError, CCNeXtError) as err:
+        if not rclpy.ok():  # SIGINT / SIGTERM during start-up ended the context: a stop, not an error
+            return 0
         print(f"error: {err}", file=sys.stderr)
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -723,8 +755,12 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
     finally:
         ignore_stop_signals()
         if node is not None:
-            node.log_totals()
+            totals, logger = node.totals_line(), node.get_logger()
             node.destroy_node()
+            # After destroy_node the logger no longer feeds /rosout, whose publisher a SIGINT has
+            # already invalidated (rcl would print "Failed to publish log message to rosout").
+            if totals:
+                logger.info(totals)
         rclpy.try_shutdown()
         ignore_stop_signals()   # try_shutdown restores the handlers rclpy replaced
     return 0

@@ -12,8 +12,10 @@ the last `window` stamps per camera:
   (it was lost on the other side);
 - message-lost events counted by the RMW since the previous diagnosis.
 
-`diagnose` returns at most one Diagnosis per kind ("transport", "stamps") with the fix in its
-message. Pure Python on integer nanosecond stamps; no ROS imports.
+`diagnose` returns at most one Diagnosis per kind ("transport", "stamps", "one_camera") with the
+fix in its message; "one_camera": one camera sends images and the other none (a dead or not yet
+started driver, or an incompatible QoS), its `side` is the silent camera.
+Pure Python on integer nanosecond stamps; no ROS imports.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ SIDES = ("left", "right")
 FASTDDS_DEFAULT_SHM_SEGMENT = 512 * 1024   # bytes, Fast DDS's default shared-memory segment
 _MIN_EVIDENCE = 3                         # images before a diagnosis is made
 _MIN_FRACTION = 0.1                       # share of images that must be affected
+_SILENT_EVIDENCE = 5                      # images of one camera while the other sent none
+_OUTAGE_PERIODS = 10                      # a gap this long in both cameras: they stopped (restart)
 
 
 @dataclass(frozen=True)
@@ -50,11 +54,13 @@ class SideEvidence:
 
 @dataclass(frozen=True)
 class Diagnosis:
-    """kind: "transport" (images lost on the way) or "stamps" (partners at an offset); message: the fix."""
+    """kind: "transport" (images lost on the way), "stamps" (partners at an offset) or "one_camera"
+    (`side` sent no image); message: the fix."""
 
     kind: str
     message: str
     offset_ms: float | None = None
+    side: str | None = None
 
 
 @dataclass(frozen=True)
@@ -76,24 +82,37 @@ class InputMonitor:
         self._stamps: dict[str, collections.deque[int]] = {s: collections.deque(maxlen=window) for s in SIDES}
         self._lost: dict[str, int] = dict.fromkeys(SIDES, 0)
         self._news = 0   # images and lost events since the last diagnose()
+        self._images_new: dict[str, int] = dict.fromkeys(SIDES, 0)   # images per camera since then
 
     def image(self, side: str, stamp_ns: int) -> None:
-        """Record one received image; a stamp that goes back (bag loop) starts the history afresh."""
+        """Record one received image; a stamp that goes back (bag loop) starts the history afresh,
+        and so does a gap of both cameras (the publishers stopped and restarted: nothing was lost
+        on the way, nothing was sent)."""
         stamps = self._stamps[side]
-        if stamps and stamp_ns <= stamps[-1]:
+        if stamps and (stamp_ns <= stamps[-1] or self._both_stopped(side, stamp_ns)):
             self.reset()
         stamps.append(int(stamp_ns))
         self._news += 1
+        self._images_new[side] += 1
 
     def lost(self, side: str, count: int) -> None:
         """Messages the RMW reported lost on `side`'s image subscription (counted until the next diagnose)."""
         self._lost[side] += int(count)
         self._news += int(count)
 
+    def _both_stopped(self, side: str, stamp_ns: int) -> bool:
+        period = self.period_ns()
+        last = self._stamps[side][-1]
+        if period is None or stamp_ns - last <= _OUTAGE_PERIODS * period:
+            return False
+        other = self._stamps["right" if side == "left" else "left"]
+        return not other or other[-1] <= last + period
+
     def reset(self) -> None:
         for side in SIDES:
             self._stamps[side].clear()
             self._lost[side] = 0
+            self._images_new[side] = 0
 
     def period_ns(self) -> int | None:
         """The publishers' period (ns): the shorter median stamp spacing of the two cameras."""
@@ -106,7 +125,7 @@ class InputMonitor:
         other = sorted(self._stamps["right" if side == "left" else "left"])
         period = self.period_ns()
         expected = len(own)
-        if period is not None:
+        if period is not None and own:
             expected = max(expected, round((own[-1] - own[0]) / period) + 1)
         partnered = offset = none = 0
         if other:
@@ -145,6 +164,15 @@ class InputMonitor:
             return []
         self._news = 0
         context = context or InputContext()
+        images_new, self._images_new = self._images_new, dict.fromkeys(SIDES, 0)
+        silent = [side for side in SIDES if not images_new[side]]
+        if len(silent) == 1:  # a camera not started yet, dead, or behind an incompatible QoS
+            heard = "right" if silent[0] == "left" else "left"
+            if images_new[heard] >= _SILENT_EVIDENCE:
+                self._lost = dict.fromkeys(SIDES, 0)
+                return [Diagnosis("one_camera", f"no images from the {silent[0]} camera while the {heard} "
+                                  f"one sent {images_new[heard]}: no pairs, no depth. Is its driver "
+                                  "running, and does its QoS match the subscription?", side=silent[0])]
         sides = {side: self.evidence(side) for side in SIDES}
         self._lost = dict.fromkeys(SIDES, 0)
         found = []

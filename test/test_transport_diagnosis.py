@@ -95,3 +95,41 @@ def test_few_images_and_a_loop_give_no_verdict():
     monitor.image("left", 5)             # the stamps went back (bag loop): history starts afresh
     assert monitor.evidence("left").received == 1 and monitor.evidence("right").received == 0
     assert monitor.diagnose() == []
+
+
+@pytest.mark.parametrize("silent", ["left", "right"])
+def test_one_camera_only_is_its_own_diagnosis(silent):
+    monitor = InputMonitor()
+    heard = "right" if silent == "left" else "left"
+    for n in range(10):
+        monitor.image(heard, n * PERIOD)
+    assert monitor.evidence(silent).received == 0      # no IndexError on the empty side
+    found = monitor.diagnose()
+    assert [(d.kind, d.side) for d in found] == [("one_camera", silent)]
+    assert f"no images from the {silent} camera" in found[0].message
+    assert monitor.diagnose() == []                    # nothing new, nothing repeated
+
+
+def test_a_camera_that_stops_is_one_camera_only():
+    monitor = InputMonitor()
+    for n in range(10):
+        monitor.image("left", n * PERIOD)
+        monitor.image("right", n * PERIOD)
+    assert monitor.diagnose() == []
+    for n in range(10, 20):                            # the right driver died
+        monitor.image("left", n * PERIOD)
+    assert [(d.kind, d.side) for d in monitor.diagnose()] == [("one_camera", "right")]
+
+
+def test_cameras_that_restart_together_lost_nothing_in_transport():
+    monitor = InputMonitor()
+    for n in list(range(20)) + list(range(50, 70)):   # both drivers down for 6 s, then back
+        monitor.image("left", n * PERIOD)
+        monitor.image("right", n * PERIOD)
+    assert monitor.diagnose() == []
+    lossy = InputMonitor()                             # the same gap in one camera only is a loss
+    for n in range(70):
+        if not 20 <= n < 50:
+            lossy.image("left", n * PERIOD)
+        lossy.image("right", n * PERIOD)
+    assert [d.kind for d in lossy.diagnose()] == ["transport"]
