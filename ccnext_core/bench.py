@@ -35,6 +35,7 @@ import torch
 from .config import CCNeXtConfig
 from .errors import CCNeXtError
 from .network import CCNeXt, fast_inference_copy
+from .roofline import PEAK_SIZE, Peak, count_macs, matmul_peak, share_of_peak
 
 SGBM_DISPARITIES = 128
 SGBM_BLOCK = 5
@@ -212,15 +213,57 @@ def _candidate_paths(faithful: CCNeXt, fast: CCNeXt, width: int, height: int, th
     return paths, notes
 
 
+def measure_peaks(size: int = PEAK_SIZE,
+                  precisions: tuple[str, ...] = ("fp32", "bf16", "int8")) -> dict[str, Peak]:
+    """The matmul peaks (size x size products) at the current torch thread count, printed on one line."""
+    peaks = {p: matmul_peak(p, size) for p in precisions}
+    print("  matmul peak: " + "; ".join(peak.describe() for peak in peaks.values()))
+    return peaks
+
+
+def network_macs(faithful: CCNeXt, width: int, height: int) -> int:
+    """MACs of one stereo forward at (width, height), counted on the faithful weights with the banded
+    attention the fused path computes (the dense form adds the out-of-band scores it masks)."""
+    counted = CCNeXt(dataclasses.replace(faithful.config, banded_attention=True), faithful.convention).eval()
+    counted.load_state_dict(faithful.state_dict())
+    left, right = (to_tensor(v) for v in stereo_pair(width, height))
+    return count_macs(counted, left, right)
+
+
+def _path_precision(label: str) -> str | None:
+    """The arithmetic a benchmark row runs ("fp32" / "bf16"), None for SGBM (no MACs counted)."""
+    if label == "sgbm":
+        return None
+    return "bf16" if "bf16" in label.split() else "fp32"
+
+
+def roofline_cells(label: str, median_s: float, min_s: float, macs: int,
+                   peaks: dict[str, Peak]) -> tuple[str, str, dict]:
+    """("GMAC/s" cell, "share of peak" cell, record fields) of one row: effective GMAC/s by the median
+    and the share of the matmul peak of the row's precision by the median (by the minimum)."""
+    precision = _path_precision(label)
+    if precision is None:
+        return "-", "-", {}
+    peak = peaks[precision]
+    gmacs = macs / median_s / 1e9
+    share, share_min = share_of_peak(macs, median_s, peak), share_of_peak(macs, min_s, peak)
+    fields = {"gmacs": gmacs, "share_of_peak": share, "share_of_peak_min": share_min}
+    if share is None:
+        return f"{gmacs:.1f}", f"no {precision} peak", fields
+    return f"{gmacs:.1f}", f"{share:.0%} ({share_min:.0%}) of {precision}", fields
+
+
 def _dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).replace("torch.", "").replace("bfloat16", "bf16").replace("float32", "fp32")
 
 
 def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoint: str | None = None,
                 warmup: int = 2, memory: bool = True, profile: bool = False,
-                runtimes: bool = True) -> list[dict]:
+                runtimes: bool = True, peak_size: int = PEAK_SIZE) -> list[dict]:
     """Print one table per size (every path interleaved with SGBM) and return one record per size
-    (latencies in seconds, memory in MiB). ``fast`` = the path precision auto picks on this CPU."""
+    (latencies in seconds, memory in MiB). ``fast`` = the path precision auto picks on this CPU.
+    Each size also measures the matmul peaks (``peak_size`` square) and counts the network's MACs,
+    for every row's GMAC/s and share of the peak of its precision."""
     torch.set_num_threads(threads)
     faithful, fast = build_paths(checkpoint)
     fast_dtype, cpu = auto_dtype()
@@ -233,6 +276,8 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         left_np, right_np = stereo_pair(width, height)
         left, right = to_tensor(left_np), to_tensor(right_np)
         sgbm_name, sgbm_call = sgbm_timer(left_np, right_np, threads)
+        macs = network_macs(faithful, width, height)
+        peaks = measure_peaks(peak_size)
         paths, notes = _candidate_paths(faithful, fast, width, height, threads, runtimes)
         labels = list(paths)
         with torch.inference_mode():
@@ -260,17 +305,23 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
                                     "sigma0_max_abs_diff": diffs[label][0][0] if label in diffs else 0.0}
                             for label in labels}}
         record["speedup_median"] = record["faithful_median_s"] / record["fast_median_s"]
-        print(f"\n{width}x{height}, {runs} interleaved runs (median / min ms; ratios of medians)")
+        record["gmac"] = macs / 1e9
+        record["peak_gmacs"] = {p: peak.gmacs for p, peak in peaks.items()}
+        print(f"\n{width}x{height}, {runs} interleaved runs (median / min ms; ratios of medians); network "
+              f"{macs / 1e9:.2f} GMAC per pair; share of peak by the median (by the min)")
         print("| path | median ms | min ms | speed-up vs faithful | time vs SGBM "
-              "| max abs sigma diff (scale 0) |")
-        print("|---|---|---|---|---|---|")
+              "| max abs sigma diff (scale 0) | GMAC/s | share of peak |")
+        print("|---|---|---|---|---|---|---|---|")
         for label in [*labels, "sgbm"]:
             name = f"SGBM: {sgbm_name}" if label == "sgbm" else label
             diff = "oracle" if label == labels[0] else "-" if label == "sgbm" else (
                 f"{max(diffs[label][0]):.1e} ({diffs[label][0][0]:.1e})")
+            gmacs, share, fields = roofline_cells(label, medians[label], min(times[label]), macs, peaks)
+            if label in record["paths"]:
+                record["paths"][label].update(fields)
             print(f"| {name} | {medians[label] * 1e3:.0f} | {min(times[label]) * 1e3:.0f} | "
                   f"{medians[labels[0]] / medians[label]:.2f}x | {medians[label] / medians['sgbm']:.1f}x | "
-                  f"{diff} |")
+                  f"{diff} | {gmacs} | {share} |")
         print(f"  max |sigma_fast - sigma_faithful| {record['sigma_max_abs_diff']:10.2e} "
               "for the auto path "
               "(per scale 0..3: " + ", ".join(f"{d:.1e}" for d in per_scale) + "; 99.9th percentile: "

@@ -1,10 +1,12 @@
 """ccnext-bench smoke tests: the benchmark functions run at a tiny size (no timing assertions)."""
 
+import pytest
+
 from ccnext_core import bench
 
 
 def test_model_benchmark_runs_and_reports(capsys):
-    records = bench.bench_model([(128, 64)], runs=1, threads=1, memory=False, runtimes=False)
+    records = bench.bench_model([(128, 64)], runs=1, threads=1, memory=False, runtimes=False, peak_size=256)
     (record,) = records
     assert record["size"] == "128x64"
     assert record["faithful_median_s"] > 0 and record["fast_median_s"] > 0 and record["sgbm_median_s"] > 0
@@ -17,6 +19,15 @@ def test_model_benchmark_runs_and_reports(capsys):
     out = capsys.readouterr().out
     assert "max |sigma_fast - sigma_faithful|" in out and "native bf16" in out
     assert out.count("| torch fused ") == 2 and "| SGBM: " in out
+    # the roofline columns: every CCNeXt row carries its GMAC/s and its share of its precision's peak
+    assert record["gmac"] > 0 and record["peak_gmacs"]["fp32"] > 0
+    assert "| GMAC/s | share of peak |" in out and "matmul peak: fp32 " in out
+    for label, path in record["paths"].items():
+        assert path["gmacs"] == pytest.approx(record["gmac"] / path["median_s"])
+        if "fp32" in label.split():
+            assert path["share_of_peak"] == pytest.approx(path["gmacs"] / record["peak_gmacs"]["fp32"])
+    rows = [line for line in out.splitlines() if line.startswith(("| faithful", "| torch fused"))]
+    assert len(rows) == 3 and all(" of fp32 |" in row or "bf16 |" in row for row in rows)
 
 
 def test_attention_benchmark_runs_and_matches():
