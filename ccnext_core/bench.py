@@ -253,6 +253,97 @@ def roofline_cells(label: str, median_s: float, min_s: float, macs: int,
     return f"{gmacs:.1f}", f"{share:.0%} ({share_min:.0%}) of {precision}", fields
 
 
+def _component_macs(faithful: CCNeXt, left: torch.Tensor, right: torch.Tensor) -> dict[str, int]:
+    """MACs per network part (stem, stages 0-3, cross-attention, decoder), torch's FLOP counter per
+    module on the faithful weights with banded attention."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counted = CCNeXt(dataclasses.replace(faithful.config, banded_attention=True), faithful.convention).eval()
+    counted.load_state_dict(faithful.state_dict())
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        counted(left, right)
+    flops = {name: sum(ops.values()) for name, ops in counter.get_flop_counts().items()}
+    backbone = "CCNeXt.encoder.backbone."
+    parts = {"stem": flops.get(backbone + "stem", 0)}
+    stages = range(len(counted.encoder.backbone.stages))
+    parts.update({f"stage {i}": flops.get(f"{backbone}stages.{i}", 0) for i in stages})
+    parts["cross-attention"] = flops.get("CCNeXt.encoder", 0) - sum(parts.values())
+    parts["decoder"] = flops.get("CCNeXt.decoder", 0)
+    return {name: value // 2 for name, value in parts.items()}
+
+
+def _timed_parts(model: CCNeXt) -> tuple[dict[str, list[float]], Callable[[], None]]:
+    """Wrap the parts of ``model`` so each call adds its seconds to {part: [seconds]}; returns the
+    dict and a function that removes the wrappers."""
+    seconds: dict[str, list[float]] = {}
+    restore = []
+
+    def wrap(owner: object, attribute: str, part: str) -> None:
+        inner = getattr(owner, attribute)
+
+        def timed(*args: object, **kwargs: object) -> object:
+            start = time.perf_counter()
+            out = inner(*args, **kwargs)
+            seconds.setdefault(part, []).append(time.perf_counter() - start)
+            return out
+
+        setattr(owner, attribute, timed)
+        restore.append((owner, attribute))
+
+    backbone = model.encoder.backbone
+    wrap(backbone.stem, "forward", "stem")
+    for i, stage in enumerate(backbone.stages):
+        wrap(stage, "forward", f"stage {i}")
+    for attention in model.encoder.attention:
+        wrap(attention, "forward_stacked", "cross-attention")
+    wrap(model.decoder, "forward", "decoder")
+    return seconds, lambda: [delattr(owner, attribute) for owner, attribute in restore]
+
+
+def print_breakdown(faithful: CCNeXt, paths: dict[str, CCNeXt], left: torch.Tensor, right: torch.Tensor,
+                    peak: Peak, runs: int = 3) -> dict[str, dict[str, float]]:
+    """Per part of the network (stem, stages, cross-attention, decoder, the rest): median ms per
+    forward of each path in ``paths`` (interleaved, ``runs`` forwards each), the part's MACs, and
+    its GMAC/s and share of ``peak``. Returns {path: {part: median seconds}}."""
+    macs = _component_macs(faithful, left, right)
+    wrapped = {label: _timed_parts(model) for label, model in paths.items()}
+    totals: dict[str, list[float]] = {label: [] for label in paths}
+    with torch.inference_mode():
+        for model in paths.values():
+            model(left, right)
+        for seconds, _ in wrapped.values():
+            seconds.clear()
+        for _ in range(runs):
+            for label, model in paths.items():
+                totals[label].append(time_call(model, left, right))
+    for _, restore in wrapped.values():
+        restore()
+    medians: dict[str, dict[str, float]] = {}
+    for label, (seconds, _) in wrapped.items():
+        per_forward = {part: sum(v) / runs for part, v in seconds.items()}
+        per_forward["rest (input normalisation, cat, slicing)"] = max(
+            0.0, statistics.median(totals[label]) - sum(per_forward.values()))
+        medians[label] = per_forward
+    print(f"\nbreakdown per part ({runs} interleaved forwards per path; ms = mean per forward; "
+          f"share of the {peak.describe()})")
+    print("| part | GMAC | " + " | ".join(f"{label} ms | GMAC/s | share" for label in paths) + " |")
+    print("|---|---|" + "---|---|---|" * len(paths))
+    for part in medians[next(iter(paths))]:
+        part_macs = macs.get(part)
+        cells = [f"{part_macs / 1e9:.2f}" if part_macs is not None else "-"]
+        for label in paths:
+            t = medians[label].get(part, 0.0)
+            if part_macs is None or t <= 0:
+                cells += [f"{t * 1e3:.0f}", "-", "-"]
+            else:
+                share = share_of_peak(part_macs, t, peak)
+                cells += [f"{t * 1e3:.0f}", f"{part_macs / t / 1e9:.1f}",
+                          "-" if share is None else f"{share:.0%}"]
+        print(f"| {part} | " + " | ".join(cells) + " |")
+    return medians
+
+
 def _dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).replace("torch.", "").replace("bfloat16", "bf16").replace("float32", "fp32")
 
@@ -340,6 +431,10 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         width, height = sizes[0]
         left, right = (to_tensor(v) for v in stereo_pair(width, height))
         print_profile(fast, left, right, f"fast path at {width}x{height}")
+        with torch.inference_mode():
+            peak = matmul_peak(_path_precision(_dtype_name(fast_dtype)) or "fp32", peak_size)
+        print_breakdown(faithful, {"faithful": faithful, f"fused {_dtype_name(fast_dtype)} (auto)": fast},
+                        left, right, peak)
     return records
 
 

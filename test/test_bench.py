@@ -58,3 +58,19 @@ def test_attention_mac_count_matches_reference_facts():
     assert round((dense - projections) / 1e9, 3) == 3.775
     assert (banded - projections) == 4 * 144 * 45_994 * 64
     assert round((banded - projections) / 1e9, 3) == 1.696
+
+
+def test_breakdown_parts_add_up_to_the_network(capsys):
+    faithful, fast = bench.build_paths(None)
+    left, right = (bench.to_tensor(v) for v in bench.stereo_pair(128, 64))
+    parts = bench._component_macs(faithful, left, right)
+    assert set(parts) == {"stem", "stage 0", "stage 1", "stage 2", "stage 3", "cross-attention", "decoder"}
+    assert all(v > 0 for v in parts.values())
+    assert sum(parts.values()) == bench.network_macs(faithful, 128, 64)
+    peak = bench.matmul_peak("fp32", 128)
+    paths = {"faithful": faithful, "fused": fast}
+    medians = bench.print_breakdown(faithful, paths, left, right, peak, runs=1)
+    assert set(medians["fused"]) >= set(parts) and all(t >= 0 for t in medians["fused"].values())
+    out = capsys.readouterr().out
+    assert "| part | GMAC | faithful ms | GMAC/s | share | fused ms | GMAC/s | share |" in out
+    assert out.count("| stage ") == 4

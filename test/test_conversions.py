@@ -147,6 +147,23 @@ def test_point_cloud_with_colour_and_nan():
     np.testing.assert_array_equal(first[:3], points[0, 0])
 
 
+@pytest.mark.parametrize("with_colour", [True, False])
+def test_point_cloud_bytes_equal_a_structured_array_of_the_fields(with_colour):
+    # The cloud is written in place as little-endian records; its bytes must be exactly those of
+    # the plain per-field layout (x, y, z [, rgb = 0x00RRGGBB]) that readers decode.
+    points = RNG.normal(size=(5, 7, 3)).astype(np.float32)
+    points[2, 3] = np.nan
+    colours = RNG.integers(0, 256, size=(5, 7, 3)).astype(np.uint8) if with_colour else None
+    names = ["x", "y", "z"] + (["rgb"] if with_colour else [])
+    reference = np.zeros((5, 7), dtype=[(n, "<f4") for n in names])
+    for axis, name in enumerate("xyz"):
+        reference[name] = points[..., axis]
+    if with_colour:
+        c = colours.astype(np.uint32)
+        reference["rgb"] = ((c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]).view(np.float32)
+    assert bytes(conv.points_to_cloud(points, colours).data) == reference.tobytes()
+
+
 def test_point_cloud_without_colour():
     points = np.zeros((2, 2, 3), dtype=np.float32)
     msg = conv.points_to_cloud(points)
