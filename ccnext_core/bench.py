@@ -14,6 +14,13 @@ and runs two forwards: the kernel's high-water mark (VmHWM) reset once the model
 peak while running. Without ``--checkpoint`` the weights are random with every parameter and BN
 statistic randomised (fresh init makes the attention and skip blocks identities, hiding their cost in
 the sigma comparison).
+
+Each size also measures the machine's matrix-multiply peaks (``roofline.matmul_peak``: fp32 sgemm,
+bf16 and int8 where torch runs them, 2048^2, best of 3, same threads) and counts the network's MACs
+(``roofline.count_macs`` on the faithful weights with banded attention); every CCNeXt row prints its
+effective GMAC/s (network MACs / median latency) and its share of the peak of the precision it runs,
+by the median (by the minimum). ``--profile`` adds the torch.profiler op table and a per-part
+breakdown (stem, stages, cross-attention, decoder: MACs, ms, GMAC/s, share) of faithful vs fused.
 """
 
 from __future__ import annotations
