@@ -310,9 +310,9 @@ def _timed_parts(model: CCNeXt) -> tuple[dict[str, list[float]], Callable[[], No
 
 def print_breakdown(faithful: CCNeXt, paths: dict[str, CCNeXt], left: torch.Tensor, right: torch.Tensor,
                     peak: Peak, runs: int = 3) -> dict[str, dict[str, float]]:
-    """Per part of the network (stem, stages, cross-attention, decoder, the rest): median ms per
-    forward of each path in ``paths`` (interleaved, ``runs`` forwards each), the part's MACs, and
-    its GMAC/s and share of ``peak``. Returns {path: {part: median seconds}}."""
+    """Per part of the network (stem, stages, cross-attention, decoder, the rest): mean seconds per
+    forward of each path in ``paths`` (interleaved, ``runs`` forwards each, after one warm-up), the
+    part's MACs, and its GMAC/s and share of ``peak``. Returns {path: {part: mean seconds}}."""
     macs = _component_macs(faithful, left, right)
     wrapped = {label: _timed_parts(model) for label, model in paths.items()}
     totals: dict[str, list[float]] = {label: [] for label in paths}
@@ -330,7 +330,7 @@ def print_breakdown(faithful: CCNeXt, paths: dict[str, CCNeXt], left: torch.Tens
     for label, (seconds, _) in wrapped.items():
         per_forward = {part: sum(v) / runs for part, v in seconds.items()}
         per_forward["rest (input normalisation, cat, slicing)"] = max(
-            0.0, statistics.median(totals[label]) - sum(per_forward.values()))
+            0.0, statistics.fmean(totals[label]) - sum(per_forward.values()))
         medians[label] = per_forward
     print(f"\nbreakdown per part ({runs} interleaved forwards per path; ms = mean per forward; "
           f"share of the {peak.describe()})")
