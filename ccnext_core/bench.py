@@ -42,7 +42,7 @@ import torch
 from .config import CCNeXtConfig
 from .errors import CCNeXtError
 from .network import CCNeXt, fast_inference_copy
-from .roofline import PEAK_SIZE, Peak, count_macs, matmul_peak, share_of_peak
+from .roofline import PEAK_SIZE, Peak, count_macs, matmul_peak, product_call, share_of_peak
 
 SGBM_DISPARITIES = 128
 SGBM_BLOCK = 5
@@ -244,16 +244,31 @@ def _path_precision(label: str) -> str | None:
     return "bf16" if "bf16" in label.split() else "fp32"
 
 
+def interleaved_peaks(peaks: dict[str, Peak], fp32_product_s: list[float],
+                      size: int) -> tuple[dict[str, Peak], dict[str, Peak]]:
+    """(peaks for the rows' medians, peaks for their minima): the fp32 one from the sgemm timed in
+    every interleaved round (its median rate, and its best rate or the one measured before, whichever
+    is higher), so a row and its peak see the same load; bf16 / int8 as measured before the rows."""
+    by_median, by_min = dict(peaks), dict(peaks)
+    if fp32_product_s:
+        rate = size**3 / 1e9
+        by_median["fp32"] = Peak("fp32", rate / statistics.median(fp32_product_s), size)
+        best = max(rate / min(fp32_product_s), peaks["fp32"].gmacs or 0.0)
+        by_min["fp32"] = Peak("fp32", best, size)
+    return by_median, by_min
+
+
 def roofline_cells(label: str, median_s: float, min_s: float, macs: int,
-                   peaks: dict[str, Peak]) -> tuple[str, str, dict]:
+                   peaks: dict[str, Peak], peaks_min: dict[str, Peak] | None = None) -> tuple[str, str, dict]:
     """("GMAC/s" cell, "share of peak" cell, record fields) of one row: effective GMAC/s by the median
-    and the share of the matmul peak of the row's precision by the median (by the minimum)."""
+    and the share of the matmul peak of the row's precision by the median against ``peaks`` (by the
+    minimum against ``peaks_min``, default ``peaks``)."""
     precision = _path_precision(label)
     if precision is None:
         return "-", "-", {}
-    peak = peaks[precision]
+    peak, peak_min = peaks[precision], (peaks_min or peaks)[precision]
     gmacs = macs / median_s / 1e9
-    share, share_min = share_of_peak(macs, median_s, peak), share_of_peak(macs, min_s, peak)
+    share, share_min = share_of_peak(macs, median_s, peak), share_of_peak(macs, min_s, peak_min)
     fields = {"gmacs": gmacs, "share_of_peak": share, "share_of_peak_min": share_min}
     if share is None:
         return f"{gmacs:.1f}", f"no {precision} peak", fields
@@ -376,6 +391,7 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         sgbm_name, sgbm_call = sgbm_timer(left_np, right_np, threads)
         macs = network_macs(faithful, width, height)
         peaks = measure_peaks(peak_size)
+        sgemm, sgemm_s = product_call("fp32", peak_size), []  # timed in every round, beside the rows
         paths, notes = _candidate_paths(faithful, fast, width, height, threads, runtimes)
         labels = list(paths)
         with torch.inference_mode():
@@ -388,6 +404,7 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
                 for label, call in paths.items():
                     times[label].append(time_call(call, left, right))
                 times["sgbm"].append(time_call(sgbm_call))
+                sgemm_s.append(time_call(sgemm))
             want = faithful(left, right)
             diffs = {label: _sigma_differences(want, paths[label](left, right)) for label in labels[1:]}
         medians = {k: statistics.median(v) for k, v in times.items()}
@@ -404,9 +421,12 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
                             for label in labels}}
         record["speedup_median"] = record["faithful_median_s"] / record["fast_median_s"]
         record["gmac"] = macs / 1e9
+        peaks, peaks_min = interleaved_peaks(peaks, sgemm_s, peak_size)
         record["peak_gmacs"] = {p: peak.gmacs for p, peak in peaks.items()}
         print(f"\n{width}x{height}, {runs} interleaved runs (median / min ms; ratios of medians); network "
-              f"{macs / 1e9:.2f} GMAC per pair; share of peak by the median (by the min)")
+              f"{macs / 1e9:.2f} GMAC per pair; share of peak by the median (by the min): fp32 sgemm "
+              f"timed in every round: median {peaks['fp32'].gmacs:.0f}, "
+              f"best {peaks_min['fp32'].gmacs:.0f} GMAC/s")
         print("| path | median ms | min ms | speed-up vs faithful | time vs SGBM "
               "| max abs sigma diff (scale 0) | GMAC/s | share of peak |")
         print("|---|---|---|---|---|---|---|---|")
@@ -414,7 +434,8 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
             name = f"SGBM: {sgbm_name}" if label == "sgbm" else label
             diff = "oracle" if label == labels[0] else "-" if label == "sgbm" else (
                 f"{max(diffs[label][0]):.1e} ({diffs[label][0][0]:.1e})")
-            gmacs, share, fields = roofline_cells(label, medians[label], min(times[label]), macs, peaks)
+            gmacs, share, fields = roofline_cells(label, medians[label], min(times[label]), macs, peaks,
+                                                  peaks_min)
             if label in record["paths"]:
                 record["paths"][label].update(fields)
             print(f"| {name} | {medians[label] * 1e3:.0f} | {min(times[label]) * 1e3:.0f} | "

@@ -53,7 +53,7 @@ class Peak:
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "int8": torch.int8}
 
 
-def _product_call(precision: str, size: int) -> Callable[[], torch.Tensor]:
+def product_call(precision: str, size: int) -> Callable[[], torch.Tensor]:
     """One (size x size) @ (size x size) product in ``precision``, operands made ahead."""
     gen = torch.Generator().manual_seed(0)
     a, b = torch.randn(size, size, generator=gen), torch.randn(size, size, generator=gen)
@@ -77,7 +77,7 @@ def matmul_peak(precision: str = "fp32", size: int = PEAK_SIZE, repeats: int = P
     if size < 1 or repeats < 1:
         raise ValueError(f"size and repeats must be >= 1, got {size}, {repeats}")
     try:
-        product = _product_call(precision, size)
+        product = product_call(precision, size)
         with torch.inference_mode():
             product()
             best = float("inf")

@@ -74,3 +74,15 @@ def test_breakdown_parts_add_up_to_the_network(capsys):
     out = capsys.readouterr().out
     assert "| part | GMAC | faithful ms | GMAC/s | share | fused ms | GMAC/s | share |" in out
     assert out.count("| stage ") == 4
+
+
+def test_interleaved_fp32_peak_follows_the_rounds():
+    before = {"fp32": bench.Peak("fp32", 10.0, 100), "bf16": bench.Peak("bf16", None, 100, "no kernel")}
+    # 100^3 = 1e6 MACs per product: rounds of 1, 2 and 4 ms are 1, 0.5 and 0.25 GMAC/s
+    by_median, by_min = bench.interleaved_peaks(before, [0.001, 0.002, 0.004], 100)
+    assert by_median["fp32"].gmacs == pytest.approx(0.5) and by_min["fp32"].gmacs == 10.0
+    assert by_median["bf16"] is before["bf16"]
+    _, share, fields = bench.roofline_cells("torch fused fp32", 0.004, 0.002, 1_000_000, by_median, by_min)
+    assert fields["share_of_peak"] == pytest.approx(0.5)  # 0.25 GMAC/s row against the 0.5 median
+    assert fields["share_of_peak_min"] == pytest.approx(0.05)  # its best, 0.5, against the best 10
+    assert share == "50% (5%) of fp32"
