@@ -14,6 +14,13 @@ and runs two forwards: the kernel's high-water mark (VmHWM) reset once the model
 peak while running. Without ``--checkpoint`` the weights are random with every parameter and BN
 statistic randomised (fresh init makes the attention and skip blocks identities, hiding their cost in
 the sigma comparison).
+
+Each size also measures the machine's matrix-multiply peaks (``roofline.matmul_peak``: fp32 sgemm,
+bf16 and int8 where torch runs them, 2048^2, best of 3, same threads) and counts the network's MACs
+(``roofline.count_macs`` on the faithful weights with banded attention); every CCNeXt row prints its
+effective GMAC/s (network MACs / median latency) and its share of the peak of the precision it runs,
+by the median (by the minimum). ``--profile`` adds the torch.profiler op table and a per-part
+breakdown (stem, stages, cross-attention, decoder: MACs, ms, GMAC/s, share) of faithful vs fused.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ import torch
 from .config import CCNeXtConfig
 from .errors import CCNeXtError
 from .network import CCNeXt, fast_inference_copy
+from .roofline import PEAK_SIZE, Peak, count_macs, matmul_peak, product_call, share_of_peak
 
 SGBM_DISPARITIES = 128
 SGBM_BLOCK = 5
@@ -212,15 +220,163 @@ def _candidate_paths(faithful: CCNeXt, fast: CCNeXt, width: int, height: int, th
     return paths, notes
 
 
+def measure_peaks(size: int = PEAK_SIZE,
+                  precisions: tuple[str, ...] = ("fp32", "bf16", "int8")) -> dict[str, Peak]:
+    """The matmul peaks (size x size products) at the current torch thread count, printed on one line."""
+    peaks = {p: matmul_peak(p, size) for p in precisions}
+    print("  matmul peak: " + "; ".join(peak.describe() for peak in peaks.values()))
+    return peaks
+
+
+def network_macs(faithful: CCNeXt, width: int, height: int) -> int:
+    """MACs of one stereo forward at (width, height), counted on the faithful weights with the banded
+    attention the fused path computes (the dense form adds the out-of-band scores it masks)."""
+    counted = CCNeXt(dataclasses.replace(faithful.config, banded_attention=True), faithful.convention).eval()
+    counted.load_state_dict(faithful.state_dict())
+    left, right = (to_tensor(v) for v in stereo_pair(width, height))
+    return count_macs(counted, left, right)
+
+
+def _path_precision(label: str) -> str | None:
+    """The arithmetic a benchmark row runs ("fp32" / "bf16"), None for SGBM (no MACs counted)."""
+    if label == "sgbm":
+        return None
+    return "bf16" if "bf16" in label.split() else "fp32"
+
+
+def interleaved_peaks(peaks: dict[str, Peak], fp32_product_s: list[float],
+                      size: int) -> tuple[dict[str, Peak], dict[str, Peak]]:
+    """(peaks for the rows' medians, peaks for their minima): the fp32 one from the sgemm timed in
+    every interleaved round (its median rate, and its best rate or the one measured before, whichever
+    is higher), so a row and its peak see the same load; bf16 / int8 as measured before the rows."""
+    by_median, by_min = dict(peaks), dict(peaks)
+    if fp32_product_s:
+        rate = size**3 / 1e9
+        by_median["fp32"] = Peak("fp32", rate / statistics.median(fp32_product_s), size)
+        best = max(rate / min(fp32_product_s), peaks["fp32"].gmacs or 0.0)
+        by_min["fp32"] = Peak("fp32", best, size)
+    return by_median, by_min
+
+
+def roofline_cells(label: str, median_s: float, min_s: float, macs: int,
+                   peaks: dict[str, Peak], peaks_min: dict[str, Peak] | None = None) -> tuple[str, str, dict]:
+    """("GMAC/s" cell, "share of peak" cell, record fields) of one row: effective GMAC/s by the median
+    and the share of the matmul peak of the row's precision by the median against ``peaks`` (by the
+    minimum against ``peaks_min``, default ``peaks``)."""
+    precision = _path_precision(label)
+    if precision is None:
+        return "-", "-", {}
+    peak, peak_min = peaks[precision], (peaks_min or peaks)[precision]
+    gmacs = macs / median_s / 1e9
+    share, share_min = share_of_peak(macs, median_s, peak), share_of_peak(macs, min_s, peak_min)
+    fields = {"gmacs": gmacs, "share_of_peak": share, "share_of_peak_min": share_min}
+    if share is None:
+        return f"{gmacs:.1f}", f"no {precision} peak", fields
+    return f"{gmacs:.1f}", f"{share:.0%} ({share_min:.0%}) of {precision}", fields
+
+
+def _component_macs(faithful: CCNeXt, left: torch.Tensor, right: torch.Tensor) -> dict[str, int]:
+    """MACs per network part (stem, stages 0-3, cross-attention, decoder), torch's FLOP counter per
+    module on the faithful weights with banded attention."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counted = CCNeXt(dataclasses.replace(faithful.config, banded_attention=True), faithful.convention).eval()
+    counted.load_state_dict(faithful.state_dict())
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        counted(left, right)
+    flops = {name: sum(ops.values()) for name, ops in counter.get_flop_counts().items()}
+    backbone = "CCNeXt.encoder.backbone."
+    parts = {"stem": flops.get(backbone + "stem", 0)}
+    stages = range(len(counted.encoder.backbone.stages))
+    parts.update({f"stage {i}": flops.get(f"{backbone}stages.{i}", 0) for i in stages})
+    parts["cross-attention"] = flops.get("CCNeXt.encoder", 0) - sum(parts.values())
+    parts["decoder"] = flops.get("CCNeXt.decoder", 0)
+    return {name: value // 2 for name, value in parts.items()}
+
+
+def _timed_parts(model: CCNeXt) -> tuple[dict[str, list[float]], Callable[[], None]]:
+    """Wrap the parts of ``model`` so each call adds its seconds to {part: [seconds]}; returns the
+    dict and a function that removes the wrappers."""
+    seconds: dict[str, list[float]] = {}
+    restore = []
+
+    def wrap(owner: object, attribute: str, part: str) -> None:
+        inner = getattr(owner, attribute)
+
+        def timed(*args: object, **kwargs: object) -> object:
+            start = time.perf_counter()
+            out = inner(*args, **kwargs)
+            seconds.setdefault(part, []).append(time.perf_counter() - start)
+            return out
+
+        setattr(owner, attribute, timed)
+        restore.append((owner, attribute))
+
+    backbone = model.encoder.backbone
+    wrap(backbone.stem, "forward", "stem")
+    for i, stage in enumerate(backbone.stages):
+        wrap(stage, "forward", f"stage {i}")
+    for attention in model.encoder.attention:
+        wrap(attention, "forward_stacked", "cross-attention")
+    wrap(model.decoder, "forward", "decoder")
+    return seconds, lambda: [delattr(owner, attribute) for owner, attribute in restore]
+
+
+def print_breakdown(faithful: CCNeXt, paths: dict[str, CCNeXt], left: torch.Tensor, right: torch.Tensor,
+                    peak: Peak, runs: int = 3) -> dict[str, dict[str, float]]:
+    """Per part of the network (stem, stages, cross-attention, decoder, the rest): mean seconds per
+    forward of each path in ``paths`` (interleaved, ``runs`` forwards each, after one warm-up), the
+    part's MACs, and its GMAC/s and share of ``peak``. Returns {path: {part: mean seconds}}."""
+    macs = _component_macs(faithful, left, right)
+    wrapped = {label: _timed_parts(model) for label, model in paths.items()}
+    totals: dict[str, list[float]] = {label: [] for label in paths}
+    with torch.inference_mode():
+        for model in paths.values():
+            model(left, right)
+        for seconds, _ in wrapped.values():
+            seconds.clear()
+        for _ in range(runs):
+            for label, model in paths.items():
+                totals[label].append(time_call(model, left, right))
+    for _, restore in wrapped.values():
+        restore()
+    medians: dict[str, dict[str, float]] = {}
+    for label, (seconds, _) in wrapped.items():
+        per_forward = {part: sum(v) / runs for part, v in seconds.items()}
+        per_forward["rest (input normalisation, cat, slicing)"] = max(
+            0.0, statistics.fmean(totals[label]) - sum(per_forward.values()))
+        medians[label] = per_forward
+    print(f"\nbreakdown per part ({runs} interleaved forwards per path; ms = mean per forward; "
+          f"share of the {peak.describe()})")
+    print("| part | GMAC | " + " | ".join(f"{label} ms | GMAC/s | share" for label in paths) + " |")
+    print("|---|---|" + "---|---|---|" * len(paths))
+    for part in medians[next(iter(paths))]:
+        part_macs = macs.get(part)
+        cells = [f"{part_macs / 1e9:.2f}" if part_macs is not None else "-"]
+        for label in paths:
+            t = medians[label].get(part, 0.0)
+            if part_macs is None or t <= 0:
+                cells += [f"{t * 1e3:.0f}", "-", "-"]
+            else:
+                share = share_of_peak(part_macs, t, peak)
+                cells += [f"{t * 1e3:.0f}", f"{part_macs / t / 1e9:.1f}",
+                          "-" if share is None else f"{share:.0%}"]
+        print(f"| {part} | " + " | ".join(cells) + " |")
+    return medians
+
+
 def _dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).replace("torch.", "").replace("bfloat16", "bf16").replace("float32", "fp32")
 
 
 def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoint: str | None = None,
                 warmup: int = 2, memory: bool = True, profile: bool = False,
-                runtimes: bool = True) -> list[dict]:
+                runtimes: bool = True, peak_size: int = PEAK_SIZE) -> list[dict]:
     """Print one table per size (every path interleaved with SGBM) and return one record per size
-    (latencies in seconds, memory in MiB). ``fast`` = the path precision auto picks on this CPU."""
+    (latencies in seconds, memory in MiB). ``fast`` = the path precision auto picks on this CPU.
+    Each size also measures the matmul peaks (``peak_size`` square) and counts the network's MACs,
+    for every row's GMAC/s and share of the peak of its precision."""
     torch.set_num_threads(threads)
     faithful, fast = build_paths(checkpoint)
     fast_dtype, cpu = auto_dtype()
@@ -233,6 +389,9 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         left_np, right_np = stereo_pair(width, height)
         left, right = to_tensor(left_np), to_tensor(right_np)
         sgbm_name, sgbm_call = sgbm_timer(left_np, right_np, threads)
+        macs = network_macs(faithful, width, height)
+        peaks = measure_peaks(peak_size)
+        sgemm, sgemm_s = product_call("fp32", peak_size), []  # timed in every round, beside the rows
         paths, notes = _candidate_paths(faithful, fast, width, height, threads, runtimes)
         labels = list(paths)
         with torch.inference_mode():
@@ -245,6 +404,7 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
                 for label, call in paths.items():
                     times[label].append(time_call(call, left, right))
                 times["sgbm"].append(time_call(sgbm_call))
+                sgemm_s.append(time_call(sgemm))
             want = faithful(left, right)
             diffs = {label: _sigma_differences(want, paths[label](left, right)) for label in labels[1:]}
         medians = {k: statistics.median(v) for k, v in times.items()}
@@ -260,17 +420,27 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
                                     "sigma0_max_abs_diff": diffs[label][0][0] if label in diffs else 0.0}
                             for label in labels}}
         record["speedup_median"] = record["faithful_median_s"] / record["fast_median_s"]
-        print(f"\n{width}x{height}, {runs} interleaved runs (median / min ms; ratios of medians)")
+        record["gmac"] = macs / 1e9
+        peaks, peaks_min = interleaved_peaks(peaks, sgemm_s, peak_size)
+        record["peak_gmacs"] = {p: peak.gmacs for p, peak in peaks.items()}
+        print(f"\n{width}x{height}, {runs} interleaved runs (median / min ms; ratios of medians); network "
+              f"{macs / 1e9:.2f} GMAC per pair; share of peak by the median (by the min): fp32 sgemm "
+              f"timed in every round: median {peaks['fp32'].gmacs:.0f}, "
+              f"best {peaks_min['fp32'].gmacs:.0f} GMAC/s")
         print("| path | median ms | min ms | speed-up vs faithful | time vs SGBM "
-              "| max abs sigma diff (scale 0) |")
-        print("|---|---|---|---|---|---|")
+              "| max abs sigma diff (scale 0) | GMAC/s | share of peak |")
+        print("|---|---|---|---|---|---|---|---|")
         for label in [*labels, "sgbm"]:
             name = f"SGBM: {sgbm_name}" if label == "sgbm" else label
             diff = "oracle" if label == labels[0] else "-" if label == "sgbm" else (
                 f"{max(diffs[label][0]):.1e} ({diffs[label][0][0]:.1e})")
+            gmacs, share, fields = roofline_cells(label, medians[label], min(times[label]), macs, peaks,
+                                                  peaks_min)
+            if label in record["paths"]:
+                record["paths"][label].update(fields)
             print(f"| {name} | {medians[label] * 1e3:.0f} | {min(times[label]) * 1e3:.0f} | "
                   f"{medians[labels[0]] / medians[label]:.2f}x | {medians[label] / medians['sgbm']:.1f}x | "
-                  f"{diff} |")
+                  f"{diff} | {gmacs} | {share} |")
         print(f"  max |sigma_fast - sigma_faithful| {record['sigma_max_abs_diff']:10.2e} "
               "for the auto path "
               "(per scale 0..3: " + ", ".join(f"{d:.1e}" for d in per_scale) + "; 99.9th percentile: "
@@ -289,6 +459,10 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         width, height = sizes[0]
         left, right = (to_tensor(v) for v in stereo_pair(width, height))
         print_profile(fast, left, right, f"fast path at {width}x{height}")
+        with torch.inference_mode():
+            peak = matmul_peak(_path_precision(_dtype_name(fast_dtype)) or "fp32", peak_size)
+        print_breakdown(faithful, {"faithful": faithful, f"fused {_dtype_name(fast_dtype)} (auto)": fast},
+                        left, right, peak)
     return records
 
 

@@ -1,10 +1,12 @@
 """ccnext-bench smoke tests: the benchmark functions run at a tiny size (no timing assertions)."""
 
+import pytest
+
 from ccnext_core import bench
 
 
 def test_model_benchmark_runs_and_reports(capsys):
-    records = bench.bench_model([(128, 64)], runs=1, threads=1, memory=False, runtimes=False)
+    records = bench.bench_model([(128, 64)], runs=1, threads=1, memory=False, runtimes=False, peak_size=256)
     (record,) = records
     assert record["size"] == "128x64"
     assert record["faithful_median_s"] > 0 and record["fast_median_s"] > 0 and record["sgbm_median_s"] > 0
@@ -17,6 +19,15 @@ def test_model_benchmark_runs_and_reports(capsys):
     out = capsys.readouterr().out
     assert "max |sigma_fast - sigma_faithful|" in out and "native bf16" in out
     assert out.count("| torch fused ") == 2 and "| SGBM: " in out
+    # the roofline columns: every CCNeXt row carries its GMAC/s and its share of its precision's peak
+    assert record["gmac"] > 0 and record["peak_gmacs"]["fp32"] > 0
+    assert "| GMAC/s | share of peak |" in out and "matmul peak: fp32 " in out
+    for label, path in record["paths"].items():
+        assert path["gmacs"] == pytest.approx(record["gmac"] / path["median_s"])
+        if "fp32" in label.split():
+            assert path["share_of_peak"] == pytest.approx(path["gmacs"] / record["peak_gmacs"]["fp32"])
+    rows = [line for line in out.splitlines() if line.startswith(("| faithful", "| torch fused"))]
+    assert len(rows) == 3 and all(" of fp32 |" in row or "bf16 |" in row for row in rows)
 
 
 def test_attention_benchmark_runs_and_matches():
@@ -47,3 +58,31 @@ def test_attention_mac_count_matches_reference_facts():
     assert round((dense - projections) / 1e9, 3) == 3.775
     assert (banded - projections) == 4 * 144 * 45_994 * 64
     assert round((banded - projections) / 1e9, 3) == 1.696
+
+
+def test_breakdown_parts_add_up_to_the_network(capsys):
+    faithful, fast = bench.build_paths(None)
+    left, right = (bench.to_tensor(v) for v in bench.stereo_pair(128, 64))
+    parts = bench._component_macs(faithful, left, right)
+    assert set(parts) == {"stem", "stage 0", "stage 1", "stage 2", "stage 3", "cross-attention", "decoder"}
+    assert all(v > 0 for v in parts.values())
+    assert sum(parts.values()) == bench.network_macs(faithful, 128, 64)
+    peak = bench.matmul_peak("fp32", 128)
+    paths = {"faithful": faithful, "fused": fast}
+    medians = bench.print_breakdown(faithful, paths, left, right, peak, runs=1)
+    assert set(medians["fused"]) >= set(parts) and all(t >= 0 for t in medians["fused"].values())
+    out = capsys.readouterr().out
+    assert "| part | GMAC | faithful ms | GMAC/s | share | fused ms | GMAC/s | share |" in out
+    assert out.count("| stage ") == 4
+
+
+def test_interleaved_fp32_peak_follows_the_rounds():
+    before = {"fp32": bench.Peak("fp32", 10.0, 100), "bf16": bench.Peak("bf16", None, 100, "no kernel")}
+    # 100^3 = 1e6 MACs per product: rounds of 1, 2 and 4 ms are 1, 0.5 and 0.25 GMAC/s
+    by_median, by_min = bench.interleaved_peaks(before, [0.001, 0.002, 0.004], 100)
+    assert by_median["fp32"].gmacs == pytest.approx(0.5) and by_min["fp32"].gmacs == 10.0
+    assert by_median["bf16"] is before["bf16"]
+    _, share, fields = bench.roofline_cells("torch fused fp32", 0.004, 0.002, 1_000_000, by_median, by_min)
+    assert fields["share_of_peak"] == pytest.approx(0.5)  # 0.25 GMAC/s row against the 0.5 median
+    assert fields["share_of_peak_min"] == pytest.approx(0.05)  # its best, 0.5, against the best 10
+    assert share == "50% (5%) of fp32"
