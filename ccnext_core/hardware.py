@@ -9,15 +9,21 @@ fused fp32 path there. On CUDA ``auto`` is fp16 autocast.
 (the ISA torch's kernels and oneDNN dispatch to). ``choose_precision`` is a pure function of a
 ``CpuInfo``, so tests simulate any CPU. The environment variable ``CCNEXT_NATIVE_BF16`` (``1`` or
 ``0``) overrides the detection, for a CPU the probes misjudge.
+
+The flags are x86 names and are read on x86 only: elsewhere, and under qemu-user where /proc/cpuinfo
+is the host's, they would describe another CPU (an AMX host would make an emulated aarch64 pick bf16),
+so there the model is the machine name (e.g. "aarch64") and only torch's probes count.
 """
 
 from __future__ import annotations
 
 import os
+import platform
 from dataclasses import dataclass
 
 NATIVE_BF16_ENV = "CCNEXT_NATIVE_BF16"
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+X86_MACHINES = ("x86_64", "amd64", "i386", "i686")
 ISA_FLAGS = ("avx2", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16",
              "amx_int8")
 
@@ -100,7 +106,8 @@ def cpu_info(environ: dict | None = None) -> CpuInfo:
     """This machine's CpuInfo (see module docstring); ValueError for a malformed override."""
     import torch
 
-    model, flags = read_cpuinfo()
+    machine = platform.machine()
+    model, flags = read_cpuinfo() if machine.lower() in X86_MACHINES else (machine or "unknown", frozenset())
     native = None
     names = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
     probes = [getattr(torch.cpu, name, None) for name in names]
