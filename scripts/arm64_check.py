@@ -26,6 +26,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,13 +45,16 @@ SGBM_MAX_DIFFERING_SHARE = 1e-3
 DEPTH_RTOL = 1e-6
 
 
-def _median_ms(function: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
+def _timed(function: Callable[[], Any], repeats: int) -> tuple[Any, float]:
+    """(the first call's result, median ms of ``repeats`` calls); under emulation each call is slow, so
+    the first call is one of the timed ones (it includes one-time work such as weight packing)."""
+    times, result = [], None
+    for index in range(repeats):
         start = time.perf_counter()
-        function()
+        value = function()
         times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
+        result = value if index == 0 else result
+    return result, statistics.median(times) * 1e3
 
 
 def _seeded_pair() -> tuple[np.ndarray, np.ndarray]:
@@ -75,15 +79,12 @@ def network_checks(repeats: int) -> tuple[dict, dict]:
     left, right = (torch.from_numpy(a).permute(2, 0, 1)[None].float().div(255) for a in (left_rgb, right_rgb))
 
     with torch.inference_mode():
-        faithful = model(left, right)[0]
-        faithful_ms = _median_ms(lambda: model(left, right), repeats)
+        faithful, faithful_ms = _timed(lambda: model(left, right)[0], repeats)
         auto = CCNeXtBackend(model, NET_W, NET_H, device="cpu", precision="auto")
-        fused = auto.model(left, right)[0]
-        auto_ms = _median_ms(lambda: auto.model(left, right), repeats)
+        fused, auto_ms = _timed(lambda: auto.model(left, right)[0], repeats)
     reference = CCNeXtBackend(model, NET_W, NET_H, device="cpu", precision="fp32")
     disparity_fp32 = reference.compute(left_rgb, right_rgb)
-    disparity_auto = auto.compute(left_rgb, right_rgb)
-    compute_ms = _median_ms(lambda: auto.compute(left_rgb, right_rgb), repeats)
+    disparity_auto, compute_ms = _timed(lambda: auto.compute(left_rgb, right_rgb), repeats)
     figures = {
         "weights_sha256": digest.hexdigest(),
         "auto_choice": auto.choice.describe(),

@@ -71,7 +71,7 @@ t1=$(date +%s)
 say "native run $(elapsed "$t1")"
 t2=$(date +%s)
 (cd "$REPO" && PYTHONPATH="$SITE:$REPO" PYTHONNOUSERSITE=1 \
-    qemu-aarch64-static -L "$ROOTFS" "$ROOTFS/usr/bin/python3.11" scripts/arm64_check.py run "$RESULTS/aarch64") \
+    qemu-aarch64-static -L "$ROOTFS" "$ROOTFS/usr/bin/python3.11" scripts/arm64_check.py run --repeats 1 "$RESULTS/aarch64") \
     || fail "the emulated aarch64 run failed"
 say "emulated run $(elapsed "$t2") (qemu-aarch64 on $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs))"
 status=0
