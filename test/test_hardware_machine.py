@@ -10,7 +10,7 @@ AMX_HOST = ("Intel(R) Xeon(R) Platinum 8480+", frozenset({"avx2", "avx512f", "am
 
 def test_host_flags_are_ignored_off_x86(monkeypatch):
     monkeypatch.setattr(hardware, "read_cpuinfo", lambda path="/proc/cpuinfo": AMX_HOST)
-    monkeypatch.setattr(hardware.platform, "machine", lambda: "aarch64")
+    monkeypatch.setattr("platform.machine", lambda: "aarch64")
     cpu = hardware.cpu_info(environ={})
     assert cpu.model == "aarch64" and cpu.flags == frozenset()
     assert cpu.native_bf16 is bool(cpu.torch_native_bf16)
@@ -20,6 +20,6 @@ def test_host_flags_are_ignored_off_x86(monkeypatch):
 
 def test_x86_reads_the_flags(monkeypatch):
     monkeypatch.setattr(hardware, "read_cpuinfo", lambda path="/proc/cpuinfo": AMX_HOST)
-    monkeypatch.setattr(hardware.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr("platform.machine", lambda: "x86_64")
     cpu = hardware.cpu_info(environ={})
     assert cpu.model == AMX_HOST[0] and "amx_bf16" in cpu.flags and cpu.native_bf16
