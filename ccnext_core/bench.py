@@ -191,15 +191,20 @@ def sgbm_timer(left: np.ndarray, right: np.ndarray, threads: int) -> tuple[str, 
 
 
 def _candidate_paths(faithful: CCNeXt, fast: CCNeXt, width: int, height: int, threads: int,
-                     runtimes: bool) -> tuple[dict[str, Callable], list[str]]:
-    """Every path to time at one size: {label: call(left, right)}, and notes on paths left out."""
+                     runtimes: bool) -> tuple[dict[str, Callable], list[str], dict[str, str]]:
+    """Every path to time at one size: {label: call(left, right)}, notes on paths left out, and
+    {label: reason} for the paths this CPU cannot run (printed as rows, never run)."""
+    from .hardware import cpu_info
     from .runtime import EXPORTED, build_exported, installed
 
     fast_dtype = next(fast.decoder.parameters()).dtype
     other = torch.float32 if fast_dtype == torch.bfloat16 else torch.bfloat16
     paths: dict[str, Callable] = {"faithful fp32 (dense attn)": faithful,
-                                  f"torch fused {_dtype_name(fast_dtype)} (auto)": fast,
-                                  f"torch fused {_dtype_name(other)}": fast_inference_copy(faithful, other)}
+                                  f"torch fused {_dtype_name(fast_dtype)} (auto)": fast}
+    missing = cpu_info().bf16_missing() if other == torch.bfloat16 else ""
+    unsupported = {f"torch fused {_dtype_name(other)}": missing} if missing else {}
+    if not missing:
+        paths[f"torch fused {_dtype_name(other)}"] = fast_inference_copy(faithful, other)
     notes = []
     for name in EXPORTED if runtimes else ():
         if not installed(name):
@@ -209,7 +214,7 @@ def _candidate_paths(faithful: CCNeXt, fast: CCNeXt, width: int, height: int, th
             paths[f"{name} fp32 (ONNX)"] = build_exported(name, faithful, width, height, threads=threads)
         except CCNeXtError as err:
             notes.append(f"{name}: {err}")
-    return paths, notes
+    return paths, notes, unsupported
 
 
 def _dtype_name(dtype: torch.dtype) -> str:
@@ -233,7 +238,7 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         left_np, right_np = stereo_pair(width, height)
         left, right = to_tensor(left_np), to_tensor(right_np)
         sgbm_name, sgbm_call = sgbm_timer(left_np, right_np, threads)
-        paths, notes = _candidate_paths(faithful, fast, width, height, threads, runtimes)
+        paths, notes, unsupported = _candidate_paths(faithful, fast, width, height, threads, runtimes)
         labels = list(paths)
         with torch.inference_mode():
             for _ in range(warmup):
@@ -258,7 +263,7 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
                   "paths": {label: {"median_s": medians[label], "min_s": min(times[label]),
                                     "sigma_max_abs_diff": max(diffs[label][0]) if label in diffs else 0.0,
                                     "sigma0_max_abs_diff": diffs[label][0][0] if label in diffs else 0.0}
-                            for label in labels}}
+                            for label in labels}, "unsupported": unsupported}
         record["speedup_median"] = record["faithful_median_s"] / record["fast_median_s"]
         print(f"\n{width}x{height}, {runs} interleaved runs (median / min ms; ratios of medians)")
         print("| path | median ms | min ms | speed-up vs faithful | time vs SGBM "
@@ -271,6 +276,8 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
             print(f"| {name} | {medians[label] * 1e3:.0f} | {min(times[label]) * 1e3:.0f} | "
                   f"{medians[labels[0]] / medians[label]:.2f}x | {medians[label] / medians['sgbm']:.1f}x | "
                   f"{diff} |")
+        for label, reason in unsupported.items():
+            print(f"| {label} | unsupported on this CPU: {reason} | | | | |")
         print(f"  max |sigma_fast - sigma_faithful| {record['sigma_max_abs_diff']:10.2e} "
               "for the auto path "
               "(per scale 0..3: " + ", ".join(f"{d:.1e}" for d in per_scale) + "; 99.9th percentile: "

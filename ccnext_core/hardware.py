@@ -1,6 +1,10 @@
-"""Which arithmetic the CCNeXt backend runs on this machine (``precision: auto``).
+"""Which arithmetic the CCNeXt backend runs on this machine (``precision: auto``), and which it can run.
 
-The fused bf16 fast path is only fast where the CPU computes bf16 natively (AMX-BF16 or AVX512-BF16).
+Two separate questions. *Can* this torch run the fused bf16 path at all: its oneDNN kernels need bf16
+support that torch probes itself (``torch.ops.mkldnn._is_mkldnn_bf16_supported()``, from CPUID; on x86
+AVX512BW/VL/DQ or AVX-NE-CONVERT). An AVX2-only CPU (AMD Zen 1-3, Intel before Ice Lake client) cannot:
+there ``precision: bf16`` is refused at start (``ensure_runs``) and ``auto`` never picks it. *Is* it fast:
+the fused bf16 fast path is only fast where the CPU computes bf16 natively (AMX-BF16 or AVX512-BF16).
 Elsewhere oneDNN emulates bf16 and the bf16 path is *slower* than the faithful fp32 network (measured
 on a Skylake-SP class Xeon, issue 10: 1129-1219 ms vs 665-689 ms at 640x192), so ``auto`` picks the
 fused fp32 path there. On CUDA ``auto`` is fp16 autocast.
@@ -8,13 +12,19 @@ fused fp32 path there. On CUDA ``auto`` is fp16 autocast.
 ``cpu_info()`` reads the CPU model and flags from /proc/cpuinfo and asks torch's cpuinfo probes
 (the ISA torch's kernels and oneDNN dispatch to). ``choose_precision`` is a pure function of a
 ``CpuInfo``, so tests simulate any CPU. The environment variable ``CCNEXT_NATIVE_BF16`` (``1`` or
-``0``) overrides the detection, for a CPU the probes misjudge.
+``0``) overrides the "fast" detection, for a CPU the probes misjudge; it never makes bf16 runnable.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from .errors import CCNeXtError
+
+if TYPE_CHECKING:
+    import torch
 
 NATIVE_BF16_ENV = "CCNEXT_NATIVE_BF16"
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -22,18 +32,38 @@ ISA_FLAGS = ("avx2", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx512_b
              "amx_int8")
 
 
+class UnsupportedPrecisionError(CCNeXtError, ValueError):
+    """The precision asked for cannot run on this CPU with this torch (a configuration error)."""
+
+
 @dataclass(frozen=True)
 class CpuInfo:
     """model: /proc/cpuinfo "model name" ("unknown" if unreadable); flags: its ISA flags of interest;
     capability: ``torch.backends.cpu.get_cpu_capability()`` (e.g. "AVX512"); torch_native_bf16: torch's
-    own probe (AVX512-BF16 or AMX tiles), None where torch lacks it; override: CCNEXT_NATIVE_BF16 as
-    True/False, None when unset."""
+    own probe (AVX512-BF16 or AMX tiles), None where torch lacks it; onednn_bf16: torch's probe of
+    whether its oneDNN can run bf16 kernels at all (``probe_onednn_bf16``), None where not probed or
+    torch has no oneDNN; override: CCNEXT_NATIVE_BF16 as True/False, None when unset."""
 
     model: str = "unknown"
     flags: frozenset[str] = frozenset()
     capability: str = "unknown"
     torch_native_bf16: bool | None = None
     override: bool | None = None
+    onednn_bf16: bool | None = None
+
+    @property
+    def bf16_runs(self) -> bool:
+        """True unless torch's probe says its oneDNN cannot run bf16 here (then the fused bf16 path
+        fails inside torch). Without oneDNN the fused path runs plain ops, which run bf16 anywhere."""
+        return self.onednn_bf16 is not False
+
+    def bf16_missing(self) -> str:
+        """Why the fused bf16 path cannot run here ("" where it can): the capability torch lacks."""
+        if self.bf16_runs:
+            return ""
+        probe = "torch.ops.mkldnn._is_mkldnn_bf16_supported()"
+        return (f"torch's oneDNN has no bf16 support on this CPU ({probe} is False; torch capability "
+                f"{self.capability}; x86 needs AVX512BW/VL/DQ or AVX-NE-CONVERT, ARM64 the BF16 extension)")
 
     @property
     def native_bf16(self) -> bool:
@@ -46,7 +76,8 @@ class CpuInfo:
         isa = " ".join(f for f in ISA_FLAGS if f in self.flags) or "none of " + "/".join(ISA_FLAGS[:2])
         source = f"{NATIVE_BF16_ENV}={int(self.override)}" if self.override is not None else "detected"
         return (f"CPU {self.model}; ISA {isa}; torch capability {self.capability}; "
-                f"native bf16 {'yes' if self.native_bf16 else 'no'} ({source})")
+                f"native bf16 {'yes' if self.native_bf16 else 'no'} ({source}); "
+                f"bf16 runs {'yes' if self.bf16_runs else 'no'}")
 
 
 @dataclass(frozen=True)
@@ -96,6 +127,26 @@ def read_cpuinfo(path: str = "/proc/cpuinfo") -> tuple[str, frozenset[str]]:
     return model, flags
 
 
+def probe_onednn_bf16() -> bool | None:
+    """torch's own answer to "can oneDNN run bf16 kernels on this CPU" (it reads CPUID, so an emulated
+    CPU answers for itself); None where this torch has no oneDNN or no such probe."""
+    import torch
+
+    if not torch.backends.mkldnn.is_available():
+        return None
+    probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(probe()) if callable(probe) else None
+
+
+def fused_dtype_that_runs() -> torch.dtype:
+    """bf16 where this torch can run the fused bf16 path on this CPU, else fp32 (whether bf16 is fast
+    is ``choose_precision``'s question, not this one)."""
+    import torch
+
+    runs = CpuInfo(onednn_bf16=probe_onednn_bf16()).bf16_runs
+    return torch.bfloat16 if runs else torch.float32
+
+
 def cpu_info(environ: dict | None = None) -> CpuInfo:
     """This machine's CpuInfo (see module docstring); ValueError for a malformed override."""
     import torch
@@ -109,22 +160,35 @@ def cpu_info(environ: dict | None = None) -> CpuInfo:
     env = os.environ if environ is None else environ
     return CpuInfo(model=model, flags=frozenset(f for f in flags if f in ISA_FLAGS),
                    capability=torch.backends.cpu.get_cpu_capability(), torch_native_bf16=native,
-                   override=_parse_override(env.get(NATIVE_BF16_ENV)))
+                   override=_parse_override(env.get(NATIVE_BF16_ENV)), onednn_bf16=probe_onednn_bf16())
 
 
 def choose_precision(requested: str, device: str, cpu: CpuInfo, onednn: bool = True) -> PrecisionChoice:
     """Resolve the ``precision`` parameter for ``device`` ("cpu" | "cuda", already resolved).
 
-    fp32 stays the faithful network and bf16 the fused bf16 copy on the CPU (what they always were);
-    auto: CUDA -> fp16 autocast; CPU with native bf16 and oneDNN -> fused bf16; else fused fp32.
+    fp32 stays the faithful network and bf16 the fused bf16 copy on the CPU (what they always were;
+    ``ensure_runs`` refuses the latter where it cannot run); auto: CUDA -> fp16 autocast; CPU with
+    native bf16, oneDNN and bf16 that runs -> fused bf16; else fused fp32.
     """
     if requested != "auto":
         fused = device == "cpu" and requested == "bf16"
         return PrecisionChoice(requested, requested, fused, "as configured")
     if device == "cuda":
         return PrecisionChoice(requested, "fp16", False, "CUDA device")
-    if cpu.native_bf16 and onednn:
+    if cpu.native_bf16 and onednn and cpu.bf16_runs:
         return PrecisionChoice(requested, "bf16", True, "the CPU computes bf16 natively")
-    why = "no native bf16 on this CPU (bf16 would be emulated, slower than fp32)" if onednn else (
-        "torch has no oneDNN")
+    if not onednn:
+        why = "torch has no oneDNN"
+    elif not cpu.bf16_runs:
+        why = "torch cannot run bf16 on this CPU"
+    else:
+        why = "no native bf16 on this CPU (bf16 would be emulated, slower than fp32)"
     return PrecisionChoice(requested, "fp32", True, why)
+
+
+def ensure_runs(choice: PrecisionChoice, cpu: CpuInfo) -> None:
+    """Raise UnsupportedPrecisionError (one line: the missing capability and the fix) where ``choice``
+    is the fused bf16 path and torch cannot run it on this CPU, so it fails at start, not every frame."""
+    if choice.fused and choice.precision == "bf16" and not cpu.bf16_runs:
+        raise UnsupportedPrecisionError(f"precision {choice.requested} cannot run here: "
+                                        f"{cpu.bf16_missing()}; use precision auto or fp32")

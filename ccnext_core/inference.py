@@ -91,7 +91,8 @@ class CCNeXtBackend:
     runtime: "torch" (the above) | "onnxruntime" | "openvino" (the cached ONNX export, fp32) | "auto"
     (the fastest of those installed, timed at start-up on the input size, or read from the cache;
     ``runtime_timings`` holds the medians in seconds). num_threads: for the exported runtimes, 0 =
-    their default.
+    their default. Raises BackendError for bad settings and hardware.UnsupportedPrecisionError where
+    precision bf16 cannot run on this CPU (at construction, never per frame).
     """
 
     name = "ccnext"
@@ -103,7 +104,7 @@ class CCNeXtBackend:
                  precision: str = "auto", runtime: str = "torch", num_threads: int = 0) -> None:
         import torch
 
-        from .hardware import choose_precision, cpu_info
+        from .hardware import choose_precision, cpu_info, ensure_runs
         from .runtime import RUNTIMES
 
         for name, value in (("input_width", input_width), ("input_height", input_height)):
@@ -125,6 +126,8 @@ class CCNeXtBackend:
         except ValueError as err:
             raise BackendError(str(err)) from err
         self.choice = choose_precision(precision, self.device, self.cpu, torch.backends.mkldnn.is_available())
+        if runtime in ("torch", "auto"):  # an exported runtime refuses bf16 itself (it computes fp32)
+            ensure_runs(self.choice, self.cpu)
         self.precision = self.choice.precision
         self.model = model.to(self.device).eval()
         # On the CPU the fused copy beats autocast (weights cast and packed once, attention in fp32).

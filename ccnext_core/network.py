@@ -124,9 +124,11 @@ def to_single_view(model: CCNeXt) -> CCNeXt:
     return single.to(param.device).train(model.training)
 
 
-def fast_inference_copy(model: CCNeXt, dtype: torch.dtype = torch.bfloat16) -> CCNeXt:
+def fast_inference_copy(model: CCNeXt, dtype: torch.dtype | None = None) -> CCNeXt:
     """An eval-mode copy for CPU inference: banded attention, channels_last, backbone and decoder
     weights in ``dtype`` (bf16 uses AMX / AVX512-BF16 where present), attention kept in fp32.
+    ``dtype=None``: bf16 where this torch can run it on this CPU, else fp32
+    (hardware.fused_dtype_that_runs; whether bf16 is also fast there is hardware.choose_precision's call).
 
     The modules are replaced by the fused, frozen forms of ``fastpath.py`` (BatchNorm / LayerNorm
     affine / layer scale folded into convolutions, GELU, ReLU, sigmoid and residual adds fused into
@@ -134,6 +136,10 @@ def fast_inference_copy(model: CCNeXt, dtype: torch.dtype = torch.bfloat16) -> C
     outputs as ``model`` (outputs fp32); sigmoid differences against the fp32 model are bf16 rounding
     (measured by ``ccnext-bench model``). ``dtype=torch.float32`` keeps full precision.
     """
+    if dtype is None:
+        from .hardware import fused_dtype_that_runs
+
+        dtype = fused_dtype_that_runs()
     # Built outside inference mode (also when called inside it): the fused weights must be normal
     # tensors, whose version counters the packed-weight cache reads.
     with torch.inference_mode(False), torch.no_grad():

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from ccnext_core.bagio import BagReader, StereoTopics, stereo_rigs
 from ccnext_core.errors import CCNeXtError
+from ccnext_core.hardware import UnsupportedPrecisionError
 
 from .bag_signals import StopRequest
 
@@ -411,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         code = args.run(args)
     except KeyboardInterrupt:  # a second signal, or the first one for a tool that writes nothing
         code, forced = 0, not args.stop.at_once
-    except (UsageError, ParameterError) as err:
+    except (UsageError, ParameterError, UnsupportedPrecisionError) as err:  # configuration: exit 2
         code = _error(err, EXIT_USAGE)
     except (CCNeXtError, ValueError, OSError) as err:
         code = _error(err)

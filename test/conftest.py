@@ -26,6 +26,35 @@ if _venv.is_dir() and str(_venv) not in os.environ.get("AMENT_PREFIX_PATH", "").
     )
 
 
+def _bf16_missing() -> str:
+    """Why this torch cannot run the fused bf16 path on this CPU ("" where it can)."""
+    import torch
+
+    from ccnext_core.hardware import CpuInfo, probe_onednn_bf16
+
+    return CpuInfo(capability=torch.backends.cpu.get_cpu_capability(),
+                   onednn_bf16=probe_onednn_bf16()).bf16_missing()
+
+
+def pytest_report_header(config) -> str:
+    """The CPU class the suite runs as (under QEMU, the emulated one), first in every log."""
+    try:
+        import torch
+    except ImportError:
+        return "cpu class: torch not installed"
+    missing = _bf16_missing()
+    return (f"cpu class: torch capability {torch.backends.cpu.get_cpu_capability()}; fused bf16 "
+            f"{'runs' if not missing else 'cannot run (requires_bf16 tests skip)'}")
+
+
+def pytest_runtest_setup(item) -> None:
+    """``@pytest.mark.requires_bf16``: skip, naming the missing capability, where bf16 cannot run."""
+    if item.get_closest_marker("requires_bf16") is not None:
+        missing = _bf16_missing()
+        if missing:
+            pytest.skip(f"needs the fused bf16 path: {missing}")
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     """../shared beside the checkout; tests that read it skip cleanly where it is absent."""

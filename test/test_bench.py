@@ -1,6 +1,6 @@
 """ccnext-bench smoke tests: the benchmark functions run at a tiny size (no timing assertions)."""
 
-from ccnext_core import bench
+from ccnext_core import bench, hardware
 
 
 def test_model_benchmark_runs_and_reports(capsys):
@@ -11,12 +11,27 @@ def test_model_benchmark_runs_and_reports(capsys):
     assert 0 <= record["sigma_max_abs_diff"] < 0.1
     labels = list(record["paths"])
     assert labels[0].startswith("faithful") and "(auto)" in labels[1]
-    assert {"fp32", "bf16"} <= {label.split()[2] for label in labels[1:]}  # both fused precisions
+    timed = {label.split()[2] for label in labels[1:]}
+    # Both fused precisions: timed, or bf16 as a row saying why this CPU cannot run it.
+    assert timed | {label.split()[2] for label in record["unsupported"]} == {"fp32", "bf16"}
+    assert ("bf16" in timed) == hardware.cpu_info().bf16_runs
     fp32 = next(p for label, p in record["paths"].items() if label.startswith("torch fused fp32"))
     assert fp32["sigma_max_abs_diff"] <= 1e-4
     out = capsys.readouterr().out
     assert "max |sigma_fast - sigma_faithful|" in out and "native bf16" in out
     assert out.count("| torch fused ") == 2 and "| SGBM: " in out
+
+
+def test_model_benchmark_prints_bf16_as_unsupported_where_it_cannot_run(capsys, monkeypatch):
+    monkeypatch.setattr(hardware, "probe_onednn_bf16", lambda: False)  # simulate an AVX2-only CPU
+    (record,) = bench.bench_model([(128, 64)], runs=1, threads=1, memory=False, runtimes=False)
+    assert list(record["paths"]) == ["faithful fp32 (dense attn)", "torch fused fp32 (auto)"]
+    assert list(record["unsupported"]) == ["torch fused bf16"]
+    assert "_is_mkldnn_bf16_supported() is False" in record["unsupported"]["torch fused bf16"]
+    out = capsys.readouterr().out
+    assert "precision auto -> torch fused fp32" in out and "bf16 runs no" in out
+    rows = [line for line in out.splitlines() if line.startswith("| torch fused bf16 |")]
+    assert len(rows) == 1 and "| unsupported on this CPU: torch's oneDNN has no bf16 support" in rows[0]
 
 
 def test_attention_benchmark_runs_and_matches():

@@ -59,6 +59,7 @@ def test_disparity_scales_with_the_width_ratio_only(backend):
     assert tall.mean() == pytest.approx(at_network_size.mean(), rel=0.02)  # rows need no factor
 
 
+@pytest.mark.requires_bf16
 def test_bf16_autocast_on_cpu(random_checkpoint):
     model = load_model(random_checkpoint)
     left, right = _texture(NET_H, NET_W, 4), _texture(NET_H, NET_W, 5)
@@ -97,6 +98,7 @@ def test_make_backend(random_checkpoint):
         make_backend(BackendConfig(name="magic"))
 
 
+@pytest.mark.requires_bf16
 def test_bf16_on_cpu_runs_the_fused_copy_close_to_fp32(random_checkpoint, backend):
     fast = CCNeXtBackend(load_model(random_checkpoint), NET_W, NET_H, device="cpu", precision="bf16")
     assert fast.model is not backend.model
@@ -113,6 +115,7 @@ def test_bf16_on_cpu_runs_the_fused_copy_close_to_fp32(random_checkpoint, backen
 
 
 def test_auto_precision_follows_the_cpu(random_checkpoint, backend, monkeypatch):
+    from ccnext_core import hardware
     from ccnext_core.hardware import NATIVE_BF16_ENV
 
     left = _texture(NET_H, NET_W, 6)
@@ -123,6 +126,7 @@ def test_auto_precision_follows_the_cpu(random_checkpoint, backend, monkeypatch)
     assert "fp32 fused fast path" in auto.describe() and "CPU " in auto.describe()
     assert np.abs(auto.compute(left, right) - backend.compute(left, right)).max() < 1e-3  # px
     monkeypatch.setenv(NATIVE_BF16_ENV, "1")
+    monkeypatch.setattr(hardware, "probe_onednn_bf16", lambda: True)  # and one that runs bf16 (not run here)
     native = CCNeXtBackend(load_model(random_checkpoint), NET_W, NET_H, device="cpu", precision="auto")
     assert (native.precision, native.choice.fused) == ("bf16", True)
     assert next(native.model.decoder.parameters()).dtype == torch.bfloat16

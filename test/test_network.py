@@ -169,13 +169,35 @@ def test_fast_inference_copy_matches_faithful_model():
     pair = _pair(batch=1)
     with torch.no_grad():
         want = faithful(*pair)
-        fp32 = fast_inference_copy(faithful, torch.float32)(*pair)
-        bf16_model = fast_inference_copy(faithful)
+        fp32_model = fast_inference_copy(faithful, torch.float32)
+        fp32 = fp32_model(*pair)
+    assert fp32_model.config.banded_attention and not fp32_model.training
+    assert next(fp32_model.decoder.parameters()).dtype == torch.float32
+    assert max((fp32[s] - want[s]).abs().max().item() for s in range(4)) <= 1e-5
+
+
+@pytest.mark.requires_bf16
+def test_fast_inference_copy_in_bf16_is_close_to_faithful():
+    faithful = _randomise(CCNeXt(CCNeXtConfig(banded_attention=False))).eval()
+    pair = _pair(batch=1)
+    with torch.no_grad():
+        want = faithful(*pair)
+        bf16_model = fast_inference_copy(faithful, torch.bfloat16)
         bf16 = bf16_model(*pair)
     assert bf16_model.config.banded_attention and not bf16_model.training
     assert next(bf16_model.decoder.parameters()).dtype == torch.bfloat16
     assert next(bf16_model.encoder.attention.parameters()).dtype == torch.float32
     assert next(faithful.decoder.parameters()).dtype == torch.float32  # the original is untouched
-    assert max((fp32[s] - want[s]).abs().max().item() for s in range(4)) <= 1e-5
     assert all(bf16[s].dtype == torch.float32 and torch.isfinite(bf16[s]).all() for s in range(4))
     assert max((bf16[s] - want[s]).abs().max().item() for s in range(4)) <= 5e-2
+
+
+@pytest.mark.parametrize("runs, dtype", [(True, torch.bfloat16), (False, torch.float32),
+                                         (None, torch.bfloat16)])
+def test_fast_inference_copy_defaults_to_what_this_cpu_can_run(monkeypatch, runs, dtype):
+    from ccnext_core import hardware
+
+    monkeypatch.setattr(hardware, "probe_onednn_bf16", lambda: runs)  # None: torch without oneDNN
+    fast = fast_inference_copy(CCNeXt().eval())  # built only: bf16 kernels run at the first call
+    assert next(fast.decoder.parameters()).dtype == dtype
+    assert next(fast.encoder.attention.parameters()).dtype == torch.float32
