@@ -59,7 +59,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("precision", "auto",
               "ccnext arithmetic: auto (CPU: fused bf16 fast path where the CPU has native bf16 "
               "(AMX/AVX512-BF16), else fused fp32 fast path; CUDA: fp16 autocast), fp32 (faithful "
-              "network), bf16 (CPU: fused bf16 fast path; CUDA: autocast) or fp16 (CUDA only)",
+              "network), bf16 (CPU: fused bf16 fast path, refused at start where torch cannot run bf16, e.g. "
+              "AVX2-only CPUs; CUDA: autocast) or fp16 (CUDA only)",
               choices=("auto", "fp32", "bf16", "fp16")),
     ParamSpec("runtime", "torch",
               "ccnext inference runtime: torch, onnxruntime or openvino (the ONNX export, fp32, exported on "

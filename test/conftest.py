@@ -36,6 +36,17 @@ def _bf16_missing() -> str:
                    onednn_bf16=probe_onednn_bf16()).bf16_missing()
 
 
+def pytest_configure(config) -> None:
+    """Under scripts/test_cpu_class.sh: stop at once where torch does not see the emulated CPU class."""
+    expected = os.environ.get("CCNEXT_EXPECT_CPU_CAPABILITY")
+    if expected:
+        import torch
+
+        seen = torch.backends.cpu.get_cpu_capability()
+        if seen != expected:
+            raise pytest.UsageError(f"torch sees CPU capability {seen}, not the emulated {expected}")
+
+
 def pytest_report_header(config) -> str:
     """The CPU class the suite runs as (under QEMU, the emulated one), first in every log."""
     try:
