@@ -13,7 +13,10 @@ cd "$(dirname "$0")/.."
 # The tests whose outcome depends on what the CPU can run: precision choice and refusal, the fused
 # fast path (fp32 and bf16), the backend, the benchmark's rows.
 CPU_CLASS_TESTS=(test/test_hardware.py test/test_unsupported_precision.py test/test_inference.py
-                 test/test_network.py test/test_bench.py test/test_fastpath.py test/test_attention.py)
+                 test/test_network.py::test_fast_inference_copy_matches_faithful_model
+                 test/test_network.py::test_fast_inference_copy_in_bf16_is_close_to_faithful
+                 test/test_network.py::test_fast_inference_copy_defaults_to_what_this_cpu_can_run
+                 test/test_bench.py test/test_fastpath.py)
 class="${1:-}"
 [ $# -gt 0 ] && shift
 [ $# -eq 0 ] && set -- -q "${CPU_CLASS_TESTS[@]}"
