@@ -10,18 +10,17 @@
 # does not follow exec. Emulation is slow (torch's import alone takes ~30 s or more).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The tests whose outcome depends on what the CPU can run: precision choice and refusal, the fused
-# fast path against the faithful network, the backend's precision tests, the benchmark's rows (measured
-# under emulation: docs/DEVELOPMENT.md). The rest of the suite runs natively in `make test`.
-CPU_CLASS_TESTS=(test/test_hardware.py test/test_unsupported_precision.py
+# The tests whose outcome depends on what the CPU can run, with this CPU's own probes: precision
+# choice, the fused fast path against the faithful network, the backend's precision tests, the
+# benchmark's rows. The refusal tests simulate the CPU, so `make test` runs them on every class.
+CPU_CLASS_TESTS=(test/test_hardware.py
                  test/test_inference.py::test_bf16_autocast_on_cpu
                  test/test_inference.py::test_bf16_on_cpu_runs_the_fused_copy_close_to_fp32
                  test/test_inference.py::test_auto_precision_follows_the_cpu
                  test/test_network.py::test_fast_inference_copy_matches_faithful_model
                  test/test_network.py::test_fast_inference_copy_in_bf16_is_close_to_faithful
                  test/test_network.py::test_fast_inference_copy_defaults_to_what_this_cpu_can_run
-                 test/test_bench.py::test_model_benchmark_runs_and_reports
-                 test/test_bench.py::test_model_benchmark_prints_bf16_as_unsupported_where_it_cannot_run)
+                 test/test_bench.py::test_model_benchmark_runs_and_reports)
 class="${1:-}"
 [ $# -gt 0 ] && shift
 [ $# -eq 0 ] && set -- -q "${CPU_CLASS_TESTS[@]}"
