@@ -43,12 +43,12 @@ setup(
         "console_scripts": [
             "ccnext-depth-node = ccnext_ros.depth_node:main",
             "ccnext-depth-lifecycle-node = ccnext_ros.depth_lifecycle_node:main",
-            "ccnext-bag = ccnext_ros.bag_cli:main",
-            "ccnext-train = ccnext_core.train:main",
-            "ccnext-eval = ccnext_core.evaluate:main",
-            "ccnext-bench = ccnext_core.bench:main",
-            "ccnext-synth = ccnext_core.synth_scenes:main",
-            "ccnext-export = ccnext_core.export:main",
+            "ccnext-bag = ccnext_ros.bag.cli:main",
+            "ccnext-train = ccnext_core.training.train:main",
+            "ccnext-eval = ccnext_core.evaluation.evaluate:main",
+            "ccnext-bench = ccnext_core.evaluation.bench:main",
+            "ccnext-synth = ccnext_core.scenes.flyingthings:main",
+            "ccnext-export = ccnext_core.runtime.export:main",
         ],
     },
 )

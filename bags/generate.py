@@ -1,4 +1,4 @@
-"""Regenerate the sample bags in this folder from the seeded synthetic scene (ccnext_core.synthetic).
+"""Regenerate the sample bags in this folder from the seeded synthetic scene (ccnext_core.scenes.sample).
 
     python bags/generate.py            # writes every bag in SAMPLES (bags/synthetic_stereo/, ...)
     python bags/generate.py synthetic_kitti_bare.mcap    # only that one
@@ -16,7 +16,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))  # runs from a plain checkout too, not only after `pip install -e .`
 
-from ccnext_core.synthetic import SceneConfig, write_bare_mcap, write_sample_bag  # noqa: E402
+from ccnext_core.scenes.sample import SceneConfig, write_bare_mcap, write_sample_bag  # noqa: E402
 
 SAMPLE_CONFIG = SceneConfig()
 BARE_CONFIG = SceneConfig(frames=8)

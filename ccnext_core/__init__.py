@@ -20,16 +20,16 @@ from .errors import (
 __version__ = "0.1.0"
 
 _LAZY = {
-    "load_model": "ccnext_core.checkpoint",
-    "save_model": "ccnext_core.checkpoint",
-    "CCNeXt": "ccnext_core.network",
-    "to_single_view": "ccnext_core.network",
-    "fast_inference_copy": "ccnext_core.network",
-    "DisparityConvention": "ccnext_core.convention",
-    "sigmoid_to_disparity": "ccnext_core.convention",
-    "CCNeXtConfig": "ccnext_core.config",
-    "StereoCamera": "ccnext_core.geometry",
-    "CameraInfoData": "ccnext_core.geometry",
+    "load_model": "ccnext_core.model.checkpoint",
+    "save_model": "ccnext_core.model.checkpoint",
+    "CCNeXt": "ccnext_core.model.network",
+    "to_single_view": "ccnext_core.model.network",
+    "fast_inference_copy": "ccnext_core.model.network",
+    "DisparityConvention": "ccnext_core.model.convention",
+    "sigmoid_to_disparity": "ccnext_core.model.convention",
+    "CCNeXtConfig": "ccnext_core.model.config",
+    "StereoCamera": "ccnext_core.stereo.geometry",
+    "CameraInfoData": "ccnext_core.stereo.geometry",
 }
 
 __all__ = [

@@ -1,4 +1,4 @@
-"""sensor_msgs / stereo_msgs messages <-> numpy arrays and ccnext_core.geometry.CameraInfoData.
+"""sensor_msgs / stereo_msgs messages <-> numpy arrays and ccnext_core.stereo.geometry.CameraInfoData.
 
 Readers are duck-typed on the message fields, so rclpy messages and messages deserialised by
 other libraries (rosbags) both work; writers build rclpy message classes.
@@ -18,8 +18,8 @@ from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CalibrationError
-from ccnext_core.geometry import CameraInfoData
-from ccnext_core.image_encoding import decode_image, encode_image
+from ccnext_core.stereo.geometry import CameraInfoData
+from ccnext_core.stereo.image_encoding import decode_image, encode_image
 
 _NS_PER_S = 1_000_000_000
 

@@ -20,12 +20,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ccnext_core import pictures
-from ccnext_core.bagio import detect_stereo_topics, read_images, read_rgb_images
+from ccnext_core.bags.io import detect_stereo_topics, read_images, read_rgb_images
 from ccnext_core.errors import CCNeXtError
-from ccnext_core.metrics import depth_metrics
+from ccnext_core.evaluation import pictures
+from ccnext_core.evaluation.metrics import depth_metrics
 
-from .bag_process import process_bag
+from .bag.process import process_bag
 from .params import ParameterError, build_config, load_params_file
 
 REPO = Path(__file__).resolve().parents[1]

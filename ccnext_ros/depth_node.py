@@ -53,9 +53,9 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CCNeXtError
-from ccnext_core.inference import make_backend
-from ccnext_core.memory import release_freed_memory
-from ccnext_core.sgbm import SgbmMatcher
+from ccnext_core.runtime.backend import make_backend
+from ccnext_core.runtime.memory import release_freed_memory
+from ccnext_core.stereo.sgbm import SgbmMatcher
 
 from . import qos
 from .conversions import stamp_to_ns

@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ccnext_core.bags.params_file import read_params_file
 from ccnext_core.errors import ParamsFileError
-from ccnext_core.inference import BackendConfig
-from ccnext_core.params_file import read_params_file
-from ccnext_core.sgbm import PARAMETER_NAMES as SGBM_PARAMETER_NAMES
-from ccnext_core.sgbm import SgbmConfig
+from ccnext_core.runtime.backend import BackendConfig
+from ccnext_core.stereo.sgbm import PARAMETER_NAMES as SGBM_PARAMETER_NAMES
+from ccnext_core.stereo.sgbm import SgbmConfig
 
 _SGBM_DEFAULTS = SgbmConfig()
 MIN_STATUS_PERIOD_S = 0.1   # a shorter period floods the log and takes a core (0.001: 800 lines/s)
@@ -158,7 +158,7 @@ _ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
 
 @dataclass(frozen=True)
 class DepthNodeConfig:
-    """Validated node configuration; `backend` is what ccnext_core.inference.make_backend takes."""
+    """Validated node configuration; `backend` is what ccnext_core.runtime.backend.make_backend takes."""
 
     backend: BackendConfig
     backend_auto_selected: bool = False   # backend was "auto" and resolved to sgbm: tell how to load weights

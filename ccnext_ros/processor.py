@@ -10,7 +10,7 @@
 
 Confidence (`confidence_method: lr_check`): the backend runs a second time on the mirrored,
 swapped pair, which gives the right view's disparity; each left pixel's confidence is how well
-the two agree (ccnext_core.confidence). It is computed only when the confidence output is
+the two agree (ccnext_core.stereo.confidence). It is computed only when the confidence output is
 selected or `min_confidence` > 0, which invalidates depth, disparity and points below it.
 
 camera_info by stamp: each image is paired with the camera_info of the same stamp. A camera_info
@@ -41,20 +41,20 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from ccnext_core.confidence import matcher_lr_confidence, mirrored_prediction, post_process_disparity
 from ccnext_core.errors import CalibrationError, ImageEncodingError, ModelInputError
-from ccnext_core.geometry import CameraInfoData, StereoCamera
-from ccnext_core.image_encoding import ImageTooLargeError, image_message_size, image_message_to_rgb8
-from ccnext_core.inference import make_backend
-from ccnext_core.rectify import (
+from ccnext_core.runtime.backend import make_backend
+from ccnext_core.stereo.confidence import matcher_lr_confidence, mirrored_prediction, post_process_disparity
+from ccnext_core.stereo.geometry import CameraInfoData, StereoCamera
+from ccnext_core.stereo.image_encoding import ImageTooLargeError, image_message_size, image_message_to_rgb8
+from ccnext_core.stereo.rectify import (
     CalibrationKey,
     Rectifier,
     calibration_key,
     rectified_info,
     unrectified_reasons,
 )
-from ccnext_core.sgbm import SgbmMatcher
-from ccnext_core.sync import StereoPair, StereoSynchronizer
+from ccnext_core.stereo.sgbm import SgbmMatcher
+from ccnext_core.stereo.sync import StereoPair, StereoSynchronizer
 
 from .conversions import (
     array_to_image,

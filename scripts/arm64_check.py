@@ -67,8 +67,8 @@ def network_checks(repeats: int) -> tuple[dict, dict]:
     """Faithful network, the ``auto`` choice and CCNeXtBackend at NET_W x NET_H; (figures, arrays)."""
     import torch
 
-    from ccnext_core.inference import CCNeXtBackend
-    from ccnext_core.network import CCNeXt
+    from ccnext_core.model.network import CCNeXt
+    from ccnext_core.runtime.backend import CCNeXtBackend
 
     torch.manual_seed(SEED)
     model = CCNeXt().eval()
@@ -106,9 +106,9 @@ def network_checks(repeats: int) -> tuple[dict, dict]:
 def sgbm_bag_depth(bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS) -> tuple[dict, np.ndarray]:
     """SGBM depth of every stereo pair of ``bag`` as DepthProcessor computes it with ``params``
     (no rectify, post_process or confidence there); (figures, (N, H, W) float32 metres, NaN invalid)."""
-    from ccnext_core.bagio import iter_stereo_frames
-    from ccnext_core.geometry import StereoCamera
-    from ccnext_core.inference import make_backend
+    from ccnext_core.bags.io import iter_stereo_frames
+    from ccnext_core.runtime.backend import make_backend
+    from ccnext_core.stereo.geometry import StereoCamera
     from ccnext_ros.params import load_params_file
 
     config = load_params_file(params)

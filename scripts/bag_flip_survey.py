@@ -25,7 +25,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from ccnext_core.bagio import BagReader, BagStereoFrame, iter_stereo_frames  # noqa: E402
+from ccnext_core.bags.io import BagReader, BagStereoFrame, iter_stereo_frames  # noqa: E402
 from ccnext_core.errors import BagError  # noqa: E402
 
 

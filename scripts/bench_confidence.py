@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pairs", type=int, default=12, help="pairs per variant (default 12)")
     args = parser.parse_args(argv)
 
-    from ccnext_core.synthetic import SceneConfig, camera_infos, render_frame
+    from ccnext_core.scenes.sample import SceneConfig, camera_infos, render_frame
     from ccnext_ros.conversions import array_to_image, camera_info_data_to_msg, ns_to_stamp
     from ccnext_ros.params import ParameterError, load_params_file
     from ccnext_ros.processor import DepthProcessor, OutputSelection

@@ -60,8 +60,8 @@ def _scene(width: int, height: int, disparity: int) -> tuple[np.ndarray, np.ndar
 def _random_checkpoint(directory: str) -> str:
     import torch
 
-    from ccnext_core.checkpoint import save_model
-    from ccnext_core.network import CCNeXt
+    from ccnext_core.model.checkpoint import save_model
+    from ccnext_core.model.network import CCNeXt
 
     torch.manual_seed(0)
     path = os.path.join(directory, "random_untrained.pt")
@@ -73,7 +73,7 @@ def _bare_backend(args: argparse.Namespace, weights: str, net_w: int, net_h: int
     """The node's ccnext backend built in this process (warmed up by _time_backend), or None."""
     if args.backend != "ccnext" or args.model_runs <= 0:
         return None
-    from ccnext_core.inference import BackendConfig, make_backend
+    from ccnext_core.runtime.backend import BackendConfig, make_backend
 
     config = BackendConfig(name="ccnext", weights=weights, device="cpu", precision=args.precision,
                            input_width=net_w, input_height=net_h, num_threads=args.threads,

@@ -57,14 +57,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
 
-    from ccnext_core.checkpoint import load_model
-    from ccnext_core.convention import sigmoid_to_disparity
-    from ccnext_core.export import export_onnx
-    from ccnext_core.geometry import resize_disparity
-    from ccnext_core.hardware import cpu_info
-    from ccnext_core.network import CCNeXt
-    from ccnext_core.quantize import calibration_inputs, network_input, quantize_onnx
-    from ccnext_core.runtime import OnnxRuntimeRunner, OpenVinoRunner, installed, time_runners
+    from ccnext_core.model.checkpoint import load_model
+    from ccnext_core.model.convention import sigmoid_to_disparity
+    from ccnext_core.model.network import CCNeXt
+    from ccnext_core.runtime.export import export_onnx
+    from ccnext_core.runtime.exported import OnnxRuntimeRunner, OpenVinoRunner, installed, time_runners
+    from ccnext_core.runtime.hardware import cpu_info
+    from ccnext_core.runtime.quantize import calibration_inputs, network_input, quantize_onnx
+    from ccnext_core.stereo.geometry import resize_disparity
 
     torch.set_num_threads(args.threads)
     if args.weights:

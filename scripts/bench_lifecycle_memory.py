@@ -45,8 +45,8 @@ def rss_mib(pid: int) -> float:
 
 
 def _random_checkpoint(directory: str) -> str:
-    from ccnext_core.checkpoint import save_model
-    from ccnext_core.network import CCNeXt
+    from ccnext_core.model.checkpoint import save_model
+    from ccnext_core.model.network import CCNeXt
 
     path = os.path.join(directory, "random_untrained.pt")
     save_model(CCNeXt(), path, note="randomly initialised, untrained: for memory figures only")

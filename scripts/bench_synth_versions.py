@@ -1,6 +1,6 @@
 """Side-by-side rendering rate of the synthetic renderer at two git revisions, in one process.
 
-Loads ``ccnext_core/synth_scenes.py`` as it was at ``--base`` (default: main) next to the working
+Loads ``ccnext_core/scenes/flyingthings.py`` as it was at ``--base`` (default: main) next to the working
 tree's, and renders the same pairs with both, interleaved pair by pair, numpy / OpenCV on one thread.
 Prints, per version, pairs per CPU second over the best of ``--repeats`` per pair (the least disturbed
 by other processes), the ratio, the CPU model and the load average. Run with OMP_NUM_THREADS=1.
@@ -37,7 +37,8 @@ def main() -> int:
     parser.add_argument("--textures", nargs="*", default=[], help="photo folders (default procedural)")
     args = parser.parse_args()
     try:
-        old_source = subprocess.run(["git", "show", f"{args.base}:ccnext_core/synth_scenes.py"], cwd=ROOT,
+        source = f"{args.base}:ccnext_core/scenes/flyingthings.py"
+        old_source = subprocess.run(["git", "show", source], cwd=ROOT,
                                     check=True, capture_output=True, text=True).stdout
     except subprocess.CalledProcessError as err:
         print(f"error: cannot read the renderer at {args.base}: {err.stderr.strip()}", file=sys.stderr)
@@ -47,7 +48,7 @@ def main() -> int:
         old_path = Path(folder) / "synth_base.py"
         old_path.write_text(old_source)
         versions = {args.base: load(old_path, "synth_base"),
-                    "working tree": load(ROOT / "ccnext_core" / "synth_scenes.py", "synth_now")}
+                    "working tree": load(ROOT / "ccnext_core" / "scenes" / "flyingthings.py", "synth_now")}
     atlases = {name: module.build_atlas(module.SynthConfig(), 0, module.TextureSource(args.textures))
                for name, module in versions.items()}
     best = {k: [float("inf")] * args.pairs for k in versions}

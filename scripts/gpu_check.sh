@@ -27,4 +27,4 @@ fi
 echo "gpu_check: $("$python" -c 'import sys, torch; print(sys.executable, "torch", torch.__version__, "cuda", torch.version.cuda, "available", torch.cuda.is_available())' 2>&1)"
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 export CCNEXT_CACHE_DIR="${CCNEXT_CACHE_DIR:-$(mktemp -d)}"
-PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" timeout 300 "$python" -m ccnext_core.gpucheck "$@"
+PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" timeout 300 "$python" -m ccnext_core.evaluation.gpucheck "$@"

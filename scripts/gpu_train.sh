@@ -4,7 +4,7 @@
 # start-up. Everything it writes goes to $OUT (default: gpu_train_out/ in the repository root, whatever
 # the current directory; OUT=DIR scripts/gpu_train.sh writes elsewhere).
 #
-#   scripts/gpu_train.sh [--smoke] [--shared DIR] [--train-seconds S] [other ccnext_core.first_weights options]
+#   scripts/gpu_train.sh [--smoke] [--shared DIR] [--train-seconds S] [other ccnext_core.training.first_weights options]
 #
 # --smoke: CPU, 64x64, one step (the test suite runs it). Python: the first of .venv/bin/python and
 # python3 whose torch sees a GPU (any with torch for --smoke), else scripts/setup.sh builds .venv.
@@ -37,4 +37,4 @@ if [ -z "$python" ]; then
     fi
 fi
 echo "gpu_train: $python, $("$python" -c 'import torch; print("torch", torch.__version__, "cuda", torch.cuda.is_available())')"
-PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" exec "$python" -m ccnext_core.first_weights --out "$out" "$@"
+PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" exec "$python" -m ccnext_core.training.first_weights --out "$out" "$@"

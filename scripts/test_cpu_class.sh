@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # pytest as another x86 CPU class, under QEMU user-mode emulation (Debian's qemu-user):
-#   bash scripts/test_cpu_class.sh haswell test/test_inference.py -q
+#   bash scripts/test_cpu_class.sh haswell test/runtime/test_inference.py -q
 #   bash scripts/test_cpu_class.sh haswell        # the hardware-sensitive tests (CPU_CLASS_TESTS), as CI
 # Classes: haswell (AVX2 + FMA, no AVX-512: AMD Zen 1-3, Intel Haswell to Comet Lake) and native (this
 # CPU, plain pytest). torch reads CPUID, which QEMU answers for the emulated CPU, so torch's probes
@@ -13,14 +13,14 @@ cd "$(dirname "$0")/.."
 # The tests whose outcome depends on what the CPU can run, with this CPU's own probes: precision
 # choice, the fused fast path against the faithful network, the backend's precision tests, the
 # benchmark's rows. The refusal tests simulate the CPU, so `make test` runs them on every class.
-CPU_CLASS_TESTS=(test/test_hardware.py
-                 test/test_inference.py::test_bf16_autocast_on_cpu
-                 test/test_inference.py::test_bf16_on_cpu_runs_the_fused_copy_close_to_fp32
-                 test/test_inference.py::test_auto_precision_follows_the_cpu
-                 test/test_network.py::test_fast_inference_copy_matches_faithful_model
-                 test/test_network.py::test_fast_inference_copy_in_bf16_is_close_to_faithful
-                 test/test_network.py::test_fast_inference_copy_defaults_to_what_this_cpu_can_run
-                 test/test_bench.py::test_model_benchmark_runs_and_reports)
+CPU_CLASS_TESTS=(test/runtime/test_hardware.py
+                 test/runtime/test_inference.py::test_bf16_autocast_on_cpu
+                 test/runtime/test_inference.py::test_bf16_on_cpu_runs_the_fused_copy_close_to_fp32
+                 test/runtime/test_inference.py::test_auto_precision_follows_the_cpu
+                 test/model/test_network.py::test_fast_inference_copy_matches_faithful_model
+                 test/model/test_network.py::test_fast_inference_copy_in_bf16_is_close_to_faithful
+                 test/model/test_network.py::test_fast_inference_copy_defaults_to_what_this_cpu_can_run
+                 test/evaluation/test_bench.py::test_model_benchmark_runs_and_reports)
 class="${1:-}"
 [ $# -gt 0 ] && shift
 [ $# -eq 0 ] && set -- -q "${CPU_CLASS_TESTS[@]}"

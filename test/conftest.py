@@ -30,7 +30,8 @@ def _bf16_missing() -> str:
     """Why this torch cannot run the fused bf16 path on this CPU ("" where it can)."""
     import torch
 
-    from ccnext_core.hardware import CpuInfo, probe_onednn_bf16
+    from ccnext_core.model.fastpath import probe_onednn_bf16
+    from ccnext_core.runtime.hardware import CpuInfo
 
     return CpuInfo(capability=torch.backends.cpu.get_cpu_capability(),
                    onednn_bf16=probe_onednn_bf16()).bf16_missing()

@@ -2,7 +2,7 @@
 <!-- What a user without a tuned profile has, kept on this machine: UDPv4 restricted to 127.0.0.1
      and shared memory with Fast DDS's default settings (512 KiB segments). Nothing else is set:
      no segment size, no heartbeat period, no history or buffer tuning. Used only by
-     test/test_default_transports.py. -->
+     test/ros/test_default_transports.py. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>

@@ -6,8 +6,8 @@ import numpy as np
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import StoragePlugin
 
-from ccnext_core.bagio import TYPESTORE, BagReader, BagWriter, camera_info_msg, image_msg, serialize
-from ccnext_core.synthetic import SceneConfig, camera_infos
+from ccnext_core.bags.io import TYPESTORE, BagReader, BagWriter, camera_info_msg, image_msg, serialize
+from ccnext_core.scenes.sample import SceneConfig, camera_infos
 
 SMALL = SceneConfig(width=16, height=8, fx=20.0, fy=20.0, cx=7.5, cy=3.5)
 TOPICS = ("/stereo/left/camera_info", "/stereo/right/camera_info", "/stereo/left/image_rect",

@@ -33,7 +33,7 @@ def _stereo_arrays(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _compressed(array: np.ndarray, frame: str, codec: str) -> CompressedImage:
-    from ccnext_core.image_encoding import encode_compressed
+    from ccnext_core.stereo.image_encoding import encode_compressed
 
     fmt, data = encode_compressed(array, codec)
     msg = CompressedImage(format=fmt)

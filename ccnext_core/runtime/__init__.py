@@ -1,0 +1,11 @@
+"""Running the network on a machine: the disparity backend, precision choice, exported runtimes.
+
+Holds: ``backend`` (``CCNeXtBackend``: images in, disparity px at image resolution out), ``hardware``
+(``cpu_info``, ``choose_precision``: what this CPU can run and what is fast), ``export``
+(``ccnext-export``: ``export_onnx``, ``cached_onnx``, the cache folder ``cache_dir``), ``exported``
+(ONNX Runtime / OpenVINO runners with the torch model's call contract: ``build_exported``,
+``time_runners``), ``quantize`` (int8 static quantization calibrated on a bag).
+
+May import: ``model``, ``stereo`` and ``bags`` (int8 calibration reads its pairs from a recorded bag;
+``bags`` itself sits below and imports only ``stereo``), and ``ccnext_core.errors``.
+"""

@@ -1,0 +1,125 @@
+"""The size of a compressed image read from its header the way its decoder reads it, before decoding.
+
+OpenCV's ``imdecode`` picks a decoder by the first bytes (JPEG ``FF D8 FF``, PNG's 8-byte signature,
+but also BMP, TIFF, WebP, PNM, HDR, ...) and allocates what the header announces. So a guard on the
+pixel count must read the size exactly as that decoder will, and refuse what it cannot read:
+
+- JPEG: libjpeg's marker walk (``jdmarker.c``). After SOI, each marker is found by skipping any
+  bytes other than 0xFF (libjpeg warns "extraneous bytes" and goes on), then fill bytes 0xFF; an
+  ``FF 00`` pair is skipped as data. The first SOFn (SOF0-3, 5-7, 9-11, 13-15) gives the size.
+  APPn, COM, DQT, DHT, DAC, DRI and DNL are skipped by their length; RSTn and TEM have none.
+  SOS or EOI before a SOFn, a second SOI, or an unknown marker end the walk (libjpeg fails there
+  too). A height of 0 (to be set by a DNL marker later) is refused: libjpeg cannot decode it.
+- PNG: the IHDR chunk, which must come first (libpng refuses anything else).
+- Any other format is refused, naming it.
+"""
+
+from __future__ import annotations
+
+from ccnext_core.errors import ImageEncodingError
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+JPEG_SIGNATURE = b"\xff\xd8\xff"   # what OpenCV's JPEG decoder checks
+
+# JPEG start-of-frame markers; 0xC4 (DHT), 0xC8 (JPG) and 0xCC (DAC) share the range but are not frames.
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_NO_LENGTH = frozenset(range(0xD0, 0xD8)) | {0x01}           # RST0-7, TEM
+_SKIPPED = frozenset(range(0xE0, 0xF0)) | {0xFE, 0xDB, 0xC4, 0xCC, 0xDD, 0xDC}  # APPn COM DQT DHT DAC DRI DNL
+
+# Formats OpenCV may decode, by their first bytes, to say what was given instead of jpeg / png.
+_OTHER_FORMATS = (
+    (b"BM", "BMP"), (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"), (b"RIFF", "WebP (RIFF)"),
+    (b"#?RADIANCE", "Radiance HDR"), (b"#?RGBE", "Radiance HDR"), (b"\x00\x00\x00\x0cjP  ", "JPEG 2000"),
+    (b"\xff\x4f\xff\x51", "JPEG 2000 codestream"), (b"v/1\x01", "OpenEXR"),
+    (b"\x59\xa6\x6a\x95", "Sun raster"),
+    (b"GIF8", "GIF"), (b"P7", "PAM"), (b"PF", "PFM"), (b"Pf", "PFM"),
+    (b"P1", "PNM"), (b"P2", "PNM"), (b"P3", "PNM"), (b"P4", "PNM"), (b"P5", "PNM"), (b"P6", "PNM"),
+)
+
+
+def image_format(data: bytes) -> str:
+    """"jpeg", "png", or a short name of what the bytes are (for messages)."""
+    if data.startswith(JPEG_SIGNATURE):
+        return "jpeg"
+    if data.startswith(PNG_SIGNATURE):
+        return "png"
+    for magic, name in _OTHER_FORMATS:
+        if data.startswith(magic):
+            return name
+    return f"unknown (first bytes {data[:8].hex(' ') or 'none'})"
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    if len(data) < 33:
+        raise ImageEncodingError(f"png header truncated ({len(data)} bytes, IHDR needs 33)")
+    length, kind = int.from_bytes(data[8:12], "big"), data[12:16]
+    if kind != b"IHDR" or length != 13:
+        raise ImageEncodingError(f"png does not start with a 13-byte IHDR chunk (found {kind!r}, "
+                                 f"{length} bytes)")
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if not (0 < width < 1 << 31 and 0 < height < 1 << 31):
+        raise ImageEncodingError(f"png IHDR gives an invalid size {width}x{height}")
+    return width, height
+
+
+def _next_marker(data: bytes, i: int) -> tuple[int, int]:
+    """(marker, offset after it) from ``i`` on, as libjpeg's next_marker finds it; marker -1 at the end."""
+    n = len(data)
+    while True:
+        while i < n and data[i] != 0xFF:     # extraneous bytes
+            i += 1
+        while i < n and data[i] == 0xFF:     # fill bytes
+            i += 1
+        if i >= n:
+            return -1, n
+        marker = data[i]
+        i += 1
+        if marker != 0:                      # FF 00 is stuffed data, not a marker
+            return marker, i
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    n, i = len(data), 2                      # after SOI (FF D8)
+    while True:
+        marker, i = _next_marker(data, i)
+        if marker < 0:
+            raise ImageEncodingError("jpeg header truncated before its frame header (SOFn)")
+        if marker in _SOF:
+            if i + 7 > n:
+                raise ImageEncodingError(f"jpeg frame header (SOF{marker - 0xC0}) truncated")
+            height = data[i + 3] << 8 | data[i + 4]
+            width = data[i + 5] << 8 | data[i + 6]
+            if width == 0 or height == 0:
+                raise ImageEncodingError(f"jpeg frame header gives size {width}x{height} (a height set later "
+                                         "by a DNL marker is not supported)")
+            return width, height
+        if marker in _NO_LENGTH:
+            continue
+        if marker in _SKIPPED:
+            if i + 2 > n:
+                raise ImageEncodingError(f"jpeg header truncated in marker 0x{marker:02X}")
+            length = data[i] << 8 | data[i + 1]
+            if length < 2:
+                raise ImageEncodingError(f"jpeg marker 0x{marker:02X} has an invalid length {length}")
+            i += length
+            continue
+        names = {0xD8: "a second SOI", 0xD9: "EOI", 0xDA: "SOS"}
+        what = names.get(marker, f"unknown marker 0x{marker:02X}")
+        raise ImageEncodingError(f"jpeg header has {what} before its frame header (SOFn)")
+
+
+def compressed_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from the header of jpeg or png bytes, read as the decoder reads it.
+
+    Raises ImageEncodingError naming the problem when no size can be read (truncated or malformed
+    header) or the bytes are another format (OpenCV might decode it, but its size is not checked).
+    """
+    kind = image_format(data)
+    if kind == "jpeg":
+        return _jpeg_size(data)
+    if kind == "png":
+        return _png_size(data)
+    raise ImageEncodingError(f"compressed image data is {kind}, not jpeg or png; refused without decoding")
+
+
+__all__ = ["JPEG_SIGNATURE", "PNG_SIGNATURE", "compressed_size", "image_format"]

@@ -1,0 +1,437 @@
+"""`ccnext-bag`: bag tools that need no `ros2 bag` install.
+
+    ccnext-bag info BAG
+    ccnext-bag play BAG [--rate R] [--loop] [--topics T ...] [--remap FROM:=TO ...] [--clock]
+                        [--start-offset S] [--wait-for-subscribers S] [--delay S] [--strict]
+    ccnext-bag record -o OUT TOPIC ... [--duration S] [--max-messages N] [--chunk-interval S]
+    ccnext-bag reindex BAG
+    ccnext-bag process BAG -o OUT [--backend B] [--weights W] [--params-file F] [--strict]
+                        [--left-image T --right-image T --left-info T --right-info T] ...
+    ccnext-bag convert kitti --kitti-dir D --date 2011_09_26 --drive 0001 -o OUT [--frames N] [--gray]
+                        [--compress jpeg|png]
+    ccnext-bag convert pairs DIR --calib FILE -o OUT [--rate HZ] [--compress jpeg|png]
+
+BAG is a rosbag2 directory (MCAP or sqlite3) or a bare .mcap file. Every failure ends with one
+`error: ...` line: exit code 2 for a user mistake (bad option or parameter, unknown topic or one
+of the wrong type, existing output), 1 when the run failed (unreadable bag, damaged pieces
+skipped, nothing processed). SIGINT (Ctrl-C) and SIGTERM stop a tool at the next message with a
+one-line note; the output bag is closed (readable) and the exit code is 128 + the signal number:
+130 for SIGINT, 143 for SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ccnext_core.bags.io import BagReader, StereoTopics, stereo_rigs
+from ccnext_core.errors import CCNeXtError
+from ccnext_core.runtime.hardware import UnsupportedPrecisionError
+
+from .signals import StopRequest
+
+# Parameters the process subcommand exposes as options (the rest through --params-file / --param).
+_PROCESS_OPTIONS = ("backend", "weights", "device", "approximate_sync", "sync_slop")
+EXIT_FAILED, EXIT_USAGE = 1, 2
+
+
+class UsageError(CCNeXtError):
+    """The command line asks for something impossible (exit code 2)."""
+
+
+def _error(message: object, code: int = EXIT_FAILED) -> int:
+    text = str(message).strip()
+    print(f"error: {text.splitlines()[0] if text else type(message).__name__}", file=sys.stderr)
+    return code
+
+
+def _new_output(path: str) -> None:
+    if Path(path).exists():
+        raise UsageError(f"{path}: output exists already, not overwriting")
+
+
+def _positive(value: float | None, option: str) -> None:
+    if value is not None and not value > 0:
+        raise UsageError(f"{option} must be > 0, got {value:g}")
+
+
+def _report_skipped(skipped: list, bag: str, kept: str) -> int:
+    """The closing error line of a run that skipped damaged pieces (each was warned about)."""
+    return _error(f"{bag}: skipped {len(skipped)} damaged piece{'s' * (len(skipped) != 1)} (listed "
+                  f"above); {kept}")
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    with BagReader(args.bag) as reader:
+        topics = reader.topics
+        duration = (reader.end_ns - reader.start_ns) / 1e9 if topics else 0.0
+        print(f"bag:       {args.bag}")
+        print(f"messages:  {reader.message_count}")
+        print(f"duration:  {duration:.3f} s (log time {reader.start_ns} .. {reader.end_ns} ns)")
+        damaged = _verify(reader)
+        width = max((len(t.topic) for t in topics), default=5)
+        print("topics:")
+        for t in topics:
+            print(f"  {t.topic:<{width}}  {t.msgtype:<32} {t.count:>7}")
+        rigs = stereo_rigs(reader)
+        print("stereo rigs:" if rigs else "stereo rigs: none found (image topics named left/right "
+              "with a camera_info beside each)")
+        for rig in rigs:
+            print(f"  left {rig.left_image} + {rig.left_info}")
+            print(f"  right {rig.right_image} + {rig.right_info}")
+            if any(topic.rstrip("/").endswith("image_raw") for topic in (rig.left_image, rig.right_image)):
+                print("  note: image_raw topics; depth_node needs rectified images, so the remaps below are "
+                      "right only if they are rectified already (KITTI synced+rectified drives are); for "
+                      "a raw camera add -p rectify:=true")
+            if rig.depth:
+                print(f"  ground-truth depth {rig.depth}")
+            print(f"  depth_node remaps: --ros-args {_node_remaps(rig)}")
+    if damaged:
+        return _report_skipped(damaged, args.bag, "the other pieces are readable")
+    return 0
+
+
+def _node_remaps(rig: StereoTopics) -> str:
+    """depth_node arguments for a rig; CompressedImage topics (``<image>/compressed``) need the node's
+    compressed transport, which subscribes ``<image>/compressed`` itself."""
+    left, right = rig.left_image, rig.right_image
+    compressed = left.endswith("/compressed") and right.endswith("/compressed")
+    if compressed:
+        left, right = left.removesuffix("/compressed"), right.removesuffix("/compressed")
+    remaps = (f"-r left/image_rect:={left} -r right/image_rect:={right} "
+              f"-r left/camera_info:={rig.left_info} -r right/camera_info:={rig.right_info}")
+    return remaps + (" -p image_transport:=compressed" if compressed else "")
+
+
+def _verify(reader: BagReader) -> list:
+    """Print the bag's integrity check (``BagReader.verify``): a ``damaged:`` line per damaged piece,
+    an ``unchecked:`` line per chunk written without a CRC; returns the damaged pieces."""
+    found = reader.verify()
+    unchecked = [d for d in found if d.status == "unchecked"]
+    damaged = [d for d in found if d.status != "unchecked"]
+    for damage in damaged:
+        print(f"damaged:   {damage.path.name}: {damage.describe()}")
+    for damage in unchecked:
+        print(f"unchecked: {damage.path.name}: {damage.describe()} (CRC unchecked)")
+    if not damaged:
+        n = len(unchecked)
+        print("integrity: no damage found" + (f", {n} chunk{'s' * (n != 1)} without CRC" if n else ""))
+    return damaged
+
+
+def _param_value(item: str) -> tuple[str, object]:
+    import yaml
+
+    name, sep, text = item.partition("=")
+    if not sep or not name:
+        raise UsageError(f"--param must look like NAME=VALUE, got {item!r}")
+    try:
+        return name, yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        problem = " ".join(str(getattr(err, "problem", None) or err).split())
+        raise UsageError(f"--param {item}: the value is not valid YAML ({problem})") from err
+
+
+def _process_config(args: argparse.Namespace):
+    from ccnext_ros.params import build_config, load_params_file
+
+    values = dict(load_params_file(args.params_file).values) if args.params_file else {}
+    for name in _PROCESS_OPTIONS:
+        value = getattr(args, name)
+        if value is not None:
+            values[name] = value
+    values.update(_param_value(item) for item in args.param)
+    return build_config(values)
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    from ccnext_ros.processor import OutputSelection
+
+    from .process import TopicError, process_bag
+
+    config = _process_config(args)
+    given = [args.left_image, args.right_image, args.left_info, args.right_info]
+    if any(given) and not all(given):
+        raise UsageError("give all four of --left-image, --right-image, --left-info, --right-info, or none")
+    topics = StereoTopics(*given) if all(given) else None
+    wanted = set(args.outputs.split(","))
+    unknown = wanted - {"depth", "disparity", "points"}
+    if unknown:
+        raise UsageError(f"--outputs: unknown output(s) {', '.join(sorted(unknown))} "
+                         "(depth, disparity, points)")
+    _new_output(args.out)
+    outputs = OutputSelection(depth="depth" in wanted, disparity="disparity" in wanted,
+                              points="points" in wanted)
+    if config.backend_auto_selected:
+        print("backend: sgbm (no CCNeXt weights given; pass --weights FILE_OR_DIR to run the network)",
+              file=sys.stderr)
+    try:
+        summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
+                              output_ns=args.output_ns, progress=not args.quiet, strict=args.strict,
+                              stop=args.stop)
+    except TopicError as err:
+        raise UsageError(str(err)) from err
+    for line in summary.lines():
+        print(line)
+    chosen = (("depth", outputs.depth), ("depth/camera_info", outputs.depth),
+              ("disparity", outputs.disparity), ("points2", outputs.points))
+    written = ", ".join(summary.output_topics[name] for name, wanted in chosen if wanted)
+    print(f"output: {args.out} ({written})")
+    if summary.interrupted:
+        return 0  # main reports the interruption
+    if summary.skipped:
+        return _report_skipped(summary.skipped, args.bag,
+                               f"{args.out} holds the {summary.pairs} intact pairs")
+    if summary.damage:
+        return _error(f"{summary.damage}; {args.out} holds the {summary.pairs} pairs processed before it")
+    if summary.pairs == 0 and not config.approximate_sync:
+        gap = summary.largest_stamp_gap_s()
+        if gap is not None and gap > 0:
+            lefts, rights = len(summary.stamps_ns["left"]), len(summary.stamps_ns["right"])
+            return _error(f"no stereo pairs were formed from {lefts} left and {rights} right images with "
+                          f"exact stamp matching; the stamps differ by up to {1e3 * gap:.1f} ms — try "
+                          f"--approximate-sync (and --sync-slop, seconds, at least {gap:.3g})")
+    if summary.pairs == 0:
+        return _error(f"no stereo pair was processed from {summary.images} images "
+                      f"({summary.unpaired} unpaired, {summary.input_errors} unusable messages: see the "
+                      "warnings above)")
+    return 0
+
+
+def _with_rclpy(run) -> int:
+    """rclpy without its signal handlers: ours (bag_signals) stop the tools at a message boundary,
+    whereas rclpy's SIGTERM handler invalidates the context under a publishing player."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        return run()
+    finally:
+        rclpy.try_shutdown()
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from .play import PlayOptions, check_topics, parse_remap, play
+    from .process import TopicError
+
+    try:
+        remaps = tuple(parse_remap(r) for r in args.remap)
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    _positive(args.rate, "--rate")
+    options = PlayOptions(rate=args.rate, loop=args.loop, topics=tuple(args.topics), remaps=remaps,
+                          clock=args.clock, start_offset_s=args.start_offset,
+                          wait_for_subscribers_s=args.wait_for_subscribers, delay_s=args.delay,
+                          strict=args.strict)
+    with BagReader(args.bag) as reader:  # fail on a bad bag or topic before starting ROS
+        try:
+            check_topics(reader, options)
+        except TopicError as err:
+            raise UsageError(str(err)) from err
+
+    def run() -> int:
+        result = play(args.bag, options, stop=args.stop)
+        print(f"published {result.published} messages", file=sys.stderr)
+        if result.skipped and not args.stop.requested:
+            return _report_skipped(result.skipped, args.bag, "every intact message was published")
+        return 0
+
+    return _with_rclpy(run)
+
+
+def _absolute_topics(topics: list[str]) -> list[str]:
+    """Topic names resolved against ``/`` (the recorder runs in the root namespace), with a note
+    for each relative one; raises UsageError for a name ROS 2 would refuse."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+
+    resolved = []
+    for topic in topics:
+        if topic.startswith("~"):
+            raise UsageError(f"{topic}: private (~) topic names have no meaning for the recorder; "
+                             "give the full name")
+        if not topic.startswith("/"):
+            absolute = "/" + topic
+            print(f"note: relative topic {topic} resolves to {absolute}", file=sys.stderr)
+            topic = absolute
+        try:
+            validate_full_topic_name(topic)
+        except InvalidTopicNameException as err:
+            raise UsageError(f"{topic}: not a valid topic name ({str(err).splitlines()[0]})") from err
+        resolved.append(topic)
+    return resolved
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from .record import RecordOptions, record
+
+    _new_output(args.out)
+    _positive(args.duration, "--duration")
+    _positive(args.max_messages, "--max-messages")
+    _positive(args.chunk_interval, "--chunk-interval")
+    topics = _absolute_topics(args.topics)
+    options = RecordOptions(duration_s=args.duration or 0.0, max_messages=args.max_messages or 0,
+                            chunk_interval_s=args.chunk_interval)
+
+    def run() -> int:
+        counts = record(args.out, topics, options, stop=args.stop)
+        print(f"recorded {sum(counts.values())} messages into {args.out}: "
+              + ", ".join(f"{t} {n}" for t, n in counts.items()), file=sys.stderr)
+        return 0
+
+    return _with_rclpy(run)
+
+
+def cmd_reindex(args: argparse.Namespace) -> int:
+    from ccnext_core.bags.io import reindex_bag
+
+    print(reindex_bag(args.bag))
+    return 0
+
+
+def cmd_convert_kitti(args: argparse.Namespace) -> int:
+    from .convert import convert_kitti
+
+    _new_output(args.out)
+    counts = convert_kitti(args.kitti_dir, args.date, args.drive, args.out, args.frames, args.gray,
+                           compress=args.compress, stop=args.stop)
+    print(f"wrote {args.out}: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    return 0
+
+
+def cmd_convert_pairs(args: argparse.Namespace) -> int:
+    from .convert import convert_pairs
+
+    _new_output(args.out)
+    _positive(args.rate, "--rate")
+    count = convert_pairs(args.folder, args.calib, args.out, args.rate, compress=args.compress,
+                          stop=args.stop)
+    images = "image_rect/compressed" if args.compress else "image_rect"
+    print(f"wrote {args.out}: {count} stereo pairs at {args.rate:g} Hz on /stereo/left|right/{images} "
+          "+ camera_info")
+    return 0
+
+
+_STRICT_HELP = "stop at the first damaged piece of the bag instead of skipping it"
+COMPRESS_CHOICES = ("jpeg", "png")
+_COMPRESS_HELP = ("write sensor_msgs/CompressedImage on <image topic>/compressed (jpeg quality 95, or "
+                  "lossless png) instead of raw Image")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ccnext-bag",
+                                     description="Bag tools for ccnext_ros (no ros2 bag needed).")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("info", help="topics, types, counts, duration, integrity and stereo rigs of a bag")
+    p.add_argument("bag")
+    p.set_defaults(run=cmd_info, stop_at_once=True)
+
+    p = sub.add_parser("play", help="publish a bag with its recorded timing")
+    p.add_argument("bag")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    p.add_argument("--loop", action="store_true", help="play again and again until interrupted")
+    p.add_argument("--topics", nargs="+", default=[], metavar="TOPIC", help="play only these topics")
+    p.add_argument("--remap", action="append", default=[], metavar="FROM:=TO", help="publish FROM as TO")
+    p.add_argument("--clock", action="store_true", help="publish /clock with the bag time")
+    p.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="S",
+                   help="wait up to S seconds for subscribers: until some played topic has one and no "
+                   "new topic gets one for 1 s (topics nobody subscribes to are not waited for)")
+    p.add_argument("--delay", type=float, default=0.0, metavar="S",
+                   help="wait S seconds after creating the publishers (and after --wait-for-subscribers)")
+    p.add_argument("--strict", action="store_true", help=_STRICT_HELP)
+    p.set_defaults(run=cmd_play)
+
+    p = sub.add_parser("record", help="record live topics into a rosbag2 MCAP bag")
+    p.add_argument("topics", nargs="+", metavar="TOPIC")
+    p.add_argument("-o", "--out", required=True, help="output bag directory (must not exist)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (> 0)")
+    p.add_argument("--max-messages", type=int, metavar="N", help="stop after N messages (> 0)")
+    p.add_argument("--chunk-interval", type=float, default=0.5, metavar="S",
+                   help="write a chunk to disk at least every S seconds, so a killed recorder loses at "
+                        "most that (default 0.5)")
+    p.set_defaults(run=cmd_record)
+
+    p = sub.add_parser("reindex", help="rebuild the summary, footer and metadata.yaml of a bag whose "
+                                       "writer died (ros2 bag reindex)")
+    p.add_argument("bag")
+    p.set_defaults(run=cmd_reindex)
+
+    p = sub.add_parser("process", help="run the depth_node pipeline over a bag, as fast as possible")
+    p.add_argument("bag")
+    p.add_argument("-o", "--out", required=True, help="output bag directory (must not exist)")
+    p.add_argument("--params-file", help="depth_node ROS 2 params file (same parameters as the node)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set one depth_node parameter (after the params file)")
+    p.add_argument("--backend", choices=("auto", "ccnext", "sgbm"))
+    p.add_argument("--weights", help="CCNeXt checkpoint file or the authors' release directory")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--approximate-sync", action="store_const", const=True, default=None,
+                   help="pair images by nearest stamp within --sync-slop (per-camera stamps, e.g. KITTI)")
+    p.add_argument("--sync-slop", type=float, help="approximate sync tolerance, seconds")
+    for name in ("left-image", "right-image", "left-info", "right-info"):
+        p.add_argument(f"--{name}", metavar="TOPIC", help="input topic (default: detected)")
+    p.add_argument("--outputs", default="depth,disparity,points",
+                   help="comma list of depth, disparity, points")
+    p.add_argument("--output-ns",
+                   help="namespace of the output topics (default: the image topics' common one)")
+    p.add_argument("--include-input", action="store_true", help="copy every input topic into the output bag")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--strict", action="store_true", help=_STRICT_HELP)
+    p.set_defaults(run=cmd_process)
+
+    p = sub.add_parser("convert", help="image folders to bags")
+    conv = p.add_subparsers(dest="source", required=True)
+    k = conv.add_parser("kitti", help="a KITTI raw synced drive, kitti2bag/kitti2mcap topic layout")
+    k.add_argument("--kitti-dir", required=True, help="folder holding <date>/")
+    k.add_argument("--date", required=True, help="e.g. 2011_09_26")
+    k.add_argument("--drive", required=True, help="e.g. 0001")
+    k.add_argument("-o", "--out", required=True)
+    k.add_argument("--frames", type=int, help="only the first N frames")
+    k.add_argument("--gray", action="store_true", help="also the grey cameras 00/01")
+    k.add_argument("--compress", choices=COMPRESS_CHOICES, help=_COMPRESS_HELP)
+    k.set_defaults(run=cmd_convert_kitti)
+    q = conv.add_parser("pairs", help="NAME_left/NAME_right images (or left/ right/ folders) + a calibration")
+    q.add_argument("folder")
+    q.add_argument("--calib", required=True,
+                   help="KITTI calib, Middlebury calib.txt, or YAML (fx, cx, cy, baseline)")
+    q.add_argument("-o", "--out", required=True)
+    q.add_argument("--rate", type=float, default=10.0, help="frame rate of the stamps, Hz (default 10)")
+    q.add_argument("--compress", choices=COMPRESS_CHOICES, help=_COMPRESS_HELP)
+    q.set_defaults(run=cmd_convert_pairs)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from ccnext_ros.params import ParameterError
+
+    args.stop = StopRequest(at_once=getattr(args, "stop_at_once", False)).install()
+    forced = False
+    try:
+        code = args.run(args)
+    except KeyboardInterrupt:  # a second signal, or the first one for a tool that writes nothing
+        code, forced = 0, not args.stop.at_once
+    except (UsageError, ParameterError, UnsupportedPrecisionError) as err:  # configuration: exit 2
+        code = _error(err, EXIT_USAGE)
+    except (CCNeXtError, ValueError, OSError) as err:
+        code = _error(err)
+    except MemoryError:
+        code = _error("out of memory (a damaged length field in the bag can ask for huge buffers)")
+    finally:
+        args.stop.restore()
+    if args.stop.requested:
+        out = getattr(args, "out", None)
+        closed = ""
+        if out and Path(out).exists():
+            closed = f"; {out} may be incomplete" if forced else f"; {out} is closed and readable"
+        print(f"interrupted by {args.stop.name}{' twice' if forced else ''}{closed}", file=sys.stderr)
+        return args.stop.exit_code
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,294 @@
+"""`ccnext-bag process`: the depth_node pipeline over a bag, without middleware.
+
+Every bag message is deserialized into its rclpy class and handed to the same `DepthProcessor`
+the live node uses (add_info / add_image / process), with the same parameters (a params file
+and/or command-line overrides); the outputs are serialized with rclpy and written into a rosbag2
+MCAP bag. Pairs are processed one after another as fast as the machine allows, so nothing is
+dropped for lack of time (only images without a partner are). A pair whose camera_info comes later
+in the file (some converters write it after its image) is held back until that camera_info has been
+read (`DepthProcessor.calibration_ready`), so the write order of the file loses no pair.
+"""
+
+from __future__ import annotations
+
+import bisect
+import collections
+import importlib
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rclpy.serialization import deserialize_message, serialize_message
+
+from ccnext_core.bags.io import (
+    CAMERA_INFO,
+    IMAGE_TYPES,
+    BagReader,
+    BagWriter,
+    StereoTopics,
+    detect_stereo_topics,
+)
+from ccnext_core.errors import BagError
+from ccnext_ros.params import DepthNodeConfig
+from ccnext_ros.processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
+
+from .signals import StopRequest
+
+OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
+                "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2"}
+_WARNINGS_SHOWN = 5
+_PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
+
+
+def message_class(msgtype: str) -> Any:
+    """rclpy message class of ``pkg/msg/Type``."""
+    package, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), name)
+
+
+def output_namespace(topics: StereoTopics) -> str:
+    """The deepest namespace shared by the left and right image topics (``/stereo`` for
+    ``/stereo/left/image_rect`` + ``/stereo/right/image_rect``); outputs go below it like the
+    node's relative topics would with that namespace."""
+    left, right = topics.left_image.strip("/").split("/"), topics.right_image.strip("/").split("/")
+    common = []
+    for a, b in zip(left[:-1], right[:-1], strict=False):
+        if a != b:
+            break
+        common.append(a)
+    return "/" + "/".join(common) if common else ""
+
+
+@dataclass
+class ProcessSummary:
+    """What one run did. latencies_s: per pair, from reading the completing image to the outputs
+    being written; compute_s: backend time per pair."""
+
+    pairs: int = 0
+    images: int = 0
+    unpaired: int = 0
+    input_errors: int = 0
+    wall_s: float = 0.0
+    latencies_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)
+    damage: str | None = None                          # what ended the run early, or the skipped pieces
+    skipped: list[Any] = field(default_factory=list)   # bagio.Damage of every piece skipped
+    interrupted: str | None = None                     # name of the signal that stopped the run
+    output_topics: dict[str, str] = field(default_factory=dict)
+    stamps_ns: dict[str, list[int]] = field(default_factory=lambda: {"left": [], "right": []})
+    # pairs waiting for their camera_info, oldest first: (pair, log time, read time of the image)
+    held: collections.deque[tuple[Any, int, float]] = field(default_factory=collections.deque, repr=False)
+
+    @property
+    def fps(self) -> float:
+        return self.pairs / self.wall_s if self.wall_s > 0 else 0.0
+
+    def lines(self) -> list[str]:
+        def median(values: list[float]) -> str:
+            return f"{1e3 * statistics.median(values):.1f} ms" if values else "n/a"
+
+        return [
+            f"pairs processed: {self.pairs} (from {self.images} images)",
+            f"dropped: {self.unpaired} unpaired images, {self.input_errors} unusable messages",
+            f"throughput: {self.fps:.2f} pairs/s over {self.wall_s:.2f} s",
+            f"median latency: {median(self.latencies_s)} per pair (backend {median(self.compute_s)})",
+        ]
+
+    def largest_stamp_gap_s(self) -> float | None:
+        """Over the left images, the largest distance (s) to the nearest right image stamp: the
+        smallest sync slop that would pair every left image; None without images on both sides."""
+        lefts, rights = self.stamps_ns["left"], sorted(self.stamps_ns["right"])
+        if not lefts or not rights:
+            return None
+        gap = 0
+        for stamp in lefts:
+            i = bisect.bisect_left(rights, stamp)
+            gap = max(gap, min(abs(stamp - rights[j]) for j in (i - 1, i) if 0 <= j < len(rights)))
+        return gap / 1e9
+
+
+class _Progress:
+    """A plain stderr progress bar (redrawn in place on a terminal, a line per 10 % otherwise)."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled = max(total, 1), enabled
+        self.tty = sys.stderr.isatty()
+        self.last_decile = -1
+
+    def update(self, done: int, pairs: int) -> None:
+        if not self.enabled:
+            return
+        fraction = min(done / self.total, 1.0)
+        bar = "#" * int(30 * fraction)
+        text = f"[{bar:<30}] {100 * fraction:5.1f} % {done}/{self.total} messages, {pairs} pairs"
+        if self.tty:
+            print("\r" + text, end="", file=sys.stderr, flush=True)
+        elif int(10 * fraction) > self.last_decile:
+            self.last_decile = int(10 * fraction)
+            print(text, file=sys.stderr, flush=True)
+
+    def finish(self) -> None:
+        if self.enabled and self.tty:
+            print(file=sys.stderr)
+
+
+class TopicError(BagError):
+    """An input topic is missing from the bag or has the wrong message type (a user mistake)."""
+
+
+def check_input_topics(reader: BagReader, topics: StereoTopics) -> None:
+    """Raise ``TopicError`` unless both image topics are Image / CompressedImage and both info
+    topics CameraInfo (checked before any output is opened)."""
+    try:
+        reader.require_topics([topics.left_image, topics.right_image, topics.left_info, topics.right_info])
+    except BagError as err:
+        raise TopicError(str(err)) from err
+    wrong = [f"{topic} is {reader.topic_type(topic)}, not {' or '.join(expected)}"
+             for topic, expected in ((topics.left_image, IMAGE_TYPES), (topics.right_image, IMAGE_TYPES),
+                                     (topics.left_info, (CAMERA_INFO,)), (topics.right_info, (CAMERA_INFO,)))
+             if reader.topic_type(topic) not in expected]
+    if wrong:
+        raise TopicError(f"{reader.path}: {'; '.join(wrong)}; {reader.describe_camera_topics()}")
+
+
+def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeConfig,
+                topics: StereoTopics | None = None, outputs: OutputSelection = ALL_OUTPUTS,
+                include_input: bool = False, output_ns: str | None = None, backend: Any = None,
+                progress: bool = True, strict: bool = False, stop: StopRequest | None = None,
+                ) -> ProcessSummary:
+    """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
+
+    topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
+    ``<ns>/depth/camera_info``, ``<ns>/disparity``, ``<ns>/points2`` with ``ns`` =
+    ``output_namespace(topics)`` unless given, log time = the completing image's log time.
+    include_input copies the input topics into the output bag. Raises ``TopicError`` for a
+    missing or mistyped topic (before the output exists), ``BagError`` for an unreadable bag.
+    Damaged pieces the reader skips are printed as ``warning:`` lines when found and listed in
+    ``summary.skipped`` (and summed up in ``summary.damage``); with ``strict`` the first damage
+    ends the run (``summary.damage`` then says why).
+    A requested ``stop`` ends the run at the next message (``summary.interrupted``). The output
+    bag is closed with what was processed in every case.
+    """
+    summary = ProcessSummary()
+    stop = stop or StopRequest()
+    with (BagReader(bag_path, strict=True) if strict else BagReader(bag_path)) as reader:
+        topics = topics or detect_stereo_topics(reader)
+        check_input_topics(reader, topics)
+        input_topics = [topics.left_image, topics.right_image, topics.left_info, topics.right_info]
+        ns = output_namespace(topics) if output_ns is None else output_ns.rstrip("/")
+        summary.output_topics = {name: f"{ns}/{name}" for name in OUTPUT_TYPES}
+        processor = DepthProcessor(config, backend, {
+            "left": topics.left_image, "right": topics.right_image,
+            "left_info": topics.left_info, "right_info": topics.right_info}, notify=_notice)
+        side_of = {topics.left_image: ("image", "left"), topics.right_image: ("image", "right"),
+                   topics.left_info: ("info", "left"), topics.right_info: ("info", "right")}
+        copied = set(t.topic for t in reader.topics) if include_input else set()
+        wanted = set(input_topics) | copied
+        total = sum(t.count for t in reader.topics if t.topic in wanted)
+        bar = _Progress(total, progress)
+        start = time.perf_counter()
+        with BagWriter(out_path) as writer:
+            for name, msgtype in OUTPUT_TYPES.items():
+                if (name.startswith("depth") and outputs.depth or name == "disparity" and outputs.disparity
+                        or name == "points2" and outputs.points):
+                    writer.add_topic(summary.output_topics[name], msgtype)
+            done = 0
+            try:
+                for raw in reader.messages(wanted):
+                    report_damage(reader, summary.skipped)
+                    if stop.requested:
+                        summary.interrupted = stop.name
+                        break
+                    done += 1
+                    read_at = time.perf_counter()
+                    if raw.topic in copied:
+                        writer.write(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
+                    if raw.topic in side_of:
+                        _feed(processor, side_of[raw.topic], raw, read_at, outputs, writer, summary)
+                    bar.update(done, summary.pairs)
+            except BagError as err:
+                summary.damage = str(err)
+            report_damage(reader, summary.skipped)
+            if summary.skipped and summary.damage is None:
+                summary.damage = reader.damage
+            bar.finish()
+            _release(processor, outputs, writer, summary, final=True)  # pairs still held at the end
+        summary.wall_s = time.perf_counter() - start
+        summary.unpaired = processor.dropped_unpaired
+    return summary
+
+
+def report_damage(reader: BagReader, reported: list) -> None:
+    """Print ``warning: <Damage.describe()>`` for each piece the reader skipped since the last call
+    (``reader.damage_found`` grows while ``messages`` iterates) and append it to ``reported``."""
+    for damage in reader.damage_found[len(reported):]:
+        print(f"warning: {damage.describe()}", file=sys.stderr, flush=True)
+        reported.append(damage)
+
+
+def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: float,
+          outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary) -> None:
+    kind, side = role
+    try:
+        msg = deserialize_message(raw.data, message_class(raw.msgtype))
+    except (RuntimeError, ValueError, TypeError) as err:  # rclpy: RMWError for undecodable CDR
+        _warn(summary, f"{raw.topic}: cannot deserialize a {raw.msgtype} message: {err}")
+        return
+    try:
+        if kind == "info":
+            processor.add_info(side, msg)
+        else:
+            summary.images += 1
+            stamp = msg.header.stamp
+            summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
+            pair = processor.add_image(side, msg, raw.log_time_ns)
+            if pair is not None:
+                summary.held.append((pair, raw.log_time_ns, read_at))
+    except InputError as err:
+        _warn(summary, str(err))
+    _release(processor, outputs, writer, summary, final=False)
+
+
+def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary,
+             final: bool) -> None:
+    """Process the held pairs, in order, whose camera_infos are known (all of them when `final`;
+    beyond _PAIRS_HELD the oldest goes on with the camera_infos there are)."""
+    held = summary.held
+    while held and (final or len(held) > _PAIRS_HELD or processor.calibration_ready(held[0][0])):
+        pair, log_time, read_at = held.popleft()
+        try:
+            out = processor.process(pair, outputs)
+        except InputError as err:
+            _warn(summary, str(err))
+            continue
+        _write(out, log_time, read_at, writer, summary)
+
+
+def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: ProcessSummary) -> None:
+    topics = summary.output_topics
+    for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
+                          ("disparity", out.disparity), ("points2", out.points)):
+        if msg_out is not None:
+            writer.write(topics[name], log_time, serialize_message(msg_out))
+    summary.pairs += 1
+    summary.compute_s.append(out.compute_s)
+    summary.latencies_s.append(time.perf_counter() - read_at)
+
+
+def _notice(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr)
+
+
+def _warn(summary: ProcessSummary, text: str) -> None:
+    summary.input_errors += 1
+    if summary.input_errors <= _WARNINGS_SHOWN:
+        print(f"warning: {text}", file=sys.stderr)
+    elif summary.input_errors == _WARNINGS_SHOWN + 1:
+        print("warning: more unusable messages; counted in the summary", file=sys.stderr)
+
+
+__all__ = ["OUTPUT_TYPES", "ProcessSummary", "TopicError", "check_input_topics", "message_class",
+           "output_namespace", "process_bag", "report_damage"]

@@ -1,0 +1,116 @@
+"""The compressed-image size guard: headers read as libjpeg / libpng read them, refused when unreadable."""
+
+import crafted_images as crafted
+import cv2
+import numpy as np
+import pytest
+
+from ccnext_core.errors import ImageEncodingError
+from ccnext_core.stereo.image_encoding import ImageTooLargeError, decode_compressed
+from ccnext_core.stereo.image_header import compressed_size, image_format
+
+SIZE = (crafted.WIDTH, crafted.HEIGHT)
+
+
+def _decoded_size(data: bytes) -> tuple[int, int]:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert image is not None
+    return image.shape[1], image.shape[0]
+
+
+# What OpenCV decodes, the header walk sizes the same, junk and fill bytes included.
+DECODABLE = {
+    "baseline jpeg": crafted.jpeg(),
+    "progressive jpeg (SOF2)": crafted.jpeg(progressive=True),
+    "junk bytes after APP0": crafted.with_junk_after_app0(crafted.jpeg()),
+    "fill bytes 0xFF after APP0": crafted.with_junk_after_app0(crafted.jpeg(), b"\xff\xff\xff"),
+    "a stuffed FF 00 between segments": crafted.with_junk_after_app0(crafted.jpeg(), b"\xff\x00\x12"),
+    "junk after APP0 in a progressive jpeg": crafted.with_junk_after_app0(crafted.jpeg(progressive=True)),
+    "png": crafted.png(),
+}
+
+
+@pytest.mark.parametrize("name", sorted(DECODABLE))
+def test_header_size_is_the_decoded_size(name):
+    data = DECODABLE[name]
+    assert compressed_size(data) == _decoded_size(data) == SIZE
+
+
+def test_the_issue_case_20000_squared_with_junk_after_app0_is_sized_not_decoded(monkeypatch):
+    data = crafted.huge_jpeg_with_junk()
+    assert len(data) < 2000                        # crafted header, no 1.2 GB anywhere
+    assert compressed_size(data) == (20000, 20000)
+
+    def no_decode(*args):
+        raise AssertionError("cv2.imdecode was called on an image over max_image_pixels")
+
+    monkeypatch.setattr(cv2, "imdecode", no_decode)
+    message = r"20000x20000 = 400.0 MP is over max_image_pixels \(16.8 MP\)"
+    with pytest.raises(ImageTooLargeError, match=message):
+        decode_compressed("jpeg", data)
+
+
+def test_a_huge_png_ihdr_is_refused_before_decoding(monkeypatch):
+    data = crafted.png_with_size(crafted.png(), 100_000, 100_000)
+    assert compressed_size(data) == (100_000, 100_000)
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: pytest.fail("decoded"))
+    with pytest.raises(ImageTooLargeError, match="100000x100000"):
+        decode_compressed("png", data, max_pixels=10_000_000)
+
+
+def test_max_pixels_is_the_callers_bound():
+    data = crafted.jpeg()
+    assert decode_compressed("jpeg", data, max_pixels=SIZE[0] * SIZE[1]).shape == (SIZE[1], SIZE[0], 3)
+    with pytest.raises(ImageTooLargeError, match="40x24"):
+        decode_compressed("jpeg", data, max_pixels=SIZE[0] * SIZE[1] - 1)
+
+
+def _truncated_in_sof() -> bytes:
+    data = crafted.jpeg()
+    return data[:crafted.sof_offset(data) + 6]
+
+
+UNREADABLE = {
+    "jpeg cut inside APP0": (crafted.jpeg()[:10], "truncated"),
+    "jpeg cut before its SOF": (crafted.jpeg()[:crafted.app0_end(crafted.jpeg()) + 2], "truncated"),
+    "jpeg cut inside its SOF": (_truncated_in_sof(), r"SOF0\) truncated"),
+    "jpeg with height 0 (DNL)": (crafted.with_size(crafted.jpeg(), 40, 0), "DNL"),
+    "jpeg with SOS before SOF": (b"\xff\xd8\xff\xda\x00\x08" + b"\x00" * 20, "SOS before its frame header"),
+    "jpeg with EOI before SOF": (b"\xff\xd8\xff\xd9", "EOI before"),
+    "jpeg with an unknown marker": (b"\xff\xd8\xff\xf3\x00\x04\x00\x00", "unknown marker 0xF3"),
+    "jpeg with a segment length < 2": (b"\xff\xd8\xff\xe1\x00\x01" + b"\x00" * 20, "invalid length 1"),
+    "png cut inside IHDR": (crafted.png()[:20], "png header truncated"),
+    "png without IHDR first": (crafted.png()[:12] + b"tEXt" + crafted.png()[16:], "IHDR"),
+    "png of width 0": (crafted.png_with_size(crafted.png(), 0, 24), "invalid size 0x24"),
+    "bmp": (crafted.bmp(), "BMP, not jpeg or png"),
+    "tiff": (crafted.other_format(".tiff"), "TIFF, not jpeg or png"),
+    "webp": (crafted.other_format(".webp"), r"WebP \(RIFF\), not jpeg or png"),
+    "ppm": (crafted.other_format(".ppm"), "PNM, not jpeg or png"),
+    "random bytes": (b"\x13\x37" * 50, r"unknown \(first bytes 13 37"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(UNREADABLE))
+def test_no_size_no_decoding(name, monkeypatch):
+    data, reason = UNREADABLE[name]
+    with pytest.raises(ImageEncodingError, match=reason):
+        compressed_size(data)
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: pytest.fail("decoded an image of unknown size"))
+    with pytest.raises(ImageEncodingError, match=reason):
+        decode_compressed("jpeg", data)
+
+
+def test_other_formats_are_ones_opencv_would_decode():
+    """Refusing them matters: OpenCV decodes each (with no size check of ours)."""
+    for ext in (".bmp", ".tiff", ".webp", ".ppm"):
+        data = crafted.other_format(ext)
+        assert _decoded_size(data) == SIZE
+        assert image_format(data) not in ("jpeg", "png")
+
+
+def test_a_header_that_lies_about_the_decoded_size_is_refused(monkeypatch):
+    data = crafted.jpeg()
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda buf, flags: real(buf, flags)[:10])
+    with pytest.raises(ImageEncodingError, match="decoded to 40x10, its header says 40x24"):
+        decode_compressed("jpeg", data)
