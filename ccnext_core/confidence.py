@@ -93,8 +93,18 @@ def lr_confidence(left_disparity: np.ndarray, right_disparity: np.ndarray,
     """
     if not tolerance_px > 0:
         raise ValueError(f"tolerance_px must be > 0, got {tolerance_px}")
+    return confidence_of_difference(lr_difference(left_disparity, right_disparity), tolerance_px)
+
+
+def lr_difference(left_disparity: np.ndarray, right_disparity: np.ndarray) -> np.ndarray:
+    """(H, W) float32 |d_L - d_R(u - d_L)| px; NaN where either is missing or the match leaves the image."""
     warped = warp_right_to_left(right_disparity, left_disparity)
-    difference = np.abs(np.asarray(left_disparity, dtype=np.float32) - warped)
+    return np.abs(np.asarray(left_disparity, dtype=np.float32) - warped)
+
+
+def confidence_of_difference(difference: np.ndarray,
+                             tolerance_px: float = DEFAULT_TOLERANCE_PX) -> np.ndarray:
+    """(H, W) float32 `lr_confidence` of an `lr_difference` (NaN -> 0)."""
     confidence = np.exp2(-np.square(difference / tolerance_px))
     return np.nan_to_num(confidence, nan=0.0).astype(np.float32)
 

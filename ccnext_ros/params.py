@@ -102,6 +102,16 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "published as invalid; 0 off (needs confidence_method lr_check)", min=0.0, max=1.0, live=True),
     ParamSpec("post_process", False, "ccnext: average with the prediction on the mirrored pair "
               "(monodepth2's flip post-processing; a second network pass)", live=True),
+    # depth filters: hole filling and temporal filter (ccnext_core.holes, ccnext_core.temporal)
+    ParamSpec("fill_holes_max_px", 0, "fill invalid runs of at most this many pixels along a row that have "
+              "valid pixels on both sides with the farther (smaller-disparity) side's disparity, inside the "
+              "searched area; filled pixels get a confidence <= 0.5; 0 off", min=0, max=4096, live=True),
+    ParamSpec("temporal_alpha", 0.0, "temporal filter: weight of the new frame in a per-pixel moving "
+              "average of the disparity, (0, 1]; 0 off", min=0.0, max=1.0, live=True),
+    ParamSpec("temporal_delta", 3.0, "temporal filter: a disparity change larger than this (px) is taken "
+              "at once instead of averaged", min=0.0, max=1e4, live=True),
+    ParamSpec("temporal_hold_frames", 0, "temporal filter: an invalid pixel keeps its last valid disparity "
+              "for up to this many frames; 0 off", min=0, max=1000, live=True),
     # inputs
     ParamSpec("rectify", False, "rectify both images in the node from their camera_infos (K, D, R, P; "
               "for a raw stereo camera); false expects rectified images"),
@@ -179,6 +189,10 @@ class DepthNodeConfig:
     confidence_method: str = "lr_check"
     min_confidence: float = 0.0
     post_process: bool = False
+    fill_holes_max_px: int = 0
+    temporal_alpha: float = 0.0
+    temporal_delta: float = 3.0
+    temporal_hold_frames: int = 0
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
 
 
@@ -277,7 +291,10 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         status_period_s=v["status_period_s"],
         warning_throttle_s=v["warning_throttle_s"], rectify=v["rectify"],
         max_image_pixels=v["max_image_pixels"], confidence_method=v["confidence_method"],
-        min_confidence=v["min_confidence"], post_process=v["post_process"], values=dict(v))
+        min_confidence=v["min_confidence"], post_process=v["post_process"],
+        fill_holes_max_px=v["fill_holes_max_px"], temporal_alpha=v["temporal_alpha"],
+        temporal_delta=v["temporal_delta"], temporal_hold_frames=v["temporal_hold_frames"],
+        values=dict(v))
 
 
 def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNodeConfig:

@@ -41,9 +41,16 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from ccnext_core.confidence import matcher_lr_confidence, mirrored_prediction, post_process_disparity
+from ccnext_core.confidence import (
+    confidence_of_difference,
+    lr_difference,
+    mirrored_prediction,
+    post_process_disparity,
+    right_view_disparity,
+)
 from ccnext_core.errors import CalibrationError, ImageEncodingError, ModelInputError
 from ccnext_core.geometry import CameraInfoData, StereoCamera
+from ccnext_core.holes import FilledDisparity, fill_holes, filled_confidence
 from ccnext_core.image_encoding import image_message_size, image_message_to_rgb8
 from ccnext_core.inference import make_backend
 from ccnext_core.rectify import (
@@ -55,6 +62,8 @@ from ccnext_core.rectify import (
 )
 from ccnext_core.sgbm import SgbmMatcher
 from ccnext_core.sync import StereoPair, StereoSynchronizer
+from ccnext_core.temporal import TemporalConfig, TemporalFilter, warmup_frames
+from ccnext_core.uncertainty import CCNEXT_MODEL, SGBM_MODEL, depth_sigma, disparity_sigma
 
 from .conversions import (
     array_to_image,
@@ -94,10 +103,11 @@ class OutputSelection:
     disparity: bool = True
     points: bool = True
     confidence: bool = False    # opt-in: lr_check costs a second backend pass
+    uncertainty: bool = False   # opt-in: depth/uncertainty (with lr_check: a second backend pass)
 
     @property
     def any(self) -> bool:
-        return self.depth or self.disparity or self.points or self.confidence
+        return self.depth or self.disparity or self.points or self.confidence or self.uncertainty
 
 
 ALL_OUTPUTS = OutputSelection()
@@ -123,6 +133,7 @@ class DepthOutputs:
     receive_time_ns: int        # when the pair became complete (the later image's receive time)
     compute_s: float            # seconds spent in the backend (all its passes)
     confidence: Image | None = None   # 32FC1 in [0, 1], left view, header of depth
+    uncertainty: Image | None = None  # 32FC1 sigma_z metres, NaN where depth is invalid, header of depth
 
 
 def depth_to_millimetres(depth: np.ndarray) -> np.ndarray:
@@ -156,6 +167,7 @@ class DepthProcessor:
         self._calibrations_noted: OrderedDict[CalibrationKey, None] = OrderedDict()
         self._cameras: OrderedDict[tuple, StereoCamera | CalibrationError] = OrderedDict()
         self._rectifier = Rectifier() if config.rectify else None
+        self._temporal = TemporalFilter(temporal_config(config))
         self._last_stamp: dict[str, int | None] = dict.fromkeys(SIDES)
         self._sync = StereoSynchronizer(approximate=config.approximate_sync, slop_s=config.sync_slop,
                                         queue_size=config.queue_size)
@@ -165,6 +177,13 @@ class DepthProcessor:
                     self._note(f"{self.topics[side]}: the node needs rectified images and this topic is "
                                "named image_raw; fine if they are rectified already (e.g. a KITTI "
                                "synced+rectified drive), else set the parameter rectify: true")
+
+    @property
+    def warmup_frames(self) -> int:
+        """Frames a run must start before its first output frame so that, with the temporal filter,
+        its outputs equal a serial run's within 1e-3 px (ccnext_core.temporal.warmup_frames:
+        temporal_hold_frames + ceil(log(1e-3 / temporal_delta) / log(1 - temporal_alpha))); 0 when off."""
+        return warmup_frames(temporal_config(self.config))
 
     @property
     def dropped_unpaired(self) -> int:
@@ -359,15 +378,26 @@ class DepthProcessor:
         start = time.perf_counter()
         try:
             disparity = self._backend_disparity(backend, left_rgb, right_rgb, cfg.post_process)
-            confidence = None
-            if cfg.confidence_method == "lr_check" and (outputs.confidence or cfg.min_confidence > 0):
-                confidence = self._confidence(backend, left_rgb, right_rgb, disparity)
+            confidence = lr_diff = None
+            if cfg.confidence_method == "lr_check" and (outputs.confidence or outputs.uncertainty
+                                                        or cfg.min_confidence > 0):
+                confidence, lr_diff = self._confidence(backend, left_rgb, right_rgb, disparity)
         except ModelInputError as err:  # e.g. images too small for the backend
             raise InputError(f"{self.topics['left']} + {self.topics['right']}", f"{err}; pair dropped",
                              "size") from err
         compute_s = time.perf_counter() - start
+        filled = None
+        if cfg.fill_holes_max_px > 0:
+            filled = fill_holes(disparity, cfg.fill_holes_max_px, self._searched_from(backend))
+            disparity = filled.disparity
+            if confidence is not None:
+                confidence = filled_confidence(confidence, filled)
         if cfg.min_confidence > 0:
             disparity = np.where(confidence >= cfg.min_confidence, disparity, np.float32(np.nan))
+        held = None
+        if self._temporal.config.enabled:
+            calibration = (calibration_key(left_data), calibration_key(right_data))
+            disparity, held = self._temporal.update(disparity, stamp_to_ns(left.header.stamp), calibration)
         depth = camera.disparity_to_depth(disparity, cfg.min_depth, cfg.max_depth).astype(np.float32)
         header = left.header
 
@@ -390,10 +420,14 @@ class DepthProcessor:
             colour = left_rgb if cfg.publish_colour_cloud else None
             points, colours = camera.depth_to_points(depth, colour, cfg.point_stride)
             cloud = points_to_cloud(points, colours, header)
-        confidence_msg = None
+        confidence_msg = uncertainty_msg = None
         if outputs.confidence and confidence is not None:
             confidence_msg = array_to_image(confidence, "32FC1", header)
-        return DepthOutputs(depth_msg, depth_info, disparity_msg, cloud, receive, compute_s, confidence_msg)
+        if outputs.uncertainty:
+            sigma_z = self._uncertainty(backend, camera, depth, lr_diff, filled, held)
+            uncertainty_msg = array_to_image(sigma_z, "32FC1", header)
+        return DepthOutputs(depth_msg, depth_info, disparity_msg, cloud, receive, compute_s, confidence_msg,
+                            uncertainty_msg)
 
     @staticmethod
     def _backend_disparity(backend: Any, left: np.ndarray, right: np.ndarray,
@@ -409,14 +443,34 @@ class DepthProcessor:
         return disparity
 
     @staticmethod
-    def _confidence(backend: Any, left: np.ndarray, right: np.ndarray, disparity: np.ndarray) -> np.ndarray:
-        """Left-right consistency of `disparity` against the right view from a mirrored, swapped pass."""
-        # sgbm leaves its first min_disparity + disparity_range columns unsearched; padding the
-        # mirrored pair by as much gives the right view's last columns a disparity too.
-        pad = 0
+    def _searched_from(backend: Any) -> int:
+        """First column the backend searches: sgbm leaves min_disparity + disparity_range unsearched."""
         if isinstance(backend, SgbmMatcher):
-            pad = max(backend.config.min_disparity + backend.config.disparity_range, 0)
-        return matcher_lr_confidence(backend.compute, left, right, disparity, pad_px=pad)
+            return max(backend.config.min_disparity + backend.config.disparity_range, 0)
+        return 0
+
+    @classmethod
+    def _confidence(cls, backend: Any, left: np.ndarray, right: np.ndarray,
+                    disparity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(confidence, |d_L - d_R(u - d_L)| px) of `disparity` against the right view from a mirrored,
+        swapped pass (ccnext_core.confidence)."""
+        # Padding the mirrored pair by sgbm's unsearched margin gives the right view's last columns
+        # a disparity too.
+        right_view = right_view_disparity(backend.compute, left, right, cls._searched_from(backend))
+        difference = lr_difference(disparity, right_view)
+        return confidence_of_difference(difference), difference
+
+    def _uncertainty(self, backend: Any, camera: StereoCamera, depth: np.ndarray, lr_diff: np.ndarray | None,
+                     filled: FilledDisparity | None, held: np.ndarray | None) -> np.ndarray:
+        """(H, W) float32 sigma_z metres of `depth` (ccnext_core.uncertainty), NaN where depth is invalid."""
+        if isinstance(backend, SgbmMatcher):
+            model = SGBM_MODEL
+        else:  # the network predicts at the input size: its px errors grow with the resize
+            model = CCNEXT_MODEL.scaled(depth.shape[1] / self.config.backend.input_width)
+        sigma_d = disparity_sigma(model, depth.shape, lr_diff,
+                                  None if filled is None else filled.filled,
+                                  None if filled is None else filled.jump, held)
+        return depth_sigma(depth, sigma_d, camera.fx, camera.baseline)
 
     def reconfigure(self, config: DepthNodeConfig, backend: Any = None) -> None:
         """Take a new config of the same inputs (live parameters) and optionally a new backend.
@@ -425,8 +479,15 @@ class DepthProcessor:
         are those of the first config.
         """
         self.config = config
+        self._temporal.reconfigure(temporal_config(config))
         if backend is not None:
             self.backend = backend
+
+
+def temporal_config(config: DepthNodeConfig) -> TemporalConfig:
+    """The temporal filter settings of a node config."""
+    return TemporalConfig(alpha=config.temporal_alpha, delta_px=config.temporal_delta,
+                          hold_frames=config.temporal_hold_frames)
 
 
 def _restamped_info(info: Any, data: CameraInfoData, header: Any) -> CameraInfo:

@@ -31,6 +31,11 @@
     confidence_method: lr_check   # lr_check | none
     min_confidence: 0.0
     post_process: false     # ccnext only: flip post-processing (a second network pass)
+    # Depth filters (docs/DEPTH_NODE.md, "Depth filters and uncertainty"); 0 = off.
+    fill_holes_max_px: 0          # px; filled pixels get confidence <= 0.5
+    temporal_alpha: 0.0           # weight of the new frame, (0, 1]
+    temporal_delta: 3.0           # px; larger changes are taken at once
+    temporal_hold_frames: 0       # frames an invalid pixel keeps its last value
     # Inputs: rectify raw images in the node (from K, D, R, P); size guard, checked before decoding.
     rectify: false
     max_image_pixels: 16777216   # 4096 x 4096
