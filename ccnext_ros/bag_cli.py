@@ -32,6 +32,7 @@ from .bag_signals import StopRequest
 
 # Parameters the process subcommand exposes as options (the rest through --params-file / --param).
 _PROCESS_OPTIONS = ("backend", "weights", "device", "approximate_sync", "sync_slop")
+_OUTPUT_NAMES = ("depth", "disparity", "points", "confidence", "uncertainty")   # --outputs of process
 EXIT_FAILED, EXIT_USAGE = 1, 2
 
 
@@ -145,7 +146,7 @@ def _process_config(args: argparse.Namespace):
 
 
 def cmd_process(args: argparse.Namespace) -> int:
-    from .bag_process import TopicError, process_bag
+    from .bag_process import OUTPUT_TYPES, TopicError, output_selected, process_bag
     from .processor import OutputSelection
 
     config = _process_config(args)
@@ -154,13 +155,14 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise UsageError("give all four of --left-image, --right-image, --left-info, --right-info, or none")
     topics = StereoTopics(*given) if all(given) else None
     wanted = set(args.outputs.split(","))
-    unknown = wanted - {"depth", "disparity", "points"}
+    unknown = wanted - set(_OUTPUT_NAMES)
     if unknown:
         raise UsageError(f"--outputs: unknown output(s) {', '.join(sorted(unknown))} "
-                         "(depth, disparity, points)")
+                         f"({', '.join(_OUTPUT_NAMES)})")
     _new_output(args.out)
     outputs = OutputSelection(depth="depth" in wanted, disparity="disparity" in wanted,
-                              points="points" in wanted)
+                              points="points" in wanted, confidence="confidence" in wanted,
+                              uncertainty="uncertainty" in wanted)
     if config.backend_auto_selected:
         print("backend: sgbm (no CCNeXt weights given; pass --weights FILE_OR_DIR to run the network)",
               file=sys.stderr)
@@ -172,7 +174,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from err
     for line in summary.lines():
         print(line)
-    written = ", ".join(summary.output_topics[n] for n in ("depth", "disparity", "points2"))
+    written = ", ".join(summary.output_topics[n] for n in OUTPUT_TYPES
+                        if n != "depth/camera_info" and output_selected(n, outputs))
     print(f"output: {args.out} ({written})")
     if summary.interrupted:
         return 0  # main reports the interruption
@@ -371,7 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("left-image", "right-image", "left-info", "right-info"):
         p.add_argument(f"--{name}", metavar="TOPIC", help="input topic (default: detected)")
     p.add_argument("--outputs", default="depth,disparity,points",
-                   help="comma list of depth, disparity, points")
+                   help="comma list of " + ", ".join(_OUTPUT_NAMES) + " (confidence: confidence_method "
+                   "lr_check, a second backend pass; uncertainty: depth/uncertainty, sigma_z metres)")
     p.add_argument("--output-ns",
                    help="namespace of the output topics (default: the image topics' common one)")
     p.add_argument("--include-input", action="store_true", help="copy every input topic into the output bag")

@@ -38,7 +38,11 @@ from .params import DepthNodeConfig
 from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 
 OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
-                "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2"}
+                "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2",
+                "confidence": "sensor_msgs/msg/Image", "depth/uncertainty": "sensor_msgs/msg/Image"}
+# OutputSelection flag of each output topic
+_SELECTED_BY = {"depth": "depth", "depth/camera_info": "depth", "disparity": "disparity", "points2": "points",
+                "confidence": "confidence", "depth/uncertainty": "uncertainty"}
 _WARNINGS_SHOWN = 5
 _PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
 
@@ -192,8 +196,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         start = time.perf_counter()
         with BagWriter(out_path) as writer:
             for name, msgtype in OUTPUT_TYPES.items():
-                if (name.startswith("depth") and outputs.depth or name == "disparity" and outputs.disparity
-                        or name == "points2" and outputs.points):
+                if output_selected(name, outputs):
                     writer.add_topic(summary.output_topics[name], msgtype)
             done = 0
             try:
@@ -219,6 +222,11 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
     return summary
+
+
+def output_selected(name: str, outputs: OutputSelection) -> bool:
+    """Whether the output topic `name` (a key of OUTPUT_TYPES) is written under `outputs`."""
+    return bool(getattr(outputs, _SELECTED_BY[name]))
 
 
 def report_damage(reader: BagReader, reported: list) -> None:
@@ -270,7 +278,8 @@ def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWri
 def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: ProcessSummary) -> None:
     topics = summary.output_topics
     for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
-                          ("disparity", out.disparity), ("points2", out.points)):
+                          ("disparity", out.disparity), ("points2", out.points),
+                          ("confidence", out.confidence), ("depth/uncertainty", out.uncertainty)):
         if msg_out is not None:
             writer.write(topics[name], log_time, serialize_message(msg_out))
     summary.pairs += 1
@@ -291,4 +300,4 @@ def _warn(summary: ProcessSummary, text: str) -> None:
 
 
 __all__ = ["OUTPUT_TYPES", "ProcessSummary", "TopicError", "check_input_topics", "message_class",
-           "output_namespace", "process_bag", "report_damage"]
+           "output_namespace", "output_selected", "process_bag", "report_damage"]

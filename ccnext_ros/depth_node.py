@@ -16,7 +16,7 @@ outputs/s, pairs dropped because a newer one arrived while the backend was busy,
 pairing discarded, the median latency from receiving the image that completed a pair to
 publishing its outputs, and the backend; /diagnostics adds a level (diagnostics.py). Input
 problems are logged as warnings throttled per (topic, problem kind). `confidence` (32FC1 in
-[0, 1]) is published while it has subscribers.
+[0, 1]) and `depth/uncertainty` (32FC1 sigma_z metres) are published while they have subscribers.
 
 Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`.
 """
@@ -244,6 +244,7 @@ class DepthNode(Node):
         self._image_bytes = 0
         self._pub_depth = self._pub_depth_info = self._pub_disparity = self._pub_points = None
         self._pub_confidence = None
+        self._pub_uncertainty = None
         if self._parameters_callback is None:
             self._parameters_callback = self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -294,7 +295,7 @@ class DepthNode(Node):
 
     # set-up and tear-down (a lifecycle node calls these from its transitions) ----------------
     def open_outputs(self) -> None:
-        """Create the five publishers (reliable, keep last 1)."""
+        """Create the output publishers (reliable, keep last 1)."""
         output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                 reliability=ReliabilityPolicy.RELIABLE)
         self._pub_depth = self.create_publisher(Image, "depth", output_qos)
@@ -302,10 +303,12 @@ class DepthNode(Node):
         self._pub_disparity = self.create_publisher(DisparityImage, "disparity", output_qos)
         self._pub_points = self.create_publisher(PointCloud2, "points2", output_qos)
         self._pub_confidence = self.create_publisher(Image, "confidence", output_qos)
+        self._pub_uncertainty = self.create_publisher(Image, "depth/uncertainty", output_qos)
 
     def close_outputs(self) -> None:
         # points first: _selection reads it to tell whether the outputs are open
-        for name in ("_pub_points", "_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_confidence"):
+        for name in ("_pub_points", "_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_confidence",
+                     "_pub_uncertainty"):
             publisher = getattr(self, name)
             if publisher is not None:
                 self.destroy_publisher(publisher)
@@ -496,7 +499,8 @@ class DepthNode(Node):
             or self._pub_depth_info.get_subscription_count() > 0,
             disparity=self._pub_disparity.get_subscription_count() > 0,
             points=self._pub_points.get_subscription_count() > 0,
-            confidence=self._pub_confidence.get_subscription_count() > 0)
+            confidence=self._pub_confidence.get_subscription_count() > 0,
+            uncertainty=self._pub_uncertainty.get_subscription_count() > 0)
 
     def _on_info(self, side: str, msg: CameraInfo) -> None:
         try:
@@ -637,6 +641,8 @@ class DepthNode(Node):
             self._pub_points.publish(out.points)
         if out.confidence is not None:
             self._pub_confidence.publish(out.confidence)
+        if out.uncertainty is not None:
+            self._pub_uncertainty.publish(out.uncertainty)
 
     def log_totals(self) -> None:
         """One line with the totals since start (the node logs it when it stops)."""
