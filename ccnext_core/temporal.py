@@ -31,7 +31,7 @@ class TemporalConfig:
     max_gap_s: a longer gap between stamps starts afresh."""
 
     alpha: float = 0.0
-    delta_px: float = 3.0
+    delta_px: float = 0.25
     hold_frames: int = 0
     max_gap_s: float = 1.0
 

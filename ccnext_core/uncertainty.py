@@ -45,8 +45,8 @@ class DisparityNoiseModel:
 
 
 # Fit by scripts/fit_uncertainty.py (generated scenes only; see the module docstring).
-SGBM_MODEL = DisparityNoiseModel(floor_px=0.17, lr_gain=0.55, lr_cap_px=8.0, lr_missing_px=1.4,
-                                 unchecked_px=0.3, filled_px=1.0, filled_jump_gain=0.5)
+SGBM_MODEL = DisparityNoiseModel(floor_px=0.158, lr_gain=0.913, lr_cap_px=2.32, lr_missing_px=3.349,
+                                 unchecked_px=0.198, filled_px=1.336, filled_jump_gain=0.180)
 CCNEXT_MODEL = SGBM_MODEL   # unvalidated (no trained weights); scaled by width / input_width
 
 

@@ -108,7 +108,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "searched area; filled pixels get a confidence <= 0.5; 0 off", min=0, max=4096, live=True),
     ParamSpec("temporal_alpha", 0.0, "temporal filter: weight of the new frame in a per-pixel moving "
               "average of the disparity, (0, 1]; 0 off", min=0.0, max=1.0, live=True),
-    ParamSpec("temporal_delta", 3.0, "temporal filter: a disparity change larger than this (px) is taken "
+    ParamSpec("temporal_delta", 0.25, "temporal filter: a disparity change larger than this (px) is taken "
               "at once instead of averaged", min=0.0, max=1e4, live=True),
     ParamSpec("temporal_hold_frames", 0, "temporal filter: an invalid pixel keeps its last valid disparity "
               "for up to this many frames; 0 off", min=0, max=1000, live=True),
@@ -191,7 +191,7 @@ class DepthNodeConfig:
     post_process: bool = False
     fill_holes_max_px: int = 0
     temporal_alpha: float = 0.0
-    temporal_delta: float = 3.0
+    temporal_delta: float = 0.25
     temporal_hold_frames: int = 0
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
 

@@ -34,7 +34,7 @@
     # Depth filters (docs/DEPTH_NODE.md, "Depth filters and uncertainty"); 0 = off.
     fill_holes_max_px: 0          # px; filled pixels get confidence <= 0.5
     temporal_alpha: 0.0           # weight of the new frame, (0, 1]
-    temporal_delta: 3.0           # px; larger changes are taken at once
+    temporal_delta: 0.25          # px; larger changes are taken at once
     temporal_hold_frames: 0       # frames an invalid pixel keeps its last value
     # Inputs: rectify raw images in the node (from K, D, R, P); size guard, checked before decoding.
     rectify: false

@@ -1,0 +1,144 @@
+"""Frames with ground truth for scripts/bench_depth_filters.py and scripts/fit_uncertainty.py.
+
+    generated_frames(bag)   the sample bag's 20 frames (bags/synthetic_stereo: rendered by
+                            ccnext_core.synthetic, exact depth on /stereo/left/depth_gt)
+    kitti_frame(folder)     KITTI 2015 000005 from the shared folder (stereo_left/right.png,
+                            gt_disparity.png uint16 / 256 px with 0 invalid, Calib.txt P_rect_02/03)
+    with_noise(frame, sigma, seed)   the same pair with independent Gaussian sensor noise per image
+    degraded(frame, seed)   the pair through a simple real-camera model (blur, gain, rectification, noise)
+    run_processor(...)      frames through ccnext_ros.processor.DepthProcessor, as the node runs them
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ccnext_core.geometry import CameraInfoData
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_BAG = REPO / "bags" / "synthetic_stereo"
+SAMPLE_PARAMS = REPO / "bags" / "synthetic_stereo.params.yaml"
+KITTI_PARAMS = REPO / "config" / "kitti.yaml"
+# ../shared beside a checkout (as the tests' shared_dir), else /work/shared
+KITTI_2015_000005 = next((base / "data" / "kitti_stereo2015_000005" for base in (REPO.parent / "shared",
+                          Path("/work/shared")) if (base / "data").is_dir()), Path("kitti_stereo2015_000005"))
+
+
+@dataclass(frozen=True)
+class GroundTruthFrame:
+    """left, right: (H, W, 3) uint8 RGB. depth_gt: (H, W) float32 metres, NaN unknown.
+    infos: rectified (left, right) CameraInfoData. stamp_ns: header stamp."""
+
+    left: np.ndarray
+    right: np.ndarray
+    depth_gt: np.ndarray
+    infos: tuple[CameraInfoData, CameraInfoData]
+    stamp_ns: int
+
+
+def cpu_and_load() -> str:
+    name = "unknown CPU"
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            name = line.split(":", 1)[1].strip()
+            break
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    return f"CPU: {name} ({os.cpu_count()} cores); load average {load}"
+
+
+def generated_frames(bag: Path = SAMPLE_BAG) -> list[GroundTruthFrame]:
+    from ccnext_core.bagio import read_images
+    from ccnext_core.synthetic import SceneConfig, camera_infos
+
+    left = read_images(bag, "/stereo/left/image_rect")
+    right = read_images(bag, "/stereo/right/image_rect")
+    truth = read_images(bag, "/stereo/left/depth_gt")
+    infos = camera_infos(SceneConfig())
+    return [GroundTruthFrame(left[s], right[s], truth[s].astype(np.float32), infos, s) for s in sorted(left)]
+
+
+def _projection(text: str, name: str) -> np.ndarray:
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        if line.strip().startswith(name):
+            values = (line.split(":", 1)[1] + " " + " ".join(lines[i + 1:i + 4])).split()
+            return np.array([float(v) for v in values[:12]]).reshape(3, 4)
+    raise ValueError(f"{name} not found")
+
+
+def kitti_frame(folder: Path = KITTI_2015_000005) -> GroundTruthFrame:
+    text = (folder / "Calib.txt").read_text()
+    p_left, p_right = _projection(text, "P_rect_02"), _projection(text, "P_rect_03")
+    left = cv2.cvtColor(cv2.imread(str(folder / "stereo_left.png")), cv2.COLOR_BGR2RGB)
+    right = cv2.cvtColor(cv2.imread(str(folder / "stereo_right.png")), cv2.COLOR_BGR2RGB)
+    gt = cv2.imread(str(folder / "gt_disparity.png"), cv2.IMREAD_UNCHANGED).astype(np.float64) / 256.0
+    h, w = gt.shape
+    fx = p_left[0, 0]
+    baseline = (p_left[0, 3] - p_right[0, 3]) / fx
+    with np.errstate(divide="ignore"):
+        depth = np.where(gt > 0, fx * baseline / gt, np.nan).astype(np.float32)
+    infos = tuple(CameraInfoData(width=w, height=h, k=p[:, :3].copy(), p=p.copy(), d=(0.0,) * 5,
+                                 frame_id=f"camera_{i}") for i, p in ((2, p_left), (3, p_right)))
+    return GroundTruthFrame(left, right, depth, infos, 1_000_000_000)
+
+
+def with_noise(frame: GroundTruthFrame, sigma: float, seed: int,
+               stamp_ns: int | None = None) -> GroundTruthFrame:
+    """The pair with independent N(0, sigma^2) grey-level noise on each image (clipped, rounded)."""
+    rng = np.random.default_rng(seed)
+
+    def noisy(image: np.ndarray) -> np.ndarray:
+        return np.clip(np.rint(image + rng.normal(0.0, sigma, image.shape)), 0, 255).astype(np.uint8)
+
+    return replace(frame, left=noisy(frame.left), right=noisy(frame.right),
+                   stamp_ns=frame.stamp_ns if stamp_ns is None else stamp_ns)
+
+
+def degraded(frame: GroundTruthFrame, seed: int) -> GroundTruthFrame:
+    """The pair as a real camera would see it (fixed a priori, not tuned on KITTI): optical blur
+    (Gaussian sigma 0.8 px), the right camera 5 % darker and 3 grey levels offset, a rectification
+    residual of 0.25 px (right image shifted down), then sensor noise sigma 2 grey levels."""
+    left = cv2.GaussianBlur(frame.left.astype(np.float32), (0, 0), 0.8)
+    right = cv2.GaussianBlur(frame.right.astype(np.float32), (0, 0), 0.8) * 0.95 + 3.0
+    shift = np.float32([[1, 0, 0], [0, 1, 0.25]])
+    right = cv2.warpAffine(right, shift, (right.shape[1], right.shape[0]), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    blurred = replace(frame, left=np.clip(np.rint(left), 0, 255).astype(np.uint8),
+                      right=np.clip(np.rint(right), 0, 255).astype(np.uint8))
+    return with_noise(blurred, 2.0, seed)
+
+
+def run_processor(frames: Iterable[GroundTruthFrame], config: Any,
+                  outputs: Any = None) -> Iterator[dict[str, np.ndarray]]:
+    """Each frame through one DepthProcessor (in order): {'depth', 'confidence', 'uncertainty'} arrays
+    (metres / [0, 1] / metres, NaN invalid; absent when not produced)."""
+    from ccnext_ros.conversions import array_to_image, camera_info_data_to_msg, image_to_array, ns_to_stamp
+    from ccnext_ros.processor import DepthProcessor, OutputSelection
+
+    outputs = outputs or OutputSelection(disparity=False, points=False)
+    processor = DepthProcessor(config)
+    for frame in frames:
+        messages = {}
+        for side, info, rgb in (("left", frame.infos[0], frame.left), ("right", frame.infos[1], frame.right)):
+            image = array_to_image(rgb, "rgb8")
+            image.header.stamp = ns_to_stamp(frame.stamp_ns)
+            info_msg = camera_info_data_to_msg(info)
+            info_msg.header.stamp = image.header.stamp
+            processor.add_info(side, info_msg)
+            messages[side] = image
+        processor.add_image("left", messages["left"], 1)
+        pair = processor.add_image("right", messages["right"], 2)
+        out = processor.process(pair, outputs)
+        result = {"depth": image_to_array(out.depth).astype(np.float32)}
+        if out.confidence is not None:
+            result["confidence"] = image_to_array(out.confidence)
+        if out.uncertainty is not None:
+            result["uncertainty"] = image_to_array(out.uncertainty)
+        yield result
