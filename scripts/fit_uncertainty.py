@@ -5,7 +5,8 @@ Data: every other frame of bags/synthetic_stereo (exact depth), clean, with sens
 grey levels and through depth_filter_data.degraded (blur, gain, 0.25 px rectification residual,
 noise), matched with the SGBM settings of bags/synthetic_stereo.params.yaml and of
 config/kitti.yaml and hole-filled at fill_holes_max_px 64 (for the filled-pixel constants). For
-each pixel the error that sigma_d must cover is e = |z - z_gt| * f * B / z^2 px (so |z - z_gt| <= 2 sigma_z <=> e <= 2 sigma_d).
+each pixel the error that sigma_d must cover is e = |z - z_gt| * f * B / z^2 px (so
+|z - z_gt| <= 2 sigma_z <=> e <= 2 sigma_d).
 Each constant is the `--quantile` (0.92) of e over its pixels, halved; the two lines (left-right
 difference, hole jump) are least-squares fits of the halved quantile per bin, then scaled so that
 their pixels are covered at the quantile. Prints the constants as they go into SGBM_MODEL.
