@@ -15,7 +15,8 @@ def _row(*values):
 @pytest.mark.parametrize("near_left", [True, False])
 def test_a_hole_takes_the_farther_sides_disparity(near_left):
     near, far = 20.0, 5.0
-    row = _row(near, near, NAN, NAN, NAN, far, far) if near_left else _row(far, far, NAN, NAN, NAN, near, near)
+    sides = (near, far) if near_left else (far, near)
+    row = _row(sides[0], sides[0], NAN, NAN, NAN, sides[1], sides[1])
     out = fill_holes(row, max_px=3)
     assert np.array_equal(out.disparity[0, 2:5], [far] * 3)          # never the nearer (larger) one
     assert out.filled[0].tolist() == [False, False, True, True, True, False, False]

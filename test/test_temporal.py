@@ -85,4 +85,5 @@ def test_a_run_started_warmup_frames_early_equals_the_serial_run():
         assert np.array_equal(np.isnan(whole[0]), np.isnan(piece[0]))
         assert np.nanmax(np.abs(whole[0] - piece[0])) <= 1e-3
     _, short = _run(config, frames[split - 2:], stamps[split - 2:])        # too little warm-up differs
-    assert any(not np.allclose(w[0], p[0], atol=1e-3, equal_nan=True) for w, p in zip(serial[split:], short[2:]))
+    pairs = zip(serial[split:], short[2:], strict=True)
+    assert any(not np.allclose(w[0], p[0], atol=1e-3, equal_nan=True) for w, p in pairs)
