@@ -5,7 +5,9 @@
     calibration_ready(pair) -> bool                  its camera_infos are here (or known never to come)
     process(pair, outputs, info_wait_s) -> DepthOutputs
                                                     [rectify,] backend disparity [, post_process]
-                                                    [, confidence] -> depth, disparity, cloud
+                                                    [, confidence] [, hole filling] [, min_confidence]
+                                                    [, temporal filter] -> depth, disparity, cloud
+                                                    [, confidence] [, uncertainty]
     reconfigure(config, backend)                    live parameters, between pairs
 
 Confidence (`confidence_method: lr_check`): the backend runs a second time on the mirrored,
@@ -19,6 +21,11 @@ may arrive after its image (bag write order, a separate driver thread); `process
 `calibration_ready`. When an image's camera_info cannot come any more (a newer one arrived, or the
 wait ran out), or a driver stamps its camera_infos differently from its images (detected, said
 once), the newest camera_info is used.
+
+Depth filters (docs/DEPTH_NODE.md, "Depth filters and uncertainty"): hole filling
+(ccnext_core.holes), the temporal filter (ccnext_core.temporal; its state lives here, one stream per
+processor, and `warmup_frames` says how early a split run must start) and depth/uncertainty
+(ccnext_core.uncertainty, from the left-right difference of the confidence pass).
 
 No rclpy.Node or executor here, and no thread of its own: the caller decides when to call what
 (add_info may run in one thread while process waits in another). Every malformed input raises
