@@ -14,10 +14,14 @@ all times `scale` (the backend's px per matched px: 1 for SGBM, image width / ne
 for CCNeXt, whose disparity is predicted at the input size).
 
 The SGBM constants (`SGBM_MODEL`) were fit by scripts/fit_uncertainty.py on the generated scenes
-only (the 20 frames of bags/synthetic_stereo, clean and with sensor noise of sigma 2 grey levels,
-at the bag's parameters): each constant (or line) is the 92nd percentile of the disparity error of
-its pixels, halved, so that |z - z_gt| <= 2 sigma_z holds for about 92 % of them. `CCNEXT_MODEL` is
-the same model; it is not validated: no trained CCNeXt weights exist to fit or check it.
+only (the even frames of bags/synthetic_stereo: clean, with sensor noise of sigma 2 grey levels, and
+through a simple camera model of blur, gain and a 0.25 px rectification residual; with the SGBM
+settings of bags/synthetic_stereo.params.yaml and config/kitti.yaml): each constant (or line) is the
+92nd percentile of the disparity error of its pixels, halved, so that |z - z_gt| <= 2 sigma_z holds
+for about 92 % of them. Held-out checks (scripts/bench_depth_filters.py): 92 % on the odd generated
+frames, but 48 % on KITTI 2015 000005, whose real-camera errors are about 4x larger: on real images
+sigma_z is a lower bound. `CCNEXT_MODEL` is the same model; it is not validated: no trained CCNeXt
+weights exist to fit or check it.
 """
 
 from __future__ import annotations
