@@ -104,8 +104,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "(monodepth2's flip post-processing; a second network pass)", live=True),
     # depth filters: hole filling and temporal filter (ccnext_core.holes, ccnext_core.temporal)
     ParamSpec("fill_holes_max_px", 0, "fill invalid runs of at most this many pixels along a row that have "
-              "valid pixels on both sides with the farther (smaller-disparity) side's disparity, inside the "
-              "searched area; filled pixels get a confidence <= 0.5; 0 off", min=0, max=4096, live=True),
+              "valid pixels on both sides, inside the searched area: interpolated where the sides agree, the "
+              "farther (left) side's disparity where the run is an occlusion band (as wide as the jump to a "
+              "nearer right side), else left invalid; filled pixels get a confidence <= 0.5; 0 off",
+              min=0, max=4096, live=True),
     ParamSpec("temporal_alpha", 0.0, "temporal filter: weight of the new frame in a per-pixel moving "
               "average of the disparity, (0, 1]; 0 off", min=0.0, max=1.0, live=True),
     ParamSpec("temporal_delta", 0.25, "temporal filter: a disparity change larger than this (px) is taken "
