@@ -14,14 +14,17 @@ all times `scale` (the backend's px per matched px: 1 for SGBM, image width / ne
 for CCNeXt, whose disparity is predicted at the input size).
 
 The SGBM constants (`SGBM_MODEL`) were fit by scripts/fit_uncertainty.py on the generated scenes
-only (the even frames of bags/synthetic_stereo: clean, with sensor noise of sigma 2 grey levels, and
-through a simple camera model of blur, gain and a 0.25 px rectification residual; with the SGBM
-settings of bags/synthetic_stereo.params.yaml and config/kitti.yaml): each constant (or line) is the
-92nd percentile of the disparity error of its pixels, halved, so that |z - z_gt| <= 2 sigma_z holds
-for about 92 % of them. Held-out checks (scripts/bench_depth_filters.py): 92 % on the odd generated
-frames, but 48 % on KITTI 2015 000005, whose real-camera errors are about 4x larger: on real images
-sigma_z is a lower bound. `CCNEXT_MODEL` is the same model; it is not validated: no trained CCNeXt
-weights exist to fit or check it.
+only (the even frames of bags/synthetic_stereo: clean, with sensor noise of sigma 2 grey levels,
+through a simple camera model of blur, gain and a 0.25 px rectification residual, and through a
+fuller one (`real_camera`: blur, vignetting, exposure difference, half-pixel resampling, 0.3 px
+rectification residual, Bayer demosaicing, shot and read noise); with the SGBM settings of
+bags/synthetic_stereo.params.yaml and config/kitti.yaml): each constant (or line) is the 92nd
+percentile of the disparity error of its pixels, halved, so that |z - z_gt| <= 2 sigma_z holds for
+about 92 % of them. Held-out checks (scripts/bench_depth_filters.py, docs/DEPTH_NODE.md): within the
+goal on the odd generated frames, but about 62 % on KITTI 2015 000005, whose real-camera errors are
+larger still (median 0.54 px, a +0.32 px median shortfall against the KITTI ground truth) than any
+of those camera models gives: on real images sigma_z is a lower bound. `CCNEXT_MODEL` is the same
+model; it is not validated: no trained CCNeXt weights exist to fit or check it.
 """
 
 from __future__ import annotations
@@ -49,8 +52,8 @@ class DisparityNoiseModel:
 
 
 # Fit by scripts/fit_uncertainty.py (generated scenes only; see the module docstring).
-SGBM_MODEL = DisparityNoiseModel(floor_px=0.158, lr_gain=0.913, lr_cap_px=2.32, lr_missing_px=3.349,
-                                 unchecked_px=0.198, filled_px=1.336, filled_jump_gain=0.180)
+SGBM_MODEL = DisparityNoiseModel(floor_px=0.189, lr_gain=2.026, lr_cap_px=2.92, lr_missing_px=3.049,
+                                 unchecked_px=0.284, filled_px=1.619, filled_jump_gain=0.133)
 CCNEXT_MODEL = SGBM_MODEL   # unvalidated (no trained weights); scaled by width / input_width
 
 

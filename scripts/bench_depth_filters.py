@@ -10,7 +10,8 @@
    (the 20 generated drive frames): per-frame AbsRel filtered / unfiltered.
 3. Uncertainty: the share of valid pixels with |z - z_gt| <= 2 sigma_z (depth/uncertainty), on
    the generated frames the fit did not use (odd ones; scripts/fit_uncertainty.py uses the even
-   ones), all 20, and KITTI 2015 000005 (never seen by the fit).
+   ones: as they are, with noise, through real_camera), all 20, and KITTI 2015 000005 (never seen
+   by the fit).
 
 Generated: bags/synthetic_stereo with bags/synthetic_stereo.params.yaml. KITTI: --kitti folder
 (default: the shared one) with config/kitti.yaml's SGBM settings; skipped when absent.
@@ -36,6 +37,7 @@ from depth_filter_data import (  # noqa: E402
     cpu_and_load,
     generated_frames,
     kitti_frame,
+    real_camera,
     run_processor,
     with_noise,
 )
@@ -153,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     uncertainty("generated, odd frames (not in the fit)", generated[1::2], SAMPLE_PARAMS)
     uncertainty("generated, odd frames with noise sigma 2",
                 [with_noise(f, 2.0, seed=50 + i) for i, f in enumerate(generated[1::2])], SAMPLE_PARAMS)
+    uncertainty("generated, odd frames through real_camera",
+                [real_camera(f, seed=250 + i) for i, f in enumerate(generated[1::2])], SAMPLE_PARAMS)
     uncertainty("generated, all 20", generated, SAMPLE_PARAMS, args.fill)
     if kitti:
         for fill in (0, args.fill):

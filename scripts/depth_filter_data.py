@@ -6,6 +6,7 @@
                             gt_disparity.png uint16 / 256 px with 0 invalid, Calib.txt P_rect_02/03)
     with_noise(frame, sigma, seed)   the same pair with independent Gaussian sensor noise per image
     degraded(frame, seed)   the pair through a simple real-camera model (blur, gain, rectification, noise)
+    real_camera(frame, seed)   a fuller one (vignetting, exposure, resampling, Bayer, shot noise)
     run_processor(...)      frames through ccnext_ros.processor.DepthProcessor, as the node runs them
 """
 
@@ -113,6 +114,37 @@ def degraded(frame: GroundTruthFrame, seed: int) -> GroundTruthFrame:
     blurred = replace(frame, left=np.clip(np.rint(left), 0, 255).astype(np.uint8),
                       right=np.clip(np.rint(right), 0, 255).astype(np.uint8))
     return with_noise(blurred, 2.0, seed)
+
+
+def real_camera(frame: GroundTruthFrame, seed: int) -> GroundTruthFrame:
+    """The pair through a fuller real-camera model, each step with a physical cause and values fixed a
+    priori (not tuned on KITTI): optical blur (Gaussian sigma 1.0 px); vignetting (gain 1 - 0.25 r^2,
+    r = 1 at the corners, centres 3 % of the width apart); the right camera 8 % darker and 2 grey levels
+    offset (exposure and gain of two sensors); rectification resampling (both images shifted by half a
+    pixel, bilinear, the right one by 0.3 px more in y: a residual of the calibration class KITTI's
+    documents); a Bayer RGGB mosaic and OpenCV's bilinear demosaicing (colour cameras); sensor noise with
+    shot noise, variance 2^2 + I / 20 grey levels^2 (read noise 2, 20 electrons per grey level)."""
+    rng = np.random.default_rng(seed)
+    height, width = frame.left.shape[:2]
+    rows, cols = np.mgrid[0:height, 0:width].astype(np.float32)
+
+    def camera(image: np.ndarray, centre_x: float, gain: float, offset: float, dy: float) -> np.ndarray:
+        value = cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0)
+        r2 = (((cols - centre_x) / (width / 2)) ** 2 + ((rows - height / 2) / (height / 2)) ** 2) / 2
+        value = value * (gain * (1.0 - 0.25 * r2))[..., None] + offset
+        shift = np.float32([[1, 0, 0.5], [0, 1, 0.5 + dy]])
+        value = cv2.warpAffine(value, shift, (width, height), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+        mosaic = np.empty((height, width), np.float32)   # RGGB
+        mosaic[0::2, 0::2], mosaic[0::2, 1::2] = value[0::2, 0::2, 0], value[0::2, 1::2, 1]
+        mosaic[1::2, 0::2], mosaic[1::2, 1::2] = value[1::2, 0::2, 1], value[1::2, 1::2, 2]
+        variance = 4.0 + np.clip(mosaic, 0, 255) / 20.0
+        mosaic = np.clip(np.rint(mosaic + rng.normal(0.0, 1.0, mosaic.shape) * np.sqrt(variance)), 0, 255)
+        # OpenCV names a Bayer pattern by its second row's first two pixels: RGGB is its "BG"
+        return cv2.cvtColor(mosaic.astype(np.uint8), cv2.COLOR_BayerBG2RGB)
+
+    return replace(frame, left=camera(frame.left, width * 0.485, 1.0, 0.0, 0.0),
+                   right=camera(frame.right, width * 0.515, 0.92, 2.0, 0.3))
 
 
 def run_processor(frames: Iterable[GroundTruthFrame], config: Any,

@@ -2,11 +2,12 @@
 """Fit the SGBM disparity noise model of ccnext_core.uncertainty on the generated scenes only.
 
 Data: every other frame of bags/synthetic_stereo (exact depth), clean, with sensor noise of sigma 2
-grey levels and through depth_filter_data.degraded (blur, gain, 0.25 px rectification residual,
-noise), matched with the SGBM settings of bags/synthetic_stereo.params.yaml and of
-config/kitti.yaml and hole-filled at fill_holes_max_px 64 (for the filled-pixel constants). For
-each pixel the error that sigma_d must cover is e = |z - z_gt| * f * B / z^2 px (so
-|z - z_gt| <= 2 sigma_z <=> e <= 2 sigma_d).
+grey levels, through depth_filter_data.degraded (blur, gain, 0.25 px rectification residual, noise)
+and through depth_filter_data.real_camera (blur, vignetting, exposure difference, resampling, 0.3 px
+rectification residual, Bayer demosaicing, shot and read noise), matched with the SGBM settings
+of bags/synthetic_stereo.params.yaml and of config/kitti.yaml and hole-filled at fill_holes_max_px
+64 (for the filled-pixel constants). For each pixel the error that sigma_d must cover is
+e = |z - z_gt| * f * B / z^2 px (so |z - z_gt| <= 2 sigma_z <=> e <= 2 sigma_d).
 Each constant is the `--quantile` (0.92) of e over its pixels, halved; the two lines (left-right
 difference, hole jump) are least-squares fits of the halved quantile per bin, then scaled so that
 their pixels are covered at the quantile. Prints the constants as they go into SGBM_MODEL.
@@ -31,6 +32,7 @@ from depth_filter_data import (  # noqa: E402
     cpu_and_load,
     degraded,
     generated_frames,
+    real_camera,
     with_noise,
 )
 
@@ -75,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
 
     clean = generated_frames()[::2]
     frames = (clean + [with_noise(f, 2.0, seed=i) for i, f in enumerate(clean)]
-              + [degraded(f, seed=100 + i) for i, f in enumerate(clean)])
+              + [degraded(f, seed=100 + i) for i, f in enumerate(clean)]
+              + [real_camera(f, seed=200 + i) for i, f in enumerate(clean)])
     cats: dict[str, list] = {"checked": [], "missing": [], "matched": [], "filled": []}
     fx, baseline = frames[0].infos[0].p[0, 0], 0.54
     fb = fx * baseline
@@ -108,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     fill = np.concatenate(cats["filled"], axis=1)
     fill_floor, fill_gain = _line(fill[0], fill[1], q)
     print(f"{len(frames)} generated frames ({len(clean)} clean, as many with noise sigma 2, as many "
-          f"degraded), each with the SGBM settings of {SAMPLE_PARAMS.name} and {KITTI_PARAMS.name}; "
+          f"degraded, as many through real_camera), each with the SGBM settings of {SAMPLE_PARAMS.name} "
+          f"and {KITTI_PARAMS.name}; "
           f"quantile {q}; pixels: checked {checked.shape[1]}, no right-view value "
           f"{sum(len(m) for m in cats['missing'])}, filled {fill.shape[1]}")
     print(f"SGBM_MODEL = DisparityNoiseModel(floor_px={floor:.3f}, lr_gain={gain:.3f}, lr_cap_px={cap:.2f}, "

@@ -62,3 +62,24 @@ def test_sgbm_uncertainty_is_calibrated_on_a_generated_frame_the_fit_did_not_use
     assert count > 50_000 and 0.85 <= share <= 0.98
     assert np.array_equal(np.isnan(result["uncertainty"]), np.isnan(result["depth"]))
     assert SGBM_MODEL.scale == 1.0
+
+
+@pytest.mark.timeout(120)
+def test_sgbm_uncertainty_on_kitti_held_out_is_the_documented_lower_bound(shared_dir):
+    """KITTI 2015 000005 is never seen by the fit. Measured 61.6 % within 2 sigma_z (docs/DEPTH_NODE.md):
+    below the goal's 85 %, above the first version's 48 %. The upper bound fails when a change meets the
+    goal, so the docs get updated then."""
+    pytest.importorskip("rclpy")
+    import sys
+
+    sys.path.insert(0, str(REPO / "scripts"))
+    from depth_filter_data import KITTI_PARAMS, kitti_frame, run_processor
+
+    from ccnext_ros.params import load_params_file
+    from ccnext_ros.processor import OutputSelection
+
+    frame = kitti_frame(shared_dir / "data" / "kitti_stereo2015_000005")
+    outputs = OutputSelection(disparity=False, points=False, uncertainty=True)
+    [result] = run_processor([frame], load_params_file(KITTI_PARAMS), outputs)
+    share, count = coverage(result["depth"], result["uncertainty"], frame.depth_gt)
+    assert count > 40_000 and 0.55 <= share < 0.85
