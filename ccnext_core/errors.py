@@ -31,3 +31,7 @@ class DatasetError(CCNeXtError):
 
 class ParamsFileError(CCNeXtError, ValueError):
     """A ROS 2 parameter file is missing, not YAML, or has no section for the node."""
+
+
+class MaskError(CCNeXtError, ValueError):
+    """A robot mask image is missing, unreadable or of the wrong size."""

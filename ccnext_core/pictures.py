@@ -83,13 +83,28 @@ def colourise_linear(values: np.ndarray, vmin: float, vmax: float, colormap: int
     return image
 
 
-def depth_limits(depth: np.ndarray, fallback: tuple[float, float] = (1.0, 100.0)) -> tuple[float, float]:
-    """(near, far): the 1st and 99th percentiles of the finite depths (metres), far > near."""
+def depth_limits(depth: np.ndarray, fallback: tuple[float, float] = (1.0, 100.0),
+                 min_depth: float | None = None, max_depth: float | None = None) -> tuple[float, float]:
+    """(near, far) of the depth colour scale (demo, ccnext-eval, the node's depth/color topic):
+    the 2nd and 98th percentiles of the finite depths (metres), clipped to [min_depth, max_depth]
+    where given; far > near. `fallback` (clipped too) when no depth is valid."""
     valid = depth[np.isfinite(depth) & (depth > 0)]
-    if not valid.size:
-        return fallback
-    near, far = float(np.percentile(valid, 1)), float(np.percentile(valid, 99))
+    if valid.size:
+        near, far = (float(v) for v in np.percentile(valid, [2.0, 98.0]))
+    else:
+        near, far = fallback
+    low = min_depth if min_depth is not None else -np.inf
+    high = max_depth if max_depth is not None else np.inf
+    near, far = float(np.clip(near, low, high)), float(np.clip(far, low, high))
     return near, max(far, near * 1.01)
+
+
+def depth_colour_rgb(depth: np.ndarray, min_depth: float | None = None,
+                     max_depth: float | None = None) -> np.ndarray:
+    """(H, W) metres (NaN invalid) -> (H, W, 3) uint8 RGB on the demo's scale: turbo on inverse depth
+    between `depth_limits` (near = red), invalid pixels INVALID_BGR grey."""
+    near, far = depth_limits(depth, min_depth=min_depth, max_depth=max_depth)
+    return cv2.cvtColor(colourise_inverse_depth(depth, near, far), cv2.COLOR_BGR2RGB)
 
 
 def nice_depth_ticks(near: float, far: float) -> list[float]:

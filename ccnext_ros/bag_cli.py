@@ -154,13 +154,13 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise UsageError("give all four of --left-image, --right-image, --left-info, --right-info, or none")
     topics = StereoTopics(*given) if all(given) else None
     wanted = set(args.outputs.split(","))
-    unknown = wanted - {"depth", "disparity", "points"}
+    unknown = wanted - {"depth", "disparity", "points", "depth/color"}
     if unknown:
         raise UsageError(f"--outputs: unknown output(s) {', '.join(sorted(unknown))} "
-                         "(depth, disparity, points)")
+                         "(depth, disparity, points, depth/color)")
     _new_output(args.out)
     outputs = OutputSelection(depth="depth" in wanted, disparity="disparity" in wanted,
-                              points="points" in wanted)
+                              points="points" in wanted, color="depth/color" in wanted)
     if config.backend_auto_selected:
         print("backend: sgbm (no CCNeXt weights given; pass --weights FILE_OR_DIR to run the network)",
               file=sys.stderr)
@@ -172,7 +172,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from err
     for line in summary.lines():
         print(line)
-    written = ", ".join(summary.output_topics[n] for n in ("depth", "disparity", "points2"))
+    written = ", ".join(summary.output_topics[n] for n in ("depth", "disparity", "points2", "depth/color")
+                        if n != "depth/color" or outputs.color)
     print(f"output: {args.out} ({written})")
     if summary.interrupted:
         return 0  # main reports the interruption
@@ -371,7 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("left-image", "right-image", "left-info", "right-info"):
         p.add_argument(f"--{name}", metavar="TOPIC", help="input topic (default: detected)")
     p.add_argument("--outputs", default="depth,disparity,points",
-                   help="comma list of depth, disparity, points")
+                   help="comma list of depth, disparity, points, depth/color (the viewer image)")
     p.add_argument("--output-ns",
                    help="namespace of the output topics (default: the image topics' common one)")
     p.add_argument("--include-input", action="store_true", help="copy every input topic into the output bag")

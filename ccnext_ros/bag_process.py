@@ -38,7 +38,8 @@ from .params import DepthNodeConfig
 from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 
 OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
-                "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2"}
+                "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2",
+                "depth/color": "sensor_msgs/msg/Image"}
 _WARNINGS_SHOWN = 5
 _PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
 
@@ -192,8 +193,9 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         start = time.perf_counter()
         with BagWriter(out_path) as writer:
             for name, msgtype in OUTPUT_TYPES.items():
-                if (name.startswith("depth") and outputs.depth or name == "disparity" and outputs.disparity
-                        or name == "points2" and outputs.points):
+                if (name in ("depth", "depth/camera_info") and outputs.depth
+                        or name == "disparity" and outputs.disparity or name == "points2" and outputs.points
+                        or name == "depth/color" and outputs.color):
                     writer.add_topic(summary.output_topics[name], msgtype)
             done = 0
             try:
@@ -270,7 +272,7 @@ def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWri
 def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: ProcessSummary) -> None:
     topics = summary.output_topics
     for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
-                          ("disparity", out.disparity), ("points2", out.points)):
+                          ("disparity", out.disparity), ("points2", out.points), ("depth/color", out.color)):
         if msg_out is not None:
             writer.write(topics[name], log_time, serialize_message(msg_out))
     summary.pairs += 1

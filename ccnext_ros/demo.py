@@ -33,13 +33,15 @@ SAMPLE_BAG = REPO / "bags" / "synthetic_stereo"
 SAMPLE_PARAMS = REPO / "bags" / "synthetic_stereo.params.yaml"
 
 
-def depth_figure(left_rgb: np.ndarray, depth: np.ndarray, title: str) -> np.ndarray:
+def depth_figure(left_rgb: np.ndarray, depth: np.ndarray, title: str, min_depth: float | None = None,
+                 max_depth: float | None = None) -> np.ndarray:
     """Left image above its colour-mapped depth, a colour bar in metres and a legend (BGR uint8).
 
+    The colour scale is the node's depth/color one (pictures.depth_limits within min/max_depth).
     Height: 2 H + 2 title strips + the colour bar + the legend (pictures.py sizes), width W.
     """
     width = depth.shape[1]
-    near, far = pictures.depth_limits(depth)
+    near, far = pictures.depth_limits(depth, min_depth=min_depth, max_depth=max_depth)
     panel, entries = pictures.depth_panel(depth, near, far)
     return np.vstack([
         pictures.title_strip(width, f"left image, {title}"),
@@ -80,7 +82,8 @@ def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS
     index = len(stamps) // 2 if frame is None else min(max(frame, 0), len(stamps) - 1)
     png = out_dir / f"depth_{index:04d}.png"
     stamp = stamps[index]
-    figure = depth_figure(lefts[stamp], predicted[stamp], f"frame {index}, backend {config.backend.name}")
+    figure = depth_figure(lefts[stamp], predicted[stamp], f"frame {index}, backend {config.backend.name}",
+                          config.min_depth, config.max_depth)
     cv2.imwrite(str(png), figure)
 
     backend = config.backend.name

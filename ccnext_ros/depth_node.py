@@ -16,7 +16,8 @@ outputs/s, pairs dropped because a newer one arrived while the backend was busy,
 pairing discarded, the median latency from receiving the image that completed a pair to
 publishing its outputs, and the backend; /diagnostics adds a level (diagnostics.py). Input
 problems are logged as warnings throttled per (topic, problem kind). `confidence` (32FC1 in
-[0, 1]) is published while it has subscribers.
+[0, 1]) is published while it has subscribers, and so is `depth/color` (rgb8, the depth on the
+demo's colour scale). The calibration health (processor.py) is a second /diagnostics status.
 
 Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`.
 """
@@ -57,9 +58,9 @@ from ccnext_core.sgbm import SgbmMatcher
 
 from . import qos
 from .conversions import stamp_to_ns
-from .diagnostics import StatusFigures, build_diagnostics
+from .diagnostics import StatusFigures, build_diagnostics, calibration_status
 from .params import DepthNodeConfig, ParameterError, declare_parameters, live_update
-from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, OutputSelection
+from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, MaskSizeError, OutputSelection
 from .qos import AutoReliability, ReliabilityChange
 from .topics import input_topics
 from .transport_diagnosis import Diagnosis, InputContext, InputMonitor
@@ -244,6 +245,8 @@ class DepthNode(Node):
         self._image_bytes = 0
         self._pub_depth = self._pub_depth_info = self._pub_disparity = self._pub_points = None
         self._pub_confidence = None
+        self._pub_color = None
+        self._mask_errors_said: set[str] = set()
         if self._parameters_callback is None:
             self._parameters_callback = self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -302,10 +305,12 @@ class DepthNode(Node):
         self._pub_disparity = self.create_publisher(DisparityImage, "disparity", output_qos)
         self._pub_points = self.create_publisher(PointCloud2, "points2", output_qos)
         self._pub_confidence = self.create_publisher(Image, "confidence", output_qos)
+        self._pub_color = self.create_publisher(Image, "depth/color", output_qos)
 
     def close_outputs(self) -> None:
         # points first: _selection reads it to tell whether the outputs are open
-        for name in ("_pub_points", "_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_confidence"):
+        for name in ("_pub_points", "_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_confidence",
+                     "_pub_color"):
             publisher = getattr(self, name)
             if publisher is not None:
                 self.destroy_publisher(publisher)
@@ -381,6 +386,12 @@ class DepthNode(Node):
         except ParameterError as err:
             self.get_logger().warning(f"parameter change refused: {err}")
             return SetParametersResult(successful=False, reason=str(err))
+        if config.mask_image != self.config.mask_image:
+            problem = self.processor.mask_problem(config)
+            if problem:
+                reason = f"parameter 'mask_image': {problem}"
+                self.get_logger().warning(f"parameter change refused: {reason}")
+                return SetParametersResult(successful=False, reason=reason)
         backend = None
         sgbm_changed = config.backend.sgbm != self.config.backend.sgbm
         if sgbm_changed and isinstance(self.processor.backend, SgbmMatcher):
@@ -496,7 +507,8 @@ class DepthNode(Node):
             or self._pub_depth_info.get_subscription_count() > 0,
             disparity=self._pub_disparity.get_subscription_count() > 0,
             points=self._pub_points.get_subscription_count() > 0,
-            confidence=self._pub_confidence.get_subscription_count() > 0)
+            confidence=self._pub_confidence.get_subscription_count() > 0,
+            color=self._pub_color.get_subscription_count() > 0)
 
     def _on_info(self, side: str, msg: CameraInfo) -> None:
         try:
@@ -552,9 +564,13 @@ class DepthNode(Node):
             f"pairs (newer arrived) + {figures.dropped_unpaired_total} unpaired images; median latency "
             f"{latency}; backend {figures.backend}{idle}")
         if self._pub_diagnostics is not None:
-            self._pub_diagnostics.publish(build_diagnostics(
-                figures, self.get_name(), self.get_namespace(), self._hardware_id,
-                self.get_clock().now().to_msg()))
+            array = build_diagnostics(figures, self.get_name(), self.get_namespace(), self._hardware_id,
+                                      self.get_clock().now().to_msg())
+            health = self.processor.calibration_health
+            if health is not None:
+                array.status.append(calibration_status(health, self.get_name(), self.get_namespace(),
+                                                       self._hardware_id))
+            self._pub_diagnostics.publish(array)
 
     # both threads --------------------------------------------------------------------------
     def _warn(self, err: InputError, unhealthy: bool = True) -> None:
@@ -592,6 +608,9 @@ class DepthNode(Node):
             except InputError as err:
                 self._warn(err)
                 continue
+            except MaskSizeError as err:
+                self._mask_size_error(err)
+                continue
             except Exception as err:  # the worker must outlive any backend failure (e.g. out of memory)
                 if self._shutting_down():  # destroy_node / SIGINT invalidated the publishers
                     return
@@ -613,6 +632,17 @@ class DepthNode(Node):
                 self._stats.latencies_s.append(latency_s)
             self.published += 1
             self._log_recovery()
+
+    def _mask_size_error(self, err: MaskSizeError) -> None:
+        """A robot mask of the wrong size: one error line per problem; the pair is not published (the
+        robot's body would be in it) until mask_image is set to a fitting mask."""
+        with self._warn_lock:
+            self._period.add(InputError("mask_image", str(err), "mask"))
+            said = str(err) in self._mask_errors_said
+            self._mask_errors_said.add(str(err))
+        if not said:
+            self.get_logger().error(f"{err}; nothing is published until mask_image fits "
+                                    "(ros2 param set ... mask_image PATH)")
 
     def _shutting_down(self) -> bool:
         return self._mailbox.closed or not self.context.ok()
@@ -637,6 +667,8 @@ class DepthNode(Node):
             self._pub_points.publish(out.points)
         if out.confidence is not None:
             self._pub_confidence.publish(out.confidence)
+        if out.color is not None:
+            self._pub_color.publish(out.color)
 
     def log_totals(self) -> None:
         """One line with the totals since start (the node logs it when it stops)."""

@@ -9,6 +9,10 @@ the figures as string key/values, and a level with a one-line message:
            more than `drop_share_warn` of the period's pairs dropped because the backend was busy;
            input warnings in this period and nothing published
     OK     otherwise (also while idle: no subscribers, nothing to compute)
+
+`calibration_status` is a second status, `<node name>: <namespace> calibration`: the newest
+calibration health check (ccnext_core.calibration_health), WARN with the failed checks' figures
+and likely causes, OK with the figures.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+from ccnext_core.calibration_health import CalibrationHealth
 
 DEFAULT_DROP_SHARE_WARN = 0.5
 
@@ -99,3 +105,13 @@ def build_diagnostics(figures: StatusFigures, node_name: str, namespace: str, ha
     array = DiagnosticArray(status=[status])
     array.header.stamp = stamp
     return array
+
+
+def calibration_status(health: CalibrationHealth, node_name: str, namespace: str,
+                       hardware_id: str) -> DiagnosticStatus:
+    """DiagnosticStatus of one calibration health check: WARN naming every failed check, else OK;
+    one key/value per check (its figure)."""
+    level = DiagnosticStatus.OK if health.ok else DiagnosticStatus.WARN
+    return DiagnosticStatus(level=level, name=f"{diagnostic_name(node_name, namespace)} calibration",
+                            message=health.summary(), hardware_id=hardware_id or "none",
+                            values=[KeyValue(key=check.name, value=check.figure) for check in health.checks])

@@ -148,6 +148,20 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               live=True),
     ParamSpec("prefilter_cap", int(_SGBM_DEFAULTS.prefilter_cap), "sgbm: clip of the prefiltered image "
               "derivatives", min=1, max=63, live=True),
+    # clouds, calibration health, robot mask
+    ParamSpec("points_voxel_size", 0.0, "points2 as an unorganised voxel-grid cloud: one point per occupied "
+              "voxel of this edge (metres) at the centroid of its points, with their mean rgb; 0 keeps "
+              "the organised cloud", min=0.0, max=100.0, live=True),
+    ParamSpec("points_period_s", 0.0, "least time between two points2 clouds by message stamp, seconds "
+              "(depth and the other outputs keep the input rate); 0 publishes a cloud for every pair",
+              min=0.0, max=3600.0, live=True),
+    ParamSpec("calibration_check_period_s", 10.0, "seconds of message time between calibration health "
+              "checks (baseline, intrinsics, sizes, row alignment of feature matches; /diagnostics and "
+              "the log); each new calibration is checked at once; 0 turns the periodic re-check off",
+              min=0.0, max=86400.0, live=True),
+    ParamSpec("mask_image", "", "robot mask: path to a PNG of the left image's size whose zero pixels "
+              "are invalid in depth, disparity, points2 and the other outputs; empty for none",
+              live=True),
 )
 
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
@@ -180,6 +194,25 @@ class DepthNodeConfig:
     min_confidence: float = 0.0
     post_process: bool = False
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
+
+    # Clouds, calibration health and robot mask (read from values: see the parameter table).
+    @property
+    def points_voxel_size(self) -> float:
+        return self.values.get("points_voxel_size", 0.0)
+
+    @property
+    def points_period_s(self) -> float:
+        return self.values.get("points_period_s", 0.0)
+
+    @property
+    def calibration_check_period_s(self) -> float:
+        return self.values.get("calibration_check_period_s", 10.0)
+
+    @property
+    def mask_image(self) -> str:
+        """Expanded path of the robot mask, "" for none."""
+        path = self.values.get("mask_image", "").strip()
+        return str(Path(path).expanduser()) if path else ""
 
 
 def default_values() -> dict[str, Any]:
@@ -232,6 +265,7 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
     for name, value in values.items():
         if name in SPECS:
             v[name] = _check_value(SPECS[name], value)
+    _check_mask_image(v["mask_image"])
 
     backend = v["backend"]
     weights = v["weights"].strip()
@@ -278,6 +312,19 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         warning_throttle_s=v["warning_throttle_s"], rectify=v["rectify"],
         max_image_pixels=v["max_image_pixels"], confidence_method=v["confidence_method"],
         min_confidence=v["min_confidence"], post_process=v["post_process"], values=dict(v))
+
+
+def _check_mask_image(path: str) -> None:
+    """A given robot mask must be a readable image (its size is checked against the images)."""
+    if not path.strip():
+        return
+    from ccnext_core.errors import MaskError
+    from ccnext_core.mask import load_mask
+
+    try:
+        load_mask(path.strip())
+    except MaskError as err:
+        raise ParameterError(f"parameter 'mask_image': {err}") from err
 
 
 def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNodeConfig:

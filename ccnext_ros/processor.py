@@ -8,6 +8,14 @@
                                                     [, confidence] -> depth, disparity, cloud
     reconfigure(config, backend)                    live parameters, between pairs
 
+Clouds, viewer topic, calibration health, robot mask: with `points_voxel_size` > 0 points2 is an
+unorganised voxel-grid cloud (ccnext_core.voxel); `points_period_s` leaves out clouds closer than
+that to the last one by message stamp; `depth/color` is the depth on the demo's colour scale. The
+calibration (ccnext_core.calibration_health) is checked on each new calibration and every
+`calibration_check_period_s` of message time; each failed check is said once per calibration
+(`notify`) and the newest result is in `calibration_health`. `mask_image` zero pixels are removed
+from the disparity after every filter, so every output inherits the mask.
+
 Confidence (`confidence_method: lr_check`): the backend runs a second time on the mirrored,
 swapped pair, which gives the right view's disparity; each left pixel's confidence is how well
 the two agree (ccnext_core.confidence). It is computed only when the confidence output is
@@ -41,11 +49,14 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
+from ccnext_core.calibration_health import CalibrationHealth, check_calibration
 from ccnext_core.confidence import matcher_lr_confidence, mirrored_prediction, post_process_disparity
-from ccnext_core.errors import CalibrationError, ImageEncodingError, ModelInputError
+from ccnext_core.errors import CalibrationError, ImageEncodingError, MaskError, ModelInputError
 from ccnext_core.geometry import CameraInfoData, StereoCamera
 from ccnext_core.image_encoding import image_message_size, image_message_to_rgb8
 from ccnext_core.inference import make_backend
+from ccnext_core.mask import apply_mask, load_mask, mask_size_problem
+from ccnext_core.pictures import depth_colour_rgb
 from ccnext_core.rectify import (
     CalibrationKey,
     Rectifier,
@@ -55,6 +66,7 @@ from ccnext_core.rectify import (
 )
 from ccnext_core.sgbm import SgbmMatcher
 from ccnext_core.sync import StereoPair, StereoSynchronizer
+from ccnext_core.voxel import voxel_grid
 
 from .conversions import (
     array_to_image,
@@ -64,7 +76,7 @@ from .conversions import (
     points_to_cloud,
     stamp_to_ns,
 )
-from .params import DepthNodeConfig
+from .params import DepthNodeConfig, ParameterError
 
 SIDES = ("left", "right")
 DEFAULT_TOPICS = {"left": "left/image_rect", "right": "right/image_rect",
@@ -76,6 +88,10 @@ _INFOS_KEPT_MIN = 10          # camera_infos kept per camera (at least queue_siz
 _CAMERAS_KEPT = 4             # calibrations whose StereoCamera is cached
 _CALIBRATIONS_NOTED = 64      # calibrations remembered for the once-per-calibration remarks
 _NOTICES_KEPT = 100
+
+
+class MaskSizeError(ParameterError):
+    """The robot mask does not have the images' size: nothing can be published until it is fixed."""
 
 
 class InputError(Exception):
@@ -94,10 +110,11 @@ class OutputSelection:
     disparity: bool = True
     points: bool = True
     confidence: bool = False    # opt-in: lr_check costs a second backend pass
+    color: bool = False         # depth/color, the viewer image
 
     @property
     def any(self) -> bool:
-        return self.depth or self.disparity or self.points or self.confidence
+        return self.depth or self.disparity or self.points or self.confidence or self.color
 
 
 ALL_OUTPUTS = OutputSelection()
@@ -123,6 +140,7 @@ class DepthOutputs:
     receive_time_ns: int        # when the pair became complete (the later image's receive time)
     compute_s: float            # seconds spent in the backend (all its passes)
     confidence: Image | None = None   # 32FC1 in [0, 1], left view, header of depth
+    color: Image | None = None        # depth/color: rgb8, header of depth
 
 
 def depth_to_millimetres(depth: np.ndarray) -> np.ndarray:
@@ -159,6 +177,15 @@ class DepthProcessor:
         self._last_stamp: dict[str, int | None] = dict.fromkeys(SIDES)
         self._sync = StereoSynchronizer(approximate=config.approximate_sync, slop_s=config.sync_slop,
                                         queue_size=config.queue_size)
+        # clouds, calibration health, robot mask
+        self._cloud_stamp: int | None = None          # stamp of the last cloud built
+        self._image_size: tuple[int, int] | None = None   # (width, height) of the last pair processed
+        self.calibration_health: CalibrationHealth | None = None   # newest check (read by the node)
+        self.calibration_checks = 0
+        self._health_key: tuple | None = None
+        self._health_stamp = 0
+        self._health_said: set[str] = set()           # checks whose failure was said for this calibration
+        self._mask = _robot_mask(config)
         if not config.rectify:
             for side in SIDES:
                 if self.topics[side].rstrip("/").endswith("image_raw"):
@@ -337,7 +364,9 @@ class DepthProcessor:
                              f"{right.rgb.shape[1]}x{right.rgb.shape[0]}", "size")
         (left_msg, left_data), (_, right_data) = self._calibration(pair, info_wait_s)
         height, width = left.rgb.shape[:2]
+        self._image_size = (width, height)
         if (left_data.width, left_data.height) != (width, height):
+            self._check_health(pair.left_stamp, left_data, right_data, (width, height))
             raise InputError(self.topics["left_info"],
                              f"camera_info is {left_data.width}x{left_data.height} but the images are "
                              f"{width}x{height}", "size")
@@ -350,6 +379,8 @@ class DepthProcessor:
                 raise InputError(f"{self.topics['left_info']} + {self.topics['right_info']}",
                                  f"cannot rectify: {err}", "calibration") from err
             left_data, right_data = rectified_info(left_data), rectified_info(right_data)
+        keep = self._mask_for(width, height)   # raises MaskSizeError before the backend runs
+        self._check_health(pair.left_stamp, left_data, right_data, (width, height), left_rgb, right_rgb)
         camera = self._stereo_camera(left_data, right_data)
         receive = max(left.receive_time_ns, right.receive_time_ns)
         if not outputs.any:
@@ -368,6 +399,9 @@ class DepthProcessor:
         compute_s = time.perf_counter() - start
         if cfg.min_confidence > 0:
             disparity = np.where(confidence >= cfg.min_confidence, disparity, np.float32(np.nan))
+        if keep is not None:  # the robot mask goes last: no filter may fill a masked pixel again
+            disparity = apply_mask(disparity, keep)
+            confidence = None if confidence is None else apply_mask(confidence, keep, 0.0)
         depth = camera.disparity_to_depth(disparity, cfg.min_depth, cfg.max_depth).astype(np.float32)
         header = left.header
 
@@ -386,14 +420,21 @@ class DepthProcessor:
             disparity_msg = make_disparity_image(
                 shown, camera.fx, camera.baseline, low, high,
                 float(getattr(self.backend, "delta_d", _SGBM_DELTA_D)), header)
-        if outputs.points:
+        if outputs.points and self._cloud_due(pair.left_stamp):
             colour = left_rgb if cfg.publish_colour_cloud else None
             points, colours = camera.depth_to_points(depth, colour, cfg.point_stride)
-            cloud = points_to_cloud(points, colours, header)
+            if cfg.points_voxel_size > 0:
+                cloud = voxel_cloud(points, colours, cfg.points_voxel_size, header)
+            else:
+                cloud = points_to_cloud(points, colours, header)
         confidence_msg = None
         if outputs.confidence and confidence is not None:
             confidence_msg = array_to_image(confidence, "32FC1", header)
-        return DepthOutputs(depth_msg, depth_info, disparity_msg, cloud, receive, compute_s, confidence_msg)
+        color_msg = None
+        if outputs.color:
+            color_msg = array_to_image(depth_colour_rgb(depth, cfg.min_depth, cfg.max_depth), "rgb8", header)
+        return DepthOutputs(depth_msg, depth_info, disparity_msg, cloud, receive, compute_s, confidence_msg,
+                            color_msg)
 
     @staticmethod
     def _backend_disparity(backend: Any, left: np.ndarray, right: np.ndarray,
@@ -424,9 +465,80 @@ class DepthProcessor:
         Call between pairs (the node's worker does); sync, queue, rectify and size guard settings
         are those of the first config.
         """
+        self._mask = _robot_mask(config)
         self.config = config
         if backend is not None:
             self.backend = backend
+
+
+    # clouds, calibration health, robot mask ---------------------------------------------------
+    def _cloud_due(self, stamp: int) -> bool:
+        """Whether the pair of `stamp` gets a cloud: `points_period_s` after the last one (by stamp;
+        a stamp going back, a bag loop, starts afresh), or always with period 0."""
+        period_ns = self.config.points_period_s * 1e9
+        last = self._cloud_stamp
+        if period_ns > 0 and last is not None and 0 <= stamp - last < period_ns:
+            return False
+        self._cloud_stamp = stamp
+        return True
+
+    def _mask_for(self, width: int, height: int) -> np.ndarray | None:
+        """(H, W) bool robot mask (True = keep) of images of this size; None without a mask."""
+        if self._mask is None:
+            return None
+        problem = mask_size_problem(self._mask, width, height, self.config.mask_image)
+        if problem:
+            raise MaskSizeError(f"parameter 'mask_image': {problem}")
+        return self._mask
+
+    def mask_problem(self, config: DepthNodeConfig) -> str | None:
+        """Why `config`'s robot mask does not fit the images processed so far; None when it does
+        (or no image came yet: the first pair checks it). For refusing a live change."""
+        if not config.mask_image or self._image_size is None:
+            return None
+        return mask_size_problem(_robot_mask(config), *self._image_size, config.mask_image)
+
+    def _check_health(self, stamp: int, left: CameraInfoData, right: CameraInfoData, size: tuple[int, int],
+                      left_rgb: np.ndarray | None = None, right_rgb: np.ndarray | None = None) -> None:
+        """Check the calibration when it is new or `calibration_check_period_s` of message time has
+        passed; say each failed check once per calibration."""
+        key = (calibration_key(left), calibration_key(right), size)
+        new = key != self._health_key
+        period_ns = self.config.calibration_check_period_s * 1e9
+        if not new and (period_ns <= 0 or 0 <= stamp - self._health_stamp < period_ns):
+            return
+        baseline = self.config.baseline if self.config.baseline > 0 else None
+        health = check_calibration(left, right, size, left_rgb, right_rgb, baseline)
+        if new:
+            self._health_key, self._health_said = key, set()
+        self._health_stamp = stamp
+        self.calibration_health = health
+        self.calibration_checks += 1
+        topics = f"{self.topics['left_info']} + {self.topics['right_info']}"
+        for check in health.checks:
+            if not check.ok and check.name not in self._health_said:
+                self._health_said.add(check.name)
+                self._note(f"{topics}: calibration health: {check.problem}")
+
+
+def _robot_mask(config: DepthNodeConfig) -> np.ndarray | None:
+    """The (H, W) bool robot mask of `config` (True = keep), None without one; build_config read it."""
+    if not config.mask_image:
+        return None
+    try:
+        return load_mask(config.mask_image)
+    except MaskError as err:
+        raise ParameterError(f"parameter 'mask_image': {err}") from err
+
+
+def voxel_cloud(points: np.ndarray, colours: np.ndarray | None, voxel_size: float,
+                header: Any) -> PointCloud2:
+    """Unorganised (1 x M) PointCloud2 of the voxel-grid centroids of `points` (ccnext_core.voxel),
+    rgb the voxels' mean colour; no invalid point, so is_dense."""
+    centroids, mean_rgb = voxel_grid(points, colours, voxel_size)
+    cloud = points_to_cloud(centroids[None], None if mean_rgb is None else mean_rgb[None], header)
+    cloud.is_dense = True
+    return cloud
 
 
 def _restamped_info(info: Any, data: CameraInfoData, header: Any) -> CameraInfo:
