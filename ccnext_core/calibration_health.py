@@ -164,7 +164,7 @@ def row_offset(left_rgb: np.ndarray, right_rgb: np.ndarray, limits: HealthLimits
                                       minDistance=7, blockSize=7)
     if corners is None:
         return RowOffset(None, 0)
-    lk = {"winSize": (21, 21), "maxLevel": 4,
+    lk = {"winSize": (11, 11), "maxLevel": 4,
           "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
     tracked, found, _ = cv2.calcOpticalFlowPyrLK(left, right, corners, None, **lk)
     back, found_back, _ = cv2.calcOpticalFlowPyrLK(right, left, tracked, None, **lk)
