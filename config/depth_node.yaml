@@ -53,3 +53,8 @@
     P2: 400.0
     full_dp: false
     prefilter_cap: 31
+    # Clouds, calibration health, robot mask.
+    points_voxel_size: 0.0        # metres; > 0: points2 is a voxel-grid cloud (one centroid per voxel)
+    points_period_s: 0.0          # least seconds between clouds by stamp; 0 = every pair
+    calibration_check_period_s: 10.0   # 0 = check each new calibration only
+    mask_image: ""                # PNG of the left image's size; zero pixels get no depth
