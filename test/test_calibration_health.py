@@ -19,7 +19,8 @@ def _kitti_2015(shared_dir):
 
     data = shared_dir / "data" / "kitti_stereo2015_000005"
     left, right = read_rgb(data / "stereo_left.png"), read_rgb(data / "stereo_right.png")
-    infos = parse_kitti_cam_to_cam((data / "Calib.txt").read_text(), width=left.shape[1], height=left.shape[0])
+    infos = parse_kitti_cam_to_cam((data / "Calib.txt").read_text(), width=left.shape[1],
+                                   height=left.shape[0])
     return left, right, infos
 
 

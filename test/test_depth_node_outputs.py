@@ -67,7 +67,8 @@ def test_calibration_health_warns_within_one_period(make_harness):
     warned = []
 
     def warn_seen():
-        warned[:] = [s for s in _calibration_statuses(diagnostics[before:]) if s.level == DiagnosticStatus.WARN]
+        statuses = _calibration_statuses(diagnostics[before:])
+        warned[:] = [s for s in statuses if s.level == DiagnosticStatus.WARN]
         return bool(warned)
 
     for i in range(1, 40):
@@ -112,7 +113,8 @@ def test_robot_mask_live_change_is_refused_when_the_size_is_wrong(make_harness, 
     harness = make_harness(mask_image=_mask(tmp_path, scene.WIDTH, scene.HEIGHT, "fits.png"))
     depth = harness.depth_for(30 * SECOND)
     assert depth is not None and np.isnan(image_to_array(depth)[:, -40:]).all()
-    result = harness.node.set_parameters([Parameter("mask_image", value=_mask(tmp_path, 80, 32, "small.png"))])
+    small = _mask(tmp_path, 80, 32, "small.png")
+    result = harness.node.set_parameters([Parameter("mask_image", value=small)])
     assert not result[0].successful
     assert "small.png is 80x32 but the left images are 160x64" in result[0].reason
     result = harness.node.set_parameters([Parameter("mask_image", value=str(tmp_path / "none.png"))])
