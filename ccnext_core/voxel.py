@@ -25,7 +25,8 @@ def voxel_grid(points: np.ndarray, colours: np.ndarray | None,
     if not voxel_size > 0:
         raise ValueError(f"voxel_size must be > 0 metres, got {voxel_size}")
     flat = np.asarray(points).reshape(-1, 3)
-    valid = np.isfinite(flat).all(axis=1)
+    finite = np.isfinite(flat)
+    valid = finite[:, 0] & finite[:, 1] & finite[:, 2]     # (faster than .all(axis=1) on 3 columns)
     xyz = flat[valid].astype(np.float64)
     rgb = None if colours is None else np.asarray(colours).reshape(-1, 3)[valid]
     if not len(xyz):
