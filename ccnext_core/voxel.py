@@ -26,27 +26,53 @@ def voxel_grid(points: np.ndarray, colours: np.ndarray | None,
         raise ValueError(f"voxel_size must be > 0 metres, got {voxel_size}")
     flat = np.asarray(points).reshape(-1, 3)
     finite = np.isfinite(flat)
-    valid = finite[:, 0] & finite[:, 1] & finite[:, 2]     # (faster than .all(axis=1) on 3 columns)
-    xyz = flat[valid].astype(np.float64)
-    rgb = None if colours is None else np.asarray(colours).reshape(-1, 3)[valid]
-    if not len(xyz):
+    # Row selection with np.take on the valid row numbers: several times faster than flat[mask].
+    rows = np.flatnonzero(finite[:, 0] & finite[:, 1] & finite[:, 2])
+    if not len(rows):
         return np.zeros((0, 3), np.float32), (None if colours is None else np.zeros((0, 3), np.uint8))
-    index = np.floor(xyz / voxel_size).astype(np.int64)
-    index -= index.min(axis=0)
-    extent = index.max(axis=0) + 1
-    if float(np.prod(extent.astype(np.float64))) < _KEY_LIMIT:
-        key = (index[:, 0] * extent[1] + index[:, 1]) * extent[2] + index[:, 2]
+    selected = np.take(flat, rows, axis=0)
+    xyz = [selected[:, axis].astype(np.float64) for axis in range(3)]
+    index = [np.floor(column / voxel_size).astype(np.int64) for column in xyz]
+    index = [i - i.min() for i in index]
+    extent = [int(i.max()) + 1 for i in index]
+    voxels = float(extent[0]) * float(extent[1]) * float(extent[2])
+    point_bits = max((len(rows) - 1).bit_length(), 1)
+    if voxels * 2.0 ** point_bits < _KEY_LIMIT:
+        inverse, counts = _group(index, extent, point_bits)
+    elif voxels < _KEY_LIMIT:
+        key = (index[0] * extent[1] + index[1]) * extent[2] + index[2]
         _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     else:  # a cloud spanning more voxels than one int64 can number: compare index rows instead
-        _, inverse, counts = np.unique(index, axis=0, return_inverse=True, return_counts=True)
+        _, inverse, counts = np.unique(np.stack(index, axis=1), axis=0, return_inverse=True,
+                                       return_counts=True)
     inverse = inverse.reshape(-1)
     occupied = len(counts)
 
     def mean(values: np.ndarray) -> np.ndarray:
         return np.bincount(inverse, weights=values, minlength=occupied) / counts
 
-    centroids = np.stack([mean(xyz[:, axis]) for axis in range(3)], axis=1).astype(np.float32)
-    if rgb is None:
+    centroids = np.stack([mean(column) for column in xyz], axis=1).astype(np.float32)
+    if colours is None:
         return centroids, None
+    rgb = np.take(np.asarray(colours).reshape(-1, 3), rows, axis=0)
     mean_rgb = np.stack([mean(rgb[:, channel].astype(np.float64)) for channel in range(3)], axis=1)
     return centroids, np.clip(np.rint(mean_rgb), 0, 255).astype(np.uint8)
+
+
+def _group(index: list[np.ndarray], extent: list[int], point_bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """(voxel number of each point, points per voxel), voxels numbered in key order.
+
+    One int64 per point holds its voxel key above its point number, so a plain value sort (much
+    faster in numpy than argsort or np.unique) gives the sorted keys and the order at once.
+    """
+    count = len(index[0])
+    key = (index[0] * extent[1] + index[1]) * extent[2] + index[2]
+    packed = np.sort((key << point_bits) | np.arange(count, dtype=np.int64))
+    sorted_key = packed >> point_bits
+    first = np.empty(count, bool)
+    first[0] = True
+    np.not_equal(sorted_key[1:], sorted_key[:-1], out=first[1:])
+    inverse = np.empty(count, np.int64)
+    inverse[packed & ((1 << point_bits) - 1)] = np.cumsum(first) - 1
+    starts = np.flatnonzero(first)
+    return inverse, np.diff(np.append(starts, count))

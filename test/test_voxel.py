@@ -58,8 +58,19 @@ def test_without_colours_and_without_valid_points():
         voxel_grid(np.zeros((1, 3)), None, 0.0)
 
 
-def test_a_cloud_with_more_voxels_than_an_int64_key_falls_back_to_index_rows():
-    points = np.array([[-1e6, -1e6, -1e6], [1e6, 1e6, 1e6], [1e6, 1e6, 1e6 + 1e-5]], np.float64)
-    centroids, _ = voxel_grid(points, None, 1e-4)
-    assert len(centroids) == 2
-    np.testing.assert_allclose(centroids[1], [1e6, 1e6, 1e6], rtol=1e-6)
+@pytest.mark.parametrize("spread, size", [
+    (5.0, 0.05),          # keys and point numbers share one int64: the packed sort
+    (170.0, 1e-4),        # 2^59.7 voxels: too many to pack with the point numbers, np.unique on keys
+    (2e6, 1e-4),          # more voxels than an int64 numbers: unique index rows
+])
+def test_every_grouping_path_matches_the_brute_force_loop(spread, size):
+    rng = np.random.default_rng(5)
+    points = rng.uniform(0.0, spread, size=(3, 3))
+    points = np.concatenate([points, points + size / 10, points[:1] + 3 * size])   # shared voxels
+    colours = rng.integers(0, 256, size=(len(points), 3), dtype=np.uint8)
+    centroids, mean_rgb = voxel_grid(points, colours, size)
+    expected = _brute_force(points, colours, size)
+    assert len(centroids) == len(expected)
+    for row, key in enumerate(sorted(expected)):          # rows come in voxel-index order
+        np.testing.assert_allclose(centroids[row], expected[key][0], rtol=1e-6)
+        np.testing.assert_array_equal(mean_rgb[row], expected[key][1])
