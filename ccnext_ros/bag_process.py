@@ -163,7 +163,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
 
     topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
-    ``<ns>/depth/camera_info``, ``<ns>/disparity``, ``<ns>/points2`` with ``ns`` =
+    ``<ns>/depth/camera_info``, ``<ns>/disparity``, ``<ns>/points2`` (and ``<ns>/depth/color`` when
+    ``outputs.color``) with ``ns`` =
     ``output_namespace(topics)`` unless given, log time = the completing image's log time.
     include_input copies the input topics into the output bag. Raises ``TopicError`` for a
     missing or mistyped topic (before the output exists), ``BagError`` for an unreadable bag.
