@@ -32,7 +32,8 @@ from .bag_signals import StopRequest
 
 # Parameters the process subcommand exposes as options (the rest through --params-file / --param).
 _PROCESS_OPTIONS = ("backend", "weights", "device", "approximate_sync", "sync_slop")
-_OUTPUT_NAMES = ("depth", "disparity", "points", "confidence", "uncertainty")   # --outputs of process
+# --outputs of process
+_OUTPUT_NAMES = ("depth", "disparity", "points", "confidence", "uncertainty", "depth/color")
 EXIT_FAILED, EXIT_USAGE = 1, 2
 
 
@@ -162,7 +163,8 @@ def cmd_process(args: argparse.Namespace) -> int:
     _new_output(args.out)
     outputs = OutputSelection(depth="depth" in wanted, disparity="disparity" in wanted,
                               points="points" in wanted, confidence="confidence" in wanted,
-                              uncertainty="uncertainty" in wanted)
+                              uncertainty="uncertainty" in wanted,
+                              color="depth/color" in wanted)
     if config.backend_auto_selected:
         print("backend: sgbm (no CCNeXt weights given; pass --weights FILE_OR_DIR to run the network)",
               file=sys.stderr)
@@ -375,7 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(f"--{name}", metavar="TOPIC", help="input topic (default: detected)")
     p.add_argument("--outputs", default="depth,disparity,points",
                    help="comma list of " + ", ".join(_OUTPUT_NAMES) + " (confidence: confidence_method "
-                   "lr_check, a second backend pass; uncertainty: depth/uncertainty, sigma_z metres)")
+                   "lr_check, a second backend pass; uncertainty: depth/uncertainty, sigma_z metres; "
+                   "depth/color: the viewer image)")
     p.add_argument("--output-ns",
                    help="namespace of the output topics (default: the image topics' common one)")
     p.add_argument("--include-input", action="store_true", help="copy every input topic into the output bag")

@@ -39,10 +39,11 @@ from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 
 OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
                 "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2",
-                "confidence": "sensor_msgs/msg/Image", "depth/uncertainty": "sensor_msgs/msg/Image"}
+                "confidence": "sensor_msgs/msg/Image", "depth/uncertainty": "sensor_msgs/msg/Image",
+                "depth/color": "sensor_msgs/msg/Image"}
 # OutputSelection flag of each output topic
 _SELECTED_BY = {"depth": "depth", "depth/camera_info": "depth", "disparity": "disparity", "points2": "points",
-                "confidence": "confidence", "depth/uncertainty": "uncertainty"}
+                "confidence": "confidence", "depth/uncertainty": "uncertainty", "depth/color": "color"}
 _WARNINGS_SHOWN = 5
 _PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
 
@@ -166,7 +167,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
 
     topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
-    ``<ns>/depth/camera_info``, ``<ns>/disparity``, ``<ns>/points2`` with ``ns`` =
+    ``<ns>/depth/camera_info``, ``<ns>/disparity``, ``<ns>/points2`` (and ``<ns>/depth/color`` when
+    ``outputs.color``) with ``ns`` =
     ``output_namespace(topics)`` unless given, log time = the completing image's log time.
     include_input copies the input topics into the output bag. Raises ``TopicError`` for a
     missing or mistyped topic (before the output exists), ``BagError`` for an unreadable bag.
@@ -279,7 +281,8 @@ def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: 
     topics = summary.output_topics
     for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
                           ("disparity", out.disparity), ("points2", out.points),
-                          ("confidence", out.confidence), ("depth/uncertainty", out.uncertainty)):
+                          ("confidence", out.confidence), ("depth/uncertainty", out.uncertainty),
+                          ("depth/color", out.color)):
         if msg_out is not None:
             writer.write(topics[name], log_time, serialize_message(msg_out))
     summary.pairs += 1
