@@ -104,6 +104,18 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "published as invalid; 0 off (needs confidence_method lr_check)", min=0.0, max=1.0, live=True),
     ParamSpec("post_process", False, "ccnext: average with the prediction on the mirrored pair "
               "(monodepth2's flip post-processing; a second network pass)", live=True),
+    # depth filters: hole filling and temporal filter (ccnext_core.stereo.holes, ccnext_core.stereo.temporal)
+    ParamSpec("fill_holes_max_px", 0, "fill invalid runs of at most this many pixels along a row that have "
+              "valid pixels on both sides, inside the searched area: interpolated where the sides agree, the "
+              "farther (left) side's disparity where the run is an occlusion band (as wide as the jump to a "
+              "nearer right side), else left invalid; filled pixels get a confidence <= 0.5; 0 off",
+              min=0, max=4096, live=True),
+    ParamSpec("temporal_alpha", 0.0, "temporal filter: weight of the new frame in a per-pixel moving "
+              "average of the disparity, (0, 1]; 0 off", min=0.0, max=1.0, live=True),
+    ParamSpec("temporal_delta", 0.25, "temporal filter: a disparity change larger than this (px) is taken "
+              "at once instead of averaged", min=0.0, max=1e4, live=True),
+    ParamSpec("temporal_hold_frames", 0, "temporal filter: an invalid pixel keeps its last valid disparity "
+              "for up to this many frames; 0 off", min=0, max=1000, live=True),
     # inputs
     ParamSpec("rectify", False, "rectify both images in the node from their camera_infos (K, D, R, P; "
               "for a raw stereo camera); false expects rectified images"),
@@ -150,6 +162,20 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               live=True),
     ParamSpec("prefilter_cap", int(_SGBM_DEFAULTS.prefilter_cap), "sgbm: clip of the prefiltered image "
               "derivatives", min=1, max=63, live=True),
+    # clouds, calibration health, robot mask
+    ParamSpec("points_voxel_size", 0.0, "points2 as an unorganised voxel-grid cloud: one point per occupied "
+              "voxel of this edge (metres) at the centroid of its points, with their mean rgb; 0 keeps "
+              "the organised cloud", min=0.0, max=100.0, live=True),
+    ParamSpec("points_period_s", 0.0, "least time between two points2 clouds by message stamp, seconds "
+              "(depth and the other outputs keep the input rate); 0 publishes a cloud for every pair",
+              min=0.0, max=3600.0, live=True),
+    ParamSpec("calibration_check_period_s", 10.0, "seconds of message time between calibration health "
+              "checks (baseline, intrinsics, sizes, row alignment of feature matches; /diagnostics and "
+              "the log); each new calibration is checked at once; 0 turns the periodic re-check off",
+              min=0.0, max=86400.0, live=True),
+    ParamSpec("mask_image", "", "robot mask: path to a PNG of the left image's size whose zero pixels "
+              "are invalid in depth, disparity, points2 and the other outputs; empty for none",
+              live=True),
 )
 
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
@@ -181,7 +207,30 @@ class DepthNodeConfig:
     confidence_method: str = "lr_check"
     min_confidence: float = 0.0
     post_process: bool = False
+    fill_holes_max_px: int = 0
+    temporal_alpha: float = 0.0
+    temporal_delta: float = 0.25
+    temporal_hold_frames: int = 0
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
+
+    # Clouds, calibration health and robot mask (read from values: see the parameter table).
+    @property
+    def points_voxel_size(self) -> float:
+        return self.values.get("points_voxel_size", 0.0)
+
+    @property
+    def points_period_s(self) -> float:
+        return self.values.get("points_period_s", 0.0)
+
+    @property
+    def calibration_check_period_s(self) -> float:
+        return self.values.get("calibration_check_period_s", 10.0)
+
+    @property
+    def mask_image(self) -> str:
+        """Expanded path of the robot mask, "" for none."""
+        path = self.values.get("mask_image", "").strip()
+        return str(Path(path).expanduser()) if path else ""
 
 
 def default_values() -> dict[str, Any]:
@@ -234,6 +283,7 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
     for name, value in values.items():
         if name in SPECS:
             v[name] = _check_value(SPECS[name], value)
+    _check_mask_image(v["mask_image"])
 
     backend = v["backend"]
     weights = v["weights"].strip()
@@ -282,7 +332,23 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         status_period_s=v["status_period_s"],
         warning_throttle_s=v["warning_throttle_s"], rectify=v["rectify"],
         max_image_pixels=v["max_image_pixels"], confidence_method=v["confidence_method"],
-        min_confidence=v["min_confidence"], post_process=v["post_process"], values=dict(v))
+        min_confidence=v["min_confidence"], post_process=v["post_process"],
+        fill_holes_max_px=v["fill_holes_max_px"], temporal_alpha=v["temporal_alpha"],
+        temporal_delta=v["temporal_delta"], temporal_hold_frames=v["temporal_hold_frames"],
+        values=dict(v))
+
+
+def _check_mask_image(path: str) -> None:
+    """A given robot mask must be a readable image (its size is checked against the images)."""
+    if not path.strip():
+        return
+    from ccnext_core.errors import MaskError
+    from ccnext_core.stereo.mask import load_mask
+
+    try:
+        load_mask(path.strip())
+    except MaskError as err:
+        raise ParameterError(f"parameter 'mask_image': {err}") from err
 
 
 def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNodeConfig:

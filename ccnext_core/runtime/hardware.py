@@ -47,8 +47,8 @@ class CpuInfo:
     """model: /proc/cpuinfo "model name" ("unknown" if unreadable); flags: its ISA flags of interest;
     capability: ``torch.backends.cpu.get_cpu_capability()`` (e.g. "AVX512"); torch_native_bf16: torch's
     own probe (AVX512-BF16 or AMX tiles), None where torch lacks it; onednn_bf16: torch's probe of
-    whether its oneDNN can run bf16 kernels at all (``model.fastpath.probe_onednn_bf16``), None where not probed or
-    torch has no oneDNN; override: CCNEXT_NATIVE_BF16 as True/False, None when unset."""
+    whether its oneDNN can run bf16 kernels at all (``model.fastpath.probe_onednn_bf16``), None where not
+    probed or torch has no oneDNN; override: CCNEXT_NATIVE_BF16 as True/False, None when unset."""
 
     model: str = "unknown"
     flags: frozenset[str] = frozenset()

@@ -38,7 +38,12 @@ from ccnext_ros.processor import ALL_OUTPUTS, DepthProcessor, InputError, Output
 from .signals import StopRequest
 
 OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
-                "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2"}
+                "disparity": "stereo_msgs/msg/DisparityImage", "points2": "sensor_msgs/msg/PointCloud2",
+                "confidence": "sensor_msgs/msg/Image", "depth/uncertainty": "sensor_msgs/msg/Image",
+                "depth/color": "sensor_msgs/msg/Image"}
+# OutputSelection flag of each output topic
+_SELECTED_BY = {"depth": "depth", "depth/camera_info": "depth", "disparity": "disparity", "points2": "points",
+                "confidence": "confidence", "depth/uncertainty": "uncertainty", "depth/color": "color"}
 _WARNINGS_SHOWN = 5
 _PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
 
@@ -162,7 +167,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
 
     topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
-    ``<ns>/depth/camera_info``, ``<ns>/disparity``, ``<ns>/points2`` with ``ns`` =
+    ``<ns>/depth/camera_info``, ``<ns>/disparity``, ``<ns>/points2`` (and ``<ns>/depth/color`` when
+    ``outputs.color``) with ``ns`` =
     ``output_namespace(topics)`` unless given, log time = the completing image's log time.
     include_input copies the input topics into the output bag. Raises ``TopicError`` for a
     missing or mistyped topic (before the output exists), ``BagError`` for an unreadable bag.
@@ -192,8 +198,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         start = time.perf_counter()
         with BagWriter(out_path) as writer:
             for name, msgtype in OUTPUT_TYPES.items():
-                if (name.startswith("depth") and outputs.depth or name == "disparity" and outputs.disparity
-                        or name == "points2" and outputs.points):
+                if output_selected(name, outputs):
                     writer.add_topic(summary.output_topics[name], msgtype)
             done = 0
             try:
@@ -219,6 +224,11 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
     return summary
+
+
+def output_selected(name: str, outputs: OutputSelection) -> bool:
+    """Whether the output topic `name` (a key of OUTPUT_TYPES) is written under `outputs`."""
+    return bool(getattr(outputs, _SELECTED_BY[name]))
 
 
 def report_damage(reader: BagReader, reported: list) -> None:
@@ -270,7 +280,9 @@ def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWri
 def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: ProcessSummary) -> None:
     topics = summary.output_topics
     for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
-                          ("disparity", out.disparity), ("points2", out.points)):
+                          ("disparity", out.disparity), ("points2", out.points),
+                          ("confidence", out.confidence), ("depth/uncertainty", out.uncertainty),
+                          ("depth/color", out.color)):
         if msg_out is not None:
             writer.write(topics[name], log_time, serialize_message(msg_out))
     summary.pairs += 1
@@ -291,4 +303,4 @@ def _warn(summary: ProcessSummary, text: str) -> None:
 
 
 __all__ = ["OUTPUT_TYPES", "ProcessSummary", "TopicError", "check_input_topics", "message_class",
-           "output_namespace", "process_bag", "report_damage"]
+           "output_namespace", "output_selected", "process_bag", "report_damage"]
