@@ -232,8 +232,10 @@ class BagReader:
         return (f"image topics: {', '.join(images) or 'none'}; "
                 f"camera_info topics: {', '.join(infos) or 'none'}")
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
-        """Verified messages in log-time order, optionally only of ``topics``.
+    def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
+                 ) -> Iterator[RawMessage]:
+        """Verified messages in log-time order, optionally only of ``topics`` and only those logged at
+        or after ``start_ns`` (MCAP chunks wholly before it are not read).
 
         Damaged pieces are skipped and appended to ``damage_found``; with ``strict`` the first
         one raises ``BagError`` instead.
@@ -244,19 +246,19 @@ class BagReader:
             ids = {cid: (name, msgtype) for name, rows in self._topics.items()
                    for n, cid, msgtype, _ in rows if n == number and (wanted is None or name in wanted)}
             if ids:
-                streams.append(self._file_messages(number, file, ids))
+                streams.append(self._file_messages(number, file, ids, start_ns))
         for _, message in heapq.merge(*streams, key=lambda item: item[0]):
             yield message
 
     @staticmethod
     def _file_messages(number: int, file: McapFile | SqliteFile, ids: dict[int, tuple[str, str]],
-                       ) -> Iterator[tuple[tuple, RawMessage]]:
+                       start_ns: int | None = None) -> Iterator[tuple[tuple, RawMessage]]:
         if isinstance(file, McapFile):
-            for key, record in file.messages(set(ids)):
+            for key, record in file.messages(set(ids), start_ns):
                 topic, msgtype = ids[record.channel_id]
                 yield (key[0], number, key), RawMessage(topic, msgtype, record.log_time, record.data)
         else:
-            for key, tid, timestamp, data in file.messages(set(ids)):
+            for key, tid, timestamp, data in file.messages(set(ids), start_ns):
                 topic, msgtype = ids[tid]
                 yield (key[0], number, key), RawMessage(topic, msgtype, timestamp, data)
 

@@ -344,16 +344,23 @@ class McapFile:
             self._damage(chunk.offset, chunk.offset + chunk.length, damage.reason, "chunk",
                          first_ns=chunk.start_ns, last_ns=chunk.end_ns)
 
-    def _messages(self, channel_ids: set[int] | None) -> Iterator[tuple[tuple[int, int, int], MessageRecord]]:
-        """((log_time, chunk number, position), message) in log-time order."""
+    def _messages(self, channel_ids: set[int] | None, start_ns: int | None = None,
+                  ) -> Iterator[tuple[tuple[int, int, int], MessageRecord]]:
+        """((log_time, chunk number, position), message) in log-time order, from ``start_ns`` on."""
+        def wanted(message: MessageRecord) -> bool:
+            return ((channel_ids is None or message.channel_id in channel_ids)
+                    and (start_ns is None or message.log_time >= start_ns))
+
         heap: list = sorted(((m.log_time, -1, number), m) for number, m in enumerate(self.loose_messages())
-                            if channel_ids is None or m.channel_id in channel_ids)
+                            if wanted(m))
         order = sorted(range(len(self.chunks)),
                        key=lambda i: (self.chunks[i].start_ns or 0, self.chunks[i].offset))
         for number in order:
             chunk = self.chunks[number]
             if channel_ids is not None and chunk.channels is not None and not chunk.channels & channel_ids:
                 continue
+            if start_ns is not None and chunk.end_ns is not None and chunk.end_ns < start_ns:
+                continue  # wholly before the wanted time: not even decompressed
             while heap and chunk.start_ns is not None and heap[0][0][0] < chunk.start_ns:
                 yield heapq.heappop(heap)
             if chunk.offset in self._reported:
@@ -364,14 +371,16 @@ class McapFile:
                 self._skip(chunk, damage)
                 continue
             for position, message in enumerate(messages):
-                if channel_ids is None or message.channel_id in channel_ids:
+                if wanted(message):
                     heapq.heappush(heap, ((message.log_time, number, position), message))
         while heap:
             yield heapq.heappop(heap)
 
-    def messages(self, channel_ids: set[int] | None) -> Iterator[tuple[tuple[int, int, int], MessageRecord]]:
-        """Verified messages of the given channels (all: None) in log-time order; damage is reported."""
-        return self._messages(channel_ids)
+    def messages(self, channel_ids: set[int] | None, start_ns: int | None = None,
+                 ) -> Iterator[tuple[tuple[int, int, int], MessageRecord]]:
+        """Verified messages of the given channels (all: None) in log-time order, those logged at or
+        after ``start_ns`` (all: None); damage is reported."""
+        return self._messages(channel_ids, start_ns)
 
     def verify(self) -> list[Damage]:
         """Check every chunk (CRC, decompression, record lengths) and the data-section CRC.

@@ -131,10 +131,13 @@ class SqliteFile:
             raise BagError(f"{self.path}: sqlite3 bag damaged beyond recovery (no message row readable)")
         return sorted(rows)
 
-    def messages(self, topic_ids: set[int] | None) -> Iterator[tuple[tuple[int, int], int, int, bytes]]:
-        """((timestamp, id), topic id, timestamp, data) of each readable row in log-time order."""
+    def messages(self, topic_ids: set[int] | None, start_ns: int | None = None,
+                 ) -> Iterator[tuple[tuple[int, int], int, int, bytes]]:
+        """((timestamp, id), topic id, timestamp, data) of each readable row in log-time order,
+        those logged at or after ``start_ns`` (all: None)."""
         for timestamp, row_id, tid in self.rows:
-            if topic_ids is not None and tid not in topic_ids:
+            if (topic_ids is not None and tid not in topic_ids
+                    or start_ns is not None and timestamp < start_ns):
                 continue
             try:
                 found = self._db.execute("SELECT data FROM messages WHERE id = ?", (row_id,)).fetchone()

@@ -7,6 +7,7 @@
     ccnext-bag reindex BAG
     ccnext-bag process BAG -o OUT [--backend B] [--weights W] [--params-file F] [--strict]
                         [--left-image T --right-image T --left-info T --right-info T] ...
+    ccnext-bag process IN... -o OUT_DIR [--jobs N] [--ray [ADDRESS]] [--split-seconds S] [--verify]
     ccnext-bag convert kitti --kitti-dir D --date 2011_09_26 --drive 0001 -o OUT [--frames N] [--gray]
                         [--compress jpeg|png]
     ccnext-bag convert pairs DIR --calib FILE -o OUT [--rate HZ] [--compress jpeg|png]
@@ -145,6 +146,7 @@ def _process_config(args: argparse.Namespace):
 
 
 def cmd_process(args: argparse.Namespace) -> int:
+    from .bag_fleet import FleetError, is_bag, process_many
     from .bag_process import TopicError, process_bag
     from .processor import OutputSelection
 
@@ -158,12 +160,23 @@ def cmd_process(args: argparse.Namespace) -> int:
     if unknown:
         raise UsageError(f"--outputs: unknown output(s) {', '.join(sorted(unknown))} "
                          "(depth, disparity, points)")
-    _new_output(args.out)
-    outputs = OutputSelection(depth="depth" in wanted, disparity="disparity" in wanted,
-                              points="points" in wanted)
     if config.backend_auto_selected:
         print("backend: sgbm (no CCNeXt weights given; pass --weights FILE_OR_DIR to run the network)",
               file=sys.stderr)
+    fleet = args.jobs != 1 or args.ray is not None or args.split_seconds is not None
+    item = Path(args.bags[0])
+    many = len(args.bags) > 1 or (item.is_dir() and not is_bag(item)) or (
+        not item.exists() and any(c in args.bags[0] for c in "*?["))
+    if fleet or many:
+        try:
+            return process_many(args, dict(config.values), topics,
+                                ("depth" in wanted, "disparity" in wanted, "points" in wanted))
+        except FleetError as err:
+            raise UsageError(str(err)) from err
+    args.bag = args.bags[0]
+    _new_output(args.out)
+    outputs = OutputSelection(depth="depth" in wanted, disparity="disparity" in wanted,
+                              points="points" in wanted)
     try:
         summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
                               output_ns=args.output_ns, progress=not args.quiet, strict=args.strict,
@@ -356,9 +369,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bag")
     p.set_defaults(run=cmd_reindex)
 
-    p = sub.add_parser("process", help="run the depth_node pipeline over a bag, as fast as possible")
-    p.add_argument("bag")
-    p.add_argument("-o", "--out", required=True, help="output bag directory (must not exist)")
+    p = sub.add_parser("process", help="run the depth_node pipeline over bags, as fast as possible")
+    p.add_argument("bags", nargs="+", metavar="IN",
+                   help="a bag (rosbag2 folder, .mcap or .db3 file), a folder holding bags, or a quoted glob")
+    p.add_argument("-o", "--out", required=True,
+                   help="output bag directory (must not exist); with several inputs the output folder, "
+                   "OUT/<input name>/ per input and OUT/manifest.jsonl (a rerun skips what it lists)")
     p.add_argument("--params-file", help="depth_node ROS 2 params file (same parameters as the node)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set one depth_node parameter (after the params file)")
@@ -377,6 +393,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--include-input", action="store_true", help="copy every input topic into the output bag")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--strict", action="store_true", help=_STRICT_HELP)
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="worker processes (default 1; 0: one per core)")
+    p.add_argument("--threads-per-job", type=int, metavar="T",
+                   help="torch / OpenCV threads of each job or Ray task (default: cores / jobs)")
+    p.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                   help="run each bag as a Ray task: no ADDRESS starts a local instance (127.0.0.1 "
+                   "only), 'auto' joins `ray start` on this machine, ray://HOST:10001 a remote cluster")
+    p.add_argument("--split-seconds", type=float, metavar="S",
+                   help="cut each bag into S-second ranges processed in parallel and merged")
+    p.add_argument("--verify", action="store_true",
+                   help="resume by the inputs' sha256 instead of their size and modification time")
+    p.add_argument("--progress-interval", type=float, default=10.0, metavar="S",
+                   help="seconds between progress lines when stderr is not a terminal (default 10)")
     p.set_defaults(run=cmd_process)
 
     p = sub.add_parser("convert", help="image folders to bags")

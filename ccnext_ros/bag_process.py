@@ -33,6 +33,7 @@ from ccnext_core.bagio import (
 )
 from ccnext_core.errors import BagError
 
+from .bag_ranges import TimeWindow, WindowGate, lead_ns
 from .bag_signals import StopRequest
 from .params import DepthNodeConfig
 from .processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
@@ -68,6 +69,7 @@ class ProcessSummary:
     being written; compute_s: backend time per pair."""
 
     pairs: int = 0
+    pairs_formed: int = 0   # pairs the synchroniser formed (written or dropped as unusable)
     images: int = 0
     unpaired: int = 0
     input_errors: int = 0
@@ -158,7 +160,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                 topics: StereoTopics | None = None, outputs: OutputSelection = ALL_OUTPUTS,
                 include_input: bool = False, output_ns: str | None = None, backend: Any = None,
                 progress: bool = True, strict: bool = False, stop: StopRequest | None = None,
-                ) -> ProcessSummary:
+                window: TimeWindow | None = None) -> ProcessSummary:
     """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
 
     topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
@@ -171,6 +173,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     ends the run (``summary.damage`` then says why).
     A requested ``stop`` ends the run at the next message (``summary.interrupted``). The output
     bag is closed with what was processed in every case.
+    window: only the pairs completed in this log-time range are written, and only the copied input
+    messages logged in it (``bag_ranges``: the windows' outputs in order are the whole run's).
     """
     summary = ProcessSummary()
     stop = stop or StopRequest()
@@ -185,6 +189,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             "left_info": topics.left_info, "right_info": topics.right_info}, notify=_notice)
         side_of = {topics.left_image: ("image", "left"), topics.right_image: ("image", "right"),
                    topics.left_info: ("info", "left"), topics.right_info: ("info", "right")}
+        gate = _window_gate(window, reader, topics, config, processor, outputs) if window else None
         copied = set(t.topic for t in reader.topics) if include_input else set()
         wanted = set(input_topics) | copied
         total = sum(t.count for t in reader.topics if t.topic in wanted)
@@ -197,17 +202,19 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                     writer.add_topic(summary.output_topics[name], msgtype)
             done = 0
             try:
-                for raw in reader.messages(wanted):
+                for raw in reader.messages(wanted, None if gate is None else gate.read_from_ns):
                     report_damage(reader, summary.skipped)
                     if stop.requested:
                         summary.interrupted = stop.name
                         break
+                    if gate is not None and gate.finished(raw.log_time_ns, summary.held):
+                        break
                     done += 1
                     read_at = time.perf_counter()
-                    if raw.topic in copied:
+                    if raw.topic in copied and (gate is None or gate.window.contains(raw.log_time_ns)):
                         writer.write(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
                     if raw.topic in side_of:
-                        _feed(processor, side_of[raw.topic], raw, read_at, outputs, writer, summary)
+                        _feed(processor, side_of[raw.topic], raw, read_at, outputs, writer, summary, gate)
                     bar.update(done, summary.pairs)
             except BagError as err:
                 summary.damage = str(err)
@@ -215,7 +222,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             if summary.skipped and summary.damage is None:
                 summary.damage = reader.damage
             bar.finish()
-            _release(processor, outputs, writer, summary, final=True)  # pairs still held at the end
+            _release(processor, outputs, writer, summary, final=True, gate=gate)  # pairs still held
         summary.wall_s = time.perf_counter() - start
         summary.unpaired = processor.dropped_unpaired
     return summary
@@ -229,8 +236,25 @@ def report_damage(reader: BagReader, reported: list) -> None:
         reported.append(damage)
 
 
+def _window_gate(window: TimeWindow, reader: BagReader, topics: StereoTopics, config: DepthNodeConfig,
+                 processor: DepthProcessor, outputs: OutputSelection) -> WindowGate:
+    """The gate of one range: lead from the left camera's frame period and the processor's warm-up."""
+    frames = next((t.count for t in reader.topics if t.topic == topics.left_image), 0)
+    period = (reader.end_ns - reader.start_ns) // max(frames - 1, 1)
+    warmup = int(getattr(processor, "warmup_frames", 0))
+
+    def warm(pair: Any) -> None:
+        try:
+            processor.process(pair, outputs)
+        except InputError:
+            pass  # counted by the range that owns the pair
+
+    return WindowGate(window, lead_ns(period, warmup, config.queue_size), warmup, warm)
+
+
 def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: float,
-          outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary) -> None:
+          outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary,
+          gate: WindowGate | None = None) -> None:
     kind, side = role
     try:
         msg = deserialize_message(raw.data, message_class(raw.msgtype))
@@ -241,24 +265,31 @@ def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: f
         if kind == "info":
             processor.add_info(side, msg)
         else:
-            summary.images += 1
-            stamp = msg.header.stamp
-            summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
+            owned = gate is None or gate.window.contains(raw.log_time_ns)
+            if owned:
+                summary.images += 1
+                stamp = msg.header.stamp
+                summary.stamps_ns[side].append(stamp.sec * 1_000_000_000 + stamp.nanosec)
             pair = processor.add_image(side, msg, raw.log_time_ns)
-            if pair is not None:
+            if pair is not None and (gate is None or gate.keep(raw.log_time_ns)):
+                summary.pairs_formed += owned
                 summary.held.append((pair, raw.log_time_ns, read_at))
     except InputError as err:
-        _warn(summary, str(err))
-    _release(processor, outputs, writer, summary, final=False)
+        if gate is None or gate.window.contains(raw.log_time_ns):
+            _warn(summary, str(err))
+    _release(processor, outputs, writer, summary, final=False, gate=gate)
 
 
 def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary,
-             final: bool) -> None:
+             final: bool, gate: WindowGate | None = None) -> None:
     """Process the held pairs, in order, whose camera_infos are known (all of them when `final`;
-    beyond _PAIRS_HELD the oldest goes on with the camera_infos there are)."""
+    beyond _PAIRS_HELD the oldest goes on with the camera_infos there are). With a gate, pairs
+    before its window are skipped or kept for warm-up instead."""
     held = summary.held
     while held and (final or len(held) > _PAIRS_HELD or processor.calibration_ready(held[0][0])):
         pair, log_time, read_at = held.popleft()
+        if gate is not None and gate.route(pair, log_time) != "process":
+            continue
         try:
             out = processor.process(pair, outputs)
         except InputError as err:

@@ -1,0 +1,934 @@
+"""`ccnext-bag process` over many bags: inputs, the resume manifest, scheduling, progress, summary.
+
+    expand_inputs(items)            bags, bare .mcap/.db3 files, folders holding bags, globs -> bag paths
+    output_names(inputs)            input -> OUT_DIR/<name> (refuses two inputs of one name)
+    Manifest(OUT_DIR/manifest.jsonl) one JSON line per finished input, appended + fsynced
+    run_task(settings, task)        one bag or one time range of it (what every worker runs)
+    ProcessPool(jobs, settings)     local worker processes (spawn), one task each at a time
+    run_fleet(request, executor)    the driver: skip what the manifest holds, schedule, merge time
+                                    ranges, finalise outputs, write the manifest, progress, table
+
+An output is written into ``OUT_DIR/.partial/<name>/`` and renamed to ``OUT_DIR/<name>/`` once it
+is closed (metadata.yaml written) and fsynced; only then is its manifest line appended and fsynced.
+A driver killed at any moment therefore leaves every input with a manifest line complete; a rerun
+skips those (same input size + mtime, or digest with ``verify``, same parameters' hash and weights
+digest, output still there) and redoes the rest. Workers write only their own output folders and
+hand back a ``TaskResult``; the driver alone renames and writes the manifest.
+
+No ROS import at module level (bag_process is imported by the workers when they run a task), so the
+pure parts (inputs, manifest, progress, table) are testable without ROS.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import hashlib
+import io
+import json
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ccnext_core.bagio import BagReader, StereoTopics, detect_stereo_topics
+from ccnext_core.errors import CCNeXtError
+
+from .bag_ranges import TimeWindow, merge_ranges, split_windows
+from .bag_signals import StopRequest
+
+MANIFEST_NAME = "manifest.jsonl"
+PARTIAL_DIR = ".partial"
+BAG_SUFFIXES = (".mcap", ".db3")
+_GLOB_CHARS = "*?["
+_EXECUTION_ONLY = ("num_threads",)   # parameters that do not change what is computed
+_STOP_WAIT_S = 30.0                  # how long a stop waits for in-flight tasks to close their outputs
+
+
+class FleetError(CCNeXtError):
+    """The fleet run cannot start (a user mistake in its inputs or options)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+
+def is_bag(path: Path) -> bool:
+    """A bare .mcap/.db3 file, or a folder with metadata.yaml or storage files directly in it."""
+    if path.is_file():
+        return path.suffix in BAG_SUFFIXES
+    if not path.is_dir():
+        return False
+    return (path / "metadata.yaml").is_file() or any(
+        child.suffix in BAG_SUFFIXES and child.is_file() for child in path.iterdir())
+
+
+def _bags_below(folder: Path, exclude: Path | None) -> list[Path]:
+    """The bags inside ``folder`` (any depth, hidden folders and ``exclude`` skipped), sorted."""
+    found = []
+    for child in sorted(folder.iterdir()):
+        if child.name.startswith(".") or exclude is not None and child.resolve() == exclude:
+            continue
+        if is_bag(child):
+            found.append(child)
+        elif child.is_dir():
+            found.extend(_bags_below(child, exclude))
+    return found
+
+
+def expand_inputs(items: Sequence[str], exclude: str | Path | None = None) -> list[Path]:
+    """Bag paths of the command line's inputs, in order, each once.
+
+    An item is a bag (rosbag2 folder, .mcap or .db3 file), a folder holding bags (searched at any
+    depth; ``exclude``, the output folder, is left out) or a glob (quoted, so the shell did not
+    expand it). Raises FleetError for an item that is none of these.
+    """
+    excluded = Path(exclude).resolve() if exclude is not None else None
+    found: list[Path] = []
+    for item in items:
+        path = Path(item)
+        if path.exists():
+            matches = [path]
+        elif any(c in item for c in _GLOB_CHARS):
+            matches = [Path(p) for p in sorted(glob.glob(item))]
+            if not matches:
+                raise FleetError(f"{item}: no file or folder matches this pattern")
+        else:
+            raise FleetError(f"{item}: no such bag, folder or file")
+        for match in matches:
+            if is_bag(match):
+                found.append(match)
+            elif match.is_dir():
+                below = _bags_below(match, excluded)
+                if not below and len(matches) == 1:
+                    raise FleetError(f"{item}: no bag in this folder (rosbag2 folders, .mcap or .db3 files)")
+                found.extend(below)
+            elif len(matches) == 1:
+                raise FleetError(f"{item}: not a bag (expected a rosbag2 folder or a .mcap/.db3 file)")
+    unique, seen = [], set()
+    for path in found:
+        key = path.resolve()
+        if key not in seen:
+            seen.add(key)
+            unique.append(path)
+    return unique
+
+
+def input_name(path: Path) -> str:
+    """The output folder name of an input: the bag folder's name or the file's stem."""
+    return path.stem if path.is_file() else path.resolve().name
+
+
+def output_names(inputs: Iterable[Path]) -> dict[Path, str]:
+    """input -> name of its folder in OUT_DIR; raises FleetError when two inputs share a name."""
+    names: dict[str, Path] = {}
+    for path in inputs:
+        name = input_name(path)
+        if name in names:
+            raise FleetError(f"{names[name]} and {path} would both be written to {name}/; process them "
+                             "into different output folders or rename one")
+        names[name] = path
+    return {path: name for name, path in names.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Identity, parameters' hash, weights digest, manifest
+
+def _storage_files(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    return sorted(p for p in path.rglob("*") if p.is_file())
+
+
+def digest_files(root: Path) -> str:
+    """sha256 over the files of a file or folder (relative names and contents, sorted)."""
+    sha = hashlib.sha256()
+    for file in _storage_files(root):
+        sha.update(str(file.relative_to(root) if root.is_dir() else file.name).encode() + b"\0")
+        with file.open("rb") as f:
+            for block in iter(lambda f=f: f.read(1 << 20), b""):
+                sha.update(block)
+    return sha.hexdigest()
+
+
+@dataclass(frozen=True)
+class InputIdentity:
+    """What says an input is unchanged: total size (bytes), newest mtime (ns), optional sha256."""
+
+    size: int
+    mtime_ns: int
+    digest: str | None = None
+
+
+def input_identity(path: Path, verify: bool = False) -> InputIdentity:
+    files = _storage_files(path)
+    stats = [f.stat() for f in files]
+    return InputIdentity(sum(s.st_size for s in stats), max((s.st_mtime_ns for s in stats), default=0),
+                         digest_files(path) if verify else None)
+
+
+def weights_digest(weights: str) -> str:
+    """sha256 of the weights file or folder; "" without weights (sgbm)."""
+    return digest_files(Path(weights)) if weights else ""
+
+
+@dataclass(frozen=True)
+class FleetSettings:
+    """Everything a worker needs to process a bag, picklable: the full parameter values (params
+    file, --param and options merged; weights path included), input topics, outputs and threads."""
+
+    values: dict[str, Any]
+    topics: tuple[str, str, str, str] | None = None
+    outputs: tuple[bool, bool, bool] = (True, True, True)   # depth, disparity, points
+    include_input: bool = False
+    output_ns: str | None = None
+    strict: bool = False
+    threads: int = 0        # per task; 0 leaves the libraries' default
+
+    def worker_values(self) -> dict[str, Any]:
+        """The values a worker builds its config from: num_threads set to ``threads`` when given."""
+        return {**self.values, "num_threads": self.threads} if self.threads > 0 else dict(self.values)
+
+    def params_hash(self) -> str:
+        """sha256 of what decides the outputs (not the weights path: ``weights_digest`` covers it,
+        nor the thread count)."""
+        values = {k: v for k, v in self.values.items() if k not in _EXECUTION_ONLY and k != "weights"}
+        described = {"values": values, "topics": self.topics, "outputs": self.outputs,
+                     "include_input": self.include_input, "output_ns": self.output_ns, "strict": self.strict}
+        return hashlib.sha256(json.dumps(described, sort_keys=True, default=str).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class ManifestEntry:
+    """One finished input (a line of manifest.jsonl)."""
+
+    input: str
+    size: int
+    mtime_ns: int
+    digest: str | None
+    params_hash: str
+    weights_digest: str
+    pairs_in: int
+    pairs_out: int
+    output: str
+    seconds: float = 0.0
+
+    def matches(self, identity: InputIdentity, params_hash: str, weights: str) -> bool:
+        same_input = (self.digest == identity.digest if identity.digest is not None
+                      else (self.size, self.mtime_ns) == (identity.size, identity.mtime_ns))
+        return same_input and self.params_hash == params_hash and self.weights_digest == weights
+
+
+def output_complete(path: Path) -> bool:
+    """A closed output bag: metadata.yaml is written last (after the MCAP summary and footer), and
+    every file it lists is there."""
+    from ccnext_core.bag_metadata import listed_files
+
+    names = listed_files(path)
+    return bool(names) and all((path / name).is_file() for name in names)
+
+
+class Manifest:
+    """OUT_DIR/manifest.jsonl: read once, appended one complete line at a time (O_APPEND, fsync)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def entries(self) -> dict[str, ManifestEntry]:
+        """input (absolute path) -> its last entry; a torn last line (a crash mid-write) is ignored."""
+        found: dict[str, ManifestEntry] = {}
+        try:
+            text = self.path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return found
+        for line in text.splitlines():
+            try:
+                entry = ManifestEntry(**json.loads(line))
+            except (ValueError, TypeError):
+                continue
+            found[entry.input] = entry
+        return found
+
+    def append(self, entry: ManifestEntry) -> None:
+        line = (json.dumps(asdict(entry), sort_keys=True) + "\n").encode("utf-8")
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            if os.lseek(fd, 0, os.SEEK_END) > 0 and not _ends_with_newline(self.path):
+                os.write(fd, b"\n")   # a torn line from a crash stays a line of its own
+            os.write(fd, line)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open("rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
+
+
+def _fsync_tree(path: Path) -> None:
+    """fsync every file of ``path`` and the folder itself (a power loss keeps a renamed output)."""
+    for file in [*path.rglob("*"), path]:
+        flags = os.O_RDONLY | (os.O_DIRECTORY if file.is_dir() else 0)
+        fd = os.open(file, flags)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks (what a worker runs)
+
+@dataclass(frozen=True)
+class FleetTask:
+    """One bag, or one time range of it, written to ``out`` (a partial folder)."""
+
+    input: str
+    name: str
+    out: str
+    window: TimeWindow | None = None
+    ranges: int = 1
+
+
+@dataclass
+class TaskResult:
+    """What a task hands back. error: one line, None when the task succeeded. interrupted: the
+    task stopped at a signal. kept: ``out`` holds a usable (closed) bag despite the error."""
+
+    task: FleetTask
+    pairs: int = 0
+    pairs_formed: int = 0
+    images: int = 0
+    seconds: float = 0.0
+    error: str | None = None
+    interrupted: bool = False
+    kept: bool = False
+    warnings: list[str] = field(default_factory=list)
+    worker: str = ""
+
+
+_BACKENDS: dict[str, Any] = {}   # per worker process: config values -> built backend (weights loaded once)
+
+
+def _backend(config: Any, values: dict[str, Any]) -> Any:
+    from ccnext_core.inference import make_backend
+
+    key = json.dumps(values, sort_keys=True, default=str)
+    if key not in _BACKENDS:
+        _BACKENDS.clear()
+        _BACKENDS[key] = make_backend(config.backend)
+    return _BACKENDS[key]
+
+
+def run_task(settings: FleetSettings, task: FleetTask, stop: StopRequest | None = None) -> TaskResult:
+    """Process one task into ``task.out`` (replaced if a crashed run left it); never raises for a bad
+    bag: the error comes back in the result, and stderr lines (warnings) in ``result.warnings``."""
+    from .bag_process import process_bag
+    from .params import build_config
+    from .processor import OutputSelection
+
+    result = TaskResult(task, worker=f"{os.uname().nodename}:{os.getpid()}")
+    out = Path(task.out)
+    if out.exists():
+        shutil.rmtree(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    captured = io.StringIO()
+    start = time.perf_counter()
+    try:
+        with contextlib.redirect_stderr(captured):
+            values = settings.worker_values()
+            config = build_config(values)
+            backend = _backend(config, values)
+            topics = StereoTopics(*settings.topics) if settings.topics else None
+            depth, disparity, points = settings.outputs
+            summary = process_bag(task.input, out, config, topics,
+                                  OutputSelection(depth=depth, disparity=disparity, points=points),
+                                  include_input=settings.include_input, output_ns=settings.output_ns,
+                                  backend=backend, progress=False, strict=settings.strict, stop=stop,
+                                  window=task.window)
+        result.pairs, result.pairs_formed, result.images = summary.pairs, summary.pairs_formed, summary.images
+        if summary.interrupted:
+            result.interrupted, result.error = True, f"interrupted by {summary.interrupted}"
+        elif summary.skipped:
+            result.error = (f"skipped {len(summary.skipped)} damaged piece"
+                            f"{'s' * (len(summary.skipped) != 1)}; the output holds the {summary.pairs} "
+                            "intact pairs")
+            result.kept = summary.pairs > 0
+        elif summary.damage:
+            result.error = f"{summary.damage}; the output holds the {summary.pairs} pairs before it"
+            result.kept = summary.pairs > 0
+    except (CCNeXtError, ValueError, OSError) as err:   # TopicError, BagError, ParameterError, ...
+        text = str(err).strip()
+        result.error = text.splitlines()[0] if text else type(err).__name__
+    result.seconds = time.perf_counter() - start
+    result.warnings = [line for line in captured.getvalue().splitlines() if line.strip()]
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Local worker processes
+
+def _watch_parent(parent_pid: int, stop: StopRequest) -> None:
+    """Stop the worker's task when the driver is gone (killed: its pipe may never close)."""
+    while os.getppid() == parent_pid:
+        time.sleep(0.5)
+    if not stop.requested:
+        stop.signum = signal.SIGTERM
+
+
+def warm_up(settings: FleetSettings) -> None:
+    """Import the pipeline and build the backend (weights loaded) before the first task, so a
+    worker's start-up overlaps the driver's planning and is not billed to a bag."""
+    from .params import ParameterError, build_config
+
+    values = settings.worker_values()
+    try:
+        _backend(build_config(values), values)
+    except (CCNeXtError, ParameterError, ValueError, OSError):
+        pass   # the first task reports it
+
+
+def _worker_main(conn: Any, settings: FleetSettings, parent_pid: int) -> None:
+    stop = StopRequest().install()
+    threading.Thread(target=_watch_parent, args=(parent_pid, stop), daemon=True).start()
+    warm_up(settings)
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError, KeyboardInterrupt):
+            return
+        if task is None:
+            return
+        try:
+            result = run_task(settings, task, stop)
+        except KeyboardInterrupt:   # a second signal
+            result = TaskResult(task, error="interrupted", interrupted=True)
+        try:
+            conn.send(result)
+        except (OSError, ValueError):
+            return
+
+
+@dataclass
+class _Worker:
+    process: Any
+    conn: Any
+    task: FleetTask | None = None
+
+
+class ProcessPool:
+    """``jobs`` worker processes (multiprocessing spawn), each running one task at a time.
+
+    Each worker sets OMP_NUM_THREADS and the config's num_threads to ``settings.threads``. A worker
+    that dies (killed, out of memory) fails only its own task and is replaced.
+    """
+
+    def __init__(self, jobs: int, settings: FleetSettings) -> None:
+        import multiprocessing
+
+        self._ctx = multiprocessing.get_context("spawn")
+        self._settings = settings
+        self._workers = [self._start() for _ in range(jobs)]
+
+    @property
+    def slots(self) -> int:
+        return sum(w.task is None for w in self._workers)
+
+    def _start(self) -> _Worker:
+        parent, child = self._ctx.Pipe()
+        saved = os.environ.get("OMP_NUM_THREADS")
+        if self._settings.threads > 0:
+            os.environ["OMP_NUM_THREADS"] = str(self._settings.threads)
+        try:
+            process = self._ctx.Process(target=_worker_main, args=(child, self._settings, os.getpid()),
+                                        daemon=True)
+            process.start()
+        finally:
+            if saved is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
+            else:
+                os.environ["OMP_NUM_THREADS"] = saved
+        child.close()
+        return _Worker(process, parent)
+
+    def submit(self, task: FleetTask) -> None:
+        worker = next(w for w in self._workers if w.task is None)
+        worker.conn.send(task)
+        worker.task = task
+
+    def wait(self, timeout: float) -> list[TaskResult]:
+        from multiprocessing.connection import wait
+
+        busy = [w for w in self._workers if w.task is not None]
+        if not busy:
+            time.sleep(timeout)
+            return []
+        ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout))
+        results = []
+        for worker in busy:
+            if worker.conn not in ready and worker.process.sentinel not in ready:
+                continue
+            try:
+                results.append(worker.conn.recv())
+                worker.task = None
+                continue
+            except (EOFError, OSError):
+                pass
+            worker.process.join(1.0)
+            code = worker.process.exitcode
+            died = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+            results.append(TaskResult(worker.task, error=f"worker process died ({died})"))
+            index = self._workers.index(worker)
+            self._workers[index] = self._start()
+        return results
+
+    def stop(self) -> None:
+        for worker in self._workers:
+            if worker.task is not None and worker.process.is_alive():
+                os.kill(worker.process.pid, signal.SIGTERM)
+
+    def close(self) -> None:
+        for worker in self._workers:
+            with contextlib.suppress(OSError, ValueError):
+                worker.conn.send(None)
+        for worker in self._workers:
+            worker.process.join(5.0)
+            if worker.process.is_alive():
+                worker.process.kill()
+                worker.process.join()
+
+
+class InlineExecutor:
+    """Runs each task in the driver process itself (``--jobs 1``): no start-up cost."""
+
+    def __init__(self, settings: FleetSettings, stop: StopRequest) -> None:
+        self._settings, self._stop = settings, stop
+        self._pending: list[FleetTask] = []
+
+    @property
+    def slots(self) -> int:
+        return 0 if self._pending else 1
+
+    def submit(self, task: FleetTask) -> None:
+        self._pending.append(task)
+
+    def wait(self, timeout: float) -> list[TaskResult]:
+        done = [run_task(self._settings, task, self._stop) for task in self._pending]
+        self._pending.clear()
+        return done
+
+    def stop(self) -> None:
+        pass   # run_task polls the same StopRequest
+
+    def close(self) -> None:
+        pass
+
+
+# ---------------------------------------------------------------------------------------------
+# Progress and summary
+
+def _duration(seconds: float) -> str:
+    seconds = max(int(round(seconds)), 0)
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours}:{rest // 60:02d}:{rest % 60:02d}" if hours else f"{rest // 60}:{rest % 60:02d}"
+
+
+def progress_line(done: int, total: int, pairs: int, pairs_expected: int, elapsed_s: float) -> str:
+    """``3/9 inputs, 120 pairs, 4.20 pairs/s, ETA 1:25``; ETA from the pairs still expected at the
+    rate so far ("ETA --" before the first pair)."""
+    rate = pairs / elapsed_s if elapsed_s > 0 else 0.0
+    remaining = max(pairs_expected - pairs, 0)
+    eta = _duration(remaining / rate) if rate > 0 else "--"
+    return f"{done}/{total} inputs, {pairs} pairs, {rate:.2f} pairs/s, ETA {eta}"
+
+
+class FleetProgress:
+    """One overall line on stderr: redrawn in place on a terminal, printed every ``interval_s``
+    otherwise (CI, logs)."""
+
+    def __init__(self, total: int, pairs_expected: int, enabled: bool, interval_s: float = 10.0,
+                 tty: bool | None = None) -> None:
+        self.total, self.pairs_expected, self.enabled = total, pairs_expected, enabled
+        self.interval_s = interval_s
+        self.tty = sys.stderr.isatty() if tty is None else tty
+        self.start = time.perf_counter()
+        self._printed_at = self.start
+        self._drawn = False
+
+    def update(self, done: int, pairs: int, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        text = progress_line(done, self.total, pairs, self.pairs_expected, now - self.start)
+        if self.tty:
+            print("\r" + text + "\x1b[K", end="", file=sys.stderr, flush=True)
+            self._drawn = True
+        elif force or now - self._printed_at >= self.interval_s:
+            self._printed_at = now
+            print("progress: " + text, file=sys.stderr, flush=True)
+
+    def note(self, text: str) -> None:
+        """A line of its own (a warning) without garbling the redrawn progress line."""
+        if self._drawn:
+            print("\r\x1b[K", end="", file=sys.stderr)
+        print(text, file=sys.stderr, flush=True)
+
+    def finish(self) -> None:
+        if self.enabled and self._drawn:
+            print(file=sys.stderr, flush=True)
+
+
+@dataclass
+class InputReport:
+    """One input's line of the final table. status: ok, skipped (manifest), failed, interrupted."""
+
+    path: Path
+    name: str
+    output: Path
+    status: str = "pending"
+    pairs: int = 0
+    pairs_formed: int = 0
+    seconds: float = 0.0
+    error: str | None = None
+    expected_pairs: int = 0
+    results: list[TaskResult] = field(default_factory=list)
+    tasks: int = 1
+
+
+def summary_table(reports: Sequence[InputReport]) -> list[str]:
+    """input, pairs, seconds, status: one row per input, then a total row."""
+    width = max([len("input")] + [len(r.name) for r in reports])
+    lines = [f"{'input':<{width}}  {'pairs':>7}  {'seconds':>8}  status"]
+    for r in reports:
+        lines.append(f"{r.name:<{width}}  {r.pairs:>7}  {r.seconds:>8.1f}  {r.status}")
+    counts: dict[str, int] = {}
+    for r in reports:
+        counts[r.status] = counts.get(r.status, 0) + 1
+    lines.append(f"{len(reports)} inputs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+    return lines
+
+
+# ---------------------------------------------------------------------------------------------
+# The driver
+
+@dataclass(frozen=True)
+class FleetRequest:
+    """One fleet run. outputs: input -> its final output folder. manifest: None for a single bag
+    written to -o (no resume there, as before). split_seconds: 0 = whole bags."""
+
+    inputs: tuple[Path, ...]
+    outputs: dict[Path, Path]
+    settings: FleetSettings
+    manifest: Path | None
+    split_seconds: float = 0.0
+    verify: bool = False
+    progress: bool = True
+    progress_interval_s: float = 10.0
+
+
+@dataclass
+class FleetOutcome:
+    reports: list[InputReport]
+    interrupted: bool = False
+
+    @property
+    def failed(self) -> list[InputReport]:
+        return [r for r in self.reports if r.status not in ("ok", "skipped")]
+
+
+def _partial(output: Path) -> Path:
+    """Where an output is written before its rename: beside it under .partial/, same final name
+    (the MCAP file is named after its folder)."""
+    return output.parent / PARTIAL_DIR / output.name
+
+
+def _ranges(output: Path) -> Path:
+    """Where the time ranges of a split input are written before they are merged."""
+    return output.parent / PARTIAL_DIR / (output.name + ".ranges")
+
+
+def _expected_pairs(reader: BagReader, settings: FleetSettings) -> int:
+    try:
+        left = settings.topics[0] if settings.topics else detect_stereo_topics(reader).left_image
+    except CCNeXtError:
+        return 0
+    return next((t.count for t in reader.topics if t.topic == left), 0)
+
+
+def _plan(report: InputReport, request: FleetRequest) -> list[FleetTask]:
+    """The tasks of one input (raises CCNeXtError for an unreadable bag)."""
+    partial, ranges = _partial(report.output), _ranges(report.output)
+    for leftover in (partial, ranges):
+        if leftover.exists():
+            shutil.rmtree(leftover)
+    with BagReader(report.path) as reader:
+        report.expected_pairs = _expected_pairs(reader, request.settings)
+        windows = (split_windows(reader.start_ns, reader.end_ns, request.split_seconds)
+                   if request.split_seconds > 0 and reader.message_count else [])
+    if len(windows) <= 1:
+        return [FleetTask(str(report.path), report.name, str(partial))]
+    return [FleetTask(str(report.path), report.name, str(ranges / f"{w.index:04d}"), w, len(windows))
+            for w in windows]
+
+
+def _declared_topics(settings: FleetSettings, ns_topics: dict[str, str]) -> list[tuple[str, str]]:
+    from .bag_process import OUTPUT_TYPES
+
+    depth, disparity, points = settings.outputs
+    wanted = {"depth": depth, "depth/camera_info": depth, "disparity": disparity, "points2": points}
+    return [(ns_topics[name], msgtype) for name, msgtype in OUTPUT_TYPES.items() if wanted[name]]
+
+
+def _range_topics(part: Path) -> dict[str, str]:
+    """The output topic names a range run declared (its namespace), read back from its bag."""
+    from .bag_process import OUTPUT_TYPES
+
+    with BagReader(part) as reader:
+        names = [t.topic for t in reader.topics]
+    found = {}
+    for name in OUTPUT_TYPES:
+        match = [t for t in names if t.endswith("/" + name)]
+        if match:
+            found[name] = min(match, key=len)
+    return found
+
+
+def _finalise(report: InputReport, request: FleetRequest, manifest: Manifest | None,
+              identity: InputIdentity | None, weights: str) -> None:
+    """All tasks of an input are back: merge ranges, rename, fsync, manifest line; sets status."""
+    results = sorted(report.results, key=lambda r: r.task.window.index if r.task.window else 0)
+    report.pairs = sum(r.pairs for r in results)
+    report.pairs_formed = sum(r.pairs_formed for r in results)
+    report.seconds = sum(r.seconds for r in results)
+    partial, ranges = _partial(report.output), _ranges(report.output)
+    errors = [r for r in results if r.error]
+    if any(r.interrupted for r in results):
+        report.status, report.error = "interrupted", None
+        _remove(partial, ranges)
+        return
+    if errors:
+        first = errors[0]
+        where = f" (range {first.task.window.index + 1}/{first.task.ranges})" if first.task.window else ""
+        report.status, report.error = "failed", f"{first.error}{where}"
+        if len(results) == 1 and first.kept:
+            _publish(partial, report.output)
+            report.error += f"; kept in {report.output}"
+        _remove(partial, ranges)
+        return
+    if report.pairs == 0:
+        images = sum(r.images for r in results)
+        report.status = "failed"
+        report.error = (f"no stereo pair was processed from {images} images (unpaired or unusable: see "
+                        "the warnings above; cameras with their own stamps need --approximate-sync)")
+        _remove(partial, ranges)
+        return
+    if len(results) > 1:
+        parts = [Path(r.task.out) for r in results]
+        merge_ranges(parts, partial, _declared_topics(request.settings, _range_topics(parts[0])))
+    _publish(partial, report.output)
+    _remove(ranges)
+    report.status = "ok"
+    if manifest is not None and identity is not None:
+        manifest.append(ManifestEntry(
+            input=str(report.path.resolve()), size=identity.size, mtime_ns=identity.mtime_ns,
+            digest=identity.digest, params_hash=request.settings.params_hash(), weights_digest=weights,
+            pairs_in=report.pairs_formed, pairs_out=report.pairs, output=str(report.output.resolve()),
+            seconds=round(report.seconds, 3)))
+
+
+def _publish(partial: Path, output: Path) -> None:
+    _fsync_tree(partial)
+    if output.exists():
+        shutil.rmtree(output)
+    os.rename(partial, output)
+    _fsync_tree_dir(output.parent)
+
+
+def _fsync_tree_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _remove(*paths: Path) -> None:
+    for path in paths:
+        if path.exists():
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
+              say: Callable[[str], None] | None = None) -> FleetOutcome:
+    """Process every input of ``request`` with ``executor`` (InlineExecutor, ProcessPool, or
+    bag_ray.RayExecutor: ``slots``, ``submit``, ``wait``, ``stop``, ``close``)."""
+    manifest = Manifest(request.manifest) if request.manifest is not None else None
+    done_before = manifest.entries() if manifest is not None else {}
+    weights = weights_digest(request.settings.values.get("weights", ""))
+    params = request.settings.params_hash()
+    reports, identities, queue = [], {}, []
+    for path in request.inputs:
+        output = request.outputs[path]
+        report = InputReport(path, output.name, output)
+        reports.append(report)
+        identity = input_identity(path, request.verify)
+        identities[path] = identity
+        entry = done_before.get(str(path.resolve()))
+        if (entry is not None and entry.matches(identity, params, weights)
+                and Path(entry.output) == output.resolve() and output_complete(output)):
+            report.status, report.pairs, report.seconds = "skipped", entry.pairs_out, 0.0
+            report.pairs_formed = entry.pairs_in
+            continue
+        try:
+            tasks = _plan(report, request)
+        except (CCNeXtError, OSError) as err:
+            report.status, report.error = "failed", str(err).strip().splitlines()[0]
+            continue
+        report.tasks = len(tasks)
+        queue.extend(tasks)
+    todo = [r for r in reports if r.status == "pending"]
+    progress = FleetProgress(len(todo), sum(r.expected_pairs for r in todo), request.progress,
+                             request.progress_interval_s)
+    say = say or progress.note
+    by_name = {r.name: r for r in reports}
+    in_flight, finished, pairs = 0, 0, 0
+    progress.update(0, 0, force=True)
+    try:
+        while (queue or in_flight) and not (stop.requested and not in_flight):
+            while queue and executor.slots > 0 and not stop.requested:
+                executor.submit(queue.pop(0))
+                in_flight += 1
+            for result in executor.wait(0.2):
+                in_flight -= 1
+                report = by_name[result.task.name]
+                report.results.append(result)
+                pairs += result.pairs
+                for line in result.warnings:
+                    say(f"{line.split(':', 1)[0]}: {report.name}: {line.split(':', 1)[-1].strip()}"
+                        if line.startswith(("warning:", "error:")) else f"{report.name}: {line}")
+                if len(report.results) == report.tasks:
+                    _finalise(report, request, manifest, identities[report.path], weights)
+                    finished += 1
+            if stop.requested and in_flight:
+                executor.stop()
+                deadline = time.monotonic() + _STOP_WAIT_S
+                while in_flight and time.monotonic() < deadline:
+                    for result in executor.wait(0.2):
+                        in_flight -= 1
+                        by_name[result.task.name].results.append(result)
+                break
+            progress.update(finished, pairs)
+    finally:
+        executor.close()
+        progress.update(finished, pairs, force=True)
+        progress.finish()
+    for report in reports:
+        if report.status == "pending":
+            if report.results and len(report.results) == report.tasks:
+                _finalise(report, request, manifest, identities[report.path], weights)
+            else:
+                report.status = "interrupted" if stop.requested else "failed"
+                _remove(_partial(report.output), _ranges(report.output))
+    return FleetOutcome(reports, interrupted=stop.requested)
+
+
+def thread_plan(jobs: int, threads: int | None, cores: int) -> tuple[int, int, str | None]:
+    """(jobs, threads per job, warning or None): jobs 0 = one per core; threads default so that
+    jobs x threads <= cores; a warning when the user asks for more threads than cores."""
+    jobs = cores if jobs == 0 else jobs
+    if threads is None or threads == 0:
+        threads = max(1, cores // jobs)
+    warning = None
+    if jobs * threads > cores:
+        warning = (f"{jobs} jobs x {threads} threads = {jobs * threads} threads on {cores} cores: "
+                   "oversubscribed, expect it slower than with fewer")
+    return jobs, threads, warning
+
+
+def cpu_count() -> int:
+    """Cores this process may run on (the affinity mask, which containers and taskset narrow)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
+                 outputs: tuple[bool, bool, bool]) -> int:
+    """`ccnext-bag process` with several inputs or with --jobs / --ray / --split-seconds.
+
+    One bag input (a bag path, not a folder of bags or a glob) is written to ``-o`` itself, as
+    without these options, and has no manifest; otherwise each input goes to ``OUT_DIR/<name>/``
+    with ``OUT_DIR/manifest.jsonl``. Prints warnings and the progress line on stderr, the table on
+    stdout, one ``error:`` line per failed input on stderr; returns 0 when every input succeeded,
+    1 otherwise (main turns a stop into 128 + signal). Raises FleetError for a user mistake.
+    """
+    if args.split_seconds is not None and not args.split_seconds > 0:
+        raise FleetError(f"--split-seconds must be > 0, got {args.split_seconds:g}")
+    if args.jobs < 0:
+        raise FleetError(f"--jobs must be >= 0 (0: one per core), got {args.jobs}")
+    if args.threads_per_job is not None and args.threads_per_job < 0:
+        raise FleetError(f"--threads-per-job must be >= 0, got {args.threads_per_job}")
+    out = Path(args.out)
+    single = len(args.bags) == 1 and Path(args.bags[0]).exists() and is_bag(Path(args.bags[0]))
+    if single:
+        if out.exists():
+            raise FleetError(f"{out}: output exists already, not overwriting")
+        inputs = [Path(args.bags[0])]
+        final = {inputs[0]: out}
+    else:
+        if out.exists() and not out.is_dir():
+            raise FleetError(f"{out}: not a folder (with several inputs -o names the output folder)")
+        inputs = expand_inputs(args.bags, exclude=out)
+        if not inputs:
+            raise FleetError("no bag among the inputs")
+        final = {path: out / name for path, name in output_names(inputs).items()}
+    cores = cpu_count()
+    if args.ray is not None:
+        from .bag_ray import check_address
+
+        check_address(args.ray)
+    jobs, threads, warning = thread_plan(args.jobs, args.threads_per_job, cores)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    settings = FleetSettings(values=values, topics=None if topics is None else (
+        topics.left_image, topics.right_image, topics.left_info, topics.right_info), outputs=outputs,
+        include_input=args.include_input, output_ns=args.output_ns, strict=args.strict,
+        threads=threads if (jobs > 1 or args.ray is not None or args.threads_per_job) else 0)
+    (out.parent if single else out).mkdir(parents=True, exist_ok=True)
+    request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
+                           split_seconds=args.split_seconds or 0.0, verify=args.verify,
+                           progress=not args.quiet, progress_interval_s=args.progress_interval)
+    stop: StopRequest = args.stop
+    if args.ray is not None:
+        from .bag_ray import RayExecutor
+
+        address = None if args.ray == "local" else args.ray
+        executor: Any = RayExecutor(address, settings, num_cpus=jobs if args.jobs else cores, threads=threads)
+    elif jobs > 1:
+        executor = ProcessPool(jobs, settings)
+    else:
+        executor = InlineExecutor(settings, stop)
+    outcome = run_fleet(request, executor, stop)
+    for line in summary_table(outcome.reports):
+        print(line)
+    for report in outcome.failed:
+        if report.error:
+            print(f"error: {report.name}: {report.error}", file=sys.stderr)
+    if not single:
+        print(f"manifest: {request.manifest}")
+    return 1 if outcome.failed and not outcome.interrupted else 0
+
+
+__all__ = ["FleetError", "FleetOutcome", "FleetProgress", "FleetRequest", "FleetSettings", "FleetTask",
+           "InlineExecutor", "InputIdentity", "Manifest", "ManifestEntry", "ProcessPool", "TaskResult",
+           "cpu_count", "expand_inputs", "input_identity", "input_name", "output_complete", "output_names",
+           "progress_line", "run_fleet", "run_task", "summary_table", "thread_plan", "weights_digest",
+           "is_bag", "digest_files", "process_many"]
