@@ -59,13 +59,17 @@ class FleetError(CCNeXtError):
 # Inputs
 
 def is_bag(path: Path) -> bool:
-    """A bare .mcap/.db3 file, or a folder with metadata.yaml or storage files directly in it."""
+    """A bare .mcap/.db3 file, or a rosbag2 folder: metadata.yaml in it, or (a recorder that died
+    before writing it) storage files named after the folder (``<name>_0.mcap``, ``<name>.mcap``).
+    A folder of other .mcap/.db3 files holds separate bags."""
     if path.is_file():
         return path.suffix in BAG_SUFFIXES
     if not path.is_dir():
         return False
-    return (path / "metadata.yaml").is_file() or any(
-        child.suffix in BAG_SUFFIXES and child.is_file() for child in path.iterdir())
+    if (path / "metadata.yaml").is_file():
+        return True
+    storage = [c for c in path.iterdir() if c.suffix in BAG_SUFFIXES and c.is_file()]
+    return bool(storage) and all(c.stem.startswith(path.name) for c in storage)
 
 
 def _bags_below(folder: Path, exclude: Path | None) -> list[Path]:
@@ -776,7 +780,7 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
     reports, identities, queue = [], {}, []
     for path in request.inputs:
         output = request.outputs[path]
-        report = InputReport(path, output.name, output)
+        report = InputReport(path, input_name(path), output)
         reports.append(report)
         identity = input_identity(path, request.verify)
         identities[path] = identity
@@ -895,7 +899,9 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         from .bag_ray import check_address
 
         check_address(args.ray)
-    jobs, threads, warning = thread_plan(args.jobs, args.threads_per_job, cores)
+    # Ray: a local instance of --jobs CPUs (default: every core), one task per --threads-per-job CPUs.
+    ray_cpus = (args.jobs if args.jobs > 1 else cores) if args.ray is not None else 0
+    jobs, threads, warning = thread_plan(ray_cpus or args.jobs, args.threads_per_job, cores)
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     settings = FleetSettings(values=values, topics=None if topics is None else (
@@ -911,7 +917,7 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         from .bag_ray import RayExecutor
 
         address = None if args.ray == "local" else args.ray
-        executor: Any = RayExecutor(address, settings, num_cpus=jobs if args.jobs else cores, threads=threads)
+        executor: Any = RayExecutor(address, settings, num_cpus=ray_cpus, threads=threads)
     elif jobs > 1:
         executor = ProcessPool(jobs, settings)
     else:

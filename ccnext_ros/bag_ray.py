@@ -134,7 +134,11 @@ class RayExecutor:
         self._settings = ray.put(settings)
         self._weights = ray.put(WeightsPayload.read(settings.values.get("weights", "")))
         self._remote = ray.remote(num_cpus=threads, max_retries=0)(_ray_run)
-        cpus = int(ray.cluster_resources().get("CPU", num_cpus))
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        if cpus < threads:
+            ray.shutdown()
+            raise FleetError(f"--threads-per-job {threads}: the Ray cluster has {cpus} CPUs, no task would "
+                             "ever start")
         self._capacity = max(1, cpus // max(threads, 1))
         self._refs: dict[Any, FleetTask] = {}
 
