@@ -121,8 +121,11 @@ class RayExecutor:
         start = time.perf_counter()
         options: dict[str, Any] = {"include_dashboard": False, "logging_level": logging.ERROR,
                                    "log_to_driver": False, "runtime_env": {"env_vars": env} if env else None}
+        self._owned = not ray.is_initialized()   # a caller's own ray.init (tests, notebooks) is reused
         try:
-            if local:
+            if not self._owned:
+                pass
+            elif local:
                 ray.init(num_cpus=num_cpus, **options)
             else:
                 ray.init(address=address, **options)
@@ -136,7 +139,7 @@ class RayExecutor:
         self._remote = ray.remote(num_cpus=threads, max_retries=0)(_ray_run)
         cpus = int(ray.cluster_resources().get("CPU", 0))
         if cpus < threads:
-            ray.shutdown()
+            self.close()
             raise FleetError(f"--threads-per-job {threads}: the Ray cluster has {cpus} CPUs, no task would "
                              "ever start")
         self._capacity = max(1, cpus // max(threads, 1))
@@ -172,7 +175,8 @@ class RayExecutor:
             self._ray.cancel(ref)
 
     def close(self) -> None:
-        self._ray.shutdown()
+        if self._owned:
+            self._ray.shutdown()
 
 
 __all__ = ["FORWARDED_ENV", "RAY_REQUIREMENT", "RayExecutor", "RayStartError", "RayUnavailable",
