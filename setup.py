@@ -26,7 +26,8 @@ setup(
         "scipy>=1.10",
     ],
     extras_require={"test": ["pytest>=7", "pytest-timeout", "ruff", "mcap", "mcap-ros2-support"],
-                    "runtimes": ["onnx", "onnxscript", "onnxruntime", "openvino"]},
+                    "runtimes": ["onnx", "onnxscript", "onnxruntime", "openvino"],
+                    "ray": ["ray"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

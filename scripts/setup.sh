@@ -26,6 +26,9 @@ pip install -e ".[test]"
 # Optional inference runtimes (runtime: onnxruntime / openvino / auto) and torch's ONNX exporter; the
 # node runs without them (runtime torch). Pinned to versions tested with Python 3.11 and torch 2.13.
 pip install "onnx==1.23.2" "onnxscript==0.7.2" "onnxruntime==1.32.0" "openvino==2026.5.0"
+# Optional: Ray for `ccnext-bag process --ray` (a wheel of 79 MB, 240 MB installed; Python 3.11 wheels on
+# PyPI). Everything else, --jobs included, runs without it.
+pip install "ray==2.60.0"
 pip install colcon-common-extensions
 # An editable install leaves out data_files, so the ament index marker, package.xml, config files
 # and lib/ccnext_ros/depth_node (what `ros2 run` looks for) are unpacked from a built wheel.

@@ -28,9 +28,12 @@ def local_ray():
 
 def test_local_instance_listens_on_loopback_only(local_ray):
     assert ray.util.get_node_ip_address() == "127.0.0.1"
+    if shutil.which("ss") is None:
+        pytest.skip("ss (iproute2) is not installed")
     listening = subprocess.run(["ss", "-Hltnp"], capture_output=True, text=True).stdout.splitlines()
     ours = [line for line in listening if any(name in line for name in ('"raylet"', '"gcs_server"', "ray::"))]
-    assert ours and all(line.split()[3].startswith("127.0.0.1:") for line in ours), ours
+    loopback = ("127.0.0.1:", "[::ffff:127.0.0.1]:", "[::1]:")
+    assert ours and all(line.split()[3].startswith(loopback) for line in ours), ours
 
 
 @pytest.fixture(scope="module")
