@@ -902,7 +902,7 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     # Ray: a local instance of --jobs CPUs (default: every core), one task per --threads-per-job CPUs.
     ray_cpus = (args.jobs if args.jobs > 1 else cores) if args.ray is not None else 0
     jobs, threads, warning = thread_plan(ray_cpus or args.jobs, args.threads_per_job, cores)
-    if warning:
+    if warning and args.ray in (None, "local"):   # a remote cluster's CPUs are not this machine's
         print(f"warning: {warning}", file=sys.stderr)
     settings = FleetSettings(values=values, topics=None if topics is None else (
         topics.left_image, topics.right_image, topics.left_info, topics.right_info), outputs=outputs,

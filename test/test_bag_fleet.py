@@ -272,3 +272,13 @@ def test_sigterm_stops_the_workers_and_exits_143(tmp_path, long_bag):
     for name in "abcde":
         assert output_complete(out / name) == (name in done)
     assert not os.path.exists(out / ".partial") or not any((out / ".partial").iterdir())
+
+
+def test_messages_from_a_start_time_skip_what_was_logged_before(long_bag):
+    from ccnext_core.bagio import BagReader
+
+    with BagReader(long_bag) as reader:
+        every = [(m.topic, m.log_time_ns) for m in reader.messages()]
+        start = every[len(every) // 2][1]
+        later = [(m.topic, m.log_time_ns) for m in reader.messages(start_ns=start)]
+    assert later == [m for m in every if m[1] >= start] and 0 < len(later) < len(every)
