@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -282,3 +283,37 @@ def test_messages_from_a_start_time_skip_what_was_logged_before(long_bag):
         start = every[len(every) // 2][1]
         later = [(m.topic, m.log_time_ns) for m in reader.messages(start_ns=start)]
     assert later == [m for m in every if m[1] >= start] and 0 < len(later) < len(every)
+
+
+def _workers(pid):
+    """pids of the spawn workers of process ``pid`` (not multiprocessing's resource tracker)."""
+    found = []
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        cmdline = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
+        if b"spawn_main" in cmdline:
+            found.append(int(child))
+    return found
+
+
+def test_a_killed_worker_fails_only_its_bag_and_the_rerun_redoes_it(tmp_path, long_bag):
+    inputs = tmp_path / "in"
+    for name in ("a", "b", "c"):
+        shutil.copytree(long_bag, inputs / name)
+    out = tmp_path / "out"
+    args = ["process", str(inputs), "-o", str(out), *SGBM_PARAMS, "--jobs", "2", "--quiet"]
+    partial = out / ".partial"
+    process = _run_until(args, lambda: partial.is_dir() and any(partial.iterdir()))
+    victim = _workers(process.pid)[0]
+    os.kill(victim, signal.SIGKILL)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 1, stderr
+    errors = [line for line in stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "worker process died (killed by signal 9)" in errors[0]
+    failed = errors[0].split()[1].rstrip(":")
+    lines = (out / "manifest.jsonl").read_text().splitlines()
+    assert sorted(_name(json.loads(line)["output"]) for line in lines) == sorted({"a", "b", "c"} - {failed})
+    assert not output_complete(out / failed)
+    result = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    status = {line.split()[0]: line.split()[-1] for line in result.stdout.splitlines()[1:4]}
+    assert status == {name: "ok" if name == failed else "skipped" for name in "abc"}
