@@ -317,3 +317,19 @@ def test_a_killed_worker_fails_only_its_bag_and_the_rerun_redoes_it(tmp_path, lo
     assert result.returncode == 0, result.stderr
     status = {line.split()[0]: line.split()[-1] for line in result.stdout.splitlines()[1:4]}
     assert status == {name: "ok" if name == failed else "skipped" for name in "abc"}
+
+
+def test_progress_is_one_redrawn_line_on_a_terminal_and_periodic_lines_otherwise(capsys):
+    from ccnext_ros.bag_fleet import FleetProgress
+
+    tty = FleetProgress(4, 80, enabled=True, tty=True)
+    for done in range(5):
+        tty.update(done, 20 * done)
+    tty.finish()
+    err = capsys.readouterr().err
+    assert err.count("\r") == 5 and err.count("\n") == 1 and "4/4 inputs, 80 pairs" in err
+    plain = FleetProgress(4, 80, enabled=True, interval_s=3600, tty=False)
+    for done in range(5):
+        plain.update(done, 20 * done, force=done in (0, 4))
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split(",")[0] for line in lines] == ["progress: 0/4 inputs", "progress: 4/4 inputs"]
