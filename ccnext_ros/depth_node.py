@@ -35,7 +35,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import rclpy
-from ccnext_core.runtime.exported.memory import release_freed_memory
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -57,6 +56,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.runtime.backend import make_backend
+from ccnext_core.runtime.memory import release_freed_memory
 from ccnext_core.stereo.sgbm import SgbmMatcher
 
 from . import qos

@@ -73,8 +73,8 @@ def test_sgbm_uncertainty_is_calibrated_on_a_generated_frame_the_fit_did_not_use
 @pytest.mark.timeout(120)
 def test_sgbm_uncertainty_on_kitti_held_out_is_the_documented_lower_bound(shared_dir):
     """KITTI 2015 000005 is never seen by the fit. Measured 61.6 % within 2 sigma_z (docs/DEPTH_NODE.md):
-    below the goal's 85 %, above the first version's 48 %. The upper bound fails when a change meets the
-    goal, so the docs get updated then."""
+    below the goal's 85 %, above the first version's 48 %: this guards against falling back; the upper
+    bound is the goal's (more than 98 % would mean sigma_z is too loose)."""
     pytest.importorskip("rclpy")
     import sys
 
@@ -88,4 +88,4 @@ def test_sgbm_uncertainty_on_kitti_held_out_is_the_documented_lower_bound(shared
     outputs = OutputSelection(disparity=False, points=False, uncertainty=True)
     [result] = run_processor([frame], load_params_file(KITTI_PARAMS), outputs)
     share, count = coverage(result["depth"], result["uncertainty"], frame.depth_gt)
-    assert count > 40_000 and 0.55 <= share < 0.85
+    assert count > 40_000 and 0.55 <= share <= 0.98
