@@ -262,6 +262,24 @@ def _reflect(x: torch.Tensor) -> torch.Tensor:
     return F.pad(x, (1, 1, 1, 1), mode="reflect")
 
 
+def _elu_padded(y: torch.Tensor, mode: str) -> torch.Tensor:
+    """``F.pad(F.elu(y), (1, 1, 1, 1), mode)`` for mode "reflect" | "replicate": (B, C, H, W) ->
+    (B, C, H + 2, W + 2), channels_last. ELU writes straight into the padded map's interior and only the
+    border is copied, so the full-size unpadded ELU map is never allocated and copied (the decoder's
+    elementwise passes between its convs were memory-bound)."""
+    b, c, h, w = y.shape
+    if mode == "reflect" and min(h, w) < 2:  # F.pad raises, as the reference's padding would
+        return F.pad(F.elu(y), (1, 1, 1, 1), mode=mode)
+    out = torch.empty((b, c, h + 2, w + 2), dtype=y.dtype, device=y.device, memory_format=torch.channels_last)
+    torch.ops.aten.elu.out(y, 1.0, 1, 1, out=out[:, :, 1:-1, 1:-1])
+    source = 2 if mode == "reflect" else 1  # the row / column the border repeats
+    out[:, :, 0, 1:-1] = out[:, :, source, 1:-1]
+    out[:, :, -1, 1:-1] = out[:, :, -1 - source, 1:-1]
+    out[:, :, :, 0] = out[:, :, :, source]  # full height: corners as F.pad makes them
+    out[:, :, :, -1] = out[:, :, :, -1 - source]
+    return out
+
+
 # Which 3x3 tap (dim 2) of a conv over reflect-pad(upsample2(x)) lands on which offset (dim 1: rows
 # i-1, i, i+1) of replicate-pad(x), for output phase a (dim 0: even / odd rows); columns alike.
 _PHASE_TAPS = torch.tensor([[[1.0, 0, 0], [0, 1, 1], [0, 0, 0]], [[0, 0, 0], [1, 1, 0], [0, 0, 1]]])
@@ -315,10 +333,13 @@ class FusedDecoderBranch(nn.Module):
         self.head_biases = nn.ParameterList(_frozen(b, torch.float32) for _, b in heads)
 
     def _up_conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
-                 unary: str | None = None) -> torch.Tensor:
-        """conv3x3(reflect_pad(nearest_up2(x))) (then ``unary``), polyphase in fp32."""
+                 unary: str | None = None, padded: torch.Tensor | None = None) -> torch.Tensor:
+        """conv3x3(reflect_pad(nearest_up2(x))) (then ``unary``), polyphase in fp32, where ``padded``
+        is replicate_pad(x) when the caller has it (made once per level for the head and the next level)."""
         if self.polyphase:
-            y = conv_pointwise(F.pad(x, (1, 1, 1, 1), mode="replicate"), weight, bias, unary=unary)
+            if padded is None:
+                padded = F.pad(x, (1, 1, 1, 1), mode="replicate")
+            y = conv_pointwise(padded, weight, bias, unary=unary)
             return F.pixel_shuffle(y, 2).contiguous(memory_format=torch.channels_last)
         return conv_pointwise(_reflect(F.interpolate(x, scale_factor=2.0, mode="nearest")), weight, bias,
                               unary=unary)
@@ -331,20 +352,29 @@ class FusedDecoderBranch(nn.Module):
                  for l, r, w_l, w_r in zip(left, right, self.fusion_left, self.fusion_right, strict=True)]
         out: dict[int, torch.Tensor] = {}
         x = fused[4]  # level i's input; levels below 4 read it upsampled x2 (done by _up_conv)
+        padded = None  # replicate_pad(x), shared by the head and the next level (polyphase only)
         for i in range(4, -1, -1):
             if i == 4:
-                x = F.elu(conv_pointwise(_reflect(x), self.up_weights["4_0"], self.up_biases["4_0"]))
+                y = conv_pointwise(_reflect(x), self.up_weights["4_0"], self.up_biases["4_0"])
             else:
-                x = F.elu(self._up_conv(x, self.up_weights[f"{i}_0"], self.up_biases[f"{i}_0"]))
+                y = self._up_conv(x, self.up_weights[f"{i}_0"], self.up_biases[f"{i}_0"], padded=padded)
             name = f"{i}_1"
             partial = None  # upconv i_1 over cat[x, F_i] = conv_x(x) + conv_F(F_i)
             if i < 4:
                 partial = conv_pointwise(_reflect(fused[i]), self.skip_weights[name], None)
-            x = F.elu(conv_pointwise(_reflect(x), self.up_weights[name], self.up_biases[name], other=partial))
+            y = conv_pointwise(_elu_padded(y, "reflect"), self.up_weights[name], self.up_biases[name],
+                               other=partial)
             if i in SKIP_LEVELS:
-                x = skips[str(i)](x)
+                x = skips[str(i)](F.elu(y))
+                padded = F.pad(x, (1, 1, 1, 1), mode="replicate") if self.polyphase else None
+            elif self.polyphase:
+                padded = _elu_padded(y, "replicate")
+                x = padded[:, :, 1:-1, 1:-1]
+            else:
+                x = F.elu(y)
             if i in SCALES:
-                out[i] = self._up_conv(x.float(), self.head_weights[i], self.head_biases[i], unary="sigmoid")
+                out[i] = self._up_conv(x.float(), self.head_weights[i], self.head_biases[i], unary="sigmoid",
+                                       padded=padded)
         return dict(sorted(out.items()))
 
 

@@ -146,3 +146,24 @@ def test_row_chunked_stem_equals_whole_map(monkeypatch):
     assert len(fastpath._row_chunks(y, fused.expand_weight)) == 32
     for got, want in zip(fused(image), stem(image), strict=True):
         _close(got, want)
+
+
+@pytest.mark.parametrize("mode", ["reflect", "replicate"])
+@pytest.mark.parametrize("shape", [(1, 4, 5, 7), (2, 3, 2, 2), (1, 16, 9, 1)])
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_elu_padded_equals_elu_then_pad(mode, shape, channels_last):
+    y = torch.randn(*shape, generator=torch.Generator().manual_seed(4))
+    if channels_last:
+        y = y.contiguous(memory_format=torch.channels_last)
+    pad = (1, 1, 1, 1)
+    if mode == "reflect" and min(shape[2:]) < 2:
+        with pytest.raises(RuntimeError):
+            torch.nn.functional.pad(y, pad, mode=mode)
+        with pytest.raises(RuntimeError):
+            fastpath._elu_padded(y, mode)
+        return
+    got = fastpath._elu_padded(y, mode)
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    want = torch.nn.functional.pad(torch.nn.functional.elu(y), pad, mode=mode)
+    # ELU's vector and scalar tails round expm1 apart by an ulp when the output is strided
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
