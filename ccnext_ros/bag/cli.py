@@ -199,7 +199,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     for line in summary.lines():
         print(line)
     written = ", ".join(summary.output_topics[n] for n in OUTPUT_TYPES
-                        if n != "depth/camera_info" and output_selected(n, outputs))
+                        if output_selected(n, outputs))
     print(f"output: {args.out} ({written})")
     if summary.interrupted:
         return 0  # main reports the interruption

@@ -100,7 +100,9 @@ def test_cross_attention_banded_equals_dense(training):
     z_dense = dense(x1, x2, 6)
     z_banded = banded(x1, x2, 6)
     for a, b in zip(z_dense, z_banded, strict=True):
-        assert (a - b).abs().max() <= 1e-5
+        # fp32 sums in another order: relative to the values' size (1.0014e-05 absolute was seen once
+        # when the suite ran in another order, with the same inputs)
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
     # The module really mixes the views (not an identity after randomising its BatchNorms).
     assert (z_dense[0] - x1).abs().max() > 1e-2
 

@@ -147,8 +147,8 @@ def test_crafted_image_through_bag_process(tmp_path, case):
 
 _SHRINK = textwrap.dedent("""
     import os, sys
-    from ccnext_core import bagio
-    from ccnext_ros import bag_cli
+    from ccnext_core.bags import io as bagio
+    from ccnext_ros.bag import cli as bag_cli
     source, out = sys.argv[1], sys.argv[2]
     write = bagio.BagWriter.write
     def write_then_truncate(self, topic, *args, **kwargs):
@@ -184,7 +184,7 @@ def test_a_bag_that_shrinks_while_process_reads_it(tmp_path):
 _SHRINK_PLAY = textwrap.dedent("""
     import os, sys
     from rclpy.publisher import Publisher
-    from ccnext_ros import bag_cli
+    from ccnext_ros.bag import cli as bag_cli
     source = sys.argv[1]
     publish = Publisher.publish
     def publish_then_truncate(self, msg):
@@ -213,8 +213,8 @@ def test_a_bag_that_shrinks_while_play_reads_it(tmp_path):
 
 _FULL_DISK = textwrap.dedent("""
     import errno, sys
-    from ccnext_core import mcap_writer
-    from ccnext_ros import bag_cli
+    from ccnext_core.bags import mcap_writer
+    from ccnext_ros.bag import cli as bag_cli
     data = mcap_writer.McapWriter._data
     def full_disk(self, chunk):
         if self._offset > 0:    # the magic and header fit; the first chunk does not
