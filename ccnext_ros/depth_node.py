@@ -39,7 +39,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import (
@@ -774,10 +774,19 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
     except _rclpy.RCLError as err:  # e.g. an unreadable --params-file
         print(f"error: cannot start ROS: {str(err).splitlines()[0]}", file=sys.stderr)
         return 1
+    # The executor exists before the node: a SIGTERM that ends the context right after the node
+    # is built would otherwise break rclpy.spin's lazy executor construction (a traceback on exit).
+    try:
+        executor = SingleThreadedExecutor()
+    except (TypeError, _rclpy.RCLError):
+        if not rclpy.ok():  # a stop signal right after init: nothing started, nothing to clean
+            return 0
+        raise
     node = None
     try:
         node = node_class()
-        rclpy.spin(node)
+        executor.add_node(node)
+        executor.spin()
     except (ParameterError, CCNeXtError) as err:
         if not rclpy.ok():  # SIGINT / SIGTERM during start-up ended the context: a stop, not an error
             return 0
@@ -799,6 +808,7 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
             # already invalidated (rcl would print "Failed to publish log message to rosout").
             if totals:
                 logger.info(totals)
+        executor.shutdown()
         rclpy.try_shutdown()
         ignore_stop_signals()   # try_shutdown restores the handlers rclpy replaced
     return 0

@@ -67,3 +67,32 @@ def test_node_exits_0_on_two_stop_signals_50_ms_apart(ros_context, executable, s
         if process.poll() is None:
             process.kill()
             process.communicate()
+
+
+_STOPPED_RIGHT_AFTER_START = """
+import sys, rclpy
+from ccnext_ros.{module} import {cls}, run_node
+
+class StoppedRightAfterStart({cls}):
+    def __init__(self):
+        super().__init__()
+        rclpy.try_shutdown()   # what a SIGTERM between building the node and spinning does
+
+sys.exit(run_node(StoppedRightAfterStart, []))
+"""
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("module, cls", [("depth_node", "DepthNode"),
+                                         ("depth_lifecycle_node", "DepthLifecycleNode")])
+def test_stop_right_after_the_node_is_built_exits_0_quietly(module, cls):
+    """The window CI once hit: the context ends before the executor exists (rclpy.spin builds it
+    lazily and its half-built __del__ printed an AttributeError traceback)."""
+    import sys
+
+    code = _STOPPED_RIGHT_AFTER_START.format(module=module, cls=cls)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=50)
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr and "Exception ignored" not in done.stderr, done.stderr
+    if module == "depth_node":   # the unconfigured lifecycle node has no totals to print
+        assert "totals:" in done.stderr
