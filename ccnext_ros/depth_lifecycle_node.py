@@ -10,7 +10,9 @@ the ROS 2 lifecycle instead of starting at once):
                                            configure again)
     inactive --activate--> active          publishers, subscriptions, worker, status, /diagnostics
     active --deactivate--> inactive        all of that closed: no work, no subscriptions
-    inactive --cleanup--> unconfigured     backend released, its memory given back
+    inactive --cleanup--> unconfigured     backend released, its memory given back (ccnext runs
+                                           in a child process by default, backend_process auto,
+                                           which cleanup ends)
 
 Every parameter can be set while unconfigured (weights, backend, sizes, QoS: read at the next
 configure); once configured only the live ones can, as in depth_node. A transition requested
@@ -46,6 +48,7 @@ class DepthLifecycleNode(DepthNode, LifecycleNode):
     """
 
     _starts_active = False
+    _backend_in_child_by_default = True   # cleanup must give the backend's memory back
     _fixed_parameters_when = "while unconfigured (cleanup, set, configure)"
 
     def __init__(self, node_name: str = "depth_lifecycle_node", backend: Any = None, **kwargs: Any) -> None:

@@ -55,7 +55,8 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CCNeXtError
-from ccnext_core.runtime.backend import make_backend
+from ccnext_core.runtime.backend import close_backend, make_backend
+from ccnext_core.runtime.isolated import ChildProcessBackend
 from ccnext_core.runtime.memory import release_freed_memory
 from ccnext_core.stereo.sgbm import SgbmMatcher
 
@@ -187,6 +188,9 @@ class DepthNode(Node):
     # True: the node configures and activates itself at construction; DepthLifecycleNode waits for
     # its lifecycle transitions instead.
     _starts_active = True
+    # backend_process auto: ccnext in the node's process (no copy per pair); the lifecycle node
+    # runs it in a child so that cleanup gives its memory back.
+    _backend_in_child_by_default = False
     # When the parameters that are not live can be set (the refusal says it).
     _fixed_parameters_when = "at start (read-only)"
 
@@ -215,7 +219,6 @@ class DepthNode(Node):
         """
         self.config: DepthNodeConfig = declare_parameters(self, not self._starts_active)
         cfg = self.config
-        backend = self._given_backend if self._given_backend is not None else make_backend(cfg.backend)
         self.input_topics = {side: input_topics(self.resolve_topic_name, side, cfg.image_transport)
                              for side in SIDES}
         topics = {}
@@ -224,7 +227,12 @@ class DepthNode(Node):
         problems = qos.override_problems(self._given_overrides(), topics.values())
         if problems:
             raise ParameterError("; ".join(problems))
-        self.processor = DepthProcessor(cfg, backend, topics, notify=self.get_logger().warning)
+        backend = self._given_backend if self._given_backend is not None else self._build_backend(cfg)
+        try:
+            self.processor = DepthProcessor(cfg, backend, topics, notify=self.get_logger().warning)
+        except BaseException:
+            close_backend(backend)   # a backend process must not outlive a failed configure
+            raise
         # A camera_info written after its image (a separate driver thread) is waited for this long.
         self._info_wait_s = min(max(cfg.sync_slop, _INFO_WAIT_MIN_S), _INFO_WAIT_MAX_S)
 
@@ -282,8 +290,19 @@ class DepthNode(Node):
         self.stop_worker()
         self.close_outputs()
 
+    def _build_backend(self, cfg: DepthNodeConfig) -> Any:
+        """The configured backend; ccnext in a child process where backend_process says so."""
+        process = cfg.backend_process
+        if process == "auto":
+            process = "child" if self._backend_in_child_by_default else "inline"
+        if cfg.backend.name == "ccnext" and process == "child":
+            return ChildProcessBackend(cfg.backend)
+        return make_backend(cfg.backend)
+
     def release_pipeline(self) -> None:
-        """Drop the processor and with it the backend; the freed memory goes back to the system."""
+        """Drop the processor and with it the backend (its process ended); the freed memory goes back."""
+        if self.processor is not None:
+            close_backend(self.processor.backend)
         self.processor = None
         self._pending = None
         self._mailbox = LatestMailbox()   # a pair left in the old one holds images
@@ -741,6 +760,7 @@ class DepthNode(Node):
     def destroy_node(self) -> None:
         if self.processor is not None:
             self.stop_worker()
+            close_backend(self.processor.backend)
         super().destroy_node()
 
 

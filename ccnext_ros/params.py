@@ -68,6 +68,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "the fly and cached by weights hash) or auto (the fastest installed one, timed at start-up "
               "on the input size; the choice is cached)",
               choices=("torch", "onnxruntime", "openvino", "auto")),
+    ParamSpec("backend_process", "auto",
+              "where the ccnext backend runs: child (a separate process: a lifecycle cleanup gives all of "
+              "its memory back, and a crashed backend is restarted with the next pair; each pair and its "
+              "disparity are copied through a socket), inline (in the node's process) or auto (child in "
+              "depth_lifecycle_node, inline in depth_node); sgbm always runs inline",
+              choices=("auto", "child", "inline")),
     # At 32 px the network's H/32 map is one pixel and the decoder's reflection padding fails.
     ParamSpec("input_width", 640, "network input width px (images are resized to it; multiple of 32, >= 64)",
               min=64, max=4096, multiple_of=32),
@@ -188,6 +194,7 @@ class DepthNodeConfig:
 
     backend: BackendConfig
     backend_auto_selected: bool = False   # backend was "auto" and resolved to sgbm: tell how to load weights
+    backend_process: str = "auto"         # "auto" | "child" | "inline": the node resolves auto
     approximate_sync: bool = False
     sync_slop: float = 0.02
     queue_size: int = 5
@@ -324,6 +331,7 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         num_threads=v["num_threads"], runtime=v["runtime"], sgbm=sgbm)
     return DepthNodeConfig(
         backend=backend_config, backend_auto_selected=auto and backend == "sgbm",
+        backend_process=v["backend_process"],
         approximate_sync=v["approximate_sync"], sync_slop=v["sync_slop"], queue_size=v["queue_size"],
         min_depth=v["min_depth"], max_depth=v["max_depth"], baseline=v["baseline"],
         depth_encoding=v["depth_encoding"], publish_colour_cloud=v["publish_colour_cloud"],

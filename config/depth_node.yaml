@@ -13,6 +13,7 @@
     device: auto            # cpu | cuda | auto
     precision: auto         # auto (fused bf16 where bf16 is native, else fused fp32; cuda fp16) | fp32 | bf16 | fp16
     runtime: torch          # torch | onnxruntime | openvino | auto (fastest installed, timed once, cached)
+    backend_process: auto   # auto (child in depth_lifecycle_node, inline in depth_node) | child | inline
     input_width: 640        # network input size, multiples of 32
     input_height: 192
     num_threads: 0          # 0: library default

@@ -5,7 +5,8 @@ Holds: ``backend`` (``CCNeXtBackend``: images in, disparity px at image resoluti
 (``ccnext-export``: ``export_onnx``, ``cached_onnx``, the cache folder ``cache_dir``), ``exported``
 (ONNX Runtime / OpenVINO runners with the torch model's call contract: ``build_exported``,
 ``time_runners``), ``quantize`` (int8 static quantization calibrated on a bag), ``memory``
-(``release_freed_memory``: freed memory back to the system after a lifecycle cleanup).
+(``release_freed_memory``: freed memory back to the system after a lifecycle cleanup),
+``isolated`` (``ChildProcessBackend``: a backend in a child process, whose memory a close gives back).
 
 May import: ``model``, ``stereo`` and ``bags`` (int8 calibration reads its pairs from a recorded bag;
 ``bags`` itself sits below and imports only ``stereo``), and ``ccnext_core.errors``.

@@ -234,6 +234,13 @@ class CCNeXtBackend:
         return resize_disparity(small, left.shape[1], left.shape[0])
 
 
+def close_backend(backend: Any) -> None:
+    """Release what a backend holds outside Python objects (a child process); a no-op for the others."""
+    close = getattr(backend, "close", None)
+    if close is not None:
+        close()
+
+
 def set_num_threads(num_threads: int) -> None:
     """CPU threads for torch and OpenCV; 0 leaves both at their defaults."""
     if num_threads > 0:

@@ -160,3 +160,91 @@ def test_configure_with_unusable_weights_fails_with_the_cause(ros_context, tmp_p
     failures = [line for line in stderr.splitlines() if "configure failed:" in line]
     assert len(failures) == 2 and str(weights) in failures[0], stderr
     assert "Traceback" not in stderr and process.returncode == 0, stderr
+
+
+def _backend_children(pid):
+    """pids of `pid`'s children that run the backend process (python -m ccnext_core.runtime.isolated)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as stat:
+                fields = stat.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{entry}/cmdline", "rb") as cmdline:
+                command = cmdline.read().split(b"\0")
+        except OSError:   # ended meanwhile
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z" and b"ccnext_core.runtime.isolated" in command:
+            found.append(int(entry))
+    return found
+
+
+def _maps_torch(pid):
+    with open(f"/proc/{pid}/maps") as maps:
+        return "libtorch_cpu" in maps.read()
+
+
+@pytest.mark.timeout(240)
+def test_ccnext_runs_in_a_child_that_cleanup_ends(ros_context, tmp_path):
+    """backend_process auto: the lifecycle node's ccnext backend is a child process; cleanup ends it,
+    so the node never maps torch and is back to its unconfigured make-up (the memory figures are
+    scripts/bench_lifecycle_memory.py's)."""
+    torch = pytest.importorskip("torch")
+    from ccnext_core.model.checkpoint import save_model
+    from ccnext_core.model.network import CCNeXt
+
+    torch.manual_seed(0)
+    weights = tmp_path / "random_untrained.pt"
+    save_model(CCNeXt(), weights, note="randomly initialised, untrained (test only)")
+    ns = "/lifecycle_child"
+    process = _start("-r", f"__ns:={ns}", "-p", f"weights:={weights}", "-p", "device:=cpu",
+                     "-p", "input_width:=128", "-p", "input_height:=64",
+                     "-p", "image_qos_reliability:=reliable")
+    client = Client(ros_context, "depth_lifecycle_node", ns)
+    try:
+        assert client.state() == State.PRIMARY_STATE_UNCONFIGURED
+        assert _backend_children(process.pid) == []
+        children = []
+        for cycle in range(2):
+            assert client.transition(Transition.TRANSITION_CONFIGURE)
+            (child,) = _backend_children(process.pid)
+            children.append(child)
+            assert client.transition(Transition.TRANSITION_ACTIVATE)
+            assert client.spin_until(lambda: client.node.count_subscribers(f"{ns}/left/image_rect") == 1)
+            stamp = first = (100 + 20 * cycle) * SECOND   # new stamps: depth_for waits for this cycle's
+            while not client.depth_for(stamp) and stamp < first + 10 * SECOND:
+                stamp += SECOND
+            assert client.depth and stamp_to_ns(client.depth[-1].header.stamp) >= first, "no depth this cycle"
+            assert client.transition(Transition.TRANSITION_DEACTIVATE)
+            assert client.transition(Transition.TRANSITION_CLEANUP)
+            assert _backend_children(process.pid) == []
+            assert not _maps_torch(process.pid)
+        assert children[0] != children[1]
+    finally:
+        client.close()
+        stderr = _stop(process)
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stderr, stderr
+    assert stderr.count("in child process") == 2, stderr
+
+
+@pytest.mark.timeout(120)
+def test_backend_process_inline_keeps_ccnext_in_the_node(ros_context, tmp_path):
+    pytest.importorskip("torch")
+    from ccnext_core.model.checkpoint import save_model
+    from ccnext_core.model.network import CCNeXt
+
+    weights = tmp_path / "random_untrained.pt"
+    save_model(CCNeXt(), weights, note="randomly initialised, untrained (test only)")
+    process = _start("-r", "__node:=lifecycle_inline", "-p", f"weights:={weights}", "-p", "device:=cpu",
+                     "-p", "input_width:=128", "-p", "input_height:=64", "-p", "backend_process:=inline")
+    client = Client(ros_context, "lifecycle_inline", "/")
+    try:
+        assert client.transition(Transition.TRANSITION_CONFIGURE)
+        assert _backend_children(process.pid) == [] and _maps_torch(process.pid)
+    finally:
+        client.close()
+        stderr = _stop(process)
+    assert process.returncode == 0 and "Traceback" not in stderr, stderr
+    assert "in child process" not in stderr
