@@ -5,6 +5,7 @@ with `image_transport: compressed`) and the camera_info beside each resolved ima
 left/camera_info, right/camera_info are remapped), and publishes depth, depth/camera_info,
 disparity and points2 (reliable, depth 1) stamped like the left image. Input reliability `auto`
 follows each topic's publishers (a graph poll every second, see qos.py); `qos_overrides.*` win.
+A subscription it re-creates is made before the old one goes (no pair lost at the switch).
 A transport diagnosis every few seconds tells images lost on the way from stamps that differ
 (transport_diagnosis.py). The executor thread only decodes and pairs
 images; one worker thread runs the backend on the newest complete pair (a one-slot mailbox, so
@@ -64,7 +65,7 @@ from .conversions import stamp_to_ns
 from .diagnostics import StatusFigures, build_diagnostics, calibration_status
 from .params import DepthNodeConfig, ParameterError, declare_parameters, is_ros_own, live_update
 from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, MaskSizeError, OutputSelection
-from .qos import AutoReliability, ReliabilityChange
+from .qos import AutoReliability, ReliabilityChange, SubscriptionHandover
 from .topics import input_topics
 from .transport_diagnosis import Diagnosis, InputContext, InputMonitor
 
@@ -72,6 +73,7 @@ _NS_PER_S = 1e9
 _WORKER_JOIN_S = 10.0
 _LATENCIES_KEPT = 1000   # per status period; bounded even with the status line off
 _GRAPH_POLL_S = 1.0      # how often auto reliability looks at the input topics' publishers
+_HANDOVER_MAX_S = 5.0    # an old subscription goes by then even if the new one never overlapped it
 _DIAGNOSIS_PERIOD_S = 2.0
 _INFO_WAIT_MIN_S, _INFO_WAIT_MAX_S = 0.05, 0.5
 
@@ -167,7 +169,11 @@ class _Input:
     reliability: str
     auto: AutoReliability | None   # None: fixed by the parameter or an explicit qos_override
     override_reliability: bool     # qos_overrides.<topic>.subscription.reliability was given
+    handover: SubscriptionHandover
     subscription: Any = None
+    generation: int = 0            # of `subscription`; callbacks of older ones come from `retiring`
+    retiring: Any = None           # the subscription before the last auto change, until handed over
+    retire_by: float = 0.0         # time.monotonic() when `retiring` goes regardless
 
 
 class DepthNode(Node):
@@ -181,7 +187,8 @@ class DepthNode(Node):
     between two pairs.
     Test hooks: `warnings` (every input problem, logged or throttled), `warning_counts` (per
     kind), `pairs_total` (complete pairs received), `published` (pairs published),
-    `diagnoses` (transport / stamp diagnoses made), `qos_changes` (auto reliability changes).
+    `diagnoses` (transport / stamp diagnoses made), `qos_changes` (auto reliability changes),
+    `duplicates_dropped` (messages both subscriptions of a handover delivered, taken once).
     """
 
     # True: the node configures and activates itself at construction; DepthLifecycleNode waits for
@@ -234,6 +241,7 @@ class DepthNode(Node):
         self.qos_changes: list[ReliabilityChange] = []
         self.published = 0
         self.pairs_total = 0
+        self.duplicates_dropped = 0
         self._warn_lock = threading.Lock()
         self._last_logged: dict[tuple[str, str], float] = {}
         self._suppressed: collections.Counter[tuple[str, str]] = collections.Counter()
@@ -348,7 +356,8 @@ class DepthNode(Node):
                     self._declare_reliability(topic, mode)
                 reliability = qos.initial_reliability(mode, given)
                 auto = AutoReliability(topic, reliability) if given is None and mode == qos.AUTO else None
-                entry = _Input(role, topic, msg_type, callback, reliability, auto, given is not None)
+                entry = _Input(role, topic, msg_type, callback, reliability, auto, given is not None,
+                               SubscriptionHandover(kept=2 * cfg.image_qos_depth + 2))
                 self._inputs[role] = entry
                 self._subscribe(entry)
         self._input_timers = [self._housekeeping_timer(_GRAPH_POLL_S, self._poll_publishers),
@@ -375,6 +384,7 @@ class DepthNode(Node):
             self.destroy_timer(timer)
         self._input_timers = []
         for entry in self._inputs.values():
+            self._retire(entry)
             if entry.subscription is not None:
                 self.destroy_subscription(entry.subscription)
         self._inputs = {}
@@ -471,10 +481,9 @@ class DepthNode(Node):
         return {entry.topic: entry.reliability for entry in self._inputs.values()}
 
     def _subscribe(self, entry: _Input) -> None:
-        """(Re-)create the subscription of `entry` with its current reliability."""
-        if entry.subscription is not None:
-            self.destroy_subscription(entry.subscription)
-            entry.subscription = None
+        """(Re-)create the subscription of `entry` with its current reliability, make-before-break:
+        a replaced one stays as `retiring` until the new one overlaps it (destroying it first lost
+        the messages still in its queue: those of a busy executor, or a burst)."""
         profile = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=self.config.image_qos_depth,
             durability=DurabilityPolicy.VOLATILE,
@@ -488,27 +497,53 @@ class DepthNode(Node):
         events = {"incompatible_qos": lambda event, r=role: self._on_incompatible_qos(r, event)}
         if entry.role in SIDES:
             events["message_lost"] = lambda event, r=role: self._on_message_lost(r, event)
+        generation = entry.generation + 1
         try:
             try:
-                entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+                subscription = self._create_input_subscription(entry, generation, profile, kinds, events)
             except UnsupportedEventTypeError:  # an RMW without message-lost events: stamps decide alone
                 events.pop("message_lost")
-                entry.subscription = self._create_input_subscription(entry, profile, kinds, events)
+                subscription = self._create_input_subscription(entry, generation, profile, kinds, events)
         except (RuntimeError, InvalidQosOverridesError) as err:  # rclpy's errors for a bad qos_override
             raise ParameterError(f"qos_overrides.{entry.topic}.subscription: {err}") from err
-        entry.reliability = qos.policy_name(entry.subscription.qos_profile.reliability)
+        if entry.subscription is not None:
+            self._retire(entry)   # a handover still under way: its old one goes now
+            entry.retiring, entry.retire_by = entry.subscription, time.monotonic() + _HANDOVER_MAX_S
+            entry.handover.start()
+        entry.subscription, entry.generation = subscription, generation
+        entry.reliability = qos.policy_name(subscription.qos_profile.reliability)
 
-    def _create_input_subscription(self, entry: _Input, profile: QoSProfile, kinds: list[Any],
-                                   events: dict[str, Any]) -> Any:
+    def _create_input_subscription(self, entry: _Input, generation: int, profile: QoSProfile,
+                                   kinds: list[Any], events: dict[str, Any]) -> Any:
         return self.create_subscription(
-            entry.msg_type, entry.topic, entry.callback, profile,
+            entry.msg_type, entry.topic, lambda msg: self._take_input(entry, generation, msg), profile,
             qos_overriding_options=QoSOverridingOptions(kinds),
             event_callbacks=SubscriptionEventCallbacks(**events))
+
+    def _take_input(self, entry: _Input, generation: int, msg: Any) -> None:
+        """A message from one of `entry`'s subscriptions: to its callback unless the other one of a
+        handover delivered it already; the first such duplicate from the new one ends the overlap."""
+        take, retire_old = entry.handover.offer(stamp_to_ns(msg.header.stamp), generation == entry.generation)
+        if retire_old:
+            self._retire(entry)
+        if take:
+            entry.callback(msg)
+        else:
+            self.duplicates_dropped += 1
+
+    def _retire(self, entry: _Input) -> None:
+        """Destroy the old subscription of a handover, if any."""
+        if entry.retiring is not None:
+            self.destroy_subscription(entry.retiring)
+            entry.retiring = None
+            entry.handover.old_gone()
 
     # executor thread: QoS and transport diagnosis ---------------------------------------------
     def _poll_publishers(self) -> None:
         offers = {}
         for entry in list(self._inputs.values()):
+            if entry.retiring is not None and time.monotonic() >= entry.retire_by:
+                self._retire(entry)   # no overlap seen (the publishers went quiet): nothing to lose
             infos = self.get_publishers_info_by_topic(entry.topic)
             offered = [qos.policy_name(info.qos_profile.reliability) for info in infos]
             offers[entry.role] = qos.offered_reliability(offered)

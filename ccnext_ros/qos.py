@@ -10,11 +10,13 @@ An explicit `qos_overrides./<topic>.subscription.reliability` parameter (the ROS
 convention, as in Jazzy's stereo_image_proc) wins over both.
 
 Pure functions on the policy names "reliable" / "best_effort"; the node polls the graph, calls
-`AutoReliability.update` and re-creates a subscription when it returns a change.
+`AutoReliability.update` and re-creates a subscription when it returns a change, make-before-break
+(`SubscriptionHandover`: the old subscription stays until the new one is seen to overlap it).
 """
 
 from __future__ import annotations
 
+import collections
 import difflib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -136,3 +138,52 @@ class AutoReliability:
         change = ReliabilityChange(self.topic, self.current, wanted, len(offered))
         self.current = wanted
         return change
+
+
+class SubscriptionHandover:
+    """Make-before-break for one input whose subscription auto re-creates with another reliability.
+
+    The new subscription is created first and the old one kept until the new one delivers a
+    message the old one delivered already: from then on the new one has everything the old one
+    would still give (it was matched before that message was published), so the old one can go
+    without losing what sat in its queue. Until then both may deliver the same message; `offer`
+    says which to take so that each stamp is taken once and in order. `kept` recent stamps are
+    remembered (at least the queue depth: the lead one subscription can have over the other).
+    """
+
+    def __init__(self, kept: int = 32) -> None:
+        self._recent: collections.deque[int] = collections.deque(maxlen=kept)
+        self._last: int | None = None
+        self.overlapping = False   # an old subscription is still there
+        self._catching_up = False  # it is gone; the new one may still hold messages it gave
+
+    def start(self) -> None:
+        """A new subscription now exists beside the old one."""
+        self.overlapping, self._catching_up = True, False
+
+    def old_gone(self) -> None:
+        """The old subscription was destroyed."""
+        self.overlapping, self._catching_up = False, True
+
+    def offer(self, stamp_ns: int, from_newest: bool) -> tuple[bool, bool]:
+        """(take, retire_old) for a message of header stamp `stamp_ns` from the newest subscription
+        or the old one. `retire_old`: the first duplicate from the newest proves the overlap."""
+        if not (self.overlapping or self._catching_up):
+            self._take(stamp_ns)
+            return True, False
+        duplicate = stamp_ns in self._recent
+        if not from_newest:
+            # Taken already, or older than one the newest gave (taking it would restart the pairing).
+            if duplicate or (self._last is not None and stamp_ns < self._last):
+                return False, False
+            self._take(stamp_ns)
+            return True, False
+        if duplicate:
+            return False, self.overlapping
+        self._catching_up = False   # a fresh message: the newest is past what the old one gave
+        self._take(stamp_ns)
+        return True, False
+
+    def _take(self, stamp_ns: int) -> None:
+        self._recent.append(stamp_ns)
+        self._last = stamp_ns

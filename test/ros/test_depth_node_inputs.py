@@ -227,3 +227,64 @@ def test_an_auto_qos_switch_is_not_reported_as_lost_in_transport(harness_factory
     assert node.input_reliability[left_topic] == "best_effort"
     assert not [d for d in node.diagnoses if d.kind == "transport"], [d.message for d in node.diagnoses]
     harness.io.destroy_publisher(extra)
+
+
+@pytest.mark.timeout(90)
+def test_auto_qos_switches_lose_no_queued_pairs(harness_factory):
+    """The executor is held up (a loaded machine, a burst from a bag) while the graph poll switches
+    the left images reliable -> best_effort (a best-effort publisher joins) and back (it leaves):
+    the pairs queued in the old subscription still become pairs, each once, and the overlap's
+    duplicates are not warned about. Destroy-then-create lost the 8 queued left images of each
+    switch: paired stamps 0.9 s apart."""
+    harness = harness_factory()   # reliable publishers; the node is reliable
+    node = harness.node
+    left_topic = harness.pubs["left/image_rect"].topic_name
+    paired = []
+    put = node._mailbox.put
+    node._mailbox.put = lambda pair: (paired.append(pair.left_stamp), put(pair))[1]
+    first = stamp = 300 * SECOND
+
+    def send():
+        nonlocal stamp
+        infos, pair = scene.camera_info_msgs(stamp), scene.pair_msgs(stamp)
+        for name, msg in zip(("left/camera_info", "right/camera_info", "left/image_rect", "right/image_rect"),
+                             (*infos, *pair), strict=True):
+            harness.pubs[name].publish(msg)
+        stamp += SECOND // 10
+
+    def stream(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            send()
+            harness.spin_until(lambda: False, timeout=0.1)   # 10 Hz
+
+    def burst_through_switch(publishers):
+        # Not spinning: the node's graph cache sees the publishers, its callbacks wait.
+        deadline = time.monotonic() + 10
+        while node.count_publishers(left_topic) != publishers and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for _ in range(8):
+            send()
+            time.sleep(0.02)
+        time.sleep(1.2)   # the graph poll is due: it runs before the queued images are taken
+        stream(3.0)
+
+    stream(1.0)
+    sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    extra = harness.io.create_publisher(type(scene.pair_msgs(0)[0]), "left/image_rect", sensor)
+    burst_through_switch(2)
+    harness.io.destroy_publisher(extra)   # all publishers reliable again
+    burst_through_switch(1)
+    harness.spin_until(lambda: False, timeout=0.5)
+
+    assert [(c.old, c.new) for c in node.qos_changes[4:]] == [("reliable", "best_effort"),
+                                                               ("best_effort", "reliable")]
+    sent = list(range(first, stamp, SECOND // 10))
+    pairs = [s for s in paired if s >= first]
+    longest_gap_s = max(b - a for a, b in zip(pairs, pairs[1:], strict=False)) / SECOND
+    print(f"{len(sent)} pairs sent, {len(pairs)} paired, longest gap {longest_gap_s:.1f} s")
+    assert longest_gap_s <= 0.5, f"paired stamps {longest_gap_s:.1f} s apart across a QoS switch"
+    assert len(pairs) == len(set(pairs)) and len(set(sent) - set(pairs)) <= 2
+    assert not node.warning_counts["stamp"], list(node.warnings)
+    assert not [d for d in node.diagnoses if d.kind == "transport"], [d.message for d in node.diagnoses]
+    assert node.duplicates_dropped > 0   # the subscriptions overlapped

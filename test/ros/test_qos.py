@@ -110,3 +110,48 @@ def test_override_problems_name_the_entry_and_the_closest_topic():
     assert "only subscriptions" in override_problems(
         {"qos_overrides./left/image_rect.publisher.depth": 2}, topics)[0]
     assert "not of the form" in override_problems({"qos_overrides./left/image_rect.depth": 2}, topics)[0]
+
+
+def _offer_all(handover, offers):
+    """[(stamp, from_newest)] -> ([stamps taken in order], index of the offer that retired the old one)."""
+    taken, retired = [], None
+    for i, (stamp, newest) in enumerate(offers):
+        take, retire = handover.offer(stamp, newest)
+        if take:
+            taken.append(stamp)
+        if retire:
+            assert retired is None, "retired twice"
+            retired = i
+            handover.old_gone()
+    return taken, retired
+
+
+def test_handover_takes_each_stamp_once_and_retires_at_the_first_duplicate():
+    handover = qos.SubscriptionHandover(kept=8)
+    assert _offer_all(handover, [(1, True), (2, True)]) == ([1, 2], None)   # no handover: all taken
+    handover.start()
+    # The old one had 3, 4, 5 queued; the new one, matched before 3 was sent, gives 3: overlap seen.
+    taken, retired = _offer_all(handover, [(3, False), (4, False), (5, False), (3, True)])
+    assert taken == [3, 4, 5] and retired == 3
+    # The old one is gone; the new one's queue still holds what the old one gave: dropped once.
+    assert _offer_all(handover, [(4, True), (5, True), (6, True), (7, True)])[0] == [6, 7]
+    assert handover.offer(7, True) == (True, False)   # handover over: a repeated stamp goes on (warned)
+
+
+def test_handover_keeps_order_when_the_new_one_is_ahead():
+    handover = qos.SubscriptionHandover(kept=8)
+    handover.offer(10, True)
+    handover.start()
+    # The new one gives 12 before the old one's queued 11: 11 would restart the pairing, dropped.
+    taken, retired = _offer_all(handover, [(12, True), (11, False), (12, False), (13, False), (13, True)])
+    assert taken == [12, 13] and retired == 4
+
+
+def test_handover_takes_from_a_publisher_only_the_new_one_matches():
+    handover = qos.SubscriptionHandover(kept=8)
+    handover.offer(1, False)
+    handover.start()   # a best-effort publisher the old reliable subscription cannot match
+    taken, retired = _offer_all(handover, [(2, True), (3, True), (4, True)])
+    assert taken == [2, 3, 4] and retired is None
+    handover.old_gone()   # the node's deadline
+    assert handover.offer(5, True) == (True, False)
