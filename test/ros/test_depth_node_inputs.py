@@ -234,8 +234,8 @@ def test_auto_qos_switches_lose_no_queued_pairs(harness_factory):
     """The executor is held up (a loaded machine, a burst from a bag) while the graph poll switches
     the left images reliable -> best_effort (a best-effort publisher joins) and back (it leaves):
     the pairs queued in the old subscription still become pairs, each once, and the overlap's
-    duplicates are not warned about. Destroy-then-create lost the 8 queued left images of each
-    switch: paired stamps 0.9 s apart."""
+    duplicates are not warned about. Destroy-then-create lost the queued left images of each switch
+    (18 of 82 pairs, paired stamps 1.0 s apart)."""
     harness = harness_factory()   # reliable publishers; the node is reliable
     node = harness.node
     left_topic = harness.pubs["left/image_rect"].topic_name
