@@ -148,27 +148,30 @@ class SubscriptionHandover:
     would still give (it was matched before that message was published), so the old one can go
     without losing what sat in its queue. Until then both may deliver the same message; `offer`
     says which to take so that each stamp is taken once and in order. `kept` recent stamps are
-    remembered (at least the queue depth: the lead one subscription can have over the other).
+    remembered (at least the queue depth: the lead one subscription can have over the other);
+    after the old one went, at most that many duplicates are dropped (a publisher that repeats
+    one stamp, e.g. a static camera_info, is not silenced).
     """
 
     def __init__(self, kept: int = 32) -> None:
         self._recent: collections.deque[int] = collections.deque(maxlen=kept)
         self._last: int | None = None
+        self._kept = kept
         self.overlapping = False   # an old subscription is still there
-        self._catching_up = False  # it is gone; the new one may still hold messages it gave
+        self._catch_up_left = 0    # it is gone; duplicates the new one may still hold
 
     def start(self) -> None:
         """A new subscription now exists beside the old one."""
-        self.overlapping, self._catching_up = True, False
+        self.overlapping, self._catch_up_left = True, 0
 
     def old_gone(self) -> None:
         """The old subscription was destroyed."""
-        self.overlapping, self._catching_up = False, True
+        self.overlapping, self._catch_up_left = False, self._kept
 
     def offer(self, stamp_ns: int, from_newest: bool) -> tuple[bool, bool]:
         """(take, retire_old) for a message of header stamp `stamp_ns` from the newest subscription
         or the old one. `retire_old`: the first duplicate from the newest proves the overlap."""
-        if not (self.overlapping or self._catching_up):
+        if not (self.overlapping or self._catch_up_left):
             self._take(stamp_ns)
             return True, False
         duplicate = stamp_ns in self._recent
@@ -179,8 +182,10 @@ class SubscriptionHandover:
             self._take(stamp_ns)
             return True, False
         if duplicate:
+            if not self.overlapping:
+                self._catch_up_left -= 1
             return False, self.overlapping
-        self._catching_up = False   # a fresh message: the newest is past what the old one gave
+        self._catch_up_left = 0   # a fresh message: the newest is past what the old one gave
         self._take(stamp_ns)
         return True, False
 

@@ -288,3 +288,20 @@ def test_auto_qos_switches_lose_no_queued_pairs(harness_factory):
     assert not node.warning_counts["stamp"], list(node.warnings)
     assert not [d for d in node.diagnoses if d.kind == "transport"], [d.message for d in node.diagnoses]
     assert node.duplicates_dropped > 0   # the subscriptions overlapped
+
+
+@pytest.mark.timeout(60)
+def test_closing_the_inputs_mid_handover_leaves_no_subscription(harness_factory):
+    """A lifecycle deactivate while an auto switch still keeps the old subscription (no image came
+    to show the overlap) destroys both."""
+    harness = harness_factory()
+    node = harness.node
+    left_topic = harness.pubs["left/image_rect"].topic_name
+    sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    extra = harness.io.create_publisher(type(scene.pair_msgs(0)[0]), "left/image_rect", sensor)
+    assert harness.spin_until(lambda: node.input_reliability[left_topic] == "best_effort", timeout=5)
+    assert node._inputs["left"].retiring is not None
+    assert harness.spin_until(lambda: harness.io.count_subscribers(left_topic) == 2)
+    node.close_inputs()
+    assert harness.spin_until(lambda: harness.io.count_subscribers(left_topic) == 0)
+    harness.io.destroy_publisher(extra)

@@ -155,3 +155,11 @@ def test_handover_takes_from_a_publisher_only_the_new_one_matches():
     assert taken == [2, 3, 4] and retired is None
     handover.old_gone()   # the node's deadline
     assert handover.offer(5, True) == (True, False)
+
+
+def test_handover_does_not_silence_a_publisher_that_repeats_one_stamp():
+    handover = qos.SubscriptionHandover(kept=4)
+    handover.offer(0, False)
+    handover.start()   # a static camera_info: every message stamped 0
+    taken, retired = _offer_all(handover, [(0, False), (0, True)] + [(0, True)] * 5)
+    assert retired == 1 and taken == [0]   # 4 dropped after the old one went, the 5th taken
