@@ -207,8 +207,9 @@ def _serve(connection: Connection) -> None:
         try:
             if message[0] == "compute":
                 _, left_shape, left_dtype, right_shape, right_dtype = message
-                left = np.frombuffer(connection.recv_bytes(), left_dtype).reshape(left_shape)
-                right = np.frombuffer(connection.recv_bytes(), right_dtype).reshape(right_shape)
+                left, right = np.empty(left_shape, left_dtype), np.empty(right_shape, right_dtype)
+                for image in (left, right):   # into writable arrays (torch warns on read-only ones)
+                    connection.recv_bytes_into(image.reshape(-1))
                 disparity = np.ascontiguousarray(backend.compute(left, right), dtype=np.float32)
                 connection.send(("ok", disparity.shape))
                 connection.send_bytes(disparity.reshape(-1))

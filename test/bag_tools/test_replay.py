@@ -82,8 +82,9 @@ def _wait_for_graph(ros_context, node: subprocess.Popen, timeout: float = 60.0,
 
 def _play_into_node(tmp_path: Path, node: subprocess.Popen, bag: Path, topics: list[str],
                     messages: int) -> None:
-    # half speed: the 2 shared CPU cores must keep up with every pair for the accuracy check
-    play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag.cli", "play", str(bag), "--rate", "0.5",
+    # quarter speed (8 s for the 2 s bag): the node must keep up with every pair for the accuracy
+    # check on 2 shared cores (at half speed a loaded CI machine dropped 5 of 20 as "newer arrived")
+    play = subprocess.run([sys.executable, "-m", "ccnext_ros.bag.cli", "play", str(bag), "--rate", "0.25",
                            "--topics", *topics, "--wait-for-subscribers", "10", "--delay", "1"],
                           cwd=REPO, capture_output=True, text=True, timeout=120, env=_env())
     (tmp_path / "play.log").write_text(play.stderr)

@@ -248,3 +248,38 @@ def test_backend_process_inline_keeps_ccnext_in_the_node(ros_context, tmp_path):
         stderr = _stop(process)
     assert process.returncode == 0 and "Traceback" not in stderr, stderr
     assert "in child process" not in stderr
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_to_the_process_group_ends_node_and_backend_process_quietly(ros_context, tmp_path):
+    """A terminal's Ctrl-C reaches the node and its backend process at once: the child ignores it and
+    ends when the node closes it; no traceback from either, exit 0, no process left."""
+    torch = pytest.importorskip("torch")
+    from ccnext_core.model.checkpoint import save_model
+    from ccnext_core.model.network import CCNeXt
+
+    torch.manual_seed(0)
+    weights = tmp_path / "random_untrained.pt"
+    save_model(CCNeXt(), weights, note="randomly initialised, untrained (test only)")
+    process = subprocess.Popen([_executable(), "--ros-args", "-r", "__node:=lifecycle_ctrl_c", "-p",
+                                f"weights:={weights}", "-p", "device:=cpu", "-p", "input_width:=128",
+                                "-p", "input_height:=64"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, cwd=REPO, start_new_session=True)
+    client = Client(ros_context, "lifecycle_ctrl_c", "/")
+    try:
+        assert client.transition(Transition.TRANSITION_CONFIGURE)
+        assert client.transition(Transition.TRANSITION_ACTIVATE)
+        (child,) = _backend_children(process.pid)
+        os.killpg(process.pid, signal.SIGINT)
+        _, stderr = process.communicate(timeout=30)
+    finally:
+        client.close()
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    deadline = time.monotonic() + 5
+    while os.path.exists(f"/proc/{child}") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not os.path.exists(f"/proc/{child}"), "the backend process outlived the node"
