@@ -75,6 +75,20 @@ def shared_dir() -> Path:
     return SHARED
 
 
+@pytest.fixture(scope="session")
+def random_checkpoint(tmp_path_factory) -> Path:
+    """A project checkpoint of a randomly initialised (seed 0), untrained CCNeXt: for shapes, equality
+    and memory, never accuracy."""
+    torch = pytest.importorskip("torch")
+    from ccnext_core.model.checkpoint import save_model
+    from ccnext_core.model.network import CCNeXt
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "random_untrained.pt"
+    save_model(CCNeXt(), path, note="randomly initialised, untrained (test only)")
+    return path
+
+
 @pytest.fixture
 def ros_context():
     """A fresh rclpy context for one test, shut down afterwards whatever happens."""

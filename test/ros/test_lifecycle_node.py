@@ -186,17 +186,11 @@ def _maps_torch(pid):
 
 
 @pytest.mark.timeout(240)
-def test_ccnext_runs_in_a_child_that_cleanup_ends(ros_context, tmp_path):
+def test_ccnext_runs_in_a_child_that_cleanup_ends(ros_context, random_checkpoint):
     """backend_process auto: the lifecycle node's ccnext backend is a child process; cleanup ends it,
     so the node never maps torch and is back to its unconfigured make-up (the memory figures are
     scripts/bench_lifecycle_memory.py's)."""
-    torch = pytest.importorskip("torch")
-    from ccnext_core.model.checkpoint import save_model
-    from ccnext_core.model.network import CCNeXt
-
-    torch.manual_seed(0)
-    weights = tmp_path / "random_untrained.pt"
-    save_model(CCNeXt(), weights, note="randomly initialised, untrained (test only)")
+    weights = random_checkpoint
     ns = "/lifecycle_child"
     process = _start("-r", f"__ns:={ns}", "-p", f"weights:={weights}", "-p", "device:=cpu",
                      "-p", "input_width:=128", "-p", "input_height:=64",
@@ -230,13 +224,8 @@ def test_ccnext_runs_in_a_child_that_cleanup_ends(ros_context, tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_backend_process_inline_keeps_ccnext_in_the_node(ros_context, tmp_path):
-    pytest.importorskip("torch")
-    from ccnext_core.model.checkpoint import save_model
-    from ccnext_core.model.network import CCNeXt
-
-    weights = tmp_path / "random_untrained.pt"
-    save_model(CCNeXt(), weights, note="randomly initialised, untrained (test only)")
+def test_backend_process_inline_keeps_ccnext_in_the_node(ros_context, random_checkpoint):
+    weights = random_checkpoint
     process = _start("-r", "__node:=lifecycle_inline", "-p", f"weights:={weights}", "-p", "device:=cpu",
                      "-p", "input_width:=128", "-p", "input_height:=64", "-p", "backend_process:=inline")
     client = Client(ros_context, "lifecycle_inline", "/")
@@ -251,16 +240,11 @@ def test_backend_process_inline_keeps_ccnext_in_the_node(ros_context, tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_ctrl_c_to_the_process_group_ends_node_and_backend_process_quietly(ros_context, tmp_path):
+def test_ctrl_c_to_the_process_group_ends_node_and_backend_process_quietly(ros_context,
+                                                                           random_checkpoint):
     """A terminal's Ctrl-C reaches the node and its backend process at once: the child ignores it and
     ends when the node closes it; no traceback from either, exit 0, no process left."""
-    torch = pytest.importorskip("torch")
-    from ccnext_core.model.checkpoint import save_model
-    from ccnext_core.model.network import CCNeXt
-
-    torch.manual_seed(0)
-    weights = tmp_path / "random_untrained.pt"
-    save_model(CCNeXt(), weights, note="randomly initialised, untrained (test only)")
+    weights = random_checkpoint
     process = subprocess.Popen([_executable(), "--ros-args", "-r", "__node:=lifecycle_ctrl_c", "-p",
                                 f"weights:={weights}", "-p", "device:=cpu", "-p", "input_width:=128",
                                 "-p", "input_height:=64"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,

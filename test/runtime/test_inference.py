@@ -9,21 +9,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from ccnext_core.model.checkpoint import load_model, save_model  # noqa: E402
-from ccnext_core.model.network import CCNeXt  # noqa: E402
+from ccnext_core.model.checkpoint import load_model  # noqa: E402
 from ccnext_core.runtime.backend import BackendConfig, BackendError, CCNeXtBackend, make_backend  # noqa: E402
 from ccnext_core.stereo.geometry import resize_disparity  # noqa: E402
 from ccnext_core.stereo.sgbm import SgbmMatcher  # noqa: E402
 
 NET_W, NET_H = 128, 64
-
-
-@pytest.fixture(scope="module")
-def random_checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("weights") / "random_untrained.pt"
-    save_model(CCNeXt(), path, note="randomly initialised, untrained (test only)")
-    return path
 
 
 @pytest.fixture(scope="module")

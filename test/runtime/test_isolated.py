@@ -16,22 +16,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from ccnext_core.errors import CheckpointError, ModelInputError  # noqa: E402
-from ccnext_core.model.checkpoint import save_model  # noqa: E402
-from ccnext_core.model.network import CCNeXt  # noqa: E402
 from ccnext_core.runtime.backend import BackendConfig, BackendError, make_backend  # noqa: E402
 from ccnext_core.runtime.isolated import BackendProcessError, ChildProcessBackend  # noqa: E402
 from ccnext_core.stereo.sgbm import SgbmConfig  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SGBM = BackendConfig(name="sgbm", sgbm=SgbmConfig(disparity_range=32, correlation_window_size=5))
-
-
-@pytest.fixture(scope="module")
-def random_checkpoint(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("weights") / "random_untrained.pt"
-    save_model(CCNeXt(), path, note="randomly initialised, untrained (test only)")
-    return path
 
 
 def _pair(height=64, width=160, shift=6, seed=1):
