@@ -71,7 +71,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("backend_process", "auto",
               "where the ccnext backend runs: child (a separate process: a lifecycle cleanup gives all of "
               "its memory back, and a crashed backend is restarted with the next pair; each pair and its "
-              "disparity are copied through a socket), inline (in the node's process) or auto (child in "
+              "disparity are copied through shared memory), inline (in the node's process) or auto (child in "
               "depth_lifecycle_node, inline in depth_node); sgbm always runs inline",
               choices=("auto", "child", "inline")),
     # At 32 px the network's H/32 map is one pixel and the decoder's reflection padding fails.

@@ -5,8 +5,9 @@ ChildProcessBackend against the same backend in this process, interleaved round 
 Uses a randomly initialised, untrained CCNeXt (written to a temporary file; its speed is that of
 any weights of this configuration) at the network size, or with --backend sgbm a small SGBM search
 (fast, so that the copies show), and images of each --image-sizes. Prints
-the median per pair of each, the difference (the socket copies of two uint8 images out and one
-float32 disparity back) and the CPU and load average: the figures move on a shared machine.
+the median per pair of each, their difference, and the hand-over alone (the child's `compute` call
+minus the backend's own time measured in the child: the copies through the shared buffer and the
+socket round trip), with the CPU and load average: the figures move on a shared machine.
 
     python scripts/bench_backend_process.py --rounds 7 --image-sizes 640x192 1242x375
     python scripts/bench_backend_process.py --backend sgbm --rounds 21
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
                 width, height = (int(v) for v in size.split("x"))
                 left = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
                 right = np.ascontiguousarray(np.roll(left, -8, axis=1))
-                times: dict[str, list[float]] = {"inline": [], "child": []}
+                times: dict[str, list[float]] = {"inline": [], "child": [], "hand-over": []}
                 for backend in (inline, child):   # warm-up: first-call allocations, the child's caches
                     backend.compute(left, right)
                 for _ in range(args.rounds):
@@ -66,9 +67,11 @@ def main(argv: list[str] | None = None) -> int:
                         start = time.perf_counter()
                         backend.compute(left, right)
                         times[name].append(time.perf_counter() - start)
-                a, b = (statistics.median(times[n]) * 1e3 for n in ("inline", "child"))
+                    times["hand-over"].append(times["child"][-1] - child.last_compute_s)
+                a, b, c = (statistics.median(times[n]) * 1e3 for n in ("inline", "child", "hand-over"))
                 print(f"images {width}x{height}: inline {a:.1f} ms, child {b:.1f} ms per pair (median of "
-                      f"{args.rounds}); child - inline {b - a:+.1f} ms ({100 * (b / a - 1):+.1f} %)")
+                      f"{args.rounds}); child - inline {b - a:+.1f} ms ({100 * (b / a - 1):+.1f} %); "
+                      f"hand-over (child's call minus the backend's time in the child) {c:.2f} ms")
         finally:
             child.close()
     print(f"load average: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")

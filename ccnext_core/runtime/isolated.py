@@ -3,27 +3,33 @@
 torch, its libraries and the network stay mapped in a process that imported them; no `del`,
 garbage collection or `malloc_trim` gives them back. `ChildProcessBackend` builds the backend
 (`make_backend(BackendConfig)`) in a separate Python process (`python -m
-ccnext_core.runtime.isolated <fd>`) that the caller never shares an import with, and forwards
-`compute` over a socket pair: two (H, W, 3) uint8 images out, one (H, W) float32 disparity back,
-raw bytes after a small pickled header. `close()` ends the process, so a lifecycle cleanup returns
-the node to its unconfigured size, and a backend that crashes (killed for memory, a fault in a
-native library) takes only the child with it: the pair in flight fails with BackendProcessError and
-the next one starts a new child.
+ccnext_core.runtime.isolated <fd>`) that the caller never shares an import with. Requests and
+answers are small pickled messages over a socket pair; the two (H, W, 3) uint8 images and the
+(H, W) float32 disparity pass through one shared-memory buffer (a memfd, or an unlinked temporary
+file where there is none, handed to the child with SCM_RIGHTS and grown when a larger pair comes),
+so a pair costs three memory copies and no socket traffic of its size. `close()` ends the process,
+so a lifecycle cleanup returns the node to its unconfigured size, and a backend that crashes
+(killed for memory, a fault in a native library) takes only the child with it: the pair in flight
+fails with BackendProcessError and the next one starts a new child.
 
-Costs: one copy of each image and of the disparity through the socket per pair (a few ms at
-KITTI size, see docs/BENCHMARKS.md), and a start-up that imports torch in the child. Errors raised
-by the backend in the child (BackendError, CheckpointError, ModelInputError, ...) are raised again
-in the caller, with the same class where it pickles.
+Costs: those copies and a socket round trip per pair (see docs/BENCHMARKS.md), and a start-up
+that imports torch in the child. POSIX only (the socket is inherited by fd). Errors raised by the
+backend in the child (BackendError, CheckpointError, ModelInputError, ...) are raised again in the
+caller, with the same class where it pickles.
 """
 
 from __future__ import annotations
 
+import mmap
+import os
 import pickle
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
+import time
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -34,6 +40,29 @@ from ccnext_core.errors import CCNeXtError
 from .backend import BackendConfig
 
 _STOP_WAIT_S = 5.0   # a child that has not left this long after "close" is killed
+_ALIGN = 64          # bytes; each array in the shared buffer starts on a cache line
+
+
+def _aligned(nbytes: int) -> int:
+    return -(-nbytes // _ALIGN) * _ALIGN
+
+
+def _layout(left_shape: tuple, right_shape: tuple) -> tuple[int, int, int]:
+    """Offsets in the shared buffer of the right image and the disparity, and its size needed (bytes)."""
+    right_at = _aligned(int(np.prod(left_shape)))
+    disparity_at = right_at + _aligned(int(np.prod(right_shape)))
+    return right_at, disparity_at, disparity_at + 4 * int(left_shape[0]) * int(left_shape[1])
+
+
+def _shared_file(size: int) -> int:
+    """A new file descriptor of `size` bytes to map in both processes."""
+    if hasattr(os, "memfd_create"):   # Linux: anonymous memory, no file system involved
+        fd = os.memfd_create("ccnext-backend-pair", os.MFD_CLOEXEC)
+    else:
+        fd, path = tempfile.mkstemp(prefix="ccnext-backend-pair-")
+        os.unlink(path)
+    os.ftruncate(fd, size)
+    return fd
 
 
 class BackendProcessError(CCNeXtError, RuntimeError):
@@ -48,6 +77,8 @@ class ChildProcessBackend:
     disparity_search_range(width): (smallest, largest) px, asked of the child once per width.
     describe(): the child backend's line plus its pid. ``pid``: the child's process id (None once
     closed). ``starts``: how many children have been started (1 + restarts after a crash).
+    ``last_compute_s``: seconds the backend itself took in the child for the last pair (the rest of
+    a `compute` call is the hand-over).
     Construction raises the backend's own errors (bad weights, unsupported precision) or
     BackendProcessError; it blocks until the child has built the backend (weights loaded).
     """
@@ -57,8 +88,11 @@ class ChildProcessBackend:
         self._lock = threading.Lock()   # one request and its answer at a time
         self._process: subprocess.Popen | None = None
         self._connection: Connection | None = None
+        self._socket: socket.socket | None = None   # the same socket, for passing the buffer's fd
+        self._shared: mmap.mmap | None = None
         self._ranges: dict[int, tuple[float, float]] = {}
         self.starts = 0
+        self.last_compute_s = float("nan")
         self._start()
 
     # the child's life ---------------------------------------------------------------------
@@ -73,7 +107,8 @@ class ChildProcessBackend:
             raise BackendProcessError(f"cannot start the backend process: {err}") from err
         finally:
             child_end.close()
-        self._connection = Connection(parent_end.detach())
+        self._socket = parent_end
+        self._connection = Connection(os.dup(parent_end.fileno()))
         self.starts += 1
         try:
             self._connection.send(self.config)
@@ -96,6 +131,14 @@ class ChildProcessBackend:
             except OSError:   # the child is gone already
                 pass
             connection.close()
+        if self._socket is not None:
+            self._socket.close()
+        if self._shared is not None:
+            try:
+                self._shared.close()
+            except BufferError:   # a view of it is still alive: unmapped when that goes
+                pass
+        self._socket = self._shared = None
         if process is not None:
             try:
                 process.wait(timeout=_STOP_WAIT_S)
@@ -126,29 +169,45 @@ class ChildProcessBackend:
         how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
         return BackendProcessError(f"the backend process ended ({how}); a new one starts with the next pair")
 
-    def _request(self, message: tuple, *payload: np.ndarray) -> Any:
+    def _request(self, message: tuple) -> Any:
         if self._connection is None:   # closed, or lost with the previous pair
             self._start()
         try:
             self._connection.send(message)
-            for array in payload:   # flat: Connection sizes a buffer by its first dimension
-                self._connection.send_bytes(array.reshape(-1))
         except OSError as err:
             raise self._ended() from err
         return self._answer()
 
+    def _buffer(self, size: int) -> mmap.mmap:
+        """The shared buffer, at least `size` bytes; a larger one is made and handed to the child."""
+        if self._connection is None:
+            self._start()
+        if self._shared is None or len(self._shared) < size:
+            size = _aligned(size + size // 4)   # room for a slightly larger pair
+            fd = _shared_file(size)
+            try:
+                shared = mmap.mmap(fd, size)
+                self._connection.send(("buffer", size))
+                socket.send_fds(self._socket, [b"B"], [fd])
+            except OSError as err:
+                raise self._ended() from err
+            finally:
+                os.close(fd)
+            if self._shared is not None:
+                self._shared.close()
+            self._shared = shared
+        return self._shared
+
     def compute(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB pair -> (H, W) float32 disparity px of the left view, computed in the child."""
-        left, right = np.ascontiguousarray(left), np.ascontiguousarray(right)
+        right_at, disparity_at, size = _layout(left.shape, right.shape)
         with self._lock:
-            shape = self._request(("compute", left.shape, str(left.dtype), right.shape, str(right.dtype)),
-                                  left, right)
-            disparity = np.empty(shape, np.float32)
-            try:
-                self._connection.recv_bytes_into(disparity.reshape(-1))
-            except (EOFError, OSError) as err:
-                raise self._ended() from err
-        return disparity
+            shared = self._buffer(size)
+            np.ndarray(left.shape, left.dtype, shared, 0)[...] = left
+            np.ndarray(right.shape, right.dtype, shared, right_at)[...] = right
+            self.last_compute_s = self._request(
+                ("compute", left.shape, str(left.dtype), right.shape, str(right.dtype)))
+            return np.array(np.ndarray(left.shape[:2], np.float32, shared, disparity_at))
 
     def disparity_search_range(self, width: int) -> tuple[float, float]:
         """(smallest, largest) disparity px the backend can produce for images `width` px wide."""
@@ -188,7 +247,7 @@ def _send_error(connection: Connection, err: BaseException) -> None:
         connection.send(("error", f"{type(err).__name__}: {err}"))
 
 
-def _serve(connection: Connection) -> None:
+def _serve(connection: Connection, sock: socket.socket) -> None:
     from .backend import make_backend
 
     config = connection.recv()
@@ -200,23 +259,44 @@ def _serve(connection: Connection) -> None:
     describe = getattr(backend, "describe", None)
     connection.send(("ok", (backend.name, float(getattr(backend, "delta_d", 1.0 / 16.0)),
                             describe() if describe else backend.name)))
-    while True:
-        message = connection.recv()
-        if message[0] == "close":
-            return
-        try:
-            if message[0] == "compute":
-                _, left_shape, left_dtype, right_shape, right_dtype = message
-                left, right = np.empty(left_shape, left_dtype), np.empty(right_shape, right_dtype)
-                for image in (left, right):   # into writable arrays (torch warns on read-only ones)
-                    connection.recv_bytes_into(image.reshape(-1))
-                disparity = np.ascontiguousarray(backend.compute(left, right), dtype=np.float32)
-                connection.send(("ok", disparity.shape))
-                connection.send_bytes(disparity.reshape(-1))
-            elif message[0] == "range":
-                connection.send(("ok", tuple(float(v) for v in backend.disparity_search_range(message[1]))))
-        except Exception as err:  # a failed pair is reported to the caller; the child serves on
-            _send_error(connection, err)
+    shared: mmap.mmap | None = None
+    try:
+        while True:
+            message = connection.recv()
+            if message[0] == "close":
+                return
+            if message[0] == "buffer":
+                _, fds, _, _ = socket.recv_fds(sock, 1, 1)
+                if shared is not None:
+                    shared.close()
+                shared = mmap.mmap(fds[0], message[1])
+                os.close(fds[0])
+                continue
+            try:
+                connection.send(("ok", _answer_to(message, backend, shared)))
+            except Exception as err:  # a failed pair is reported to the caller; the child serves on
+                _send_error(connection, err)
+    finally:
+        if shared is not None:
+            shared.close()
+
+
+def _answer_to(message: tuple, backend: Any, shared: mmap.mmap | None) -> Any:
+    """Carry out one "compute" (images and disparity in `shared`) or "range" request."""
+    if message[0] == "range":
+        return tuple(float(v) for v in backend.disparity_search_range(message[1]))
+    _, left_shape, left_dtype, right_shape, right_dtype = message
+    right_at, disparity_at, _ = _layout(left_shape, right_shape)
+    left = np.ndarray(left_shape, left_dtype, shared, 0)
+    right = np.ndarray(right_shape, right_dtype, shared, right_at)
+    start = time.perf_counter()
+    disparity = backend.compute(left, right)
+    seconds = time.perf_counter() - start
+    expected = tuple(left_shape[:2])
+    if disparity.shape != expected:
+        raise BackendProcessError(f"backend {backend.name} returned {disparity.shape}, expected {expected}")
+    np.ndarray(expected, np.float32, shared, disparity_at)[...] = disparity
+    return seconds
 
 
 def main(argv: list[str]) -> int:
@@ -224,13 +304,15 @@ def main(argv: list[str]) -> int:
     # Ctrl-C in a terminal reaches the whole process group: the parent decides when this ends.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _end_with_parent()
-    connection = Connection(int(argv[0]))
+    sock = socket.socket(fileno=int(argv[0]))
+    connection = Connection(os.dup(sock.fileno()))
     try:
-        _serve(connection)
+        _serve(connection, sock)
     except (EOFError, OSError):   # the parent went away
         pass
     finally:
         connection.close()
+        sock.close()
     return 0
 
 

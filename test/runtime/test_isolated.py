@@ -70,6 +70,23 @@ def test_sgbm_in_a_child_and_a_non_contiguous_pair():
 
 
 @pytest.mark.timeout(60)
+def test_pairs_of_changing_size_grow_the_shared_buffer_and_stay_exact():
+    inline, child = make_backend(SGBM), ChildProcessBackend(SGBM)
+    try:
+        for height, width in ((48, 120), (96, 240), (40, 100), (120, 300)):
+            left, right = _pair(height, width, seed=height)
+            got = child.compute(left, right)
+            np.testing.assert_array_equal(got, inline.compute(left, right))
+            assert child.last_compute_s > 0
+        got[:] = -1.0   # the caller's copy: the next pair must not write into it
+        left, right = _pair(120, 300, seed=120)
+        np.testing.assert_array_equal(child.compute(left, right), inline.compute(left, right))
+        assert (got == -1.0).all() and child.starts == 1
+    finally:
+        child.close()
+
+
+@pytest.mark.timeout(60)
 def test_build_errors_of_the_child_are_raised_with_their_class(tmp_path):
     bad = tmp_path / "not_weights.pt"
     bad.write_text("these are not weights\n")
