@@ -267,3 +267,38 @@ def test_ctrl_c_to_the_process_group_ends_node_and_backend_process_quietly(ros_c
     while os.path.exists(f"/proc/{child}") and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not os.path.exists(f"/proc/{child}"), "the backend process outlived the node"
+
+
+@pytest.mark.timeout(180)
+def test_a_killed_backend_process_is_replaced_and_depth_resumes(ros_context, random_checkpoint):
+    """The backend dies (OOM killer, a native crash): the node names it in one warning, stays up,
+    and the next pair starts a new backend process (a start-up: seconds, torch is imported again)."""
+    ns = "/lifecycle_killed_backend"
+    process = _start("-r", f"__ns:={ns}", "-p", f"weights:={random_checkpoint}", "-p", "device:=cpu",
+                     "-p", "input_width:=128", "-p", "input_height:=64",
+                     "-p", "image_qos_reliability:=reliable")
+    client = Client(ros_context, "depth_lifecycle_node", ns)
+    try:
+        assert client.transition(Transition.TRANSITION_CONFIGURE)
+        assert client.transition(Transition.TRANSITION_ACTIVATE)
+        assert client.spin_until(lambda: client.node.count_subscribers(f"{ns}/left/image_rect") == 1)
+        stamp = 100 * SECOND
+        while not client.depth_for(stamp) and stamp < 110 * SECOND:
+            stamp += SECOND
+        (first,) = _backend_children(process.pid)
+        os.kill(first, signal.SIGKILL)
+        resumed_from = stamp = 200 * SECOND
+        while stamp < 240 * SECOND:
+            client.depth_for(stamp)
+            if any(stamp_to_ns(m.header.stamp) > resumed_from for m in client.depth):
+                break
+            stamp += SECOND
+        assert any(stamp_to_ns(m.header.stamp) > resumed_from for m in client.depth), "depth never resumed"
+        (second,) = _backend_children(process.pid)
+        assert second != first and process.poll() is None
+    finally:
+        client.close()
+        stderr = _stop(process)
+    assert process.returncode == 0 and "Traceback" not in stderr, stderr
+    failures = [line for line in stderr.splitlines() if "backend failed" in line]
+    assert len(failures) == 1 and "the backend process ended (signal 9)" in failures[0], stderr
