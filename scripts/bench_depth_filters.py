@@ -9,9 +9,9 @@
    8 frames (frames 1-8 from the reset, and 9-16 once the filter has settled); moving sequence
    (the 20 generated drive frames): per-frame AbsRel filtered / unfiltered.
 3. Uncertainty: the share of valid pixels with |z - z_gt| <= 2 sigma_z (depth/uncertainty), on
-   the generated frames the fit did not use (odd ones; scripts/fit_uncertainty.py uses the even
-   ones: as they are, with noise, through real_camera), all 20, and KITTI 2015 000005 (never seen
-   by the fit).
+   the generated frames (odd ones: scripts/fit_uncertainty.py --fit-on generated used the even ones;
+   the shipped fit uses none), all 20, KITTI odometry 07 frames 168-170 (the shipped fit's data, so
+   not a held-out figure) and KITTI 2015 000005 (never seen by either fit).
 
 Generated: bags/synthetic_stereo with bags/synthetic_stereo.params.yaml. KITTI: --kitti folder
 (default: the shared one) with config/kitti.yaml's SGBM settings; skipped when absent.
@@ -31,12 +31,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from depth_filter_data import (  # noqa: E402
     KITTI_2015_000005,
+    KITTI_ODOMETRY_07,
     KITTI_PARAMS,
     SAMPLE_PARAMS,
     GroundTruthFrame,
     cpu_and_load,
     generated_frames,
     kitti_frame,
+    kitti_odometry_frames,
     real_camera,
     run_processor,
     with_noise,
@@ -158,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     uncertainty("generated, odd frames through real_camera",
                 [real_camera(f, seed=250 + i) for i, f in enumerate(generated[1::2])], SAMPLE_PARAMS)
     uncertainty("generated, all 20", generated, SAMPLE_PARAMS, args.fill)
+    if (KITTI_ODOMETRY_07 / "image_depth_annotated").is_dir():
+        uncertainty("KITTI odometry 07 frames 168-170 (the fit's data)",
+                    kitti_odometry_frames(KITTI_ODOMETRY_07),
+                    KITTI_PARAMS)
     if kitti:
         for fill in (0, args.fill):
             uncertainty("KITTI 2015 000005 (held out)", kitti, KITTI_PARAMS, fill)

@@ -4,6 +4,8 @@
                             ccnext_core.scenes.sample, exact depth on /stereo/left/depth_gt)
     kitti_frame(folder)     KITTI 2015 000005 from the shared folder (stereo_left/right.png,
                             gt_disparity.png uint16 / 256 px with 0 invalid, Calib.txt P_rect_02/03)
+    kitti_odometry_frames(folder)   KITTI odometry 07 frames 168-170 from the shared folder
+                            (image_2/3, image_depth_annotated uint16 / 256 m with 0 invalid, calib.txt P2/P3)
     with_noise(frame, sigma, seed)   the same pair with independent Gaussian sensor noise per image
     degraded(frame, seed)   the pair through a simple real-camera model (blur, gain, rectification, noise)
     real_camera(frame, seed)   a fuller one (vignetting, exposure, resampling, Bayer, shot noise)
@@ -28,8 +30,10 @@ SAMPLE_BAG = REPO / "bags" / "synthetic_stereo"
 SAMPLE_PARAMS = REPO / "bags" / "synthetic_stereo.params.yaml"
 KITTI_PARAMS = REPO / "config" / "kitti.yaml"
 # ../shared beside a checkout (as the tests' shared_dir), else /work/shared
-KITTI_2015_000005 = next((base / "data" / "kitti_stereo2015_000005" for base in (REPO.parent / "shared",
-                          Path("/work/shared")) if (base / "data").is_dir()), Path("kitti_stereo2015_000005"))
+SHARED_DATA = next((base / "data" for base in (REPO.parent / "shared", Path("/work/shared"))
+                    if (base / "data").is_dir()), Path("data"))
+KITTI_2015_000005 = SHARED_DATA / "kitti_stereo2015_000005"
+KITTI_ODOMETRY_07 = SHARED_DATA / "kitti_odometry_07"
 
 
 @dataclass(frozen=True)
@@ -85,9 +89,32 @@ def kitti_frame(folder: Path = KITTI_2015_000005) -> GroundTruthFrame:
     baseline = (p_left[0, 3] - p_right[0, 3]) / fx
     with np.errstate(divide="ignore"):
         depth = np.where(gt > 0, fx * baseline / gt, np.nan).astype(np.float32)
-    infos = tuple(CameraInfoData(width=w, height=h, k=p[:, :3].copy(), p=p.copy(), d=(0.0,) * 5,
-                                 frame_id=f"camera_{i}") for i, p in ((2, p_left), (3, p_right)))
-    return GroundTruthFrame(left, right, depth, infos, 1_000_000_000)
+    return GroundTruthFrame(left, right, depth, _kitti_infos(p_left, p_right, w, h), 1_000_000_000)
+
+
+def _kitti_infos(p_left: np.ndarray, p_right: np.ndarray, width: int,
+                 height: int) -> tuple[CameraInfoData, CameraInfoData]:
+    return tuple(CameraInfoData(width=width, height=height, k=p[:, :3].copy(), p=p.copy(), d=(0.0,) * 5,
+                                frame_id=f"camera_{i}") for i, p in ((2, p_left), (3, p_right)))
+
+
+def kitti_odometry_frames(folder: Path = KITTI_ODOMETRY_07) -> list[GroundTruthFrame]:
+    """The frames of `folder`/image_depth_annotated (KITTI depth-completion annotations of the left
+    colour camera: z metres = value / 256, 0 unknown), with image_2 / image_3 and calib.txt's P2 / P3
+    (both relative to camera 0, so the baseline is (P2[0,3] - P3[0,3]) / fx), 0.1 s apart."""
+    text = (folder / "calib.txt").read_text()
+    projections = {name: np.array([float(v) for v in values.split()]).reshape(3, 4)
+                   for name, values in (line.split(":", 1) for line in text.splitlines() if line[:1] == "P")}
+    frames = []
+    for i, path in enumerate(sorted((folder / "image_depth_annotated").glob("*.png"))):
+        left, right = (cv2.cvtColor(cv2.imread(str(folder / side / path.name)), cv2.COLOR_BGR2RGB)
+                       for side in ("image_2", "image_3"))
+        z = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
+        height, width = z.shape
+        frames.append(GroundTruthFrame(left, right, np.where(z > 0, z, np.nan).astype(np.float32),
+                                       _kitti_infos(projections["P2"], projections["P3"], width, height),
+                                       1_000_000_000 + i * 100_000_000))
+    return frames
 
 
 def with_noise(frame: GroundTruthFrame, sigma: float, seed: int,

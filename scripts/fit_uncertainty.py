@@ -1,19 +1,26 @@
 #!/usr/bin/env python3
-"""Fit the SGBM disparity noise model of ccnext_core.stereo.uncertainty on the generated scenes only.
+"""Fit the SGBM disparity noise model of ccnext_core.stereo.uncertainty (SGBM_MODEL).
 
-Data: every other frame of bags/synthetic_stereo (exact depth), clean, with sensor noise of sigma 2
-grey levels, through depth_filter_data.degraded (blur, gain, 0.25 px rectification residual, noise)
-and through depth_filter_data.real_camera (blur, vignetting, exposure difference, resampling, 0.3 px
-rectification residual, Bayer demosaicing, shot and read noise), matched with the SGBM settings
-of bags/synthetic_stereo.params.yaml and of config/kitti.yaml and hole-filled at fill_holes_max_px
-64 (for the filled-pixel constants). For each pixel the error that sigma_d must cover is
-e = |z - z_gt| * f * B / z^2 px (so |z - z_gt| <= 2 sigma_z <=> e <= 2 sigma_d).
-Each constant is the `--quantile` (0.92) of e over its pixels, halved; the two lines (left-right
-difference, hole jump) are least-squares fits of the halved quantile per bin, then scaled so that
-their pixels are covered at the quantile. Prints the constants as they go into SGBM_MODEL.
-Never reads KITTI (that is the held-out check of scripts/bench_depth_filters.py).
+Default (--fit-on kitti-odometry, what SGBM_MODEL holds): the three annotated frames 168-170 of the
+shared KITTI odometry sequence 07 (real camera; lidar depth of KITTI depth completion's
+image_depth_annotated), matched with config/kitti.yaml's SGBM settings. --fit-on generated: the
+earlier fit, every other frame of bags/synthetic_stereo (exact depth), clean, with sensor noise of
+sigma 2 grey levels, through depth_filter_data.degraded and through depth_filter_data.real_camera,
+with the SGBM settings of bags/synthetic_stereo.params.yaml and config/kitti.yaml.
+Why real data: on real KITTI pairs SGBM's disparity sits 0.3-0.4 px below the lidar ground truth
+(median; 0.07 px or less on the generated scenes), and so do the images themselves, matched without
+any matcher (scripts/diagnose_disparity_offset.py); a model fit on generated scenes covers 62 % on
+real pairs. Either way KITTI 2015 000005 is never read: it is the held-out check of
+scripts/bench_depth_filters.py.
 
-    python scripts/fit_uncertainty.py
+Every pair is hole-filled at fill_holes_max_px 64 (for the filled-pixel constants). For each pixel
+the error that sigma_d must cover is e = |z - z_gt| * f * B / z^2 px (so |z - z_gt| <= 2 sigma_z
+<=> e <= 2 sigma_d). Each constant is the `--quantile` (0.92) of e over its pixels, halved; the two
+lines (left-right difference, hole jump) are least-squares fits of the halved quantile per bin,
+then scaled so that their pixels are covered at the quantile. Prints the constants as they go into
+SGBM_MODEL.
+
+    python scripts/fit_uncertainty.py [--fit-on kitti-odometry|generated] [--odometry DIR]
 """
 
 from __future__ import annotations
@@ -27,11 +34,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from depth_filter_data import (  # noqa: E402
+    KITTI_ODOMETRY_07,
     KITTI_PARAMS,
     SAMPLE_PARAMS,
     cpu_and_load,
     degraded,
     generated_frames,
+    kitti_odometry_frames,
     real_camera,
     with_noise,
 )
@@ -65,26 +74,16 @@ def _line(x: np.ndarray, errors: np.ndarray, quantile: float, bins: int = 12) ->
     return a * high, b * high
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quantile", type=float, default=0.92)
-    args = parser.parse_args(argv)
-
+def collect(runs: list) -> dict[str, list]:
+    """Per category, the errors e px (and the left-right difference / hole jump of the two lines) of
+    every (config, frame) run, matched with that config's SGBM settings."""
     from ccnext_core.stereo.confidence import lr_difference, right_view_disparity
     from ccnext_core.stereo.holes import fill_holes
     from ccnext_core.stereo.sgbm import SgbmMatcher
-    from ccnext_ros.params import load_params_file
 
-    clean = generated_frames()[::2]
-    frames = (clean + [with_noise(f, 2.0, seed=i) for i, f in enumerate(clean)]
-              + [degraded(f, seed=100 + i) for i, f in enumerate(clean)]
-              + [real_camera(f, seed=200 + i) for i, f in enumerate(clean)])
     cats: dict[str, list] = {"checked": [], "missing": [], "matched": [], "filled": []}
-    fx, baseline = frames[0].infos[0].p[0, 0], 0.54
-    fb = fx * baseline
-    # Both shipped SGBM settings, on the generated frames (config/kitti.yaml's range fits them too).
-    runs = [(load_params_file(path), frame) for path in (SAMPLE_PARAMS, KITTI_PARAMS) for frame in frames]
     for config, frame in runs:
+        fb = frame.infos[0].p[0, 3] - frame.infos[1].p[0, 3]   # fx * baseline, px m
         matcher = SgbmMatcher(config.backend.sgbm)
         first = max(matcher.config.min_disparity + matcher.config.disparity_range, 0)
         disparity = matcher.compute(frame.left, frame.right)
@@ -102,6 +101,38 @@ def main(argv: list[str] | None = None) -> int:
         cats["missing"].append(error[matched & ~np.isfinite(diff)])
         fill = valid & filled.filled
         cats["filled"].append(np.stack([filled.jump[fill], error[fill]]))
+    return cats
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quantile", type=float, default=0.92)
+    parser.add_argument("--fit-on", choices=("kitti-odometry", "generated"), default="kitti-odometry")
+    parser.add_argument("--odometry", type=Path, default=KITTI_ODOMETRY_07,
+                        help="KITTI odometry folder with image_2, image_3, image_depth_annotated, calib.txt")
+    args = parser.parse_args(argv)
+
+    from ccnext_ros.params import load_params_file
+
+    if args.fit_on == "generated":
+        clean = generated_frames()[::2]
+        frames = (clean + [with_noise(f, 2.0, seed=i) for i, f in enumerate(clean)]
+                  + [degraded(f, seed=100 + i) for i, f in enumerate(clean)]
+                  + [real_camera(f, seed=200 + i) for i, f in enumerate(clean)])
+        # Both shipped SGBM settings (config/kitti.yaml's range fits the generated frames too).
+        runs = [(load_params_file(path), frame) for path in (SAMPLE_PARAMS, KITTI_PARAMS) for frame in frames]
+        source = (f"{len(frames)} generated frames ({len(clean)} clean, as many with noise sigma 2, as many "
+                  f"degraded, as many through real_camera), each with the SGBM settings of "
+                  f"{SAMPLE_PARAMS.name} and {KITTI_PARAMS.name}")
+    else:
+        if not (args.odometry / "image_depth_annotated").is_dir():
+            print(f"error: {args.odometry} has no image_depth_annotated folder", file=sys.stderr)
+            return 2
+        frames = kitti_odometry_frames(args.odometry)
+        runs = [(load_params_file(KITTI_PARAMS), frame) for frame in frames]
+        source = (f"{len(frames)} KITTI odometry frames of {args.odometry} with the SGBM settings of "
+                  f"{KITTI_PARAMS.name}")
+    cats = collect(runs)
     q = args.quantile
     checked = np.concatenate(cats["checked"], axis=1)
     cap = float(np.quantile(checked[0], 0.999))
@@ -110,10 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     unchecked = _scalar(np.concatenate(cats["matched"]), q)
     fill = np.concatenate(cats["filled"], axis=1)
     fill_floor, fill_gain = _line(fill[0], fill[1], q)
-    print(f"{len(frames)} generated frames ({len(clean)} clean, as many with noise sigma 2, as many "
-          f"degraded, as many through real_camera), each with the SGBM settings of {SAMPLE_PARAMS.name} "
-          f"and {KITTI_PARAMS.name}; "
-          f"quantile {q}; pixels: checked {checked.shape[1]}, no right-view value "
+    print(f"{source}; quantile {q}; pixels: checked {checked.shape[1]}, no right-view value "
           f"{sum(len(m) for m in cats['missing'])}, filled {fill.shape[1]}")
     print(f"SGBM_MODEL = DisparityNoiseModel(floor_px={floor:.3f}, lr_gain={gain:.3f}, lr_cap_px={cap:.2f}, "
           f"lr_missing_px={missing:.3f}, unchecked_px={unchecked:.3f}, filled_px={fill_floor:.3f}, "

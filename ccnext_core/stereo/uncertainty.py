@@ -51,9 +51,9 @@ class DisparityNoiseModel:
         return replace(self, scale=float(scale))
 
 
-# Fit by scripts/fit_uncertainty.py (generated scenes only; see the module docstring).
-SGBM_MODEL = DisparityNoiseModel(floor_px=0.189, lr_gain=2.026, lr_cap_px=2.92, lr_missing_px=3.049,
-                                 unchecked_px=0.284, filled_px=1.619, filled_jump_gain=0.133)
+# Fit by scripts/fit_uncertainty.py on KITTI odometry 07 frames 168-170 (real; see the module docstring).
+SGBM_MODEL = DisparityNoiseModel(floor_px=0.514, lr_gain=1.423, lr_cap_px=4.63, lr_missing_px=1.515,
+                                 unchecked_px=0.677, filled_px=0.802, filled_jump_gain=0.486)
 CCNEXT_MODEL = SGBM_MODEL   # unvalidated (no trained weights); scaled by width / input_width
 
 

@@ -50,35 +50,78 @@ def test_coverage_counts_pixels_with_truth():
     assert (share, count) == (0.5, 2)
 
 
-@pytest.mark.timeout(120)
-def test_sgbm_uncertainty_is_calibrated_on_a_generated_frame_the_fit_did_not_use():
-    pytest.importorskip("rclpy")
+def _scripts():
     import sys
 
-    sys.path.insert(0, str(REPO / "scripts"))
-    from depth_filter_data import SAMPLE_PARAMS, generated_frames, run_processor
+    if str(REPO / "scripts") not in sys.path:
+        sys.path.insert(0, str(REPO / "scripts"))
+
+
+@pytest.mark.timeout(120)
+def test_sgbm_uncertainty_on_a_generated_frame_no_fit_used():
+    """The shipped fit is on real KITTI odometry frames, so sigma_z is loose on the clean generated
+    frames (99.1 % of the odd ones within 2 sigma_z) and within the goal through real_camera (96.5 %)."""
+    pytest.importorskip("rclpy")
+    _scripts()
+    from depth_filter_data import SAMPLE_PARAMS, generated_frames, real_camera, run_processor
 
     from ccnext_ros.params import load_params_file
     from ccnext_ros.processor import OutputSelection
 
-    frame = generated_frames()[7]                      # odd: scripts/fit_uncertainty.py fits on even ones
+    frame = generated_frames()[7]
     outputs = OutputSelection(disparity=False, points=False, uncertainty=True)
-    [result] = run_processor([frame], load_params_file(SAMPLE_PARAMS), outputs)
-    share, count = coverage(result["depth"], result["uncertainty"], frame.depth_gt)
+    config = load_params_file(SAMPLE_PARAMS)
+    [clean] = run_processor([frame], config, outputs)
+    [camera] = run_processor([real_camera(frame, seed=257)], config, outputs)
+    share, count = coverage(clean["depth"], clean["uncertainty"], frame.depth_gt)
+    assert count > 50_000 and 0.85 <= share <= 0.998
+    share, count = coverage(camera["depth"], camera["uncertainty"], frame.depth_gt)
     assert count > 50_000 and 0.85 <= share <= 0.98
-    assert np.array_equal(np.isnan(result["uncertainty"]), np.isnan(result["depth"]))
+    assert np.array_equal(np.isnan(clean["uncertainty"]), np.isnan(clean["depth"]))
     assert SGBM_MODEL.scale == 1.0
 
 
 @pytest.mark.timeout(120)
-def test_sgbm_uncertainty_on_kitti_held_out_is_the_documented_lower_bound(shared_dir):
-    """KITTI 2015 000005 is never seen by the fit. Measured 61.6 % within 2 sigma_z (docs/DEPTH_NODE.md):
-    below the goal's 85 %, above the first version's 48 %: this guards against falling back; the upper
-    bound is the goal's (more than 98 % would mean sigma_z is too loose)."""
+def test_sgbm_model_is_what_fit_uncertainty_prints_on_kitti_odometry(shared_dir, capsys):
+    """SGBM_MODEL is reproducible: scripts/fit_uncertainty.py on the shared KITTI odometry 07 frames."""
     pytest.importorskip("rclpy")
-    import sys
+    folder = shared_dir / "data" / "kitti_odometry_07"
+    if not (folder / "image_depth_annotated").is_dir():
+        pytest.skip(f"{folder} has no annotated depth")
+    _scripts()
+    import fit_uncertainty
 
-    sys.path.insert(0, str(REPO / "scripts"))
+    assert fit_uncertainty.main(["--odometry", str(folder)]) == 0
+    [line] = [x for x in capsys.readouterr().out.splitlines() if x.startswith("SGBM_MODEL = ")]
+    m = SGBM_MODEL
+    assert line == (f"SGBM_MODEL = DisparityNoiseModel(floor_px={m.floor_px:.3f}, lr_gain={m.lr_gain:.3f}, "
+                    f"lr_cap_px={m.lr_cap_px:.2f}, lr_missing_px={m.lr_missing_px:.3f}, "
+                    f"unchecked_px={m.unchecked_px:.3f}, filled_px={m.filled_px:.3f}, "
+                    f"filled_jump_gain={m.filled_jump_gain:.3f})")
+
+
+@pytest.mark.timeout(120)
+def test_kitti_ground_truth_sits_a_quarter_pixel_off_the_images_with_no_matcher(shared_dir):
+    """Most of sgbm's 0.33 px median shortfall on KITTI 2015 000005 is in the data, not the matcher
+    (scripts/diagnose_disparity_offset.py): with no matcher, the images agree best 0.25 px below the
+    ground truth disparity, while on a generated frame (exact depth) the same measure gives 0."""
+    folder = shared_dir / "data" / "kitti_stereo2015_000005"
+    _scripts()
+    from depth_filter_data import generated_frames, kitti_frame
+    from diagnose_disparity_offset import gt_disparity, matcher_free_offset
+
+    generated = generated_frames()[7]
+    assert abs(matcher_free_offset(generated, gt_disparity(generated))) < 0.02
+    kitti = kitti_frame(folder)
+    assert -0.35 < matcher_free_offset(kitti, gt_disparity(kitti)) < -0.15
+
+
+@pytest.mark.timeout(120)
+def test_sgbm_uncertainty_on_kitti_held_out(shared_dir):
+    """KITTI 2015 000005 is never seen by the fit (KITTI odometry 07). Measured 84.8 % within 2 sigma_z
+    (docs/DEPTH_NODE.md; 61.6 % with the earlier fit on generated scenes only)."""
+    pytest.importorskip("rclpy")
+    _scripts()
     from depth_filter_data import KITTI_PARAMS, kitti_frame, run_processor
 
     from ccnext_ros.params import load_params_file
@@ -88,4 +131,4 @@ def test_sgbm_uncertainty_on_kitti_held_out_is_the_documented_lower_bound(shared
     outputs = OutputSelection(disparity=False, points=False, uncertainty=True)
     [result] = run_processor([frame], load_params_file(KITTI_PARAMS), outputs)
     share, count = coverage(result["depth"], result["uncertainty"], frame.depth_gt)
-    assert count > 40_000 and 0.55 <= share <= 0.98
+    assert count > 40_000 and 0.80 <= share <= 0.98
