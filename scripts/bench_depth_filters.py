@@ -11,7 +11,8 @@
 3. Uncertainty: the share of valid pixels with |z - z_gt| <= 2 sigma_z (depth/uncertainty), on
    the generated frames (odd ones: scripts/fit_uncertainty.py --fit-on generated used the even ones;
    the shipped fit uses none), all 20, KITTI odometry 07 frames 168-170 (the shipped fit's data, so
-   not a held-out figure) and KITTI 2015 000005 (never seen by either fit).
+   not a held-out figure), KITTI 2015 000005 (never seen by either fit) and Middlebury 2014
+   Motorcycle (scikit-image's copy, where installed; never seen by either fit).
 
 Generated: bags/synthetic_stereo with bags/synthetic_stereo.params.yaml. KITTI: --kitti folder
 (default: the shared one) with config/kitti.yaml's SGBM settings; skipped when absent.
@@ -39,6 +40,7 @@ from depth_filter_data import (  # noqa: E402
     generated_frames,
     kitti_frame,
     kitti_odometry_frames,
+    middlebury_motorcycle,
     real_camera,
     run_processor,
     with_noise,
@@ -167,6 +169,12 @@ def main(argv: list[str] | None = None) -> int:
     if kitti:
         for fill in (0, args.fill):
             uncertainty("KITTI 2015 000005 (held out)", kitti, KITTI_PARAMS, fill)
+    try:
+        motorcycle = [middlebury_motorcycle()]
+    except ImportError:
+        print("Middlebury skipped: scikit-image is not installed")
+    else:
+        uncertainty("Middlebury 2014 Motorcycle (held out)", motorcycle, KITTI_PARAMS)
     print(cpu_and_load())
     return 0
 

@@ -6,6 +6,8 @@
                             gt_disparity.png uint16 / 256 px with 0 invalid, Calib.txt P_rect_02/03)
     kitti_odometry_frames(folder)   KITTI odometry 07 frames 168-170 from the shared folder
                             (image_2/3, image_depth_annotated uint16 / 256 m with 0 invalid, calib.txt P2/P3)
+    middlebury_motorcycle()   Middlebury 2014 Motorcycle, quarter size, from scikit-image's data
+                            (dense ground truth disparity; the right principal point 31.086 px further right)
     with_noise(frame, sigma, seed)   the same pair with independent Gaussian sensor noise per image
     degraded(frame, seed)   the pair through a simple real-camera model (blur, gain, rectification, noise)
     real_camera(frame, seed)   a fuller one (vignetting, exposure, resampling, Bayer, shot noise)
@@ -115,6 +117,28 @@ def kitti_odometry_frames(folder: Path = KITTI_ODOMETRY_07) -> list[GroundTruthF
                                        _kitti_infos(projections["P2"], projections["P3"], width, height),
                                        1_000_000_000 + i * 100_000_000))
     return frames
+
+
+def middlebury_motorcycle() -> GroundTruthFrame:
+    """The Middlebury 2014 Motorcycle pair as scikit-image ships it (741x500, 4x down-sampled, with the
+    calibration its docstring gives: fx 994.978 px, cx 311.193, cy 254.877, doffs 31.086 px, baseline
+    0.193001 m); depth_gt = fx * B / (d_gt + doffs), NaN where d_gt is not finite. ImportError without
+    scikit-image."""
+    from skimage.data import stereo_motorcycle
+
+    left, right, disparity = stereo_motorcycle()
+    fx, cx, cy, doffs, baseline = 994.978, 311.193, 254.877, 31.086, 0.193001
+    height, width = disparity.shape
+    with np.errstate(invalid="ignore"):
+        depth = np.where(np.isfinite(disparity), fx * baseline / (disparity + doffs), np.nan)
+    infos = []
+    for i, (principal_x, tx) in enumerate(((cx, 0.0), (cx + doffs, -fx * baseline))):
+        p = np.array([[fx, 0.0, principal_x, tx], [0.0, fx, cy, 0.0], [0.0, 0.0, 1.0, 0.0]])
+        infos.append(CameraInfoData(width=width, height=height, k=p[:, :3].copy(), p=p, d=(0.0,) * 5,
+                                    frame_id=f"camera_{i}"))
+    return GroundTruthFrame(np.ascontiguousarray(left), np.ascontiguousarray(right), depth.astype(np.float32),
+                            tuple(infos),
+                            1_000_000_000)
 
 
 def with_noise(frame: GroundTruthFrame, sigma: float, seed: int,

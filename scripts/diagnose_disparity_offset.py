@@ -2,7 +2,8 @@
 """Where SGBM's disparity sits against the ground truth, and whether the matcher is the cause.
 
 For each set (KITTI 2015 000005: gt_disparity.png / 256 px; KITTI odometry 07 frames 168-170:
-annotated lidar depth turned into disparity with fx * B from calib.txt; the generated frames of
+annotated lidar depth turned into disparity with fx * B from calib.txt; Middlebury 2014 Motorcycle
+from scikit-image, structured-light ground truth, where installed; the generated frames of
 bags/synthetic_stereo, odd ones, as they are and through depth_filter_data.real_camera, as a control
 with exact depth) it prints, on pixels with ground truth, in the original pixel grid:
   - d_SGBM - d_gt (median, and the median per fifth of the image width), with config/kitti.yaml's
@@ -38,6 +39,7 @@ from depth_filter_data import (  # noqa: E402
     generated_frames,
     kitti_frame,
     kitti_odometry_frames,
+    middlebury_motorcycle,
     real_camera,
 )
 
@@ -47,10 +49,12 @@ SHIFTS = np.arange(-2.0, 2.0001, 0.125)
 
 
 def gt_disparity(frame: GroundTruthFrame) -> np.ndarray:
-    """(H, W) float32 px, NaN unknown: fx * B / z_gt (for KITTI 2015 exactly gt_disparity.png / 256)."""
+    """(H, W) float32 px, NaN unknown: fx * B / z_gt - doffs (for KITTI 2015 exactly gt_disparity.png / 256;
+    doffs = cx_right - cx_left, 0 but on Middlebury)."""
     fb = frame.infos[0].p[0, 3] - frame.infos[1].p[0, 3]
+    doffs = frame.infos[1].p[0, 2] - frame.infos[0].p[0, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        return (fb / frame.depth_gt).astype(np.float32)
+        return (fb / frame.depth_gt - doffs).astype(np.float32)
 
 
 def matcher_free_offset(frame: GroundTruthFrame, truth: np.ndarray) -> float:
@@ -133,6 +137,10 @@ def main() -> int:
     report("generated, odd frames", generated, SAMPLE_PARAMS)
     report("generated, odd frames through real_camera",
            [real_camera(f, seed=250 + i) for i, f in enumerate(generated)], SAMPLE_PARAMS)
+    try:
+        report("Middlebury 2014 Motorcycle (scikit-image)", [middlebury_motorcycle()], KITTI_PARAMS)
+    except ImportError:
+        print("Middlebury skipped: scikit-image is not installed")
     if (KITTI_ODOMETRY_07 / "image_depth_annotated").is_dir():
         report("KITTI odometry 07, frames 168-170", kitti_odometry_frames(KITTI_ODOMETRY_07), KITTI_PARAMS)
     if (KITTI_2015_000005 / "Calib.txt").is_file():

@@ -30,6 +30,9 @@ pip install "onnx==1.23.2" "onnxscript==0.7.2" "onnxruntime==1.32.0" "openvino==
 # PyPI). Everything else, --jobs included, runs without it.
 pip install "ray==2.60.0"
 pip install colcon-common-extensions
+# Test and benchmark data only: its wheel ships the Middlebury 2014 Motorcycle pair with dense ground truth
+# (skimage.data.stereo_motorcycle, no download), a held-out check of the depth uncertainty; tests skip without it.
+pip install "scikit-image==0.26.0"
 # An editable install leaves out data_files, so the ament index marker, package.xml, config files
 # and lib/ccnext_ros/depth_node (what `ros2 run` looks for) are unpacked from a built wheel.
 wheeldir=$(mktemp -d)

@@ -116,6 +116,45 @@ def test_kitti_ground_truth_sits_a_quarter_pixel_off_the_images_with_no_matcher(
     assert -0.35 < matcher_free_offset(kitti, gt_disparity(kitti)) < -0.15
 
 
+def _motorcycle():
+    pytest.importorskip("skimage", reason="scikit-image (scripts/setup.sh) ships the Middlebury pair")
+    _scripts()
+    from depth_filter_data import middlebury_motorcycle
+
+    return middlebury_motorcycle()
+
+
+def test_sgbm_is_unbiased_on_middlebury_motorcycle():
+    """On a real pair with structured-light ground truth sgbm reads no 0.3 px short (measured -0.007 px
+    median), and the matcher-free offset is +0.06 px: the KITTI offset is KITTI's, not sgbm's."""
+    frame = _motorcycle()
+    from depth_filter_data import KITTI_PARAMS
+    from diagnose_disparity_offset import gt_disparity, matcher_free_offset, sgbm_difference
+
+    from ccnext_ros.params import load_params_file
+
+    median, _, count = sgbm_difference([frame], load_params_file(KITTI_PARAMS).backend.sgbm)
+    assert count > 200_000 and abs(median) < 0.1
+    assert abs(matcher_free_offset(frame, gt_disparity(frame))) < 0.12
+
+
+@pytest.mark.timeout(120)
+def test_sgbm_uncertainty_on_middlebury_held_out():
+    """Middlebury 2014 Motorcycle (quarter size, doffs 31 px) is never seen by the fit: 94.6 % within
+    2 sigma_z (88.1 % with the earlier fit on generated scenes only)."""
+    pytest.importorskip("rclpy")
+    frame = _motorcycle()
+    from depth_filter_data import KITTI_PARAMS, run_processor
+
+    from ccnext_ros.params import load_params_file
+    from ccnext_ros.processor import OutputSelection
+
+    outputs = OutputSelection(disparity=False, points=False, uncertainty=True)
+    [result] = run_processor([frame], load_params_file(KITTI_PARAMS), outputs)
+    share, count = coverage(result["depth"], result["uncertainty"], frame.depth_gt)
+    assert count > 200_000 and 0.85 <= share <= 0.98
+
+
 @pytest.mark.timeout(120)
 def test_sgbm_uncertainty_on_kitti_held_out(shared_dir):
     """KITTI 2015 000005 is never seen by the fit (KITTI odometry 07). Measured 84.8 % within 2 sigma_z
