@@ -13,18 +13,22 @@ to first order. sigma_d per pixel (`disparity_sigma`), one of:
 all times `scale` (the backend's px per matched px: 1 for SGBM, image width / network input width
 for CCNeXt, whose disparity is predicted at the input size).
 
-The SGBM constants (`SGBM_MODEL`) were fit by scripts/fit_uncertainty.py on the generated scenes
-only (the even frames of bags/synthetic_stereo: clean, with sensor noise of sigma 2 grey levels,
-through a simple camera model of blur, gain and a 0.25 px rectification residual, and through a
-fuller one (`real_camera`: blur, vignetting, exposure difference, half-pixel resampling, 0.3 px
-rectification residual, Bayer demosaicing, shot and read noise); with the SGBM settings of
-bags/synthetic_stereo.params.yaml and config/kitti.yaml): each constant (or line) is the 92nd
-percentile of the disparity error of its pixels, halved, so that |z - z_gt| <= 2 sigma_z holds for
-about 92 % of them. Held-out checks (scripts/bench_depth_filters.py, docs/DEPTH_NODE.md): within the
-goal on the odd generated frames, but about 62 % on KITTI 2015 000005, whose real-camera errors are
-larger still (median 0.54 px, a +0.32 px median shortfall against the KITTI ground truth) than any
-of those camera models gives: on real images sigma_z is a lower bound. `CCNEXT_MODEL` is the same
-model; it is not validated: no trained CCNeXt weights exist to fit or check it.
+The SGBM constants (`SGBM_MODEL`) were fit by scripts/fit_uncertainty.py on real data: the three
+annotated frames 168-170 of KITTI odometry sequence 07 (lidar depth of KITTI depth completion), with
+config/kitti.yaml's SGBM settings; each constant (or line) is the 92nd percentile of the disparity
+error of its pixels, halved, so that |z - z_gt| <= 2 sigma_z holds for about 92 % of them.
+Held out (scripts/bench_depth_filters.py, docs/DEPTH_NODE.md): KITTI 2015 000005 84.8 % within
+2 sigma_z (86.0 % at fill_holes_max_px 64), Middlebury 2014 Motorcycle 94.6 %, the generated odd
+frames 99.1 % (96.5 % through a real-camera model): loose on ideal synthetic images.
+Why real data: on KITTI, SGBM's disparity sits 0.33 px (2015 000005) and 0.42 px (odometry 07)
+below the lidar ground truth at the median, and the images themselves, aligned with no matcher,
+agree best 0.22-0.28 px below it (scripts/diagnose_disparity_offset.py; 0.000 px on the generated
+frames, the control). So most of the offset lies between KITTI's images and its ground truth (most
+likely its lidar-camera or rectification calibration: a residual a real rig has too), not in the
+matcher, which reads -0.007 px on Middlebury; SGBM adds 0.08-0.14 px on KITTI's images. The earlier fit on
+the generated scenes only (`--fit-on generated`: floor 0.189 px, 92 % there) covered 61.6 % on
+KITTI 2015 000005. `CCNEXT_MODEL` is the same model; it is not validated: no trained CCNeXt weights
+exist to fit or check it.
 """
 
 from __future__ import annotations
