@@ -171,3 +171,12 @@ def test_sgbm_uncertainty_on_kitti_held_out(shared_dir):
     [result] = run_processor([frame], load_params_file(KITTI_PARAMS), outputs)
     share, count = coverage(result["depth"], result["uncertainty"], frame.depth_gt)
     assert count > 40_000 and 0.80 <= share <= 0.98
+
+
+def test_fit_uncertainty_names_a_folder_without_annotations(tmp_path, capsys):
+    _scripts()
+    import fit_uncertainty
+
+    assert fit_uncertainty.main(["--odometry", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {tmp_path} has no image_depth_annotated folder"]
