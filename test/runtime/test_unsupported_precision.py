@@ -85,8 +85,10 @@ def test_lifecycle_node_fails_configure_with_the_line(weights, no_bf16, ros_cont
 
     from ccnext_ros.depth_lifecycle_node import DepthLifecycleNode
 
+    # inline: the simulated CPU is a patch of this process, which a backend process would not see (there
+    # the same refusal comes back through ChildProcessBackend with its class, as every build error does).
     params = {"backend": "ccnext", "weights": str(weights), "input_width": NET_W, "input_height": NET_H,
-              "device": "cpu", "precision": "bf16", "status_period_s": 0.0}
+              "device": "cpu", "precision": "bf16", "status_period_s": 0.0, "backend_process": "inline"}
     node = DepthLifecycleNode(context=ros_context,
                               parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
     try:
