@@ -241,20 +241,25 @@ def close_backend(backend: Any) -> None:
         close()
 
 
-def set_num_threads(num_threads: int) -> None:
-    """CPU threads for torch and OpenCV; 0 leaves both at their defaults."""
+def set_num_threads(num_threads: int, torch_too: bool = True) -> None:
+    """CPU threads for OpenCV and (`torch_too`) torch; 0 leaves them at their defaults.
+
+    sgbm passes torch_too False: importing torch only to set its threads cost every sgbm worker of
+    `ccnext-bag process --jobs` seconds and ~190 MiB for nothing.
+    """
     if num_threads > 0:
         cv2.setNumThreads(int(num_threads))
-        import torch
+        if torch_too:
+            import torch
 
-        torch.set_num_threads(int(num_threads))
+            torch.set_num_threads(int(num_threads))
 
 
 def make_backend(config: BackendConfig) -> CCNeXtBackend | SgbmMatcher:
     """Build the configured backend; raises BackendError or CheckpointError (bad weights)."""
     if config.name not in BACKENDS:
         raise BackendError(f"backend must be one of {', '.join(BACKENDS)}, got {config.name!r}")
-    set_num_threads(config.num_threads)
+    set_num_threads(config.num_threads, torch_too=config.name == "ccnext")
     if config.name == "sgbm":
         return SgbmMatcher(config.sgbm)
     if not config.weights:

@@ -124,3 +124,17 @@ def test_auto_precision_follows_the_cpu(random_checkpoint, backend, monkeypatch)
     monkeypatch.setenv(NATIVE_BF16_ENV, "perhaps")
     with pytest.raises(BackendError, match=NATIVE_BF16_ENV):
         CCNeXtBackend(load_model(random_checkpoint), NET_W, NET_H, device="cpu", precision="auto")
+
+
+def test_sgbm_with_a_thread_count_never_imports_torch():
+    """An sgbm worker of `ccnext-bag process --jobs` sets num_threads: that must not cost a torch import."""
+    import subprocess
+    import sys
+
+    code = ("import sys, cv2\n"
+            "from ccnext_core.runtime.backend import BackendConfig, make_backend\n"
+            "make_backend(BackendConfig(name='sgbm', num_threads=1))\n"
+            "print('torch' in sys.modules, cv2.getNumThreads())\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["False", "1"]
