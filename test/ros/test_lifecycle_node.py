@@ -180,6 +180,12 @@ def _backend_children(pid):
     return found
 
 
+def _start_ccnext(weights, *ros_args):
+    """depth_lifecycle_node with ccnext on `weights`, on the CPU at a small network size."""
+    return _start(*ros_args, "-p", f"weights:={weights}", "-p", "device:=cpu", "-p", "input_width:=128",
+                  "-p", "input_height:=64")
+
+
 def _maps_torch(pid):
     with open(f"/proc/{pid}/maps") as maps:
         return "libtorch_cpu" in maps.read()
@@ -190,11 +196,8 @@ def test_ccnext_runs_in_a_child_that_cleanup_ends(ros_context, random_checkpoint
     """backend_process auto: the lifecycle node's ccnext backend is a child process; cleanup ends it,
     so the node never maps torch and is back to its unconfigured make-up (the memory figures are
     scripts/bench_lifecycle_memory.py's)."""
-    weights = random_checkpoint
     ns = "/lifecycle_child"
-    process = _start("-r", f"__ns:={ns}", "-p", f"weights:={weights}", "-p", "device:=cpu",
-                     "-p", "input_width:=128", "-p", "input_height:=64",
-                     "-p", "image_qos_reliability:=reliable")
+    process = _start_ccnext(random_checkpoint, "-r", f"__ns:={ns}", "-p", "image_qos_reliability:=reliable")
     client = Client(ros_context, "depth_lifecycle_node", ns)
     try:
         assert client.state() == State.PRIMARY_STATE_UNCONFIGURED
@@ -225,9 +228,8 @@ def test_ccnext_runs_in_a_child_that_cleanup_ends(ros_context, random_checkpoint
 
 @pytest.mark.timeout(120)
 def test_backend_process_inline_keeps_ccnext_in_the_node(ros_context, random_checkpoint):
-    weights = random_checkpoint
-    process = _start("-r", "__node:=lifecycle_inline", "-p", f"weights:={weights}", "-p", "device:=cpu",
-                     "-p", "input_width:=128", "-p", "input_height:=64", "-p", "backend_process:=inline")
+    process = _start_ccnext(random_checkpoint, "-r", "__node:=lifecycle_inline",
+                            "-p", "backend_process:=inline")
     client = Client(ros_context, "lifecycle_inline", "/")
     try:
         assert client.transition(Transition.TRANSITION_CONFIGURE)
@@ -274,9 +276,7 @@ def test_a_killed_backend_process_is_replaced_and_depth_resumes(ros_context, ran
     """The backend dies (OOM killer, a native crash): the node names it in one warning, stays up,
     and the next pair starts a new backend process (a start-up: seconds, torch is imported again)."""
     ns = "/lifecycle_killed_backend"
-    process = _start("-r", f"__ns:={ns}", "-p", f"weights:={random_checkpoint}", "-p", "device:=cpu",
-                     "-p", "input_width:=128", "-p", "input_height:=64",
-                     "-p", "image_qos_reliability:=reliable")
+    process = _start_ccnext(random_checkpoint, "-r", f"__ns:={ns}", "-p", "image_qos_reliability:=reliable")
     client = Client(ros_context, "depth_lifecycle_node", ns)
     try:
         assert client.transition(Transition.TRANSITION_CONFIGURE)
