@@ -22,6 +22,8 @@ import sys
 import tempfile
 import time
 
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -42,8 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     from ccnext_core.runtime.isolated import ChildProcessBackend
     from ccnext_core.stereo.sgbm import SgbmConfig
 
-    with open("/proc/cpuinfo") as cpuinfo:
-        cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), "?")
+    cpu = read_cpuinfo()[0]
     with tempfile.TemporaryDirectory() as tmp:
         weights = os.path.join(tmp, "random_untrained.pt")
         save_model(CCNeXt(), weights, note="randomly initialised, untrained: for timings only")

@@ -18,14 +18,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
+
 DEFAULT_PAIR = REPO.parent / "shared" / "data" / "kitti_stereo2015_000005"
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     assert processor.calibration_checks == 1
     print(f"calibration health at {size[0]}x{size[1]} (KITTI 2015 000005), {args.rounds} rounds: "
           f"{health.summary()}")
-    print(f"CPU: {cpu_name()}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"CPU: {read_cpuinfo()[0]}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     for name, values in rounds.items():
         median, fastest = 1e3 * statistics.median(values), 1e3 * min(values)
         print(f"{name:>18}: median {median:9.3f} ms, min {fastest:9.3f} ms")

@@ -16,14 +16,9 @@ import sys
 import time
 from pathlib import Path
 
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _cpu() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"backend {processor.backend.name}, {scene.width}x{scene.height}, {args.pairs} pairs each")
     print(f"median per pair: {1e3 * plain:.0f} ms without confidence, {1e3 * with_confidence:.0f} ms with "
           f"lr_check confidence, ratio {with_confidence / plain:.2f}")
-    print(f"CPU: {_cpu()}; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(f"CPU: {read_cpuinfo()[0]}; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     return 0
 
 

@@ -24,17 +24,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "synthetic_stereo"
 PARAMS = REPO / "bags" / "synthetic_stereo.params.yaml"
 CLI = [sys.executable, "-m", "ccnext_ros.bag.cli", "process"]
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
 
 
 def load() -> str:
@@ -125,7 +120,7 @@ def main() -> int:
     parser.add_argument("--long-seconds", type=int, default=60)
     parser.add_argument("--rounds", type=int, default=1)
     args = parser.parse_args()
-    print(f"CPU: {cpu_name()}, {len(os.sched_getaffinity(0))} cores; load average at start {load()}")
+    print(f"CPU: {read_cpuinfo()[0]}, {len(os.sched_getaffinity(0))} cores; load average at start {load()}")
     with tempfile.TemporaryDirectory(prefix="bench_fleet_") as tmp:
         root = Path(tmp)
         inputs = make_inputs(root, args.copies, args.long_seconds)

@@ -27,6 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("FASTDDS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds_localhost.xml"))
@@ -84,8 +86,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import rclpy
 
-    with open("/proc/cpuinfo") as cpuinfo:
-        cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), "?")
+    cpu = read_cpuinfo()[0]
     print(f"CPU: {cpu}; {os.cpu_count()} cores; ccnext random weights at {width}x{height}; "
           f"Fast DDS profile {os.environ['FASTDDS_DEFAULT_PROFILES_FILE']}")
     rclpy.init()

@@ -22,15 +22,10 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
+
 DEFAULT_PAIR = REPO.parent / "shared" / "data" / "kitti_stereo2015_000005"
 VOXEL_SIZES = (0.0, 0.05, 0.2)
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
 
 
 def kitti_depth(pair_dir: Path) -> tuple:
@@ -90,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     valid = int(np.isfinite(depth).sum())
     print(f"points2 at {depth.shape[1]}x{depth.shape[0]} ({source}; {valid} valid depths, "
           f"{100 * valid / depth.size:.0f} %), rgb on, point_stride 1, {args.rounds} rounds")
-    print(f"CPU: {cpu_name()}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"CPU: {read_cpuinfo()[0]}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print("build time: wall clock (median, min) and this process's CPU time (median; less inflated "
           "by other processes on a shared machine)")
     print(f"{'points_voxel_size':>18} {'points':>9} {'bytes':>11} {'wall med ms':>12} {'wall min ms':>12} "

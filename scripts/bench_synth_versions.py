@@ -18,6 +18,8 @@ from pathlib import Path
 
 import cv2
 
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -58,8 +60,7 @@ def main() -> int:
                 started = time.process_time()
                 module.render_pair(module.SynthConfig(), 0, index, atlases[name])
                 best[name][index] = min(best[name][index], time.process_time() - started)
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), "unknown")
+    cpu = read_cpuinfo()[0]
     for name in versions:
         print(f"{name}: {args.pairs / sum(best[name]):.1f} pairs per CPU second (640x192, best of "
               f"{args.repeats} per pair, {args.pairs} pairs)")

@@ -25,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
 from ccnext_core.stereo.geometry import CameraInfoData
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,11 +52,7 @@ class GroundTruthFrame:
 
 
 def cpu_and_load() -> str:
-    name = "unknown CPU"
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            name = line.split(":", 1)[1].strip()
-            break
+    name = read_cpuinfo()[0]
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     return f"CPU: {name} ({os.cpu_count()} cores); load average {load}"
 

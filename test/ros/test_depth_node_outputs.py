@@ -12,29 +12,16 @@ import pytest
 pytest.importorskip("rclpy")
 
 import depth_node_scene as scene  # noqa: E402
+import test_depth_node as base  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import Image  # noqa: E402
-from test_depth_node import Harness  # noqa: E402
 
 from ccnext_ros.conversions import image_to_array, stamp_to_ns  # noqa: E402
 
 pytestmark = [pytest.mark.ros]
+harness_factory = base.harness_factory   # the fixture: a DepthNode and a publishing / recording helper node
 SECOND = 1_000_000_000
-
-
-@pytest.fixture
-def make_harness(ros_context):
-    made = []
-
-    def make(**kwargs):
-        made.append(Harness(ros_context, **kwargs))
-        made[-1].wait_connected()
-        return made[-1]
-
-    yield make
-    for harness in made:
-        harness.close()
 
 
 def _sagged_pair(stamp_ns, px=3):
@@ -48,8 +35,8 @@ def _calibration_statuses(messages):
 
 
 @pytest.mark.timeout(90)
-def test_calibration_health_warns_within_one_period(make_harness):
-    harness = make_harness(status_period_s=0.5, calibration_check_period_s=0.5)
+def test_calibration_health_warns_within_one_period(harness_factory):
+    harness = harness_factory(status_period_s=0.5, calibration_check_period_s=0.5)
     diagnostics = []
     harness.io.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
     stamp = 10 * SECOND
@@ -85,8 +72,8 @@ def test_calibration_health_warns_within_one_period(make_harness):
 
 
 @pytest.mark.timeout(60)
-def test_depth_color_follows_its_subscribers(make_harness):
-    harness = make_harness(outputs=("depth",))
+def test_depth_color_follows_its_subscribers(harness_factory):
+    harness = harness_factory(outputs=("depth",))
     assert not harness.node._selection().color
     colours = []
     harness.io.create_subscription(Image, "depth/color", colours.append, 10)
@@ -109,8 +96,8 @@ def _mask(tmp_path, width, height, name):
 
 
 @pytest.mark.timeout(60)
-def test_robot_mask_live_change_is_refused_when_the_size_is_wrong(make_harness, tmp_path):
-    harness = make_harness(mask_image=_mask(tmp_path, scene.WIDTH, scene.HEIGHT, "fits.png"))
+def test_robot_mask_live_change_is_refused_when_the_size_is_wrong(harness_factory, tmp_path):
+    harness = harness_factory(mask_image=_mask(tmp_path, scene.WIDTH, scene.HEIGHT, "fits.png"))
     depth = harness.depth_for(30 * SECOND)
     assert depth is not None and np.isnan(image_to_array(depth)[:, -40:]).all()
     small = _mask(tmp_path, 80, 32, "small.png")
@@ -124,8 +111,8 @@ def test_robot_mask_live_change_is_refused_when_the_size_is_wrong(make_harness, 
 
 
 @pytest.mark.timeout(60)
-def test_robot_mask_of_the_wrong_size_at_start_publishes_nothing(make_harness, tmp_path):
-    harness = make_harness(mask_image=_mask(tmp_path, 80, 32, "small.png"))
+def test_robot_mask_of_the_wrong_size_at_start_publishes_nothing(harness_factory, tmp_path):
+    harness = harness_factory(mask_image=_mask(tmp_path, 80, 32, "small.png"))
     assert harness.depth_for(40 * SECOND, timeout=3.0) is None
     assert harness.node.published == 0
     assert len(harness.node._mask_errors_said) == 1          # one error line, however many pairs
