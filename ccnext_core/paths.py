@@ -1,0 +1,132 @@
+"""User paths checked before anything reads them: a FIFO, socket or device never blocks a reader.
+
+Every file the node or a tool opens because a parameter or an argument names it (masks, weights,
+params files, bags, manifests) goes through here first. `open(FIFO)` blocks until a writer appears
+and a character device can be read forever, so the check runs on the opened descriptor itself
+(`O_NONBLOCK`, then `fstat`): there is no window between checking and reading that a swap of the path
+could use.
+
+The functions raise the caller's own error class (`error=`), so each subsystem keeps its errors.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+# What `fstat` says a path is, for the error line.
+_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"), (stat.S_ISREG, "a regular file"))
+
+
+def kind_of(mode: int) -> str:
+    """'a FIFO', 'a directory', ... for an `st_mode`."""
+    for test, name in _KINDS:
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_regular_file(path: str | os.PathLike, what: str = "file",
+                       error: type[Exception] = ValueError) -> Path:
+    """`path` if it names a regular file (symlinks followed); else `error` naming it, at once.
+
+    Never opens the path, so nothing blocks; use `read_regular_file` to read it race-free.
+    """
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError as err:
+        raise error(f"{what} {p} does not exist") from err
+    except OSError as err:
+        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+    if not stat.S_ISREG(mode):
+        raise error(f"{what} {p} is {kind_of(mode)}, not a regular file")
+    return p
+
+
+def check_directory(path: str | os.PathLike, what: str = "folder",
+                    error: type[Exception] = ValueError) -> Path:
+    """`path` if it names a directory (symlinks followed); else `error` naming it."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError as err:
+        raise error(f"{what} {p} does not exist") from err
+    except OSError as err:
+        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+    if not stat.S_ISDIR(mode):
+        raise error(f"{what} {p} is {kind_of(mode)}, not a folder")
+    return p
+
+
+def check_file_or_directory(path: str | os.PathLike, what: str = "path",
+                            error: type[Exception] = ValueError) -> Path:
+    """`path` if it names a regular file or a directory (a bag may be either)."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError as err:
+        raise error(f"{what} {p} does not exist") from err
+    except OSError as err:
+        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        raise error(f"{what} {p} is {kind_of(mode)}, not a file or folder")
+    return p
+
+
+def read_regular_file(path: str | os.PathLike, what: str = "file", error: type[Exception] = ValueError,
+                      max_bytes: int | None = None) -> bytes:
+    """The bytes of the regular file `path`; `error` naming it for anything else, never blocking.
+
+    max_bytes: refuse a file larger than this (checked on the descriptor before reading).
+    """
+    p = Path(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError as err:
+        raise error(f"{what} {p} does not exist") from err
+    except OSError as err:
+        try:   # a socket cannot be opened at all (ENXIO): say what it is
+            mode = os.stat(p).st_mode
+        except OSError:
+            mode = stat.S_IFREG
+        if not stat.S_ISREG(mode):
+            raise error(f"{what} {p} is {kind_of(mode)}, not a regular file") from err
+        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise error(f"{what} {p} is {kind_of(info.st_mode)}, not a regular file")
+        if max_bytes is not None and info.st_size > max_bytes:
+            raise error(f"{what} {p} is {info.st_size} bytes, more than the {max_bytes} allowed")
+        chunks, left = [], (max_bytes + 1 if max_bytes is not None else None)
+        while True:
+            chunk = os.read(fd, 1 << 20 if left is None else min(1 << 20, left))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            if left is not None:
+                left -= len(chunk)
+                if left <= 0:
+                    raise error(f"{what} {p} grew past the {max_bytes} bytes allowed while read")
+        return b"".join(chunks)
+    except OSError as err:
+        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+    finally:
+        os.close(fd)
+
+
+def check_not_symlink(path: str | os.PathLike, what: str = "path",
+                      error: type[Exception] = ValueError) -> Path:
+    """`path` if it is not a symbolic link (it may be absent); else `error` naming it and its target.
+
+    For everything a tool deletes, renames or writes inside a folder it owns: following a link there
+    would touch a place outside that folder.
+    """
+    p = Path(path)
+    if p.is_symlink():
+        raise error(f"{what} {p} is a symbolic link (to {os.readlink(p)}); refusing to write "
+                           "through it: remove it or choose another path")
+    return p
