@@ -84,3 +84,14 @@ def test_regular_file_is_read_and_size_limit_holds(tmp_path):
     with pytest.raises(MyError, match="symbolic link"):
         check_not_symlink(link, "output", MyError)
     assert check_not_symlink(tmp_path / "absent") == tmp_path / "absent"
+
+
+def test_printable_escapes_control_characters_and_cuts_long_text():
+    from ccnext_core.cli import printable
+
+    assert printable("/camera/left") == "/camera/left"
+    assert printable("a\x1b[2Jb\n") == "a\\x1b[2Jb\\n"
+    assert "\x1b" not in printable("\x1b]0;owned\x07")
+    long = printable("x" * 1000, limit=10)
+    assert long.startswith("x" * 10 + "...") and "1000 characters" in long
+    assert printable("ünïcode") == "ünïcode"
