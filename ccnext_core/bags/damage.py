@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from ccnext_core.cli import printable
+
 SKIPPED, RECOVERED, UNCHECKED = "skipped", "recovered", "unchecked"
 
 
@@ -39,4 +41,6 @@ class Damage:
         """One line, e.g. 'skipped chunk at bytes A-B (messages t0..t1): CRC mismatch'."""
         unit = "rows" if self.what == "rows" else "bytes"
         times = "" if self.first_ns is None else f" (messages {self.first_ns}..{self.last_ns})"
-        return f"{self.status} {self.what} at {unit} {self.start}-{self.end}{times}: {self.reason}"
+        # a reason may quote the file (a sqlite error, a record field): escaped for the terminal
+        reason = printable(self.reason, 500)
+        return f"{self.status} {self.what} at {unit} {self.start}-{self.end}{times}: {reason}"

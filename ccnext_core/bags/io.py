@@ -31,6 +31,7 @@ import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 from ccnext_core.errors import BagError
+from ccnext_core.paths import check_file_or_directory, check_not_symlink
 from ccnext_core.stereo.geometry import CameraInfoData
 from ccnext_core.stereo.image_encoding import (
     decode_image,
@@ -132,6 +133,8 @@ class BagReader:
         self._files: list[McapFile | SqliteFile] = []
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag (expected a rosbag2 directory or a .mcap/.db3 file)")
+        # a FIFO, socket or device named as the bag: one error at once, never a blocked read
+        check_file_or_directory(self.path, "bag", BagError)
         if self.path.is_file() and self.path.suffix not in (".mcap", ".db3"):
             raise BagError(f"{self.path}: not a bag (expected a .mcap or .db3 file or a rosbag2 directory)")
         files = _storage_files(self.path)
@@ -379,6 +382,7 @@ class BagWriter:
     def __init__(self, path: str | Path, compress: bool = True,
                  chunk_interval_s: float | None = None) -> None:
         self.path = Path(path)
+        check_not_symlink(self.path, "output", BagError)   # a dangling link would create its target
         if self.path.exists():
             raise BagError(f"{self.path}: output exists already, not overwriting")
         if chunk_interval_s is not None and not chunk_interval_s > 0:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import heapq
 import os
+import stat
 import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -27,6 +28,8 @@ from pathlib import Path
 import lz4.frame
 
 from ccnext_core.errors import BagError
+from ccnext_core.paths import check_regular_file, kind_of
+from ccnext_core.stereo.image_encoding import DEFAULT_MAX_PIXELS
 
 from . import mcap_records as rec
 from .damage import RECOVERED, SKIPPED, UNCHECKED, Damage
@@ -34,6 +37,14 @@ from .mcap_records import ChannelRecord, ChunkHeader, Cursor, MessageRecord, Rec
 from .zstd_compat import zstd
 
 _MAX_UNCOMPRESSED = 1 << 34          # no chunk of a real bag is near this; a larger size is a flipped bit
+# The largest message a tool accepts: an image of the node's max_image_pixels at 4 bytes a pixel (rgba8,
+# 32FC1: the widest supported encoding), plus 1 MiB for its header, row padding and a camera_info.
+MAX_MESSAGE_BYTES = DEFAULT_MAX_PIXELS * 4 + (1 << 20)
+# Writers close a chunk once it passes their chunk size (ours 1 MiB, rosbag2's presets a few MiB), so a
+# chunk holds at most one message more than that: two of the largest messages is generous. A chunk
+# whose declared or real uncompressed size is over this is damage, never decoded (a decompression bomb
+# or a flipped size field would otherwise take gigabytes).
+MAX_CHUNK_BYTES = 2 * MAX_MESSAGE_BYTES
 _CHUNK_HEADER_MAX = 9 + 8 + 8 + 8 + 4 + 4 + 8 + 8
 _DECOMPRESS_ERRORS = (zstd.ZstdError, RuntimeError, ValueError, EOFError, MemoryError)
 
@@ -53,8 +64,18 @@ class FileBytes:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._fd = os.open(path, os.O_RDONLY)
-        self.size = os.fstat(self._fd).st_size
+        # O_NONBLOCK: opening a FIFO must not wait for a writer; fstat then refuses anything but a file
+        self._fd = -1
+        try:
+            self._fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        except OSError as err:
+            check_regular_file(path, "bag file", BagError)   # names a socket or device for what it is
+            raise BagError(f"bag file {path} cannot be read: {err.strerror or err}") from err
+        info = os.fstat(self._fd)
+        if not stat.S_ISREG(info.st_mode):
+            self.close()
+            raise BagError(f"bag file {path} is {kind_of(info.st_mode)}, not a regular file")
+        self.size = info.st_size
 
     @property
     def closed(self) -> bool:
@@ -128,10 +149,15 @@ class ChunkRef:
     index: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # filled by load(with_index)
 
 
-def decompress(data: bytes, compression: str, size: int) -> bytes:
-    """Chunk records of ``size`` bytes; ChunkDamage when they do not come out as announced."""
-    if size > _MAX_UNCOMPRESSED:
-        raise ChunkDamage("bad uncompressed size")
+def decompress(data: bytes, compression: str, size: int, limit: int = MAX_CHUNK_BYTES) -> bytes:
+    """Chunk records of ``size`` bytes; ChunkDamage when they do not come out as announced.
+
+    Never produces more than ``min(size, limit) + 1`` bytes (bounded streaming decompressors), so a
+    chunk announcing or expanding to more than ``limit`` bytes costs no more memory than the limit.
+    """
+    if size > limit:
+        raise ChunkDamage(f"uncompressed size {size} bytes is over the limit of {limit} bytes (a message "
+                          f"is at most {MAX_MESSAGE_BYTES} bytes); not decompressed")
     try:
         if compression == "zstd":
             decompressor = zstd.ZstdDecompressor()
@@ -139,7 +165,10 @@ def decompress(data: bytes, compression: str, size: int) -> bytes:
             if not decompressor.eof:
                 raise ChunkDamage("decompression error (data ends early or is longer than announced)")
         elif compression == "lz4":
-            out = lz4.frame.decompress(data)
+            decompressor = lz4.frame.LZ4FrameDecompressor()
+            out = decompressor.decompress(data, max_length=size + 1)
+            if not decompressor.eof:
+                raise ChunkDamage("decompression error (data ends early or is longer than announced)")
         else:
             out = data
     except _DECOMPRESS_ERRORS as err:

@@ -14,6 +14,7 @@ so a writer killed (SIGKILL) loses at most the messages of the last interval, an
 
 from __future__ import annotations
 
+import os
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -140,8 +141,11 @@ class McapWriter:
     def closed(self) -> bool:
         return self._f.closed
 
-    def close(self) -> None:
-        """Write the open chunk, DataEnd, the summary and the footer; close the file."""
+    def close(self, sync: bool = False) -> None:
+        """Write the open chunk, DataEnd, the summary and the footer; close the file.
+
+        ``sync``: fsync it before closing (a file that is about to replace another one).
+        """
         if self._f.closed:
             return
         self.flush()
@@ -162,6 +166,9 @@ class McapWriter:
         summary_offset_start = summary_start + len(summary)
         tail = bytes(summary + offsets) + rec.footer_body(summary_start, summary_offset_start)
         self._f.write(tail + rec.crc32(tail).to_bytes(4, "little") + rec.MAGIC)
+        if sync:
+            self._f.flush()
+            os.fsync(self._f.fileno())
         self._f.close()
 
     def abandon(self) -> None:

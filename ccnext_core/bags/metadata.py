@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
+
+from ccnext_core.errors import BagError
+from ccnext_core.paths import check_not_symlink, read_regular_file
 
 METADATA_VERSION = 8
 
@@ -62,18 +66,55 @@ def metadata_yaml(storage: str, files: list[FileRecord], topics: list[TopicRecor
 
 
 def write_metadata(bag_dir: Path, text: str) -> None:
-    """Replace ``bag_dir/metadata.yaml`` atomically (a reader never sees half a file)."""
-    tmp = bag_dir / "metadata.yaml.tmp"
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(bag_dir / "metadata.yaml")
+    """Replace ``bag_dir/metadata.yaml`` atomically (a reader never sees half a file) and durably.
+
+    Raises ``BagError`` naming the path when metadata.yaml or its temporary file is a symbolic link:
+    writing through it would touch a file outside the bag.
+    """
+    target, tmp = bag_dir / "metadata.yaml", bag_dir / "metadata.yaml.tmp"
+    for path in (target, tmp):
+        check_not_symlink(path, "bag file", BagError)
+    write_durably(tmp, text.encode("utf-8"))
+    os.replace(tmp, target)
+    sync_directory(bag_dir)
+
+
+def write_durably(path: Path, data: bytes) -> None:
+    """Write ``data`` to a new ``path`` (a stale regular file there is replaced, a link never followed)
+    and fsync it, so that an ``os.replace`` after it never exposes an empty file after a crash."""
+    path.unlink(missing_ok=True)    # a stale file of an interrupted run (a link was refused before)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0),
+                 0o644)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def sync_directory(folder: Path) -> None:
+    """fsync a folder, so that a rename inside it survives a crash."""
+    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# metadata.yaml of a real bag is a few kB per topic; a larger one is not read (fall back to the files)
+_METADATA_MAX_BYTES = 16 << 20
 
 
 def listed_files(bag_dir: Path) -> list[str] | None:
-    """``relative_file_paths`` of the bag's metadata.yaml; None when it is missing or unreadable."""
+    """``relative_file_paths`` of the bag's metadata.yaml; None when it is missing or unreadable
+    (also when it is a FIFO, socket or device: never a blocking read)."""
     try:
-        info = yaml.safe_load((bag_dir / "metadata.yaml").read_text(encoding="utf-8"))
+        raw = read_regular_file(bag_dir / "metadata.yaml", "bag metadata", BagError, _METADATA_MAX_BYTES)
+        info = yaml.safe_load(raw.decode("utf-8"))
         names = info["rosbag2_bagfile_information"]["relative_file_paths"]
-    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+    except (BagError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError, AttributeError):
         return None
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         return None

@@ -3,10 +3,17 @@
 A recording killed mid-way (SIGKILL, power loss) leaves an MCAP file without DataEnd, summary and
 footer, and no metadata.yaml; rosbags and mcap's seeking reader refuse it. Reindexing scans each
 MCAP file (``mcap_reader.McapFile``), copies every chunk that passes its checks, byte for byte,
-into a new file with fresh message indexes, summary (chunk indexes, statistics) and footer
-(``mcap_writer.McapWriter``), replaces the original with it, and writes metadata.yaml for the
-directory. Damaged chunks are left out (and counted in the returned line). A file whose summary is
-intact is left as it is; sqlite3 files only get their metadata.yaml entry.
+into ``NAME.reindex-tmp`` beside it with fresh message indexes, summary (chunk indexes, statistics)
+and footer (``mcap_writer.McapWriter``), and writes metadata.yaml for the directory. Damaged chunks
+are left out (and counted in the returned line). A file whose summary is intact is left as it is;
+sqlite3 files only get their metadata.yaml entry.
+
+Never destroying the only copy: the new file replaces the original (fsync, ``os.replace``) only
+after it was read back by the same tolerant reader and holds, topic by topic, at least the messages
+the original's readable part holds. A file with nothing recoverable is left byte-identical; a
+failure or an interruption (the tmp file is removed) leaves the original untouched. Everything
+written, renamed or deleted is inside the bag: a symlinked bag folder, storage file, metadata.yaml
+or tmp file is refused (``BagError`` naming it) before anything is touched.
 """
 
 from __future__ import annotations
@@ -15,35 +22,53 @@ import os
 from pathlib import Path
 
 from ccnext_core.errors import BagError
+from ccnext_core.paths import check_file_or_directory, check_not_symlink
 
 from .damage import Damage
 from .mcap_reader import ChunkDamage, McapFile
 from .mcap_writer import McapWriter
-from .metadata import FileRecord, TopicRecord, metadata_yaml, write_metadata
+from .metadata import FileRecord, TopicRecord, metadata_yaml, sync_directory, write_metadata
 from .sqlite import SqliteFile
+
+TMP_SUFFIX = ".reindex-tmp"
 
 
 def reindex_bag(path: str | Path) -> str:
     """Rebuild the MCAP summary/footer and metadata.yaml of the bag at ``path``; returns one line.
 
     ``path``: a rosbag2 directory (its .mcap / .db3 files; metadata.yaml is rewritten) or a bare
-    .mcap file. Raises ``BagError`` when no message can be recovered from any file.
+    .mcap file. Raises ``BagError`` (naming the path) when no message can be recovered from any
+    file (nothing is changed then), for a symlink where it would write, for a FIFO, socket or
+    device, and when a rewritten file would hold less than its original (that original is kept).
     """
     path = Path(path)
+    check_not_symlink(path, "bag", BagError)
+    check_file_or_directory(path, "bag", BagError)
     if path.is_dir():
         files = sorted(f for f in path.iterdir() if f.suffix in (".mcap", ".db3"))
-    elif path.is_file() and path.suffix == ".mcap":
+    elif path.suffix == ".mcap":
         files = [path]
     else:
         raise BagError(f"{path}: not a bag to reindex (expected a rosbag2 directory or a .mcap file)")
     if not files:
         raise BagError(f"{path}: nothing to reindex (no .mcap or .db3 file in it)")
+    # refuse every link first, so that a refusal leaves the whole bag as it was
+    owned = [f for file in files for f in (file, file.with_name(file.name + TMP_SUFFIX))]
+    if path.is_dir():
+        owned += [path / "metadata.yaml", path / "metadata.yaml.tmp"]
+    for item in owned:
+        check_not_symlink(item, "bag file", BagError)
     records: list[FileRecord] = []
     topics: dict[str, TopicRecord] = {}
     rewritten = dropped = 0
+    unrecoverable: list[str] = []
     for file in files:
         if file.suffix == ".mcap":
-            record, file_topics, was_rewritten, lost = _reindex_mcap(file)
+            result = _reindex_mcap(file)
+            if result is None:
+                unrecoverable.append(file.name)
+                continue
+            record, file_topics, was_rewritten, lost = result
             rewritten += was_rewritten
             dropped += lost
         else:
@@ -55,26 +80,47 @@ def reindex_bag(path: str | Path) -> str:
             topics[topic.name] = TopicRecord(topic.name, topic.msgtype, count, topic.type_hash,
                                              topic.serialization_format, topic.qos)
     total = sum(r.count for r in records)
-    if total == 0 and dropped:
-        raise BagError(f"{path}: nothing recoverable ({dropped} damaged chunk(s), no intact message)")
+    if not records:
+        raise BagError(f"{path}: nothing recoverable (no intact message in "
+                       f"{', '.join(unrecoverable)}); left unchanged")
     if path.is_dir():
         storage = "mcap" if all(f.suffix == ".mcap" for f in files) else "sqlite3"
         write_metadata(path, metadata_yaml(storage, records, list(topics.values())))
-    return (f"{path}: {total} messages on {len(topics)} topics in {len(files)} file(s); "
+    kept = (f"; {', '.join(unrecoverable)}: nothing recoverable, left as it is"
+            + (" and not listed in metadata.yaml" if path.is_dir() else "")) if unrecoverable else ""
+    return (f"{path}: {total} messages on {len(topics)} topics in {len(records)} file(s); "
             f"{rewritten} MCAP file(s) re-indexed, {dropped} damaged chunk(s) dropped"
-            + ("; metadata.yaml written" if path.is_dir() else ""))
+            + ("; metadata.yaml written" if path.is_dir() else "") + kept)
 
 
-def _reindex_mcap(file: Path) -> tuple[FileRecord, list[TopicRecord], bool, int]:
+def _topic_counts(source: McapFile) -> dict[str, int]:
+    """Messages per topic that the tolerant reader hands out (damaged chunks not counted)."""
+    by_channel: dict[int, int] = {}
+    for _, message in source.messages(None):
+        by_channel[message.channel_id] = by_channel.get(message.channel_id, 0) + 1
+    counts: dict[str, int] = {}
+    for cid, n in by_channel.items():
+        topic = source.channels[cid].topic
+        counts[topic] = counts.get(topic, 0) + n
+    return counts
+
+
+def _reindex_mcap(file: Path) -> tuple[FileRecord, list[TopicRecord], bool, int] | None:
+    """(metadata record, topics, rewritten, damaged chunks dropped); None when nothing is recoverable
+    (damaged chunks and no intact message: the file is left as it is). A file killed before its first
+    chunk (channels, no message, no damage) is rewritten: the copy holds all it held."""
     damage: list[Damage] = []
     source = McapFile(file, damage.append)
+    tmp = file.with_name(file.name + TMP_SUFFIX)
+    out = None
     try:
         if source.summary_ok and not damage:
             counts = source.counts or {}
             return (FileRecord(file.name, sum(counts.values()), source.start_ns or 0, source.end_ns or 0),
                     _topics(source, counts), False, 0)
-        tmp = file.with_name(file.name + ".reindex")
-        tmp.unlink(missing_ok=True)
+        held = _topic_counts(source)
+        if not held and any(d.messages_lost for d in damage):
+            return None                 # only damaged chunks: an empty copy would destroy them
         out = McapWriter(tmp)
         for schema in source.schemas.values():
             out.add_schema(schema.name, schema.encoding, schema.data, schema_id=schema.schema_id)
@@ -92,14 +138,37 @@ def _reindex_mcap(file: Path) -> tuple[FileRecord, list[TopicRecord], bool, int]
                             header.compression, header.compressed_size, header.uncompressed_size)
         for message in source.loose_messages():
             out.write_message(message.channel_id, message.log_time, message.data, message.publish_time)
-        out.close()
+        out.close(sync=True)
         counts = dict(out.counts)
         record = FileRecord(file.name, sum(counts.values()), out.start_ns or 0, out.end_ns or 0)
         topics = _topics(source, counts)
+        _check_holds(file, tmp, held)
+        os.replace(tmp, file)
+    except BaseException:
+        # a failure or an interruption (SIGINT) before the replace: the original stays, the copy goes
+        if out is not None and not out.closed:
+            out.abandon()
+        tmp.unlink(missing_ok=True)
+        raise
     finally:
         source.close()
-    os.replace(tmp, file)
+    sync_directory(file.parent)
     return record, topics, True, dropped
+
+
+def _check_holds(file: Path, tmp: Path, held: dict[str, int]) -> None:
+    """Raise BagError unless ``tmp``, read back, is undamaged and holds per topic at least ``held``."""
+    damage: list[Damage] = []
+    copy = McapFile(tmp, damage.append)
+    try:
+        got = _topic_counts(copy)
+    finally:
+        copy.close()
+    short = {topic: (n, got.get(topic, 0)) for topic, n in held.items() if got.get(topic, 0) < n}
+    if short or damage:
+        what = "; ".join(f"{topic}: {n} readable, {m} in the copy" for topic, (n, m) in sorted(short.items()))
+        raise BagError(f"{file}: the reindexed copy would hold less than the original "
+                       f"({what or damage[0].describe()}); the original is left unchanged")
 
 
 def _topics(source: McapFile, counts: dict[int, int]) -> list[TopicRecord]:

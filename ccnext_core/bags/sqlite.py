@@ -15,6 +15,7 @@ from pathlib import Path
 from urllib.request import pathname2url
 
 from ccnext_core.errors import BagError
+from ccnext_core.paths import check_regular_file
 
 from .damage import RECOVERED, Damage
 
@@ -30,6 +31,7 @@ class SqliteFile:
     def __init__(self, path: Path, report: Callable[[Damage], None]) -> None:
         self.path, self._report = path, report
         self._reported: set[int] = set()    # first row ids of the damage reported
+        check_regular_file(path, "bag file", BagError)   # sqlite would block on a FIFO
         try:
             uri = f"file:{pathname2url(str(path.resolve()))}?mode=ro&immutable=1"
             self._db = sqlite3.connect(uri, uri=True)

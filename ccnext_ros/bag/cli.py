@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 from ccnext_core.bags.io import BagReader, StereoTopics, stereo_rigs
+from ccnext_core.cli import printable
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.runtime.hardware import UnsupportedPrecisionError
 
@@ -37,6 +38,7 @@ _PROCESS_OPTIONS = ("backend", "weights", "device", "approximate_sync", "sync_sl
 # --outputs of process
 _OUTPUT_NAMES = ("depth", "disparity", "points", "confidence", "uncertainty", "depth/color")
 EXIT_FAILED, EXIT_USAGE = 1, 2
+_ERROR_LIMIT = 2000     # characters of an error line (a huge topic list is cut, not flooded)
 
 
 class UsageError(CCNeXtError):
@@ -45,7 +47,9 @@ class UsageError(CCNeXtError):
 
 def _error(message: object, code: int = EXIT_FAILED) -> int:
     text = str(message).strip()
-    print(f"error: {text.splitlines()[0] if text else type(message).__name__}", file=sys.stderr)
+    # escaped: an error may quote a topic name or a path read from a bag
+    line = printable(text.splitlines()[0], limit=_ERROR_LIMIT) if text else type(message).__name__
+    print(f"error: {line}", file=sys.stderr)
     return code
 
 
@@ -69,27 +73,29 @@ def cmd_info(args: argparse.Namespace) -> int:
     with BagReader(args.bag) as reader:
         topics = reader.topics
         duration = (reader.end_ns - reader.start_ns) / 1e9 if topics else 0.0
-        print(f"bag:       {args.bag}")
+        print(f"bag:       {printable(args.bag, _ERROR_LIMIT)}")
         print(f"messages:  {reader.message_count}")
         print(f"duration:  {duration:.3f} s (log time {reader.start_ns} .. {reader.end_ns} ns)")
         damaged = _verify(reader)
-        width = max((len(t.topic) for t in topics), default=5)
+        # names and types come from the file: escaped, so no control character reaches the terminal
+        names = {t.topic: printable(t.topic) for t in topics}
+        width = max((len(name) for name in names.values()), default=5)
         print("topics:")
         for t in topics:
-            print(f"  {t.topic:<{width}}  {t.msgtype:<32} {t.count:>7}")
+            print(f"  {names[t.topic]:<{width}}  {printable(t.msgtype):<32} {t.count:>7}")
         rigs = stereo_rigs(reader)
         print("stereo rigs:" if rigs else "stereo rigs: none found (image topics named left/right "
               "with a camera_info beside each)")
         for rig in rigs:
-            print(f"  left {rig.left_image} + {rig.left_info}")
-            print(f"  right {rig.right_image} + {rig.right_info}")
+            print(f"  left {printable(rig.left_image)} + {printable(rig.left_info)}")
+            print(f"  right {printable(rig.right_image)} + {printable(rig.right_info)}")
             if any(topic.rstrip("/").endswith("image_raw") for topic in (rig.left_image, rig.right_image)):
                 print("  note: image_raw topics; depth_node needs rectified images, so the remaps below are "
                       "right only if they are rectified already (KITTI synced+rectified drives are); for "
                       "a raw camera add -p rectify:=true")
             if rig.depth:
-                print(f"  ground-truth depth {rig.depth}")
-            print(f"  depth_node remaps: --ros-args {_node_remaps(rig)}")
+                print(f"  ground-truth depth {printable(rig.depth)}")
+            print(f"  depth_node remaps: --ros-args {printable(_node_remaps(rig), _ERROR_LIMIT)}")
     if damaged:
         return _report_skipped(damaged, args.bag, "the other pieces are readable")
     return 0
@@ -114,9 +120,10 @@ def _verify(reader: BagReader) -> list:
     unchecked = [d for d in found if d.status == "unchecked"]
     damaged = [d for d in found if d.status != "unchecked"]
     for damage in damaged:
-        print(f"damaged:   {damage.path.name}: {damage.describe()}")
+        print(f"damaged:   {printable(damage.path.name)}: {printable(damage.describe(), _ERROR_LIMIT)}")
     for damage in unchecked:
-        print(f"unchecked: {damage.path.name}: {damage.describe()} (CRC unchecked)")
+        print(f"unchecked: {printable(damage.path.name)}: {printable(damage.describe(), _ERROR_LIMIT)} "
+              "(CRC unchecked)")
     if not damaged:
         n = len(unchecked)
         print("integrity: no damage found" + (f", {n} chunk{'s' * (n != 1)} without CRC" if n else ""))
@@ -310,7 +317,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_reindex(args: argparse.Namespace) -> int:
     from ccnext_core.bags.io import reindex_bag
 
-    print(reindex_bag(args.bag))
+    print(printable(reindex_bag(args.bag), _ERROR_LIMIT))
     return 0
 
 
@@ -381,7 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reindex", help="rebuild the summary, footer and metadata.yaml of a bag whose "
                                        "writer died (ros2 bag reindex)")
     p.add_argument("bag")
-    p.set_defaults(run=cmd_reindex)
+    # at once: the first SIGINT/SIGTERM stops the rewrite; the original file is kept, the copy removed
+    p.set_defaults(run=cmd_reindex, stop_at_once=True)
 
     p = sub.add_parser("process", help="run the depth_node pipeline over bags, as fast as possible")
     p.add_argument("bags", nargs="+", metavar="IN",

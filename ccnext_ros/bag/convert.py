@@ -30,6 +30,7 @@ import yaml
 
 from ccnext_core.bags.io import BagWriter, camera_info_msg, compressed_image_msg, image_msg
 from ccnext_core.errors import CalibrationError, DatasetError
+from ccnext_core.paths import check_directory, check_regular_file, read_regular_file
 from ccnext_core.stereo.calibration import read_kitti_cam_to_cam
 from ccnext_core.stereo.geometry import CameraInfoData
 
@@ -37,6 +38,8 @@ from .signals import StopRequest
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 PAIRS_START_NS = 1_000_000_000_000_000_000  # an arbitrary fixed epoch, so conversions are reproducible
+_IMAGE_MAX_BYTES = 1 << 30     # an image file larger than this is no camera frame
+_TEXT_MAX_BYTES = 16 << 20     # timestamps.txt and calibration files are kilobytes
 
 
 @dataclass(frozen=True)
@@ -60,7 +63,9 @@ def parse_kitti_timestamp(text: str) -> int:
 
 
 def _read_image(path: Path, colour: bool) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
+    # read through paths.read_regular_file: cv2.imread would block on a FIFO named like an image
+    data = read_regular_file(path, "image", DatasetError, _IMAGE_MAX_BYTES)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise DatasetError(f"{path}: cannot read image")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if colour else image
@@ -74,9 +79,11 @@ def _kitti_camera_files(drive_dir: Path, camera: KittiCamera,
         raise DatasetError(f"{folder / 'data'}: no .png images (is this a KITTI raw *_sync drive?)")
     stamps_file = folder / "timestamps.txt"
     try:
-        lines = [line for line in stamps_file.read_text().splitlines() if line.strip()]
-    except OSError as err:
-        raise DatasetError(f"{stamps_file}: cannot read ({err.strerror})") from err
+        raw = read_regular_file(stamps_file, "timestamps file", DatasetError, _TEXT_MAX_BYTES)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise DatasetError(f"{stamps_file}: not a text file ({err.reason})") from err
+    lines = [line for line in text.splitlines() if line.strip()]
     if len(lines) < len(images):
         raise DatasetError(f"{stamps_file}: {len(lines)} timestamps for {len(images)} images")
     try:
@@ -112,8 +119,7 @@ def convert_kitti(kitti_dir: str | Path, date: str, drive: str, out: str | Path,
         raise DatasetError(f"{drive_dir}: no such drive folder "
                            "(expected <kitti-dir>/<date>/<date>_drive_<drive>_sync)")
     calib = date_dir / "calib_cam_to_cam.txt"
-    if not calib.is_file():
-        raise DatasetError(f"{calib}: calibration file missing")
+    check_regular_file(calib, "calibration file", DatasetError)   # missing, or a FIFO: one line at once
     cameras = [c for c in KITTI_CAMERAS if c.colour or gray]
     events: list[tuple[int, int, KittiCamera, Path]] = []
     infos: dict[int, CameraInfoData] = {}
@@ -149,8 +155,7 @@ def convert_kitti(kitti_dir: str | Path, date: str, drive: str, out: str | Path,
 def find_pairs(folder: str | Path) -> list[tuple[Path, Path]]:
     """(left, right) image files of a folder, in name order; see the module docstring for names."""
     folder = Path(folder)
-    if not folder.is_dir():
-        raise DatasetError(f"{folder}: no such folder")
+    check_directory(folder, "pairs folder", DatasetError)
     pairs = []
     if (folder / "left").is_dir() and (folder / "right").is_dir():
         for left in sorted(p for p in (folder / "left").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
@@ -222,9 +227,9 @@ def read_pair_calibration(path: str | Path, width: int, height: int) -> tuple[Ca
     """
     path = Path(path)
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as err:
-        raise CalibrationError(f"{path}: cannot read calibration: {err}") from err
+        text = read_regular_file(path, "calibration file", CalibrationError, _TEXT_MAX_BYTES).decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise CalibrationError(f"{path}: cannot read calibration: not a text file ({err.reason})") from err
     if re.search(r"^\s*P_rect_02\s*:", text, re.M):
         return read_kitti_cam_to_cam(path, 2, 3, width=width, height=height)
     if re.search(r"^\s*P2\s*:", text, re.M):

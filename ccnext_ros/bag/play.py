@@ -20,6 +20,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ccnext_core.bags.io import BagReader
+from ccnext_core.cli import printable
+from ccnext_core.errors import BagError
 
 from .process import TopicError, message_class, report_damage
 from .signals import StopRequest
@@ -90,8 +92,7 @@ def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | N
         remap = dict(options.remaps)
         node = Node("ccnext_bag_player", context=context, start_parameter_services=False)
         try:
-            publishers = {t.topic: node.create_publisher(message_class(t.msgtype),
-                                                         remap.get(t.topic, t.topic), PUBLISH_QOS)
+            publishers = {t.topic: _publisher(node, reader, t.topic, t.msgtype, remap.get(t.topic, t.topic))
                           for t in infos}
             clock_pub = None
             if options.clock:
@@ -123,6 +124,23 @@ def play(bag_path: str, options: PlayOptions, context: rclpy.context.Context | N
             node.destroy_node()
 
 
+def _publisher(node: Node, reader: BagReader, topic: str, msgtype: str, name: str) -> Any:
+    """A publisher of ``msgtype`` on ``name``; BagError naming the bag for a type this ROS install lacks
+    or a name ROS refuses (both come from the file)."""
+    from rclpy.exceptions import InvalidTopicNameException
+
+    try:
+        cls = message_class(msgtype)
+    except (ValueError, ImportError, AttributeError) as err:
+        raise BagError(f"{reader.path}: topic {printable(topic)} has message type {printable(msgtype)}, "
+                       "which this ROS installation does not have; play the others with --topics") from err
+    try:
+        return node.create_publisher(cls, name, PUBLISH_QOS)
+    except InvalidTopicNameException as err:
+        raise BagError(f"{reader.path}: topic {printable(name)} is not a valid ROS 2 topic name; remap it "
+                       "(--remap FROM:=TO) or leave it out (--topics)") from err
+
+
 def _wait_for_subscribers(node: Node, publishers: dict, timeout_s: float, stop: StopRequest) -> None:
     """Wait up to `timeout_s` until some played topic has a subscriber and the set of subscribed
     topics has not changed for _SETTLE_S: topics nobody subscribes to (a ground-truth topic
@@ -142,7 +160,7 @@ def _wait_for_subscribers(node: Node, publishers: dict, timeout_s: float, stop: 
             break
         if not stop.sleep(0.05):
             return
-    lonely = sorted(p.topic_name for p in publishers.values() if p.topic_name not in subscribed)
+    lonely = sorted(printable(p.topic_name) for p in publishers.values() if p.topic_name not in subscribed)
     if not subscribed:
         node.get_logger().warning(
             f"no subscriber on any played topic after {timeout_s:.1f} s; playing anyway")
