@@ -1,0 +1,263 @@
+"""Fault catalogue of `ccnext-bag info/play/record/reindex/convert` (issue 23, CLI level).
+
+Which issue item each test covers:
+- item 5 (never destroy the only copy): test_reindex_cli_nothing_recoverable_is_one_error_and_no_change,
+  test_reindex_interrupted_by_sigint_keeps_the_original (SIGINT half-way: the old code finished
+  and replaced the file anyway)
+- item 6 (never touch anything outside the output): test_convert_and_record_refuse_a_symlinked_output,
+  test_reindex_cli_refuses_a_symlinked_bag
+- item 3 (no blocking read of a user path): test_fifo_given_as_an_input_is_one_error_at_once
+  (info, reindex, play, convert pairs --calib, convert pairs folder image, convert kitti timestamps)
+- bounded chunk decompression, peak RSS of a whole tool run:
+  test_decompression_bombs_stay_bounded_in_memory (the 33 KB zstd file with an honest 1 GiB chunk,
+  the 4.3 MB lz4 chunk bomb announcing 1 GiB or lying about it, one announcing exactly the limit)
+- clear, text from a file escaped: test_info_escapes_topic_names_and_types_from_the_file,
+  test_error_line_escapes_topic_names_from_the_file
+- clear, every error about a file names the file: asserted in each test above.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from bag_bombs import GIB, write_bomb
+from small_bags import read_all, write_mcap_bag
+
+from ccnext_core.bags.mcap_reader import MAX_CHUNK_BYTES, McapFile
+from ccnext_core.bags.mcap_writer import McapWriter
+from ccnext_ros.bag.cli import main
+
+REPO = Path(__file__).resolve().parents[2]
+# Peak RSS of `ccnext-bag info` on a bomb: measured ~90 MB after the fix (2.1 GB before); the limit's
+# own 130 MiB (a chunk announcing exactly MAX_CHUNK_BYTES) comes on top of that in the worst case.
+RSS_BOUND_MB = 700
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and err[-1].startswith("error: "), err
+    return err[-1]
+
+
+def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ccnext_ros.bag.cli", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _died(tmp_path: Path, frames: int = 4) -> Path:
+    bag = write_mcap_bag(tmp_path / "died", frames=frames)
+    (bag / "metadata.yaml").unlink()
+    mcap = next(bag.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[:-200])        # summary and footer gone
+    return bag
+
+
+# -- item 5 ----------------------------------------------------------------------------------------------
+
+def test_reindex_cli_nothing_recoverable_is_one_error_and_no_change(tmp_path, capsys):
+    bag = _died(tmp_path)
+    mcap = next(bag.glob("*.mcap"))
+    file = McapFile(mcap, lambda damage: None)
+    chunks = list(file.chunks)
+    file.close()
+    data = bytearray(mcap.read_bytes())
+    for chunk in chunks:
+        data[chunk.offset + chunk.length - 10] ^= 0xFF
+    mcap.write_bytes(bytes(data))
+    assert main(["reindex", str(bag)]) == 1
+    line = _error_line(capsys)
+    assert "nothing recoverable" in line and str(bag) in line and mcap.name in line
+    assert mcap.read_bytes() == bytes(data) and sorted(p.name for p in bag.iterdir()) == [mcap.name]
+
+
+_BIG_FRAMES = 100      # 100 chunks of 1 MiB of noise: the reindex takes a while
+
+
+def _big_died_bag(path: Path) -> Path:
+    path.mkdir()
+    out = McapWriter(path / "big.mcap", compression="zstd", chunk_size=1 << 20)
+    schema = out.add_schema("std_msgs/msg/String", "ros2msg", b"string data")
+    channel = out.add_channel("/noise", schema, "cdr", {})
+    rng = np.random.default_rng(3)
+    for i in range(_BIG_FRAMES):
+        out.write_message(channel, 1000 + i, rng.bytes(1 << 20))
+    out.flush()
+    out.abandon()                                        # killed: no summary, no footer
+    return path
+
+
+def test_reindex_interrupted_by_sigint_keeps_the_original(tmp_path):
+    bag = _big_died_bag(tmp_path / "big")
+    mcap = bag / "big.mcap"
+    before = mcap.read_bytes()
+    tmp = bag / "big.mcap.reindex-tmp"
+    child = subprocess.Popen([sys.executable, "-m", "ccnext_ros.bag.cli", "reindex", str(bag)], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not tmp.exists() and child.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert tmp.exists(), "the copy never appeared beside the original"
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    assert child.returncode == 130, err
+    assert "interrupted by SIGINT" in err
+    assert mcap.read_bytes() == before and sorted(p.name for p in bag.iterdir()) == ["big.mcap"]
+
+
+# -- item 6 ----------------------------------------------------------------------------------------------
+
+def _pairs_folder(tmp_path: Path) -> tuple[Path, Path]:
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    for side in ("left", "right"):
+        cv2.imwrite(str(folder / f"000_{side}.png"), rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    calib = tmp_path / "calib.yaml"
+    calib.write_text("fx: 50.0\ncx: 31.5\ncy: 23.5\nbaseline: 0.12\n")
+    return folder, calib
+
+
+def test_convert_and_record_refuse_a_symlinked_output(tmp_path, capsys):
+    folder, calib = _pairs_folder(tmp_path)
+    target = tmp_path / "elsewhere" / "bag"
+    link = tmp_path / "out"
+    link.symlink_to(target)
+    assert main(["convert", "pairs", str(folder), "--calib", str(calib), "-o", str(link)]) == 1
+    line = _error_line(capsys)
+    assert str(link) in line and "symbolic link" in line and not target.exists()
+    # record creates its output with the same BagWriter before it subscribes to anything
+    from ccnext_core.bags.io import BagWriter
+    from ccnext_core.errors import BagError
+
+    with pytest.raises(BagError, match="symbolic link"):
+        BagWriter(link)
+
+
+def test_reindex_cli_refuses_a_symlinked_bag(tmp_path, capsys):
+    bag = _died(tmp_path)
+    before = {p.name: p.read_bytes() for p in bag.iterdir()}
+    link = tmp_path / "link"
+    link.symlink_to(bag)
+    assert main(["reindex", str(link)]) == 1
+    line = _error_line(capsys)
+    assert str(link) in line and "symbolic link" in line
+    assert {p.name: p.read_bytes() for p in bag.iterdir()} == before
+
+
+# -- item 3 ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["info", "reindex", "play", "calib", "image", "timestamps"])
+def test_fifo_given_as_an_input_is_one_error_at_once(tmp_path, case):
+    fifo = tmp_path / "input.fifo"
+    if case in ("info", "reindex", "play"):
+        fifo = tmp_path / "bag.mcap"
+        args = [case, str(fifo)]
+    elif case in ("calib", "image"):
+        folder, calib = _pairs_folder(tmp_path)
+        if case == "calib":
+            calib.unlink()
+            fifo = calib
+        else:
+            (folder / "000_right.png").unlink()
+            fifo = folder / "000_right.png"
+        args = ["convert", "pairs", str(folder), "--calib", str(calib), "-o", str(tmp_path / "out")]
+    else:
+        drive = tmp_path / "kitti" / "2011_09_26" / "2011_09_26_drive_0001_sync"
+        for index in (2, 3):
+            (drive / f"image_{index:02d}" / "data").mkdir(parents=True)
+            cv2.imwrite(str(drive / f"image_{index:02d}" / "data" / "0000000000.png"),
+                        np.zeros((8, 16, 3), np.uint8))
+        (tmp_path / "kitti" / "2011_09_26" / "calib_cam_to_cam.txt").write_text("")
+        fifo = drive / "image_02" / "timestamps.txt"
+        args = ["convert", "kitti", "--kitti-dir", str(tmp_path / "kitti"), "--date", "2011_09_26",
+                "--drive", "1", "-o", str(tmp_path / "out")]
+    os.mkfifo(fifo)
+    try:
+        result = _run(*args, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"ccnext-bag {' '.join(args[:2])} blocked on the FIFO {fifo}")
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode in (1, 2) and lines and lines[-1].startswith("error: "), result.stderr
+    assert f"{fifo} is a FIFO" in lines[-1] and "Traceback" not in result.stderr
+
+
+# -- bounded decompression ---------------------------------------------------------------------------------
+
+_RSS = textwrap.dedent("""
+    import resource, subprocess, sys
+    result = subprocess.run([sys.executable, "-m", "ccnext_ros.bag.cli", *sys.argv[1:]], capture_output=True,
+                            text=True)
+    print(result.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss // 1024)
+    sys.stdout.write(result.stdout)
+    sys.stderr.write(result.stderr)
+""")
+
+
+@pytest.fixture(scope="module")
+def bombs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bombs")
+    return {name: write_bomb(folder / f"{name}.mcap", compression, real, declared)
+            for name, compression, real, declared in (
+                ("zstd_honest_1gib", "zstd", GIB, None), ("lz4_announcing_1gib", "lz4", GIB, None),
+                ("lz4_lying", "lz4", GIB, 1000), ("lz4_at_the_limit", "lz4", GIB, MAX_CHUNK_BYTES))}
+
+
+@pytest.mark.parametrize("name", ["zstd_honest_1gib", "lz4_announcing_1gib", "lz4_lying", "lz4_at_the_limit"])
+def test_decompression_bombs_stay_bounded_in_memory(bombs, name):
+    bomb = bombs[name]
+    assert bomb.stat().st_size < 5_000_000
+    result = subprocess.run([sys.executable, "-c", _RSS, "info", str(bomb)], cwd=REPO, capture_output=True,
+                            text=True, timeout=300)
+    code, rss_mb = (int(v) for v in result.stdout.splitlines()[0].split())
+    print(f"{name}: ccnext-bag info peak RSS {rss_mb} MB, load {os.getloadavg()[0]:.1f}")
+    assert code == 1, result.stderr
+    damaged = [line for line in result.stdout.splitlines() if line.startswith("damaged:")]
+    assert len(damaged) == 1 and bomb.name in damaged[0], result.stdout
+    assert result.stderr.strip().splitlines()[-1].startswith(f"error: {bomb}: skipped 1 damaged piece")
+    assert rss_mb < RSS_BOUND_MB                     # 2.1 GB before the fix
+    messages, damage = read_all(bomb)                # the intact chunks around the bomb are read
+    assert len(messages) == 4 and len(damage) == 1
+
+
+# -- clear -----------------------------------------------------------------------------------------------
+
+_EVIL_TOPIC = "/cam\x1b]0;owned\x07/left\x1b[2J"
+_EVIL_TYPE = "std_msgs/msg/\x1b[31mString"
+
+
+def _evil_bag(path: Path) -> Path:
+    out = McapWriter(path, compression="zstd")
+    schema = out.add_schema(_EVIL_TYPE, "ros2msg", b"string data")
+    channel = out.add_channel(_EVIL_TOPIC, schema, "cdr", {})
+    out.write_message(channel, 1000, b"\x00\x01\x00\x00\x02\x00\x00\x00a\x00")
+    out.close()
+    return path
+
+
+def test_info_escapes_topic_names_and_types_from_the_file(tmp_path, capsys):
+    bag = _evil_bag(tmp_path / "evil.mcap")
+    assert main(["info", str(bag)]) == 0
+    out = capsys.readouterr().out
+    assert "\x1b" not in out and "\x07" not in out
+    assert "/cam\\x1b]0;owned\\x07/left\\x1b[2J" in out and "\\x1b[31mString" in out
+
+
+def test_error_line_escapes_topic_names_from_the_file(tmp_path, capsys):
+    bag = _evil_bag(tmp_path / "evil.mcap")
+    assert main(["play", str(bag), "--topics", "/nope"]) == 2
+    line = _error_line(capsys)
+    assert str(bag) in line and "/nope" in line and "\\x1b]0;owned" in line and "\x1b" not in line
