@@ -12,7 +12,11 @@ Every length field is bounded by the file size before it is used. The file is re
 ``os.pread`` (no memory map: a mapped file that shrinks under the reader, e.g. a bag being
 rewritten or truncated, kills the process with SIGBUS); a read that comes back shorter than the
 size the file had when opened raises ``FileShrankError``, a ``BagError``. Nothing larger than one
-chunk is ever held in memory.
+chunk is ever held in memory, and no chunk larger than ``MAX_CHUNK_BYTES`` uncompressed (two of the
+largest messages a tool accepts): a chunk announcing more is damage without being decompressed, and
+decompression (zstd, lz4) stops one byte past the announced size, so a bomb lying about its size
+costs no more than what it announced. The file is opened ``O_NONBLOCK`` and checked to be a regular
+file, so a FIFO in a bag folder is an error, never a blocked open.
 """
 
 from __future__ import annotations
@@ -94,7 +98,10 @@ class FileBytes:
         start, stop = max(0, start), min(stop, self.size)
         if stop <= start:
             return b""
-        data = os.pread(self._fd, stop - start, start)
+        try:
+            data = os.pread(self._fd, stop - start, start)
+        except OSError as err:          # EIO of a failing disk: pread's error names no file
+            raise BagError(f"{self.path}: cannot read bytes {start}-{stop}: {err.strerror or err}") from err
         if len(data) < stop - start:
             now = os.fstat(self._fd).st_size
             raise FileShrankError(f"{self.path}: the file shrank while it was read ({self.size} bytes when "

@@ -85,7 +85,11 @@ def reindex_bag(path: str | Path) -> str:
                        f"{', '.join(unrecoverable)}); left unchanged")
     if path.is_dir():
         storage = "mcap" if all(f.suffix == ".mcap" for f in files) else "sqlite3"
-        write_metadata(path, metadata_yaml(storage, records, list(topics.values())))
+        try:
+            write_metadata(path, metadata_yaml(storage, records, [topics[name] for name in topics]))
+        except OSError as err:
+            raise BagError(f"{path / 'metadata.yaml'}: cannot write it: {err.strerror or err} (the "
+                           "storage files are complete; reindex again once there is room)") from err
     kept = (f"; {', '.join(unrecoverable)}: nothing recoverable, left as it is"
             + (" and not listed in metadata.yaml" if path.is_dir() else "")) if unrecoverable else ""
     return (f"{path}: {total} messages on {len(topics)} topics in {len(records)} file(s); "
@@ -121,6 +125,7 @@ def _reindex_mcap(file: Path) -> tuple[FileRecord, list[TopicRecord], bool, int]
         held = _topic_counts(source)
         if not held and any(d.messages_lost for d in damage):
             return None                 # only damaged chunks: an empty copy would destroy them
+        tmp.unlink(missing_ok=True)     # a stale copy of an interrupted run (a link was refused before)
         out = McapWriter(tmp)
         for schema in source.schemas.values():
             out.add_schema(schema.name, schema.encoding, schema.data, schema_id=schema.schema_id)
@@ -144,16 +149,28 @@ def _reindex_mcap(file: Path) -> tuple[FileRecord, list[TopicRecord], bool, int]
         topics = _topics(source, counts)
         _check_holds(file, tmp, held)
         os.replace(tmp, file)
+        sync_directory(file.parent)
+    except OSError as err:              # disk full, I/O error: os.write's error names no file
+        _discard(out, tmp)
+        raise BagError(f"{tmp}: cannot write the reindexed copy: {err.strerror or err}; "
+                       f"{file} is left unchanged") from err
     except BaseException:
         # a failure or an interruption (SIGINT) before the replace: the original stays, the copy goes
-        if out is not None and not out.closed:
-            out.abandon()
-        tmp.unlink(missing_ok=True)
+        _discard(out, tmp)
         raise
     finally:
         source.close()
-    sync_directory(file.parent)
     return record, topics, True, dropped
+
+
+def _discard(out: McapWriter | None, tmp: Path) -> None:
+    """Close and remove an unfinished copy (the original was not replaced)."""
+    if out is not None and not out.closed:
+        try:
+            out.abandon()
+        except OSError:
+            pass    # its buffered rest cannot be written either; the file is removed all the same
+    tmp.unlink(missing_ok=True)
 
 
 def _check_holds(file: Path, tmp: Path, held: dict[str, int]) -> None:

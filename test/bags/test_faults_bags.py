@@ -7,7 +7,8 @@ Which issue item each test covers:
   test_reindex_keeps_the_original_when_the_copy_would_hold_less,
   test_reindex_failure_or_interrupt_keeps_the_original_and_removes_the_copy,
   test_reindex_replaces_through_a_fsynced_tmp_beside_the_original,
-  test_reindex_still_rewrites_a_recording_killed_before_its_first_message
+  test_reindex_still_rewrites_a_recording_killed_before_its_first_message,
+  test_reindex_replaces_a_stale_copy_of_an_interrupted_run
 - item 6 (never touch anything outside the output), reindex and BagWriter (record, convert):
   test_reindex_refuses_a_symlinked_bag_folder, test_reindex_refuses_symlinks_inside_the_bag,
   test_bag_writer_refuses_a_symlinked_output
@@ -22,7 +23,8 @@ Which issue item each test covers:
 - clear: text from a file escaped: test_damage_line_escapes_control_characters_from_the_file
 - clear: every error about a file names the file: asserted in the FIFO, symlink and damage tests.
 Guards, not failures of the old code: test_reindex_still_rewrites_a_recording_killed_before_its_first_message
-(the old behaviour kept), test_chunk_limit_derives_from_the_largest_message (the limit's derivation).
+and test_reindex_replaces_a_stale_copy_of_an_interrupted_run (the old behaviour kept),
+test_chunk_limit_derives_from_the_largest_message (the limit's derivation).
 """
 
 from __future__ import annotations
@@ -138,8 +140,12 @@ def test_reindex_failure_or_interrupt_keeps_the_original_and_removes_the_copy(tm
         write_chunk(self, *args, **kwargs)
 
     monkeypatch.setattr(McapWriter, "write_chunk", failing)
-    with pytest.raises(type(failure)):
+    # a write error is a BagError naming the copy and the original kept
+    with pytest.raises(KeyboardInterrupt if isinstance(failure, KeyboardInterrupt) else BagError) as err:
         reindex_bag(bag)
+    if isinstance(failure, OSError):
+        assert "reindex-tmp: cannot write the reindexed copy: No space left" in str(err.value)
+        assert f"{_mcap(bag)} is left unchanged" in str(err.value)
     assert _snapshot(bag) == before             # the old code left its .reindex file behind
 
 
@@ -179,6 +185,14 @@ def test_reindex_still_rewrites_a_recording_killed_before_its_first_message(tmp_
     assert "0 messages on 1 topics" in line
     with BagReader(bag) as reader:
         assert [t.topic for t in reader.topics] == ["/a"] and reader.verify() == []
+
+
+def test_reindex_replaces_a_stale_copy_of_an_interrupted_run(tmp_path):
+    bag = _died(tmp_path)
+    stale = _mcap(bag).with_name(_mcap(bag).name + ".reindex-tmp")
+    stale.write_bytes(b"half a copy")
+    assert "16 messages on 4 topics" in reindex_bag(bag)
+    assert not stale.exists() and len(read_all(bag)[0]) == 16
 
 
 # -- item 6: never touch anything outside the output ------------------------------------------------
