@@ -197,6 +197,7 @@ class McapFile:
         self.channels: dict[int, ChannelRecord] = {}
         self.chunks: list[ChunkRef] = []
         self.loose: list[tuple[int, int]] = []     # (offset, length) of messages outside chunks
+        self._loose_keys: list[tuple[int, int]] = []   # (log time, channel id) of each, read lazily
         self.counts: dict[int, int] | None = None  # messages per channel, when known
         self.start_ns = self.end_ns = None
         self.summary_ok = False
@@ -233,6 +234,10 @@ class McapFile:
         problem = self._read_summary()
         if problem is None:
             self.summary_ok = True
+            if not self.chunks:
+                # an unchunked file (rosbag2's fastwrite preset): its messages are in the data section
+                # and no index points at them; without this scan they would be silently lost
+                self._scan()
             if self.counts is None:
                 self._count_by_loading()
             return
@@ -374,8 +379,9 @@ class McapFile:
                 elif op == rec.OP_CHANNEL:
                     self._add_channel(rec.parse_channel(Cursor(mm.read(pos, end), rec.RECORD_HEAD)))
                 elif op == rec.OP_MESSAGE:
-                    rec.parse_message(Cursor(mm.read(pos, end), rec.RECORD_HEAD))
+                    message = rec.parse_message(Cursor(mm.read(pos, end), rec.RECORD_HEAD))
                     self.loose.append((pos, end - pos))
+                    self._loose_keys.append((message.log_time, message.channel_id))
             except (RecordError, struct.error) as err:
                 target = self._resync(pos + 1)
                 self._damage(pos, target, f"bad record ({err})", "chunk" if op == rec.OP_CHUNK else "records")
@@ -441,10 +447,14 @@ class McapFile:
             raise ChunkDamage(f"messages on undeclared channel {min(unknown)}")
         return messages
 
-    def loose_messages(self) -> list[MessageRecord]:
-        """Messages written outside any chunk (unchunked MCAP files), in file order."""
-        return [rec.parse_message(Cursor(self._mm.read(offset, offset + length), rec.RECORD_HEAD))
-                for offset, length in self.loose]
+    def loose_messages(self) -> Iterator[MessageRecord]:
+        """Messages written outside any chunk (unchunked MCAP files), in file order, one at a time."""
+        for number in range(len(self.loose)):
+            yield self._loose_message(number)
+
+    def _loose_message(self, number: int) -> MessageRecord:
+        offset, length = self.loose[number]
+        return rec.parse_message(Cursor(self._mm.read(offset, offset + length), rec.RECORD_HEAD))
 
     def chunk_record(self, chunk: ChunkRef) -> bytes:
         """The raw bytes of a chunk record (for copying a verified chunk into a new file)."""
@@ -462,8 +472,12 @@ class McapFile:
             return ((channel_ids is None or message.channel_id in channel_ids)
                     and (start_ns is None or message.log_time >= start_ns))
 
-        heap: list = sorted(((m.log_time, -1, number), m) for number, m in enumerate(self.loose_messages())
-                            if wanted(m))
+        # loose messages go in as keys only and are read when their turn comes: an unchunked file
+        # is never held in memory whole
+        heap: list = sorted(((log_time, -1, number), None)
+                            for number, (log_time, cid) in enumerate(self._loose_keys)
+                            if (channel_ids is None or cid in channel_ids)
+                            and (start_ns is None or log_time >= start_ns))
         order = sorted(range(len(self.chunks)),
                        key=lambda i: (self.chunks[i].start_ns or 0, self.chunks[i].offset))
         for number in order:
@@ -473,7 +487,7 @@ class McapFile:
             if start_ns is not None and chunk.end_ns is not None and chunk.end_ns < start_ns:
                 continue  # wholly before the wanted time: not even decompressed
             while heap and chunk.start_ns is not None and heap[0][0][0] < chunk.start_ns:
-                yield heapq.heappop(heap)
+                yield self._popped(heap)
             if chunk.offset in self._reported:
                 continue
             try:
@@ -485,7 +499,11 @@ class McapFile:
                 if wanted(message):
                     heapq.heappush(heap, ((message.log_time, number, position), message))
         while heap:
-            yield heapq.heappop(heap)
+            yield self._popped(heap)
+
+    def _popped(self, heap: list) -> tuple[tuple[int, int, int], MessageRecord]:
+        key, message = heapq.heappop(heap)
+        return key, self._loose_message(key[2]) if message is None else message
 
     def messages(self, channel_ids: set[int] | None, start_ns: int | None = None,
                  ) -> Iterator[tuple[tuple[int, int, int], MessageRecord]]:

@@ -20,6 +20,9 @@ Which issue item each test covers:
   test_lz4_chunk_expanding_past_its_announced_size_is_damage,
   test_chunk_limit_derives_from_the_largest_message
   (peak RSS of the CLI on the bombs: test/bag_tools/test_faults_bag_cli.py)
+- nothing lost / nothing unbounded (found on the way, storage layer): an unchunked MCAP file
+  (rosbag2 fastwrite) with a summary read as empty: test_unchunked_mcap_with_a_summary_is_read_whole;
+  its messages all held in memory at once: test_unchunked_mcap_is_read_one_message_at_a_time
 - clear: text from a file escaped: test_damage_line_escapes_control_characters_from_the_file
 - clear: every error about a file names the file: asserted in the FIFO, symlink and damage tests.
 Guards, not failures of the old code: test_reindex_still_rewrites_a_recording_killed_before_its_first_message
@@ -334,6 +337,45 @@ def test_lz4_chunk_expanding_past_its_announced_size_is_damage(tmp_path):
     assert [(topic, t) for topic, t, _ in messages] == [(TOPIC, 1000), (TOPIC, 2000), (TOPIC, 8000),
                                                          (TOPIC, 9000)]
     assert len(damage) == 1 and "longer than announced" in damage[0].reason
+
+
+# -- nothing lost, nothing unbounded: unchunked MCAP files -------------------------------------------
+
+def _unchunked(path: Path, messages: int, size: int, footer: bool = True) -> Path:
+    """An MCAP file without chunks (rosbag2's fastwrite preset), log times in reverse file order."""
+    writer_module = pytest.importorskip("mcap.writer")
+    with path.open("wb") as f:
+        writer = writer_module.Writer(f, use_chunking=False)
+        writer.start("ros2", "test")
+        schema = writer.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        channel = writer.register_channel(TOPIC, "cdr", schema)
+        for i in range(messages):
+            t = 1000 + messages - i
+            writer.add_message(channel, log_time=t, publish_time=t, data=bytes([i % 256]) * size)
+        if footer:
+            writer.finish()
+    return path
+
+
+def test_unchunked_mcap_with_a_summary_is_read_whole(tmp_path):
+    bag = _unchunked(tmp_path / "fastwrite.mcap", 5, 10)
+    messages, damage = read_all(bag)              # the old reader listed 5 and handed out none
+    assert [t for _, t, _ in messages] == [1001, 1002, 1003, 1004, 1005] and damage == []
+
+
+def test_unchunked_mcap_is_read_one_message_at_a_time(tmp_path):
+    import tracemalloc
+
+    bag = _unchunked(tmp_path / "killed.mcap", 120, 1 << 20, footer=False)   # 120 MiB, writer died
+    tracemalloc.start()
+    try:
+        with BagReader(bag) as reader:
+            count = sum(1 for _ in reader.messages())
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert count == 120
+    assert peak < 40 << 20                        # the old reader held every message at once (~120 MiB)
 
 
 # -- clear ---------------------------------------------------------------------------------------------
