@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+from rosbags.serde.errors import SerdeError
 from rosbags.typesys import Stores, get_typestore
 
 from ccnext_core.errors import BagError
@@ -293,7 +294,7 @@ def deserialize(message: RawMessage) -> Any:
     """rosbags message object of a raw CDR message (fields as in rclpy)."""
     try:
         return TYPESTORE.deserialize_cdr(message.data, message.msgtype)
-    except (KeyError, ValueError, IndexError, struct.error, AssertionError) as err:
+    except (KeyError, ValueError, IndexError, struct.error, AssertionError, SerdeError) as err:
         raise BagError(f"cannot decode a {message.msgtype or 'untyped'} message on "
                        f"{message.topic}: {err}") from err
 
@@ -564,7 +565,8 @@ def iter_stereo_frames(bag: BagReader | str | Path, left_image: str | None = Non
             rig = StereoTopics(left_image, right_image, left_info, right_info, depth)
         wanted = [rig.left_image, rig.right_image, rig.left_info, rig.right_info]
         reader.require_topics(wanted + ([depth] if depth else []))
-        yield from _pair_frames(reader, rig, depth, approximate, slop_s)
+        with _naming(reader):
+            yield from _pair_frames(reader, rig, depth, approximate, slop_s)
     finally:
         if reader is not bag:
             reader.close()
@@ -615,6 +617,17 @@ def _pair_frames(reader: BagReader, rig: StereoTopics, depth_topic: str | None, 
     yield from emit(final=True)
 
 
+@contextlib.contextmanager
+def _naming(reader: BagReader) -> Iterator[None]:
+    """A BagError about one message (undecodable CDR, no header) names the bag it came from."""
+    try:
+        yield
+    except BagError as err:
+        if str(reader.path) in str(err):
+            raise
+        raise BagError(f"{reader.path}: {err}") from err
+
+
 def header_stamp_ns(message: RawMessage) -> int:
     """Header stamp (int ns) of a message that starts with a std_msgs/Header (Image, CameraInfo, ...).
 
@@ -633,7 +646,8 @@ def read_rgb_images(bag: BagReader | str | Path, topic: str) -> dict[int, np.nda
     """Every image of ``topic`` (Image or CompressedImage) as (H, W, 3) uint8 RGB, keyed by header stamp."""
     with BagReader(bag) if not isinstance(bag, BagReader) else contextlib.nullcontext(bag) as reader:
         reader.require_topics([topic])
-        return {header_stamp_ns(m): rgb_from_msg(deserialize(m)) for m in reader.messages([topic])}
+        with _naming(reader):
+            return {header_stamp_ns(m): rgb_from_msg(deserialize(m)) for m in reader.messages([topic])}
 
 
 def read_images(bag: BagReader | str | Path, topic: str) -> dict[int, np.ndarray]:
@@ -644,7 +658,9 @@ def read_images(bag: BagReader | str | Path, topic: str) -> dict[int, np.ndarray
     reader = bag if isinstance(bag, BagReader) else BagReader(bag)
     try:
         reader.require_topics([topic])
-        return {header_stamp_ns(m): image_from_msg(deserialize(m)).copy() for m in reader.messages([topic])}
+        with _naming(reader):
+            return {header_stamp_ns(m): image_from_msg(deserialize(m)).copy()
+                    for m in reader.messages([topic])}
     finally:
         if reader is not bag:
             reader.close()

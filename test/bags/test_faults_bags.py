@@ -24,7 +24,9 @@ Which issue item each test covers:
   (rosbag2 fastwrite) with a summary read as empty: test_unchunked_mcap_with_a_summary_is_read_whole;
   its messages all held in memory at once: test_unchunked_mcap_is_read_one_message_at_a_time
 - clear: text from a file escaped: test_damage_line_escapes_control_characters_from_the_file
-- clear: every error about a file names the file: asserted in the FIFO, symlink and damage tests.
+- clear: every error about a file names the file: test_undecodable_message_error_names_the_bag (the old
+  code let rosbags' SerdeError out unnamed, a traceback in the tools), and
+  asserted in the FIFO, symlink and damage tests.
 Guards, not failures of the old code: test_reindex_still_rewrites_a_recording_killed_before_its_first_message
 and test_reindex_replaces_a_stale_copy_of_an_interrupted_run (the old behaviour kept),
 test_chunk_limit_derives_from_the_largest_message (the limit's derivation).
@@ -379,6 +381,22 @@ def test_unchunked_mcap_is_read_one_message_at_a_time(tmp_path):
 
 
 # -- clear ---------------------------------------------------------------------------------------------
+
+def test_undecodable_message_error_names_the_bag(tmp_path):
+    from small_bags import TOPICS
+
+    from ccnext_core.bags.io import iter_stereo_frames, read_images
+
+    bag = tmp_path / "bad"
+    with BagWriter(bag) as writer:
+        for topic in TOPICS:
+            msgtype = f"sensor_msgs/msg/{'CameraInfo' if topic.endswith('camera_info') else 'Image'}"
+            writer.write(topic, 1000, b"\x00\x01\x00\x00" + b"\x00" * 8, msgtype)   # a header, then nothing
+    for read in (lambda: list(iter_stereo_frames(bag)), lambda: read_images(bag, TOPICS[2])):
+        with pytest.raises(BagError, match="cannot decode") as err:
+            read()
+        assert str(err.value).startswith(f"{bag}: ")
+
 
 def test_damage_line_escapes_control_characters_from_the_file(tmp_path):
     line = Damage(tmp_path / "x.mcap", 0, 8, None, None, "bad table \x1b[2J\x07name").describe()
