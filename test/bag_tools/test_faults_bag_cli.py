@@ -13,7 +13,9 @@ Which issue item each test covers:
   the 4.3 MB lz4 chunk bomb announcing 1 GiB or lying about it, one announcing exactly the limit)
 - clear, text from a file escaped: test_info_escapes_topic_names_and_types_from_the_file,
   test_error_line_escapes_topic_names_from_the_file
-- clear, every error about a file names the file: asserted in each test above.
+- clear, every error about a file names the file: asserted in each test above, and
+  test_play_of_a_topic_ros_cannot_publish_is_one_error_line (a type this ROS lacks or a topic name ROS
+  refuses, both read from the bag: tracebacks before)
 """
 
 from __future__ import annotations
@@ -239,9 +241,9 @@ _EVIL_TOPIC = "/cam\x1b]0;owned\x07/left\x1b[2J"
 _EVIL_TYPE = "std_msgs/msg/\x1b[31mString"
 
 
-def _evil_bag(path: Path) -> Path:
+def _evil_bag(path: Path, msgtype: str = _EVIL_TYPE) -> Path:
     out = McapWriter(path, compression="zstd")
-    schema = out.add_schema(_EVIL_TYPE, "ros2msg", b"string data")
+    schema = out.add_schema(msgtype, "ros2msg", b"string data")
     channel = out.add_channel(_EVIL_TOPIC, schema, "cdr", {})
     out.write_message(channel, 1000, b"\x00\x01\x00\x00\x02\x00\x00\x00a\x00")
     out.close()
@@ -261,3 +263,13 @@ def test_error_line_escapes_topic_names_from_the_file(tmp_path, capsys):
     assert main(["play", str(bag), "--topics", "/nope"]) == 2
     line = _error_line(capsys)
     assert str(bag) in line and "/nope" in line and "\\x1b]0;owned" in line and "\x1b" not in line
+
+
+@pytest.mark.parametrize("bad", ["type", "topic"])
+def test_play_of_a_topic_ros_cannot_publish_is_one_error_line(tmp_path, bad):
+    bag = _evil_bag(tmp_path / "evil.mcap", _EVIL_TYPE if bad == "type" else "std_msgs/msg/String")
+    result = _run("play", str(bag), timeout=120)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert lines[-1].startswith(f"error: {bag}: topic /cam\\x1b]0;owned") and "\x1b" not in result.stderr
+    assert ("message type" if bad == "type" else "not a valid ROS 2 topic name") in lines[-1]
