@@ -39,6 +39,9 @@ SEED = 0
 # both are fp32 on different kernels (oneDNN AVX-512 here, NEON/ACL there).
 SAME_MACHINE_ATOL = 1e-4
 CROSS_ISA_ATOL = 1e-4
+# bf16 keeps 8 mantissa bits (relative step 2^-8 = 0.4 %); a sigmoid output in (0, 1) after a deep
+# network of such steps stays well within 1e-2 (measured 2.4e-4 on an AMD EPYC Zen 4 with random weights).
+BF16_SIGMA_ATOL = 1e-2
 # SGBM is integer arithmetic (disparity in 1/16 px), so the ISAs may differ only by whole steps on a few
 # pixels; this bounds the share of pixels whose depth differs (validity or value) between the two.
 SGBM_MAX_DIFFERING_SHARE = 1e-3
@@ -83,6 +86,8 @@ def network_checks(repeats: int) -> tuple[dict, dict]:
         auto = CCNeXtBackend(model, NET_W, NET_H, device="cpu", precision="auto")
         fused, auto_ms = _timed(lambda: auto.model(left, right)[0], repeats)
     reference = CCNeXtBackend(model, NET_W, NET_H, device="cpu", precision="fp32")
+    with torch.inference_mode():
+        fused_fp32 = reference.model(left, right)[0]
     disparity_fp32 = reference.compute(left_rgb, right_rgb)
     disparity_auto, compute_ms = _timed(lambda: auto.compute(left_rgb, right_rgb), repeats)
     figures = {
@@ -92,6 +97,7 @@ def network_checks(repeats: int) -> tuple[dict, dict]:
         "auto_fused": auto.choice.fused,
         "cpu": auto.cpu.describe(),
         "auto_vs_faithful_sigma_max_abs": float((fused - faithful).abs().max()),
+        "fp32_vs_faithful_sigma_max_abs": float((fused_fp32 - faithful).abs().max()),
         "auto_vs_fp32_disparity_max_abs": float(np.abs(disparity_auto - disparity_fp32).max()),
         "disparity_finite": bool(np.isfinite(disparity_auto).all()),
         "faithful_ms": faithful_ms,
@@ -152,9 +158,15 @@ def run(out: Path, repeats: int) -> int:
 def same_machine_failures(result: dict) -> list[str]:
     net = result["network"]
     failures = []
-    if net["auto_vs_faithful_sigma_max_abs"] > SAME_MACHINE_ATOL:
+    # A CPU with native bf16 (Zen 4, Sapphire Rapids) makes auto the bf16 path, which is not the faithful
+    # network to fp32 rounding: there the fused fp32 copy is held to the fp32 bound and auto to bf16's.
+    auto_atol = BF16_SIGMA_ATOL if net.get("auto_precision") == "bf16" else SAME_MACHINE_ATOL
+    if net["auto_vs_faithful_sigma_max_abs"] > auto_atol:
         failures.append(f"auto ({net['auto_choice']}) differs from faithful by "
-                        f"{net['auto_vs_faithful_sigma_max_abs']:.2e} > {SAME_MACHINE_ATOL:g}")
+                        f"{net['auto_vs_faithful_sigma_max_abs']:.2e} > {auto_atol:g}")
+    if net.get("fp32_vs_faithful_sigma_max_abs", 0.0) > SAME_MACHINE_ATOL:
+        failures.append(f"fused fp32 differs from faithful by "
+                        f"{net['fp32_vs_faithful_sigma_max_abs']:.2e} > {SAME_MACHINE_ATOL:g}")
     if not net["disparity_finite"]:
         failures.append("CCNeXtBackend.compute returned non-finite disparity")
     if result["sgbm"]["pairs"] == 0:

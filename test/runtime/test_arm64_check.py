@@ -53,7 +53,12 @@ def test_ros_free_sgbm_depth_equals_depth_processor(tmp_path):
 def test_network_checks_pass_natively_and_auto_is_the_faithful_network():
     check = _check_module()
     figures, arrays = check.network_checks(repeats=1)
-    assert figures["auto_vs_faithful_sigma_max_abs"] <= check.SAME_MACHINE_ATOL
+    # The fused fp32 copy is the faithful network to fp32 rounding on every CPU; auto is that copy where
+    # the CPU has no native bf16, and the bf16 path (held to bf16's bound) where it has.
+    assert figures["fp32_vs_faithful_sigma_max_abs"] <= check.SAME_MACHINE_ATOL
+    auto_atol = check.BF16_SIGMA_ATOL if figures["auto_precision"] == "bf16" else check.SAME_MACHINE_ATOL
+    assert figures["auto_vs_faithful_sigma_max_abs"] <= auto_atol
+    assert not check.same_machine_failures({"network": figures, "sgbm": {"pairs": 1, "valid_pixels": 1}})
     assert figures["disparity_finite"]
     assert arrays["faithful_sigma"].shape == (1, 1, check.NET_H, check.NET_W)
     assert arrays["disparity_auto"].shape == (check.NET_H, check.NET_W)
