@@ -149,6 +149,7 @@ def _process_config(args: argparse.Namespace):
 
 
 def cmd_process(args: argparse.Namespace) -> int:
+    from ccnext_core.cli import printable
     from ccnext_ros.processor import OutputSelection
 
     from .fleet import FleetError, is_bag, process_many
@@ -186,19 +187,22 @@ def cmd_process(args: argparse.Namespace) -> int:
                 check_address(args.ray)
             chosen = tuple(name for name in OutputSelection.__dataclass_fields__ if getattr(outputs, name))
             return process_many(args, dict(config.values), topics, chosen, ray_executor)
-        except FleetError as err:
-            raise UsageError(str(err)) from err
+        except FleetError as err:   # may quote a file's text (a path, a topic): escaped
+            raise UsageError(printable(str(err), 1000)) from err
     args.bag = args.bags[0]
     _new_output(args.out)
     try:
         summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
                               output_ns=args.output_ns, progress=not args.quiet, strict=args.strict,
                               stop=args.stop)
-    except TopicError as err:
-        raise UsageError(str(err)) from err
+    except TopicError as err:   # names the bag's topics and types: escaped
+        raise UsageError(printable(str(err), 1000)) from err
+    except CCNeXtError as err:   # an unreadable bag: the line may quote its text
+        return _error(printable(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__,
+                                1000))
     for line in summary.lines():
         print(line)
-    written = ", ".join(summary.output_topics[n] for n in OUTPUT_TYPES
+    written = ", ".join(printable(summary.output_topics[n]) for n in OUTPUT_TYPES
                         if output_selected(n, outputs))
     print(f"output: {args.out} ({written})")
     if summary.interrupted:

@@ -12,8 +12,15 @@ An output is written into ``OUT_DIR/.partial/<name>/`` and renamed to ``OUT_DIR/
 is closed (metadata.yaml written) and fsynced; only then is its manifest line appended and fsynced.
 A driver killed at any moment therefore leaves every input with a manifest line complete; a rerun
 skips those (same input size + mtime, or digest with ``verify``, same parameters' hash and weights
-digest, output still there) and redoes the rest. Workers write only their own output folders and
-hand back a ``TaskResult``; the driver alone renames and writes the manifest.
+digest, output still there with every file of the size recorded, and with ``verify`` of the digest
+recorded) and redoes the rest. Workers write only their own output folders and hand back a
+``TaskResult``; the driver alone renames and writes the manifest.
+
+Everything the run deletes, renames or writes is inside the folder it owns (OUT_DIR, or for one bag
+to ``-o OUT`` the ``.partial`` folder beside OUT and OUT itself): ``check_owned`` refuses a path
+there that is, or lies below, a symbolic link, before the run and again before each delete.
+The manifest is read with bounds (file size, line length, nesting depth); a line that is not an
+entry is ignored with a warning naming the file and line, so its input is processed again.
 
 No ROS import at module level (bag_process is imported by the workers when they run a task), so the
 pure parts (inputs, manifest, progress, table) are testable without ROS.
@@ -29,6 +36,7 @@ import json
 import os
 import shutil
 import signal
+import stat
 import sys
 import threading
 import time
@@ -38,9 +46,11 @@ from pathlib import Path
 from typing import Any
 
 from ccnext_core.bags.io import BagReader, StereoTopics, detect_stereo_topics
-from ccnext_core.errors import CCNeXtError
+from ccnext_core.cli import printable
+from ccnext_core.errors import BagError, CCNeXtError
+from ccnext_core.paths import check_not_symlink, read_regular_file
 
-from .ranges import TimeWindow, merge_ranges, split_windows
+from .ranges import SplitError, TimeWindow, check_split_seconds, merge_ranges, split_refusal, split_windows
 from .signals import StopRequest
 
 MANIFEST_NAME = "manifest.jsonl"
@@ -49,10 +59,34 @@ BAG_SUFFIXES = (".mcap", ".db3")
 _GLOB_CHARS = "*?["
 _EXECUTION_ONLY = ("num_threads",)   # parameters that do not change what is computed
 _STOP_WAIT_S = 30.0                  # how long a stop waits for in-flight tasks to close their outputs
+# Manifest bounds: an entry line is ~1 KB (two output files); these leave room for 10^5 inputs.
+MANIFEST_MAX_BYTES = 256 << 20
+MANIFEST_MAX_LINE = 64 << 10
+MANIFEST_MAX_DEPTH = 4               # {"files": {name: [size, digest]}} is 3 deep
+_PROBLEMS_SHOWN = 5                  # manifest lines warned about one by one
+_LINE_LIMIT = 1000                   # characters of a printed line holding text from a file
 
 
 class FleetError(CCNeXtError):
     """The fleet run cannot start (a user mistake in its inputs or options)."""
+
+
+class OutputPathError(FleetError):
+    """A path the run would delete, rename or write is, or lies below, a symbolic link."""
+
+
+def check_owned(root: Path, path: Path, what: str = "output path") -> Path:
+    """``path`` (``root`` itself or below it) if none of the components from ``root`` down to it is a
+    symbolic link (absent ones are fine); else OutputPathError naming the link.
+
+    A delete or rename through such a link would touch a folder outside the output (a symlinked
+    ``.partial`` made the cleanup remove a folder elsewhere)."""
+    current = root
+    check_not_symlink(current, what, OutputPathError)
+    for part in path.relative_to(root).parts:
+        current = current / part
+        check_not_symlink(current, what, OutputPathError)
+    return path
 
 
 # ---------------------------------------------------------------------------------------------
@@ -228,6 +262,7 @@ class ManifestEntry:
     pairs_out: int
     output: str
     seconds: float = 0.0
+    files: dict[str, list] | None = None   # output file (relative) -> [size bytes, sha256]
 
     def matches(self, identity: InputIdentity, params_hash: str, weights: str) -> bool:
         same_input = (self.digest == identity.digest if identity.digest is not None
@@ -244,30 +279,148 @@ def output_complete(path: Path) -> bool:
     return bool(names) and all((path / name).is_file() for name in names)
 
 
+def _sha256_file(path: Path) -> str:
+    sha = hashlib.sha256()
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0))
+    with os.fdopen(fd, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            sha.update(block)
+    return sha.hexdigest()
+
+
+def output_files(path: Path) -> dict[str, list]:
+    """Every file of the output folder ``path``: relative name -> [size bytes, sha256] (for the
+    manifest, so that a resume can tell a complete output from a damaged one)."""
+    files = {}
+    for file in sorted(path.rglob("*")):
+        if file.is_symlink() or not file.is_file():
+            continue
+        files[file.relative_to(path).as_posix()] = [file.lstat().st_size, _sha256_file(file)]
+    return files
+
+
+def output_intact(path: Path, files: dict[str, list] | None, verify: bool = False) -> bool:
+    """Whether the output folder ``path`` still holds every file ``files`` records (a manifest
+    entry's) with its size, and with ``verify`` its sha256 too; False without a record (a manifest
+    written before outputs were recorded: the input is processed again)."""
+    if not files or not output_complete(path):
+        return False
+    for name, (size, digest) in files.items():
+        file = path / name
+        try:
+            info = file.lstat()
+        except OSError:
+            return False
+        if not stat.S_ISREG(info.st_mode) or info.st_size != size:
+            return False
+        if verify and _sha256_file(file) != digest:
+            return False
+    return True
+
+
+# field -> the JSON types it may have in a manifest line
+_ENTRY_TYPES: dict[str, tuple[type, ...]] = {
+    "input": (str,), "size": (int,), "mtime_ns": (int,), "digest": (str, type(None)),
+    "params_hash": (str,), "weights_digest": (str,), "pairs_in": (int,), "pairs_out": (int,),
+    "output": (str,), "seconds": (int, float), "files": (dict, type(None))}
+
+
+def json_depth(text: str, limit: int) -> int:
+    """Nesting depth of the JSON ``text`` ([ and { outside strings), counted up to ``limit`` + 1
+    only: a check before ``json.loads``, whose recursion a deep line would exhaust."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for char in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif char == "\\":
+                escaped = True
+            elif char == '"':
+                in_string = False
+        elif char == '"':
+            in_string = True
+        elif char in "[{":
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > limit:
+                    break
+        elif char in "]}":
+            depth -= 1
+    return deepest
+
+
+def parse_entry(line: bytes) -> ManifestEntry:
+    """One manifest line -> ManifestEntry; ValueError saying what is wrong (never the value)."""
+    if len(line) > MANIFEST_MAX_LINE:
+        raise ValueError(f"{len(line)} bytes, longer than the {MANIFEST_MAX_LINE} allowed")
+    try:
+        text = line.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"not valid UTF-8 (byte {err.start})") from err
+    if json_depth(text, MANIFEST_MAX_DEPTH) > MANIFEST_MAX_DEPTH:
+        raise ValueError(f"nested deeper than {MANIFEST_MAX_DEPTH} levels")
+    try:
+        value = json.loads(text)
+    except ValueError as err:   # json.JSONDecodeError: its message gives the position, not the text
+        raise ValueError(f"not a complete JSON line ({err.msg} at column {err.colno})") from err
+    if not isinstance(value, dict):
+        raise ValueError(f"a JSON {type(value).__name__}, not an object")
+    missing = [name for name in ManifestEntry.__dataclass_fields__ if name not in value
+               and name not in ("seconds", "files")]
+    if missing:
+        raise ValueError(f"no {', '.join(missing)}")
+    for name, item in value.items():
+        if name not in _ENTRY_TYPES:
+            raise ValueError(f"unknown field {printable(name, 40)}")
+        if not isinstance(item, _ENTRY_TYPES[name]) or isinstance(item, bool):
+            raise ValueError(f"{name} is a JSON {type(item).__name__}")
+    files = value.get("files")
+    if files is not None and not all(
+            isinstance(rec, list) and len(rec) == 2 and isinstance(rec[0], int) and isinstance(rec[1], str)
+            for rec in files.values()):
+        raise ValueError("files is not a table of [size, sha256]")
+    return ManifestEntry(**value)
+
+
 class Manifest:
-    """OUT_DIR/manifest.jsonl: read once, appended one complete line at a time (O_APPEND, fsync)."""
+    """OUT_DIR/manifest.jsonl: read once, appended one complete line at a time (O_APPEND, fsync).
+
+    ``problems``: after ``entries``, one line per manifest line that was ignored (line number and
+    why; never its content)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        self.problems: list[str] = []
 
     def entries(self) -> dict[str, ManifestEntry]:
-        """input (absolute path) -> its last entry; a torn last line (a crash mid-write) is ignored."""
+        """input (absolute path) -> its last entry. A line that is not an entry (torn by a crash
+        mid-write, too long, too deep, not UTF-8, wrong fields) is ignored and said in ``problems``;
+        FleetError naming the file when it cannot be read at all (not a regular file, too big)."""
         found: dict[str, ManifestEntry] = {}
-        try:
-            text = self.path.read_text(encoding="utf-8")
-        except FileNotFoundError:
+        self.problems = []
+        if not os.path.lexists(self.path):
             return found
-        for line in text.splitlines():
+        data = read_regular_file(self.path, "manifest", FleetError, max_bytes=MANIFEST_MAX_BYTES)
+        for number, line in enumerate(data.split(b"\n"), start=1):
+            if not line.strip():
+                continue
             try:
-                entry = ManifestEntry(**json.loads(line))
-            except (ValueError, TypeError):
+                entry = parse_entry(line)
+            except ValueError as err:
+                self.problems.append(f"{self.path} line {number}: {err}; ignored (its input is processed "
+                                     "again)")
                 continue
             found[entry.input] = entry
         return found
 
     def append(self, entry: ManifestEntry) -> None:
         line = (json.dumps(asdict(entry), sort_keys=True) + "\n").encode("utf-8")
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:   # O_NOFOLLOW: a manifest.jsonl symlinked elsewhere is refused, not written through
+            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as err:
+            raise OutputPathError(f"manifest {self.path} cannot be written: {err.strerror or err}") from err
         try:
             if os.lseek(fd, 0, os.SEEK_END) > 0 and not _ends_with_newline(self.path):
                 os.write(fd, b"\n")   # a torn line from a crash stays a line of its own
@@ -299,13 +452,15 @@ def _fsync_tree(path: Path) -> None:
 
 @dataclass(frozen=True)
 class FleetTask:
-    """One bag, or one time range of it, written to ``out`` (a partial folder)."""
+    """One bag, or one time range of it, written to ``out`` (a partial folder below ``root``, the
+    folder the run owns: no component from there down may be a symbolic link)."""
 
     input: str
     name: str
     out: str
     window: TimeWindow | None = None
     ranges: int = 1
+    root: str = ""
 
 
 @dataclass
@@ -347,12 +502,14 @@ def run_task(settings: FleetSettings, task: FleetTask, stop: StopRequest | None 
 
     result = TaskResult(task, worker=f"{os.uname().nodename}:{os.getpid()}")
     out = Path(task.out)
-    if out.exists():
-        shutil.rmtree(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     captured = io.StringIO()
     start = time.perf_counter()
     try:
+        if task.root:
+            check_owned(Path(task.root), out)
+        if os.path.lexists(out):
+            shutil.rmtree(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
         with contextlib.redirect_stderr(captured):
             values = settings.worker_values()
             config = build_config(values)
@@ -373,12 +530,38 @@ def run_task(settings: FleetSettings, task: FleetTask, stop: StopRequest | None 
         elif summary.damage:
             result.error = f"{summary.damage}; the output holds the {summary.pairs} pairs before it"
             result.kept = summary.pairs > 0
-    except (CCNeXtError, ValueError, OSError) as err:   # TopicError, BagError, ParameterError, ...
-        text = str(err).strip()
-        result.error = text.splitlines()[0] if text else type(err).__name__
+    except BagError as err:
+        cause = _os_cause(err)
+        if cause is not None and str(out) in str(err):   # the output could not be written
+            result.error = write_failure(out, cause)
+        else:
+            result.error = _first_line(err)
+    except (CCNeXtError, ValueError, OSError) as err:   # TopicError, ParameterError, ...
+        result.error = _first_line(err)
     result.seconds = time.perf_counter() - start
     result.warnings = [line for line in captured.getvalue().splitlines() if line.strip()]
     return result
+
+
+def _os_cause(err: BaseException) -> OSError | None:
+    """The OSError behind ``err`` (its chain of causes), if any."""
+    while err is not None and not isinstance(err, OSError):
+        err = err.__cause__
+    return err
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def write_failure(path: Path, err: OSError) -> str:
+    """The error line of an output that could not be written (full disk, I/O error): the
+    unfinished output is removed by the driver, so the advice is to free space and rerun, which
+    skips the inputs finished before (not to reindex a folder that is gone)."""
+    return (f"{path}: cannot write the output: {err.strerror or err}; the unfinished output is removed, "
+            "nothing else is touched: free space and run the same command again (finished inputs are "
+            "skipped)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -433,10 +616,12 @@ class _Worker:
 
 
 class ProcessPool:
-    """``jobs`` worker processes (multiprocessing spawn), each running one task at a time.
+    """Up to ``jobs`` worker processes (multiprocessing spawn), each running one task at a time.
 
-    Each worker sets OMP_NUM_THREADS and the config's num_threads to ``settings.threads``. A worker
-    that dies (killed, out of memory) fails only its own task and is replaced.
+    A worker is started when a task finds none idle, so there are never more workers than tasks;
+    ``fit(tasks)`` lowers ``jobs`` to the number of tasks planned. Each worker sets OMP_NUM_THREADS
+    and the config's num_threads to ``settings.threads``. A worker that dies (killed, out of
+    memory) fails only its own task; the next task starts a new one.
     """
 
     def __init__(self, jobs: int, settings: FleetSettings) -> None:
@@ -444,11 +629,21 @@ class ProcessPool:
 
         self._ctx = multiprocessing.get_context("spawn")
         self._settings = settings
-        self._workers = [self._start() for _ in range(jobs)]
+        self.jobs = jobs
+        self.started = 0   # worker processes started so far
+        self._workers: list[_Worker] = []
 
     @property
     def slots(self) -> int:
-        return sum(w.task is None for w in self._workers)
+        return self.jobs - sum(w.task is not None for w in self._workers)
+
+    def fit(self, tasks: int) -> str | None:
+        """Start no more workers than ``tasks``; a note saying so when that is fewer than ``jobs``."""
+        if tasks >= self.jobs:
+            return None
+        asked, self.jobs = self.jobs, max(tasks, 1)
+        return (f"note: --jobs {asked}: {tasks} task{'s' * (tasks != 1)} to run, so at most {self.jobs} "
+                f"worker process{'es' * (self.jobs != 1)}")
 
     def _start(self) -> _Worker:
         parent, child = self._ctx.Pipe()
@@ -465,10 +660,14 @@ class ProcessPool:
             else:
                 os.environ["OMP_NUM_THREADS"] = saved
         child.close()
+        self.started += 1
         return _Worker(process, parent)
 
     def submit(self, task: FleetTask) -> None:
-        worker = next(w for w in self._workers if w.task is None)
+        worker = next((w for w in self._workers if w.task is None), None)
+        if worker is None:
+            worker = self._start()
+            self._workers.append(worker)
         worker.conn.send(task)
         worker.task = task
 
@@ -494,8 +693,7 @@ class ProcessPool:
             code = worker.process.exitcode
             died = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
             results.append(TaskResult(worker.task, error=f"worker process died ({died})"))
-            index = self._workers.index(worker)
-            self._workers[index] = self._start()
+            self._workers.remove(worker)   # the next task starts a new one
         return results
 
     def stop(self) -> None:
@@ -613,10 +811,11 @@ class InputReport:
 
 def summary_table(reports: Sequence[InputReport]) -> list[str]:
     """input, pairs, seconds, status: one row per input, then a total row."""
-    width = max([len("input")] + [len(r.name) for r in reports])
+    names = [printable(r.name) for r in reports]   # file names: escaped like any text from the disk
+    width = max([len("input")] + [len(name) for name in names])
     lines = [f"{'input':<{width}}  {'pairs':>7}  {'seconds':>8}  status"]
-    for r in reports:
-        lines.append(f"{r.name:<{width}}  {r.pairs:>7}  {r.seconds:>8.1f}  {r.status}")
+    for r, name in zip(reports, names, strict=True):
+        lines.append(f"{name:<{width}}  {r.pairs:>7}  {r.seconds:>8.1f}  {r.status}")
     counts: dict[str, int] = {}
     for r in reports:
         counts[r.status] = counts.get(r.status, 0) + 1
@@ -640,6 +839,7 @@ class FleetRequest:
     verify: bool = False
     progress: bool = True
     progress_interval_s: float = 10.0
+    root: Path | None = None   # the folder the run owns (OUT_DIR; for one bag OUT's parent)
 
 
 @dataclass
@@ -671,20 +871,29 @@ def _expected_pairs(reader: BagReader, settings: FleetSettings) -> int:
     return next((t.count for t in reader.topics if t.topic == left), 0)
 
 
+def _root(request: FleetRequest, output: Path) -> Path:
+    return request.root if request.root is not None else output.parent
+
+
+def owned_paths(output: Path) -> list[tuple[Path, str]]:
+    """What the run may delete, rename or write for one input: (path, what) for the error line."""
+    return [(output.parent / PARTIAL_DIR, "partial folder"), (output, "output folder"),
+            (_partial(output), "partial output"), (_ranges(output), "partial ranges folder")]
+
+
 def _plan(report: InputReport, request: FleetRequest) -> list[FleetTask]:
     """The tasks of one input (raises CCNeXtError for an unreadable bag)."""
+    root = _root(request, report.output)
     partial, ranges = _partial(report.output), _ranges(report.output)
-    for leftover in (partial, ranges):
-        if leftover.exists():
-            shutil.rmtree(leftover)
+    _remove(root, partial, ranges)
     with BagReader(report.path) as reader:
         report.expected_pairs = _expected_pairs(reader, request.settings)
         windows = (split_windows(reader.start_ns, reader.end_ns, request.split_seconds)
                    if request.split_seconds > 0 and reader.message_count else [])
     if len(windows) <= 1:
-        return [FleetTask(str(report.path), report.name, str(partial))]
-    return [FleetTask(str(report.path), report.name, str(ranges / f"{w.index:04d}"), w, len(windows))
-            for w in windows]
+        return [FleetTask(str(report.path), report.name, str(partial), root=str(root))]
+    return [FleetTask(str(report.path), report.name, str(ranges / f"{w.index:04d}"), w, len(windows),
+                      root=str(root)) for w in windows]
 
 
 def _declared_topics(settings: FleetSettings, ns_topics: dict[str, str]) -> list[tuple[str, str]]:
@@ -711,7 +920,26 @@ def _range_topics(part: Path) -> dict[str, str]:
 
 def _finalise(report: InputReport, request: FleetRequest, manifest: Manifest | None,
               identity: InputIdentity | None, weights: str) -> None:
-    """All tasks of an input are back: merge ranges, rename, fsync, manifest line; sets status."""
+    """All tasks of an input are back: merge ranges, rename, fsync, manifest line; sets status.
+    A failure of these steps (full disk, a symlink planted meanwhile) fails this input only, with
+    its unfinished output removed."""
+    root = _root(request, report.output)
+    partial, ranges = _partial(report.output), _ranges(report.output)
+    try:
+        _finish(report, request, manifest, identity, weights, root)
+    except (CCNeXtError, OSError) as err:
+        report.status = "failed"
+        if isinstance(err, OutputPathError):
+            report.error = _first_line(err)
+        else:
+            cause = _os_cause(err)
+            report.error = write_failure(partial, cause) if cause is not None else _first_line(err)
+        with contextlib.suppress(CCNeXtError, OSError):
+            _remove(root, partial, ranges)
+
+
+def _finish(report: InputReport, request: FleetRequest, manifest: Manifest | None,
+            identity: InputIdentity | None, weights: str, root: Path) -> None:
     results = sorted(report.results, key=lambda r: r.task.window.index if r.task.window else 0)
     report.pairs = sum(r.pairs for r in results)
     report.pairs_formed = sum(r.pairs_formed for r in results)
@@ -720,44 +948,50 @@ def _finalise(report: InputReport, request: FleetRequest, manifest: Manifest | N
     errors = [r for r in results if r.error]
     if any(r.interrupted for r in results):
         report.status, report.error = "interrupted", None
-        _remove(partial, ranges)
+        _remove(root, partial, ranges)
         return
     if errors:
         first = errors[0]
         where = f" (range {first.task.window.index + 1}/{first.task.ranges})" if first.task.window else ""
         report.status, report.error = "failed", f"{first.error}{where}"
         if len(results) == 1 and first.kept:
-            _publish(partial, report.output)
+            _publish(root, partial, report.output)
             report.error += f"; kept in {report.output}"
-        _remove(partial, ranges)
+        _remove(root, partial, ranges)
         return
     if report.pairs == 0:
         images = sum(r.images for r in results)
         report.status = "failed"
         report.error = (f"no stereo pair was processed from {images} images (unpaired or unusable: see "
                         "the warnings above; cameras with their own stamps need --approximate-sync)")
-        _remove(partial, ranges)
+        _remove(root, partial, ranges)
         return
     if len(results) > 1:
         parts = [Path(r.task.out) for r in results]
+        check_owned(root, partial)
         merge_ranges(parts, partial, _declared_topics(request.settings, _range_topics(parts[0])))
-    _publish(partial, report.output)
-    _remove(ranges)
+    files = _publish(root, partial, report.output)
+    _remove(root, ranges)
     report.status = "ok"
     if manifest is not None and identity is not None:
         manifest.append(ManifestEntry(
             input=str(report.path.resolve()), size=identity.size, mtime_ns=identity.mtime_ns,
             digest=identity.digest, params_hash=request.settings.params_hash(), weights_digest=weights,
             pairs_in=report.pairs_formed, pairs_out=report.pairs, output=str(report.output.resolve()),
-            seconds=round(report.seconds, 3)))
+            seconds=round(report.seconds, 3), files=files))
 
 
-def _publish(partial: Path, output: Path) -> None:
+def _publish(root: Path, partial: Path, output: Path) -> dict[str, list]:
+    """fsync ``partial``, replace ``output`` by it; returns its files' sizes and digests."""
+    check_owned(root, partial)
+    check_owned(root, output)
     _fsync_tree(partial)
-    if output.exists():
+    files = output_files(partial)
+    if os.path.lexists(output):
         shutil.rmtree(output)
     os.rename(partial, output)
     _fsync_tree_dir(output.parent)
+    return files
 
 
 def _fsync_tree_dir(folder: Path) -> None:
@@ -768,9 +1002,13 @@ def _fsync_tree_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _remove(*paths: Path) -> None:
+def _remove(root: Path, *paths: Path) -> None:
+    """Delete the folders ``paths`` below ``root``; OutputPathError (nothing deleted) when one of
+    them or a folder on the way is a symbolic link."""
     for path in paths:
-        if path.exists():
+        check_owned(root, path)
+    for path in paths:
+        if os.path.lexists(path):
             shutil.rmtree(path, ignore_errors=True)
 
 
@@ -780,6 +1018,7 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
     ray_runner.RayExecutor: ``slots``, ``submit``, ``wait``, ``stop``, ``close``)."""
     manifest = Manifest(request.manifest) if request.manifest is not None else None
     done_before = manifest.entries() if manifest is not None else {}
+    early = _manifest_notes(manifest.problems) if manifest is not None else []
     weights = weights_digest(request.settings.values.get("weights", ""))
     params = request.settings.params_hash()
     reports, identities, queue = [], {}, []
@@ -791,7 +1030,8 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
         identities[path] = identity
         entry = done_before.get(str(path.resolve()))
         if (entry is not None and entry.matches(identity, params, weights)
-                and Path(entry.output) == output.resolve() and output_complete(output)):
+                and Path(entry.output) == output.resolve() and not output.is_symlink()
+                and output_intact(output, entry.files, request.verify)):
             report.status, report.pairs, report.seconds = "skipped", entry.pairs_out, 0.0
             report.pairs_formed = entry.pairs_in
             continue
@@ -802,10 +1042,14 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
             continue
         report.tasks = len(tasks)
         queue.extend(tasks)
+    fit = getattr(executor, "fit", None)
+    note = fit(len(queue)) if fit is not None else None
     todo = [r for r in reports if r.status == "pending"]
     progress = FleetProgress(len(todo), sum(r.expected_pairs for r in todo), request.progress,
                              request.progress_interval_s)
     say = say or progress.note
+    for line in early + ([note] if note else []):
+        say(line)
     by_name = {r.name: r for r in reports}
     in_flight, finished, pairs = 0, 0, 0
     progress.update(0, 0, force=True)
@@ -819,9 +1063,11 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
                 report = by_name[result.task.name]
                 report.results.append(result)
                 pairs += result.pairs
-                for line in result.warnings:
-                    say(f"{line.split(':', 1)[0]}: {report.name}: {line.split(':', 1)[-1].strip()}"
-                        if line.startswith(("warning:", "error:")) else f"{report.name}: {line}")
+                name = printable(report.name)
+                for line in result.warnings:   # text from the bag: escaped (process.py did; again is safe)
+                    line = printable(line, _LINE_LIMIT)
+                    say(f"{line.split(':', 1)[0]}: {name}: {line.split(':', 1)[-1].strip()}"
+                        if line.startswith(("warning:", "error:")) else f"{name}: {line}")
                 if len(report.results) == report.tasks:
                     _finalise(report, request, manifest, identities[report.path], weights)
                     finished += 1
@@ -844,8 +1090,17 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
                 _finalise(report, request, manifest, identities[report.path], weights)
             else:
                 report.status = "interrupted" if stop.requested else "failed"
-                _remove(_partial(report.output), _ranges(report.output))
+                with contextlib.suppress(CCNeXtError, OSError):
+                    _remove(_root(request, report.output), _partial(report.output), _ranges(report.output))
     return FleetOutcome(reports, interrupted=stop.requested)
+
+
+def _manifest_notes(problems: list[str]) -> list[str]:
+    """warning: lines for the manifest lines ignored, the first few one by one."""
+    lines = [f"warning: {printable(p, _LINE_LIMIT)}" for p in problems[:_PROBLEMS_SHOWN]]
+    if len(problems) > _PROBLEMS_SHOWN:
+        lines.append(f"warning: {len(problems) - _PROBLEMS_SHOWN} more manifest lines ignored")
+    return lines
 
 
 def thread_plan(jobs: int, threads: int | None, cores: int) -> tuple[int, int, str | None]:
@@ -879,8 +1134,14 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     stdout, one ``error:`` line per failed input on stderr; returns 0 when every input succeeded,
     1 otherwise (main turns a stop into 128 + signal). Raises FleetError for a user mistake.
     """
-    if args.split_seconds is not None and not args.split_seconds > 0:
-        raise FleetError(f"--split-seconds must be > 0, got {args.split_seconds:g}")
+    if args.split_seconds is not None:
+        try:
+            check_split_seconds(args.split_seconds)
+        except SplitError as err:
+            raise FleetError(str(err)) from err
+        refusal = split_refusal(values, "points" in outputs)
+        if refusal:
+            raise FleetError(refusal)
     if args.jobs < 0:
         raise FleetError(f"--jobs must be >= 0 (0: one per core), got {args.jobs}")
     if args.threads_per_job is not None and args.threads_per_job < 0:
@@ -888,21 +1149,38 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     out = Path(args.out)
     single = len(args.bags) == 1 and Path(args.bags[0]).exists() and is_bag(Path(args.bags[0]))
     if single:
-        if out.exists():
+        if os.path.lexists(out):
             raise FleetError(f"{out}: output exists already, not overwriting")
         inputs = [Path(args.bags[0])]
         final = {inputs[0]: out}
+        root = out.parent
     else:
+        check_not_symlink(out, "output folder", OutputPathError)
         if out.exists() and not out.is_dir():
             raise FleetError(f"{out}: not a folder (with several inputs -o names the output folder)")
         inputs = expand_inputs(args.bags, exclude=out)
         if not inputs:
             raise FleetError("no bag among the inputs")
         final = {path: out / name for path, name in output_names(inputs).items()}
+        root = out
+        check_owned(root, out / MANIFEST_NAME, "manifest")
+    for output in final.values():   # nothing of the run may go through a symbolic link
+        for path, what in owned_paths(output):
+            check_owned(root, path, what)
     cores = cpu_count()
-    # Ray: a local instance of --jobs CPUs (default: every core), one task per --threads-per-job CPUs.
+    # Without ranges each input is one task: no more jobs than inputs (each worker imports the
+    # pipeline, ~100 MB or more); with ranges the pool starts workers only as tasks come.
+    asked = cores if args.jobs == 0 else args.jobs
+    few = len(inputs) if args.split_seconds is None else asked
+    if args.ray is None and asked > few:
+        print(f"note: --jobs {args.jobs}: {few} input{'s' * (few != 1)}, so {few} worker "
+              f"process{'es' * (few != 1)}", file=sys.stderr)
+    # Ray: a local instance of --jobs CPUs (default: every core), one task per --threads-per-job CPUs;
+    # without ranges no more CPUs than the inputs' tasks take (ray starts a worker per CPU).
     ray_cpus = (args.jobs if args.jobs > 1 else cores) if args.ray is not None else 0
-    jobs, threads, warning = thread_plan(ray_cpus or args.jobs, args.threads_per_job, cores)
+    if args.ray == "local" and args.split_seconds is None:
+        ray_cpus = min(ray_cpus, len(inputs) * max(args.threads_per_job or 1, 1))
+    jobs, threads, warning = thread_plan(ray_cpus or min(asked, few), args.threads_per_job, cores)
     if warning and args.ray in (None, "local"):   # a remote cluster's CPUs are not this machine's
         print(f"warning: {warning}", file=sys.stderr)
     settings = FleetSettings(values=values, topics=None if topics is None else (
@@ -912,7 +1190,7 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     (out.parent if single else out).mkdir(parents=True, exist_ok=True)
     request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
                            split_seconds=args.split_seconds or 0.0, verify=args.verify,
-                           progress=not args.quiet, progress_interval_s=args.progress_interval)
+                           progress=not args.quiet, progress_interval_s=args.progress_interval, root=root)
     stop: StopRequest = args.stop
     if args.ray is not None:
         if ray_executor is None:
@@ -928,13 +1206,15 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         print(line)
     for report in outcome.failed:
         if report.error:
-            print(f"error: {report.name}: {report.error}", file=sys.stderr)
+            print(f"error: {printable(report.name)}: {printable(report.error, _LINE_LIMIT)}", file=sys.stderr)
     if not single:
         print(f"manifest: {request.manifest}")
     return 1 if outcome.failed and not outcome.interrupted else 0
 
 
-__all__ = ["FleetError", "FleetOutcome", "FleetProgress", "FleetRequest", "FleetSettings", "FleetTask",
+__all__ = ["MANIFEST_MAX_BYTES", "MANIFEST_MAX_DEPTH", "MANIFEST_MAX_LINE", "OutputPathError", "check_owned",
+           "json_depth", "output_files", "output_intact", "owned_paths", "parse_entry", "write_failure",
+           "FleetError", "FleetOutcome", "FleetProgress", "FleetRequest", "FleetSettings", "FleetTask",
            "InlineExecutor", "InputIdentity", "Manifest", "ManifestEntry", "ProcessPool", "TaskResult",
            "cpu_count", "expand_inputs", "input_identity", "input_name", "output_complete", "output_names",
            "progress_line", "run_fleet", "run_task", "summary_table", "thread_plan", "weights_digest",

@@ -31,11 +31,12 @@ from ccnext_core.bags.io import (
     StereoTopics,
     detect_stereo_topics,
 )
+from ccnext_core.cli import printable
 from ccnext_core.errors import BagError
 from ccnext_ros.params import DepthNodeConfig
 from ccnext_ros.processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 
-from .ranges import TimeWindow, WindowGate, lead_ns
+from .ranges import SplitError, TimeWindow, WindowGate, lead_ns, split_refusal
 from .signals import StopRequest
 
 OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
@@ -46,6 +47,7 @@ OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_m
 _SELECTED_BY = {"depth": "depth", "depth/camera_info": "depth", "disparity": "disparity", "points2": "points",
                 "confidence": "confidence", "depth/uncertainty": "uncertainty", "depth/color": "color"}
 _WARNINGS_SHOWN = 5
+_LINE_LIMIT = 1000  # characters of a printed line that holds text from the bag (topic names, types)
 _PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
 
 
@@ -146,6 +148,32 @@ class TopicError(BagError):
     """An input topic is missing from the bag or has the wrong message type (a user mistake)."""
 
 
+class OutputWriteError(BagError):
+    """The output bag could not be written (full disk, I/O error); ``os_error`` says why."""
+
+    def __init__(self, text: str, os_error: OSError | None) -> None:
+        super().__init__(text)
+        self.os_error = os_error
+
+
+class _Output:
+    """The output BagWriter whose write failures are OutputWriteError, so that a full disk is
+    never taken for damage of the input bag being read."""
+
+    def __init__(self, writer: BagWriter) -> None:
+        self._writer = writer
+
+    def add_topic(self, topic: str, msgtype: str) -> None:
+        self._writer.add_topic(topic, msgtype)
+
+    def write(self, topic: str, log_time_ns: int, data: bytes, msgtype: str | None = None) -> None:
+        try:
+            self._writer.write(topic, log_time_ns, data, msgtype)
+        except BagError as err:
+            cause = err.__cause__ if isinstance(err.__cause__, OSError) else None
+            raise OutputWriteError(str(err), cause) from err
+
+
 def check_input_topics(reader: BagReader, topics: StereoTopics) -> None:
     """Raise ``TopicError`` unless both image topics are Image / CompressedImage and both info
     topics CameraInfo (checked before any output is opened)."""
@@ -180,8 +208,13 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     A requested ``stop`` ends the run at the next message (``summary.interrupted``). The output
     bag is closed with what was processed in every case.
     window: only the pairs completed in this log-time range are written, and only the copied input
-    messages logged in it (``ranges``: the windows' outputs in order are the whole run's).
+    messages logged in it (``ranges``: the windows' outputs in order are the whole run's); raises
+    ``SplitError`` (before the output exists) for settings that carry state from pair to pair.
     """
+    if window is not None:
+        refusal = split_refusal(config.values, bool(outputs.points))
+        if refusal:
+            raise SplitError(refusal)
     summary = ProcessSummary()
     stop = stop or StopRequest()
     with (BagReader(bag_path, strict=True) if strict else BagReader(bag_path)) as reader:
@@ -201,7 +234,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         total = sum(t.count for t in reader.topics if t.topic in wanted)
         bar = _Progress(total, progress)
         start = time.perf_counter()
-        with BagWriter(out_path) as writer:
+        with BagWriter(out_path) as bag:
+            writer = _Output(bag)
             for name, msgtype in OUTPUT_TYPES.items():
                 if output_selected(name, outputs):
                     writer.add_topic(summary.output_topics[name], msgtype)
@@ -221,6 +255,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                     if raw.topic in side_of:
                         _feed(processor, side_of[raw.topic], raw, read_at, outputs, writer, summary, gate)
                     bar.update(done, summary.pairs)
+            except OutputWriteError:
+                raise   # the output, not the input: no "damage" of the bag to report
             except BagError as err:
                 summary.damage = str(err)
             report_damage(reader, summary.skipped)
@@ -242,7 +278,7 @@ def report_damage(reader: BagReader, reported: list) -> None:
     """Print ``warning: <Damage.describe()>`` for each piece the reader skipped since the last call
     (``reader.damage_found`` grows while ``messages`` iterates) and append it to ``reported``."""
     for damage in reader.damage_found[len(reported):]:
-        print(f"warning: {damage.describe()}", file=sys.stderr, flush=True)
+        print(f"warning: {printable(damage.describe(), _LINE_LIMIT)}", file=sys.stderr, flush=True)
         reported.append(damage)
 
 
@@ -263,7 +299,7 @@ def _window_gate(window: TimeWindow, reader: BagReader, topics: StereoTopics, co
 
 
 def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: float,
-          outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary,
+          outputs: OutputSelection, writer: _Output, summary: ProcessSummary,
           gate: WindowGate | None = None) -> None:
     kind, side = role
     try:
@@ -290,7 +326,7 @@ def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: f
     _release(processor, outputs, writer, summary, final=False, gate=gate)
 
 
-def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWriter, summary: ProcessSummary,
+def _release(processor: DepthProcessor, outputs: OutputSelection, writer: _Output, summary: ProcessSummary,
              final: bool, gate: WindowGate | None = None) -> None:
     """Process the held pairs, in order, whose camera_infos are known (all of them when `final`;
     beyond _PAIRS_HELD the oldest goes on with the camera_infos there are). With a gate, pairs
@@ -308,7 +344,7 @@ def _release(processor: DepthProcessor, outputs: OutputSelection, writer: BagWri
         _write(out, log_time, read_at, writer, summary)
 
 
-def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: ProcessSummary) -> None:
+def _write(out: Any, log_time: int, read_at: float, writer: _Output, summary: ProcessSummary) -> None:
     topics = summary.output_topics
     for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
                           ("disparity", out.disparity), ("points2", out.points),
@@ -322,16 +358,16 @@ def _write(out: Any, log_time: int, read_at: float, writer: BagWriter, summary: 
 
 
 def _notice(text: str) -> None:
-    print(f"warning: {text}", file=sys.stderr)
+    print(f"warning: {printable(text, _LINE_LIMIT)}", file=sys.stderr)
 
 
 def _warn(summary: ProcessSummary, text: str) -> None:
     summary.input_errors += 1
     if summary.input_errors <= _WARNINGS_SHOWN:
-        print(f"warning: {text}", file=sys.stderr)
+        print(f"warning: {printable(text, _LINE_LIMIT)}", file=sys.stderr)
     elif summary.input_errors == _WARNINGS_SHOWN + 1:
         print("warning: more unusable messages; counted in the summary", file=sys.stderr)
 
 
-__all__ = ["OUTPUT_TYPES", "ProcessSummary", "TopicError", "check_input_topics", "message_class",
-           "output_namespace", "output_selected", "process_bag", "report_damage"]
+__all__ = ["OUTPUT_TYPES", "OutputWriteError", "ProcessSummary", "TopicError", "check_input_topics",
+           "message_class", "output_namespace", "output_selected", "process_bag", "report_damage"]

@@ -12,6 +12,13 @@ windows' outputs, concatenated in order, are the serial run's. To get there each
 - reads on past its window only while a pair of the window still waits for a camera_info written
   later in the file.
 
+State carried from pair to pair cannot be rebuilt exactly by a finite lead-in: the temporal filter
+is an exponential average behind a change gate (a pixel whose change straddles ``temporal_delta`` in
+one run and not in the other stays apart for good), and ``points_period_s`` picks the clouds by the
+stamp of the last one. ``split_refusal`` names such settings and ``--split-seconds`` refuses them, so
+the merged bag is the serial run's bit for bit or not made at all. ``check_split_seconds`` bounds the
+range length from below (``MIN_SPLIT_S``) and ``split_windows`` the number of ranges (``MAX_RANGES``).
+
 Pure: no ROS import; the processor and pairs are what ``bag_process`` hands in.
 """
 
@@ -19,15 +26,51 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ccnext_core.bags.io import BagReader, BagWriter
+from ccnext_core.errors import CCNeXtError
 
 _NS = 1_000_000_000
 LEAD_MARGIN_NS = _NS   # read at least 1 s before a window, whatever the frame rate
+# Every range reads LEAD_MARGIN_NS (or more) before it: shorter ranges would read more lead-in than
+# range, so the whole run would grow with the number of ranges instead of with the bag.
+MIN_SPLIT_S = LEAD_MARGIN_NS / _NS
+MAX_RANGES = 10_000   # per bag: each range is a task, a partial bag and a file merged at the end
+
+
+class SplitError(CCNeXtError, ValueError):
+    """--split-seconds cannot be honoured (a bad length, too many ranges, state carried across pairs)."""
+
+
+def check_split_seconds(seconds: float) -> float:
+    """``seconds`` if it is a finite range length of at least MIN_SPLIT_S; else SplitError."""
+    if not math.isfinite(seconds) or seconds < MIN_SPLIT_S:
+        raise SplitError(f"--split-seconds must be a finite number of seconds >= {MIN_SPLIT_S:g} (each "
+                         f"range reads {MIN_SPLIT_S:g} s before it), got {seconds:g}")
+    return seconds
+
+
+def split_refusal(values: Mapping[str, Any], points: bool) -> str | None:
+    """Why ranges of a run with these parameter values could differ from the serial run, or None.
+
+    values: the node parameters (missing ones at their defaults, which carry no state). points:
+    points2 is among the outputs (only then does ``points_period_s`` matter).
+    """
+    reasons = []
+    if float(values.get("temporal_alpha", 0.0)) > 0 or int(values.get("temporal_hold_frames", 0)) > 0:
+        reasons.append("the temporal filter (temporal_alpha / temporal_hold_frames) carries each "
+                       "pixel's state from pair to pair and a range cannot start from the serial run's "
+                       "state")
+    if points and float(values.get("points_period_s", 0.0)) > 0:
+        reasons.append("points_period_s picks the clouds by the stamp of the previous one")
+    if not reasons:
+        return None
+    return ("--split-seconds would not equal the serial run: " + "; ".join(reasons)
+            + "; process whole bags (--jobs over several inputs) or turn it off")
 
 
 @dataclass(frozen=True)
@@ -51,11 +94,15 @@ class TimeWindow:
 
 def split_windows(start_ns: int, end_ns: int, seconds: float) -> list[TimeWindow]:
     """Consecutive windows of ``seconds`` covering ``[start_ns, end_ns]`` (first open below, last
-    open above, so no message falls outside); one window when the span is no longer than that."""
-    if not seconds > 0:
-        raise ValueError(f"split seconds must be > 0, got {seconds}")
+    open above, so no message falls outside); one window when the span is no longer than that.
+    SplitError for a length below MIN_SPLIT_S (or not finite) and for more than MAX_RANGES windows."""
+    check_split_seconds(seconds)
     step = round(seconds * _NS)
-    count = max(1, math.ceil((end_ns - start_ns + 1) / step))
+    count = max(1, -(-(end_ns - start_ns + 1) // step))   # integer ceil: no float for ns spans
+    if count > MAX_RANGES:
+        raise SplitError(f"--split-seconds {seconds:g} cuts {(end_ns - start_ns) / _NS:.0f} s into {count} "
+                         f"ranges, more than {MAX_RANGES}: give at least "
+                         f"{math.ceil((end_ns - start_ns + 1) / MAX_RANGES / _NS)} s")
     cuts = [start_ns + i * step for i in range(1, count)]
     bounds = [None, *cuts, None]
     return [TimeWindow(bounds[i], bounds[i + 1], i) for i in range(count)]
@@ -122,4 +169,5 @@ def merge_ranges(parts: Iterable[str | Path], out_path: str | Path,
     return count
 
 
-__all__ = ["LEAD_MARGIN_NS", "TimeWindow", "WindowGate", "lead_ns", "merge_ranges", "split_windows"]
+__all__ = ["LEAD_MARGIN_NS", "MAX_RANGES", "MIN_SPLIT_S", "SplitError", "TimeWindow", "WindowGate",
+           "check_split_seconds", "lead_ns", "merge_ranges", "split_refusal", "split_windows"]

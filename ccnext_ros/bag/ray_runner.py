@@ -10,13 +10,23 @@ every node sees), the driver merges, renames and writes the manifest.
 Address: None starts a local instance (``num_cpus`` CPUs) bound to 127.0.0.1 only; ``auto`` joins
 the cluster of ``ray start`` on this machine; ``ray://host:10001`` goes through Ray Client; a
 ``host:port`` is a GCS address. ``ray`` is optional: ``RayUnavailable`` names the package.
+
+Reaching Ray ends within ``CONNECT_DEADLINE_S``: a ``host:port`` is first tried with a plain TCP
+connection (``PROBE_TIMEOUT_S``), so a closed port or an unreachable host is one error line at
+once, and ``ray.init`` itself (which retries for minutes against a port that is open but no Ray
+server) runs in a thread given the rest of the deadline. A loopback address (``127.0.0.1:PORT``,
+``localhost:PORT``) keeps the driver on 127.0.0.1, as the local instance is.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import os
+import socket
 import tempfile
+import threading
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -26,6 +36,8 @@ from ccnext_core.errors import CCNeXtError
 from .fleet import FleetError, FleetSettings, FleetTask, TaskResult, digest_files, run_task, warm_up
 
 RAY_REQUIREMENT = "ray==2.60.0"
+CONNECT_DEADLINE_S = 25.0   # the whole connection attempt (probe + ray.init), below the 30 s promised
+PROBE_TIMEOUT_S = 5.0
 # Ray's switch for a cluster of one machine: the node address becomes 127.0.0.1 and every Ray
 # server (GCS, raylet, object manager, workers) listens on the loopback interface only.
 _LOCAL_ONLY = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
@@ -41,6 +53,61 @@ class RayUnavailable(FleetError):
 
 class RayStartError(CCNeXtError):
     """Ray could not be started or reached (the run failed, not the command line)."""
+
+
+def address_host_port(address: str) -> tuple[str, int] | None:
+    """(host, port) of ``HOST:PORT`` or ``ray://HOST:PORT``; None for auto / local / other forms."""
+    text = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return None
+    return host.strip("[]"), int(port)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names this machine's loopback interface (127.0.0.0/8, ::1, localhost)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
+    """RayStartError unless a TCP connection to the address's host and port opens within
+    ``timeout_s`` (nothing is sent); addresses without a port (auto) are left to ray."""
+    target = address_host_port(address)
+    if target is None:
+        return
+    try:
+        with socket.create_connection(target, timeout=timeout_s):
+            pass
+    except OSError as err:
+        why = "no answer" if isinstance(err, TimeoutError) else (err.strerror or type(err).__name__)
+        raise RayStartError(f"cannot reach Ray at {address}: {why} (is `ray start` running there, and "
+                            "the port right?)") from err
+
+
+def init_within(ray: Any, deadline_s: float, what: str, **options: Any) -> None:
+    """``ray.init(**options)`` in a thread; RayStartError when it neither returns nor fails within
+    ``deadline_s`` (ray retries a port that is open but no Ray server for minutes)."""
+    outcome: dict[str, Any] = {}
+
+    def connect() -> None:
+        try:
+            ray.init(**options)
+            outcome["done"] = True
+        except BaseException as err:   # handed to the caller, which raises it again or turns it into a line
+            outcome["error"] = err
+
+    thread = threading.Thread(target=connect, name="ray-init", daemon=True)
+    thread.start()
+    thread.join(max(deadline_s, 0.1))
+    if thread.is_alive():
+        raise RayStartError(f"cannot {what}: no Ray answer within {CONNECT_DEADLINE_S:g} s")
+    if "error" in outcome:
+        raise outcome["error"]
 
 
 def check_address(address: str | None) -> None:
@@ -99,6 +166,8 @@ def _ray_run(settings: FleetSettings, weights: WeightsPayload | None, task: Flee
 def import_ray(local: bool) -> Any:
     for name, value in (_LOCAL_ONLY.items() if local else ()):
         os.environ[name] = value   # read by ray at import, inherited by the processes it starts
+    # ray's C++ client logs every failed connection attempt on stderr: the tool says it in one line
+    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")
     try:
         import ray
     except ImportError as err:
@@ -112,26 +181,30 @@ class RayExecutor:
     has CPUs for. ``startup_s``: seconds ray.init took (start or connect)."""
 
     def __init__(self, address: str | None, settings: FleetSettings, num_cpus: int, threads: int) -> None:
-        import time
-
         local = address in (None, "local")
-        ray = import_ray(local)
+        target = None if local else address_host_port(address)
+        loopback = local or (target is not None and is_loopback(target[0]))
+        ray = import_ray(loopback)
         self._ray = ray
         env = {name: os.environ[name] for name in FORWARDED_ENV if name in os.environ}
         start = time.perf_counter()
         options: dict[str, Any] = {"include_dashboard": False, "logging_level": logging.ERROR,
                                    "log_to_driver": False, "runtime_env": {"env_vars": env} if env else None}
+        if loopback:   # the driver's node address: ray would otherwise pick this host's outward one
+            options["_node_ip_address"] = "127.0.0.1"
         self._owned = not ray.is_initialized()   # a caller's own ray.init (tests, notebooks) is reused
+        what = "start a local Ray instance" if local else f"reach Ray at {address}"
         try:
             if not self._owned:
                 pass
             elif local:
                 ray.init(num_cpus=num_cpus, **options)
             else:
-                ray.init(address=address, **options)
+                probe(address)
+                init_within(ray, CONNECT_DEADLINE_S - (time.perf_counter() - start), what,
+                            address=address, **options)
         except (ConnectionError, RuntimeError, ValueError, TimeoutError) as err:
             text = str(err).strip().splitlines()
-            what = "start a local Ray instance" if local else f"reach Ray at {address}"
             raise RayStartError(f"cannot {what}: {text[0] if text else type(err).__name__}") from err
         self.startup_s = time.perf_counter() - start
         self._settings = ray.put(settings)
@@ -179,5 +252,6 @@ class RayExecutor:
             self._ray.shutdown()
 
 
-__all__ = ["FORWARDED_ENV", "RAY_REQUIREMENT", "RayExecutor", "RayStartError", "RayUnavailable",
-           "WeightsPayload", "check_address", "import_ray"]
+__all__ = ["CONNECT_DEADLINE_S", "FORWARDED_ENV", "RAY_REQUIREMENT", "RayExecutor", "RayStartError",
+           "RayUnavailable", "WeightsPayload", "address_host_port", "check_address", "import_ray",
+           "init_within", "is_loopback", "probe"]
