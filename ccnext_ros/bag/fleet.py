@@ -76,13 +76,13 @@ class OutputPathError(FleetError):
 
 
 def check_owned(root: Path, path: Path, what: str = "output path") -> Path:
-    """``path`` (``root`` itself or below it) if none of the components from ``root`` down to it is a
-    symbolic link (absent ones are fine); else OutputPathError naming the link.
+    """``path`` (below ``root``) if none of the components below ``root`` down to it is a symbolic
+    link (absent ones are fine); else OutputPathError naming the link. ``root`` itself is the
+    caller's to check (OUT_DIR is refused as a link; a single bag's parent folder is the user's).
 
     A delete or rename through such a link would touch a folder outside the output (a symlinked
     ``.partial`` made the cleanup remove a folder elsewhere)."""
     current = root
-    check_not_symlink(current, what, OutputPathError)
     for part in path.relative_to(root).parts:
         current = current / part
         check_not_symlink(current, what, OutputPathError)

@@ -20,13 +20,16 @@ server) runs in a thread given the rest of the deadline. A loopback address (``1
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import logging
 import os
 import socket
+import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -36,7 +39,7 @@ from ccnext_core.errors import CCNeXtError
 from .fleet import FleetError, FleetSettings, FleetTask, TaskResult, digest_files, run_task, warm_up
 
 RAY_REQUIREMENT = "ray==2.60.0"
-CONNECT_DEADLINE_S = 25.0   # the whole connection attempt (probe + ray.init), below the 30 s promised
+CONNECT_DEADLINE_S = 20.0   # the connection attempt (probe + ray.init); with start-up below the 30 s promised
 PROBE_TIMEOUT_S = 5.0
 # Ray's switch for a cluster of one machine: the node address becomes 127.0.0.1 and every Ray
 # server (GCS, raylet, object manager, workers) listens on the loopback interface only.
@@ -89,9 +92,25 @@ def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
                             "the port right?)") from err
 
 
+@contextlib.contextmanager
+def _stderr_silenced() -> Iterator[None]:
+    """File descriptor 2 to /dev/null for a while: ray's C++ client writes a line per failed
+    connection attempt there, below Python's logging; the tool says the outcome in one line."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def init_within(ray: Any, deadline_s: float, what: str, **options: Any) -> None:
     """``ray.init(**options)`` in a thread; RayStartError when it neither returns nor fails within
-    ``deadline_s`` (ray retries a port that is open but no Ray server for minutes)."""
+    ``deadline_s`` (ray retries a port that is open but no Ray server for minutes). stderr is
+    silenced meanwhile (the outcome is one exception)."""
     outcome: dict[str, Any] = {}
 
     def connect() -> None:
@@ -102,8 +121,9 @@ def init_within(ray: Any, deadline_s: float, what: str, **options: Any) -> None:
             outcome["error"] = err
 
     thread = threading.Thread(target=connect, name="ray-init", daemon=True)
-    thread.start()
-    thread.join(max(deadline_s, 0.1))
+    with _stderr_silenced():
+        thread.start()
+        thread.join(max(deadline_s, 0.1))
     if thread.is_alive():
         raise RayStartError(f"cannot {what}: no Ray answer within {CONNECT_DEADLINE_S:g} s")
     if "error" in outcome:
@@ -166,8 +186,6 @@ def _ray_run(settings: FleetSettings, weights: WeightsPayload | None, task: Flee
 def import_ray(local: bool) -> Any:
     for name, value in (_LOCAL_ONLY.items() if local else ()):
         os.environ[name] = value   # read by ray at import, inherited by the processes it starts
-    # ray's C++ client logs every failed connection attempt on stderr: the tool says it in one line
-    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")
     try:
         import ray
     except ImportError as err:

@@ -96,6 +96,20 @@ def test_a_symlink_in_the_output_is_refused_and_nothing_outside_is_touched(tmp_p
     assert (elsewhere / "manifest.jsonl").read_text() == ""
 
 
+def test_one_bag_below_a_symlinked_parent_folder_is_fine(tmp_path, long_bag, capsys):
+    """-o OUT of one bag owns OUT and the .partial beside it, not the user's folder above them."""
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real", target_is_directory=True)
+    out = tmp_path / "link" / "out"
+    assert main(["process", str(long_bag), "-o", str(out), *SGBM_PARAMS, "--jobs", "2", "--quiet"]) == 0
+    assert (tmp_path / "real" / "out" / "metadata.yaml").is_file()
+    (tmp_path / "real" / ".partial").rmdir()
+    (tmp_path / "real" / ".partial").symlink_to(tmp_path, target_is_directory=True)
+    assert main(["process", str(long_bag), "-o", str(tmp_path / "link" / "out2"), *SGBM_PARAMS, "--jobs",
+                 "2", "--quiet"]) == 2
+    assert "link/.partial is a symbolic link" in capsys.readouterr().err
+
+
 def test_a_symlink_planted_during_the_run_fails_only_its_input(tmp_path, two_bags, capsys, monkeypatch):
     """A link that appears after the start (between the check and the rename) is refused too."""
     from ccnext_ros.bag import fleet
