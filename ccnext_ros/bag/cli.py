@@ -211,7 +211,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         return _report_skipped(summary.skipped, args.bag,
                                f"{args.out} holds the {summary.pairs} intact pairs")
     if summary.damage:
-        return _error(f"{summary.damage}; {args.out} holds the {summary.pairs} pairs processed before it")
+        return _error(f"{printable(summary.damage, 1000)}; {args.out} holds the {summary.pairs} pairs "
+                      "processed before it")
     if summary.pairs == 0 and not config.approximate_sync:
         gap = summary.largest_stamp_gap_s()
         if gap is not None and gap > 0:

@@ -624,12 +624,13 @@ class ProcessPool:
     memory) fails only its own task; the next task starts a new one.
     """
 
-    def __init__(self, jobs: int, settings: FleetSettings) -> None:
+    def __init__(self, jobs: int, settings: FleetSettings, cores: int | None = None) -> None:
         import multiprocessing
 
         self._ctx = multiprocessing.get_context("spawn")
         self._settings = settings
         self.jobs = jobs
+        self._cores = cores   # given: ``fit`` also warns of oversubscription for the jobs it keeps
         self.started = 0   # worker processes started so far
         self._workers: list[_Worker] = []
 
@@ -637,13 +638,19 @@ class ProcessPool:
     def slots(self) -> int:
         return self.jobs - sum(w.task is not None for w in self._workers)
 
-    def fit(self, tasks: int) -> str | None:
-        """Start no more workers than ``tasks``; a note saying so when that is fewer than ``jobs``."""
+    def fit(self, tasks: int) -> list[str]:
+        """Start no more workers than ``tasks``: a note saying so when that is fewer than ``jobs``
+        (and, with ``cores``, the oversubscription warning for what is left, if any)."""
         if tasks >= self.jobs:
-            return None
-        asked, self.jobs = self.jobs, max(tasks, 1)
-        return (f"note: --jobs {asked}: {tasks} task{'s' * (tasks != 1)} to run, so at most {self.jobs} "
-                f"worker process{'es' * (self.jobs != 1)}")
+            lines = []
+        else:
+            asked, self.jobs = self.jobs, max(tasks, 1)
+            lines = [f"note: --jobs {asked}: {tasks} task{'s' * (tasks != 1)} to run, so at most "
+                     f"{self.jobs} worker process{'es' * (self.jobs != 1)}"]
+        if self._cores is not None:
+            warning = thread_plan(self.jobs, self._settings.threads, self._cores)[2]
+            lines += [f"warning: {warning}"] if warning else []
+        return lines
 
     def _start(self) -> _Worker:
         parent, child = self._ctx.Pipe()
@@ -1043,12 +1050,12 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
         report.tasks = len(tasks)
         queue.extend(tasks)
     fit = getattr(executor, "fit", None)
-    note = fit(len(queue)) if fit is not None else None
+    notes = fit(len(queue)) if fit is not None else []
     todo = [r for r in reports if r.status == "pending"]
     progress = FleetProgress(len(todo), sum(r.expected_pairs for r in todo), request.progress,
                              request.progress_interval_s)
     say = say or progress.note
-    for line in early + ([note] if note else []):
+    for line in early + notes:
         say(line)
     by_name = {r.name: r for r in reports}
     in_flight, finished, pairs = 0, 0, 0
@@ -1181,7 +1188,8 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     if args.ray == "local" and args.split_seconds is None:
         ray_cpus = min(ray_cpus, len(inputs) * max(args.threads_per_job or 1, 1))
     jobs, threads, warning = thread_plan(ray_cpus or min(asked, few), args.threads_per_job, cores)
-    if warning and args.ray in (None, "local"):   # a remote cluster's CPUs are not this machine's
+    pool_warns = args.ray is None and jobs > 1 and args.split_seconds is not None   # once ranges are known
+    if warning and args.ray in (None, "local") and not pool_warns:   # a remote cluster's CPUs are not ours
         print(f"warning: {warning}", file=sys.stderr)
     settings = FleetSettings(values=values, topics=None if topics is None else (
         topics.left_image, topics.right_image, topics.left_info, topics.right_info), outputs=outputs,
@@ -1198,7 +1206,7 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         address = None if args.ray == "local" else args.ray
         executor: Any = ray_executor(address, settings, num_cpus=ray_cpus, threads=threads)
     elif jobs > 1:
-        executor = ProcessPool(jobs, settings)
+        executor = ProcessPool(jobs, settings, cores if pool_warns else None)
     else:
         executor = InlineExecutor(settings, stop)
     outcome = run_fleet(request, executor, stop)

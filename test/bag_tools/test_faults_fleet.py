@@ -16,7 +16,8 @@ Which issue item each test covers:
   test_split_seconds_1e_9_is_refused_in_bounded_memory, test_split_windows_refuse_too_many_ranges
 - (bounded) jobs: test_jobs_never_start_more_workers_than_tasks
 - (bounded) manifest parsing: test_manifest_lines_are_parsed_within_bounds
-- (clear) errors name the file: test_a_manifest_with_invalid_utf8_is_named_and_its_inputs_redone
+- (clear) errors name the file: test_a_manifest_with_invalid_utf8_is_named_and_its_inputs_redone,
+  test_a_manifest_that_is_a_fifo_is_named_at_once
 - (clear) true advice on a full disk: test_a_full_disk_says_rerun_not_reindex_and_removes_the_partial
 - (clear) text from a file is escaped: test_topic_names_from_the_bag_are_escaped_when_printed
 """
@@ -337,6 +338,30 @@ def test_a_manifest_with_invalid_utf8_is_named_and_its_inputs_redone(tmp_path, t
     warned = [line for line in captured.err.splitlines() if line.startswith("warning:")]
     assert len(warned) == 1 and f"{manifest} line 1: not valid UTF-8" in warned[0], captured.err
     assert sorted(_status(captured.out).values()) == ["ok", "skipped"]
+
+
+def test_a_manifest_that_is_a_fifo_is_named_at_once(tmp_path):
+    import threading
+
+    from ccnext_ros.bag.fleet import FleetError
+
+    os.mkfifo(tmp_path / "manifest.jsonl")
+    outcome = {}
+
+    def read():
+        try:
+            Manifest(tmp_path / "manifest.jsonl").entries()
+        except FleetError as err:
+            outcome["error"] = str(err)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    reader.join(20)
+    if reader.is_alive():   # the old code blocks in open() until a writer comes: let it go
+        with open(tmp_path / "manifest.jsonl", "wb"):
+            pass
+        pytest.fail("reading a FIFO manifest blocked")
+    assert outcome["error"] == f"manifest {tmp_path / 'manifest.jsonl'} is a FIFO, not a regular file"
 
 
 # --- clear errors: full disk, escaped text --------------------------------------------------------------
