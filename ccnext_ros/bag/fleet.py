@@ -48,7 +48,7 @@ from typing import Any
 from ccnext_core.bags.io import BagReader, StereoTopics, detect_stereo_topics
 from ccnext_core.cli import printable
 from ccnext_core.errors import BagError, CCNeXtError
-from ccnext_core.paths import check_not_symlink, read_regular_file
+from ccnext_core.paths import check_not_symlink, kind_of, read_regular_file
 
 from .ranges import SplitError, TimeWindow, check_split_seconds, merge_ranges, split_refusal, split_windows
 from .signals import StopRequest
@@ -416,24 +416,29 @@ class Manifest:
         return found
 
     def append(self, entry: ManifestEntry) -> None:
+        """Append ``entry`` as one line and fsync; OutputPathError for a manifest that is a symbolic
+        link or not a regular file (refused, not written through), FleetError when the write fails
+        (full disk: the output is in place, the rerun processes its input again)."""
         line = (json.dumps(asdict(entry), sort_keys=True) + "\n").encode("utf-8")
-        try:   # O_NOFOLLOW: a manifest.jsonl symlinked elsewhere is refused, not written through
-            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        try:   # O_NOFOLLOW: a symlink is refused; O_NONBLOCK: a FIFO does not block the driver
+            fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK
+                         | getattr(os, "O_CLOEXEC", 0), 0o644)
         except OSError as err:
             raise OutputPathError(f"manifest {self.path} cannot be written: {err.strerror or err}") from err
         try:
-            if os.lseek(fd, 0, os.SEEK_END) > 0 and not _ends_with_newline(self.path):
+            info = os.fstat(fd)
+            if not stat.S_ISREG(info.st_mode):
+                raise OutputPathError(f"manifest {self.path} is {kind_of(info.st_mode)}, not a regular file")
+            if info.st_size > 0 and os.pread(fd, 1, info.st_size - 1) != b"\n":
                 os.write(fd, b"\n")   # a torn line from a crash stays a line of its own
             os.write(fd, line)
             os.fsync(fd)
+        except OSError as err:
+            raise FleetError(f"manifest {self.path}: cannot append the line of {entry.output}: "
+                             f"{err.strerror or err}; that output is complete but not listed, so the next "
+                             "run processes its input again") from err
         finally:
             os.close(fd)
-
-
-def _ends_with_newline(path: Path) -> bool:
-    with path.open("rb") as f:
-        f.seek(-1, os.SEEK_END)
-        return f.read(1) == b"\n"
 
 
 def _fsync_tree(path: Path) -> None:
@@ -936,7 +941,7 @@ def _finalise(report: InputReport, request: FleetRequest, manifest: Manifest | N
         _finish(report, request, manifest, identity, weights, root)
     except (CCNeXtError, OSError) as err:
         report.status = "failed"
-        if isinstance(err, OutputPathError):
+        if isinstance(err, FleetError):   # a symlink planted meanwhile, the manifest line
             report.error = _first_line(err)
         else:
             cause = _os_cause(err)

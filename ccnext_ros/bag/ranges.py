@@ -16,8 +16,10 @@ State carried from pair to pair cannot be rebuilt exactly by a finite lead-in: t
 is an exponential average behind a change gate (a pixel whose change straddles ``temporal_delta`` in
 one run and not in the other stays apart for good), and ``points_period_s`` picks the clouds by the
 stamp of the last one. ``split_refusal`` names such settings and ``--split-seconds`` refuses them, so
-the merged bag is the serial run's bit for bit or not made at all. ``check_split_seconds`` bounds the
-range length from below (``MIN_SPLIT_S``) and ``split_windows`` the number of ranges (``MAX_RANGES``).
+the merged bag is the serial run's bit for bit or not made at all. (The warm-up above stays for a
+processor whose state reaches back a fixed number of frames, which it then rebuilds exactly.)
+``check_split_seconds`` bounds the range length from below (``MIN_SPLIT_S``) and ``split_windows``
+the number of ranges (``MAX_RANGES``).
 
 Pure: no ROS import; the processor and pairs are what ``bag_process`` hands in.
 """
