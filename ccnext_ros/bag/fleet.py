@@ -303,19 +303,19 @@ def output_intact(path: Path, files: dict[str, list] | None, verify: bool = Fals
     """Whether the output folder ``path`` still holds every file ``files`` records (a manifest
     entry's) with its size, and with ``verify`` its sha256 too; False without a record (a manifest
     written before outputs were recorded: the input is processed again)."""
-    if not files or not output_complete(path):
+    if not files:
         return False
-    for name, (size, digest) in files.items():
+    for name, (size, digest) in files.items():   # metadata.yaml among them: checked before it is read
         file = path / name
         try:
             info = file.lstat()
-        except OSError:
+            if not stat.S_ISREG(info.st_mode) or info.st_size != size:
+                return False
+            if verify and _sha256_file(file) != digest:
+                return False
+        except OSError:   # gone, unreadable: not the output recorded
             return False
-        if not stat.S_ISREG(info.st_mode) or info.st_size != size:
-            return False
-        if verify and _sha256_file(file) != digest:
-            return False
-    return True
+    return output_complete(path)
 
 
 # field -> the JSON types it may have in a manifest line
@@ -636,7 +636,6 @@ class ProcessPool:
         self._settings = settings
         self.jobs = jobs
         self._cores = cores   # given: ``fit`` also warns of oversubscription for the jobs it keeps
-        self.started = 0   # worker processes started so far
         self._workers: list[_Worker] = []
 
     @property
@@ -672,7 +671,6 @@ class ProcessPool:
             else:
                 os.environ["OMP_NUM_THREADS"] = saved
         child.close()
-        self.started += 1
         return _Worker(process, parent)
 
     def submit(self, task: FleetTask) -> None:
