@@ -9,7 +9,8 @@ Which issue item each test covers:
 - item 7, resume checks what it skips:
   test_resume_redoes_an_output_truncated_to_half, test_verify_redoes_an_output_changed_in_place
 - item 8, split equals serial with every filter:
-  test_split_with_state_carried_from_pair_to_pair_is_refused, test_a_range_run_refuses_the_temporal_filter
+  test_split_with_state_carried_from_pair_to_pair_is_refused (also the bounded item's tiny
+  temporal_alpha, whose lead-in would be the whole bag), test_a_range_run_refuses_the_temporal_filter
 - item 9, Ray errors end: test_an_unreachable_ray_address_ends_within_30_s_with_one_line,
   test_ray_connection_has_a_deadline_and_loopback_stays_loopback
 - (bounded) split length: test_split_seconds_out_of_range_is_one_line,
@@ -177,7 +178,8 @@ def test_verify_redoes_an_output_changed_in_place(tmp_path, two_bags, capsys):
 
 # --- item 8: split equals serial, or is refused -------------------------------------------------------
 
-@pytest.mark.parametrize("params", [["--param", "temporal_alpha=0.4"], ["--param", "temporal_hold_frames=2"],
+@pytest.mark.parametrize("params", [["--param", "temporal_alpha=0.4"], ["--param", "temporal_alpha=1e-6"],
+                                    ["--param", "temporal_hold_frames=2"],
                                     ["--param", "points_period_s=0.5", "--outputs", "depth,points"]])
 def test_split_with_state_carried_from_pair_to_pair_is_refused(tmp_path, long_bag, capsys, params):
     out = tmp_path / "split"
