@@ -36,7 +36,7 @@ from ccnext_core.errors import BagError
 from ccnext_ros.params import DepthNodeConfig
 from ccnext_ros.processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 
-from .ranges import SplitError, TimeWindow, WindowGate, lead_ns, split_refusal
+from .ranges import SplitError, TimeWindow, WindowGate, check_lead, lead_ns, split_refusal
 from .signals import StopRequest
 
 OUTPUT_TYPES = {"depth": "sensor_msgs/msg/Image", "depth/camera_info": "sensor_msgs/msg/CameraInfo",
@@ -295,7 +295,9 @@ def _window_gate(window: TimeWindow, reader: BagReader, topics: StereoTopics, co
         except InputError:
             pass  # counted by the range that owns the pair
 
-    return WindowGate(window, lead_ns(period, warmup, config.queue_size), warmup, warm)
+    lead = lead_ns(period, warmup, config.queue_size)
+    check_lead(window, lead)
+    return WindowGate(window, lead, warmup, warm)
 
 
 def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: float,

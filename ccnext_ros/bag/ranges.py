@@ -18,8 +18,9 @@ one run and not in the other stays apart for good), and ``points_period_s`` pick
 stamp of the last one. ``split_refusal`` names such settings and ``--split-seconds`` refuses them, so
 the merged bag is the serial run's bit for bit or not made at all. (The warm-up above stays for a
 processor whose state reaches back a fixed number of frames, which it then rebuilds exactly.)
-``check_split_seconds`` bounds the range length from below (``MIN_SPLIT_S``) and ``split_windows``
-the number of ranges (``MAX_RANGES``).
+``check_split_seconds`` bounds the range length from below (``MIN_SPLIT_S``), ``split_windows`` the
+number of ranges (``MAX_RANGES``) and ``check_lead`` the lead-in of each (``MAX_LEAD_PER_RANGE``
+times its length), so that the ranges together read the bag a bounded number of times.
 
 Pure: no ROS import; the processor and pairs are what ``bag_process`` hands in.
 """
@@ -42,6 +43,7 @@ LEAD_MARGIN_NS = _NS   # read at least 1 s before a window, whatever the frame r
 # range, so the whole run would grow with the number of ranges instead of with the bag.
 MIN_SPLIT_S = LEAD_MARGIN_NS / _NS
 MAX_RANGES = 10_000   # per bag: each range is a task, a partial bag and a file merged at the end
+MAX_LEAD_PER_RANGE = 4   # a range reads at most this many times its own length before it
 
 
 class SplitError(CCNeXtError, ValueError):
@@ -116,6 +118,20 @@ def lead_ns(frame_period_ns: int, warmup_frames: int, queue_size: int) -> int:
     return max(LEAD_MARGIN_NS, (warmup_frames + queue_size + 3) * max(frame_period_ns, 0))
 
 
+def check_lead(window: TimeWindow, lead: int) -> None:
+    """SplitError when a range inside the bag (both ends set) would read more than
+    MAX_LEAD_PER_RANGE times its length before it: the ranges together would then read the bag that
+    many times over (a long synchroniser queue at a low frame rate), growing with their number."""
+    if window.start_ns is None or window.end_ns is None:
+        return
+    length = window.end_ns - window.start_ns
+    if lead > MAX_LEAD_PER_RANGE * length:
+        raise SplitError(f"--split-seconds {length / _NS:g}: each range would read {lead / _NS:g} s before "
+                         f"it (queue_size and the frame rate decide), more than {MAX_LEAD_PER_RANGE} times "
+                         f"its length; give --split-seconds {math.ceil(lead / MAX_LEAD_PER_RANGE / _NS)} "
+                         "or more")
+
+
 class WindowGate:
     """Decides, for one window's run, what happens to each pair and when reading may stop.
 
@@ -171,5 +187,6 @@ def merge_ranges(parts: Iterable[str | Path], out_path: str | Path,
     return count
 
 
-__all__ = ["LEAD_MARGIN_NS", "MAX_RANGES", "MIN_SPLIT_S", "SplitError", "TimeWindow", "WindowGate",
-           "check_split_seconds", "lead_ns", "merge_ranges", "split_refusal", "split_windows"]
+__all__ = ["LEAD_MARGIN_NS", "MAX_LEAD_PER_RANGE", "MAX_RANGES", "MIN_SPLIT_S", "SplitError", "TimeWindow",
+           "WindowGate", "check_lead", "check_split_seconds", "lead_ns", "merge_ranges", "split_refusal",
+           "split_windows"]

@@ -14,7 +14,8 @@ Which issue item each test covers:
 - item 9, Ray errors end: test_an_unreachable_ray_address_ends_within_30_s_with_one_line,
   test_ray_connection_has_a_deadline_and_loopback_stays_loopback
 - (bounded) split length: test_split_seconds_out_of_range_is_one_line,
-  test_split_seconds_1e_9_is_refused_in_bounded_memory, test_split_windows_refuse_too_many_ranges
+  test_split_seconds_1e_9_is_refused_in_bounded_memory, test_split_windows_refuse_too_many_ranges,
+  test_a_lead_in_many_times_the_range_is_refused (a lead-in reading the bag again for every range)
 - (bounded) jobs: test_jobs_never_start_more_workers_than_tasks
 - (bounded) manifest parsing: test_manifest_lines_are_parsed_within_bounds
 - (clear) errors name the file: test_a_manifest_with_invalid_utf8_is_named_and_its_inputs_redone,
@@ -283,6 +284,17 @@ def test_split_windows_refuse_too_many_ranges():
     assert len(split_windows(0, MAX_RANGES * 10**9 - 1, 1.0)) == MAX_RANGES
     with pytest.raises(SplitError, match=f"more than {MAX_RANGES}"):
         split_windows(0, 100 * MAX_RANGES * 10**9, 1.0)
+
+
+def test_a_lead_in_many_times_the_range_is_refused(tmp_path, long_bag, capsys):
+    """20 frames at 1 Hz, queue_size 40: each 1-s range would read 43 s before it (the whole bag
+    again for every range)."""
+    code = main(["process", str(long_bag), "-o", str(tmp_path / "out"), *SGBM_PARAMS, "--param",
+                 "queue_size=40", "--split-seconds", "1", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 1 and len(_errors(err)) == 1, err
+    assert "each range would read 43 s before it" in err and "give --split-seconds 11 or more" in err
+    assert not (tmp_path / "out").exists() and not any((tmp_path / ".partial").iterdir())
 
 
 def test_jobs_never_start_more_workers_than_tasks(tmp_path, two_bags, long_bag, capsys, monkeypatch):
