@@ -555,6 +555,11 @@ def _os_cause(err: BaseException) -> OSError | None:
     return err
 
 
+def _os_line(err: OSError, path: Path) -> str:
+    """``FILE: what went wrong`` of an OSError (the file it names, else ``path``)."""
+    return f"{err.filename or path}: {err.strerror or type(err).__name__}"
+
+
 def _first_line(err: BaseException) -> str:
     text = str(err).strip()
     return text.splitlines()[0] if text else type(err).__name__
@@ -1036,7 +1041,11 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
         output = request.outputs[path]
         report = InputReport(path, input_name(path), output)
         reports.append(report)
-        identity = input_identity(path, request.verify)
+        try:   # a file of the input gone or unreadable since it was found fails that input only
+            identity = input_identity(path, request.verify)
+        except OSError as err:
+            report.status, report.error = "failed", _os_line(err, path)
+            continue
         identities[path] = identity
         entry = done_before.get(str(path.resolve()))
         if (entry is not None and entry.matches(identity, params, weights)
@@ -1047,8 +1056,11 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
             continue
         try:
             tasks = _plan(report, request)
-        except (CCNeXtError, OSError) as err:
-            report.status, report.error = "failed", str(err).strip().splitlines()[0]
+        except CCNeXtError as err:
+            report.status, report.error = "failed", _first_line(err)
+            continue
+        except OSError as err:
+            report.status, report.error = "failed", _os_line(err, path)
             continue
         report.tasks = len(tasks)
         queue.extend(tasks)

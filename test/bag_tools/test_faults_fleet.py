@@ -19,7 +19,8 @@ Which issue item each test covers:
 - (bounded) jobs: test_jobs_never_start_more_workers_than_tasks
 - (bounded) manifest parsing: test_manifest_lines_are_parsed_within_bounds
 - (clear) errors name the file: test_a_manifest_with_invalid_utf8_is_named_and_its_inputs_redone,
-  test_a_manifest_that_is_a_fifo_is_named_at_once
+  test_a_manifest_that_is_a_fifo_is_named_at_once,
+  test_an_unreadable_input_file_is_named_and_fails_only_its_input
 - (clear) true advice on a full disk: test_a_full_disk_says_rerun_not_reindex_and_removes_the_partial
 - (clear) text from a file is escaped: test_topic_names_from_the_bag_are_escaped_when_printed
 """
@@ -376,6 +377,24 @@ def test_a_manifest_that_is_a_fifo_is_named_at_once(tmp_path):
             pass
         pytest.fail("reading a FIFO manifest blocked")
     assert outcome["error"] == f"manifest {tmp_path / 'manifest.jsonl'} is a FIFO, not a regular file"
+
+
+def test_an_unreadable_input_file_is_named_and_fails_only_its_input(tmp_path, two_bags, capsys, monkeypatch):
+    from ccnext_ros.bag import fleet
+
+    real_identity = fleet.input_identity
+
+    def vanished(path, verify=False):
+        if path.name == "a":
+            raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), str(path / "a.mcap"))
+        return real_identity(path, verify)
+
+    monkeypatch.setattr(fleet, "input_identity", vanished)
+    out = tmp_path / "out"
+    assert main(["process", str(two_bags), "-o", str(out), *SGBM_PARAMS, "--quiet"]) == 1
+    captured = capsys.readouterr()
+    assert _status(captured.out) == {"a": "failed", "b": "ok"}
+    assert _errors(captured.err) == [f"error: a: {two_bags / 'a' / 'a.mcap'}: No such file or directory"]
 
 
 # --- clear errors: full disk, escaped text --------------------------------------------------------------
