@@ -8,8 +8,12 @@ the ROS 2 lifecycle instead of starting at once):
                                            `configure failed: ...` line, and the node stays
                                            unconfigured (e.g. put the weights file in place and
                                            configure again)
-    inactive --activate--> active          publishers, subscriptions, worker, status, /diagnostics
-    active --deactivate--> inactive        all of that closed: no work, no subscriptions
+    inactive --activate--> active          publishers, subscriptions, worker, status, /diagnostics;
+                                           fails (`activate failed: ...`, still inactive) while an
+                                           in-process backend is stuck in a pair from before
+    active --deactivate--> inactive        all of that closed: no work, no subscriptions (a pair
+                                           still computing after 10 s: a child backend is killed,
+                                           an in-process one's result dropped)
     inactive --cleanup--> unconfigured     backend released, its memory given back (ccnext runs
                                            in a child process by default, backend_process auto,
                                            which cleanup ends)
@@ -36,6 +40,7 @@ from lifecycle_msgs.srv import ChangeState
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from ccnext_core.errors import CCNeXtError
+from ccnext_core.runtime.isolated import BackendStalledError
 
 from .depth_node import DepthNode, run_node
 from .params import ParameterError, declare_parameters
@@ -97,7 +102,11 @@ class DepthLifecycleNode(DepthNode, LifecycleNode):
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self.activate_pipeline()
+        try:
+            self.activate_pipeline()
+        except BackendStalledError as err:   # nothing was opened: still inactive, and it says why
+            self.get_logger().error(f"activate failed: {err}")
+            return TransitionCallbackReturn.FAILURE
         self._active = True
         return super().on_activate(state)
 
@@ -127,6 +136,7 @@ class DepthLifecycleNode(DepthNode, LifecycleNode):
             self._active = False
 
     def destroy_node(self) -> None:
+        self._closing = True   # the pair in progress is not waited for long (SIGINT ends within seconds)
         self._deactivate()
         # The state machine holds the node's handle: destroyed with its services (in
         # super().destroy_node), it lets the node go, and with it the node's /rosout entry, so that

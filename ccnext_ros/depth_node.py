@@ -21,6 +21,14 @@ problems are logged as warnings throttled per (topic, problem kind). `confidence
 demo's colour scale) are published while they have subscribers. The calibration health
 (processor.py) is a second /diagnostics status.
 
+Liveness: a pair that takes longer than its deadline (isolated.ComputeDeadline: a start-up deadline
+for the first pair, then a floor or 10 x the 95th percentile of the recent pairs) is a stall: a
+backend in a child process kills and replaces the child itself (one warning, depth back with the
+next pair); one in the node's process cannot be stopped, so the node warns (throttled) and
+/diagnostics says "stalled" until it answers. Deactivate waits _WORKER_JOIN_S for the pair in
+progress, then kills a child backend; activate refuses (the transition fails, saying why) while an
+in-process backend is still inside a pair from before.
+
 Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`.
 """
 
@@ -57,7 +65,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.runtime.backend import close_backend, make_backend
-from ccnext_core.runtime.isolated import ChildProcessBackend
+from ccnext_core.runtime.isolated import BackendStalledError, ChildProcessBackend, ComputeDeadline
 from ccnext_core.runtime.memory import release_freed_memory
 from ccnext_core.stereo.sgbm import SgbmMatcher
 
@@ -71,7 +79,10 @@ from .topics import input_topics
 from .transport_diagnosis import Diagnosis, InputContext, InputMonitor
 
 _NS_PER_S = 1e9
-_WORKER_JOIN_S = 10.0
+_WORKER_JOIN_S = 10.0    # deactivate (and activate after it) waits this long for the pair in progress
+_CANCEL_JOIN_S = 2.0     # then a backend that can be cancelled (a child process) is killed: this long
+_SHUTDOWN_JOIN_S = 1.0   # at shutdown (SIGINT) the pair in progress gets this long before the cancel
+_WATCH_PERIOD_S = 1.0    # how often the stall watch looks at the pair in progress
 _LATENCIES_KEPT = 1000   # per status period; bounded even with the status line off
 _GRAPH_POLL_S = 1.0      # how often auto reliability looks at the input topics' publishers
 _HANDOVER_MAX_S = 5.0    # an old subscription goes by then even if the new one never overlapped it
@@ -209,6 +220,8 @@ class DepthNode(Node):
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._pub_diagnostics: Any = None
         self._parameters_callback: Any = None
+        self._closing = False   # destroy_node has begun: a pair in progress is not waited for long
+        self._watch_timer: Any = None
         if self._starts_active:
             try:
                 self.configure_pipeline()
@@ -262,6 +275,10 @@ class DepthNode(Node):
         self._pending: DepthNodeConfig | None = None   # live parameters for the next pair
         self._mailbox = LatestMailbox()
         self._worker: threading.Thread | None = None
+        # Workers that deactivate could not stop (an in-process backend inside a pair): activate waits.
+        self._old_workers: list[threading.Thread] = []
+        self._computing: dict[int, float] = {}   # worker thread id -> monotonic start of its pair
+        self._deadline = ComputeDeadline()      # of the pairs measured here (in-process backends)
         self._inputs: dict[str, _Input] = {}
         self._input_timers: list[Any] = []
         self._monitor = InputMonitor(cfg.approximate_sync, cfg.sync_slop)
@@ -280,7 +297,10 @@ class DepthNode(Node):
         """Publishers, subscriptions, the worker, the status line and /diagnostics: the node works.
 
         On failure whatever was opened is closed again before the error propagates.
+        Raises BackendStalledError, opening nothing, while an in-process backend is still inside a
+        pair that deactivate could not wait for (it cannot be stopped; depth would never come).
         """
+        self._wait_for_old_workers()
         try:
             self.open_outputs()
             self.open_inputs()
@@ -314,6 +334,10 @@ class DepthNode(Node):
         self.processor = None
         self._pending = None
         self._mailbox = LatestMailbox()   # a pair left in the old one holds images
+        # A worker still stuck in the old backend publishes nothing (its mailbox is closed); the next
+        # configure builds a new backend that does not wait for it.
+        self._old_workers = []
+        self._computing = {}
         release_freed_memory()
 
     def _log_start(self) -> None:
@@ -409,19 +433,96 @@ class DepthNode(Node):
         self._inputs = {}
 
     def start_worker(self) -> None:
-        """Start the inference thread (a fresh one-slot mailbox)."""
+        """Start the inference thread with a fresh one-slot mailbox, and the stall watch.
+
+        A previous worker still alive keeps its own (closed) mailbox and ends after its pair: it is
+        never reused, since it leaves at the closed mailbox it holds.
+        """
         if self._worker is not None and self._worker.is_alive():
-            return
-        self._mailbox = LatestMailbox()
+            if not self._mailbox.closed:
+                return   # running already
+            self._old_workers.append(self._worker)
+        mailbox = self._mailbox = LatestMailbox()
         self._dropped_reported = 0
-        self._worker = threading.Thread(target=self._work, name="depth_node_worker", daemon=True)
+        self._worker = threading.Thread(target=self._work, args=(mailbox,), name="depth_node_worker",
+                                        daemon=True)
         self._worker.start()
+        if self._watch_timer is None:
+            self._watch_timer = self._housekeeping_timer(_WATCH_PERIOD_S, self._watch_backend)
 
     def stop_worker(self) -> None:
-        """Close the mailbox and join the worker (it finishes the pair it is computing)."""
+        """Close the mailbox and let the worker finish its pair: _WORKER_JOIN_S (at shutdown
+        _SHUTDOWN_JOIN_S), then a backend that can be cancelled (a child process) is killed; a worker
+        still inside a pair after that (an in-process backend) is left to finish it, its result
+        dropped, and activate_pipeline waits for it."""
+        if self._watch_timer is not None:
+            self.destroy_timer(self._watch_timer)
+            self._watch_timer = None
         self._mailbox.close()
-        if self._worker is not None and self._worker.is_alive():
-            self._worker.join(_WORKER_JOIN_S)
+        worker = self._worker
+        if worker is None or not worker.is_alive():
+            return
+        waited = _SHUTDOWN_JOIN_S if self._closing else _WORKER_JOIN_S
+        worker.join(waited)
+        backend = self.processor.backend if self.processor is not None else None
+        cancel = getattr(backend, "cancel", None)
+        if worker.is_alive() and cancel is not None:
+            if not self._closing:
+                self.get_logger().warning(
+                    f"backend {backend.name}: the pair in progress did not finish within {waited:g} s; "
+                    "its process is killed (a new one starts with the next pair)")
+            cancel()
+            worker.join(_CANCEL_JOIN_S)
+        if worker.is_alive():
+            self._old_workers.append(worker)
+            if not self._closing:
+                self.get_logger().warning(
+                    f"backend {getattr(backend, 'name', '?')} is still inside a pair after {waited:g} s "
+                    "and runs in this process (it cannot be stopped): its result is dropped; activate "
+                    "waits for it and fails if it does not return")
+
+    def _wait_for_old_workers(self) -> None:
+        """Wait up to _WORKER_JOIN_S for workers deactivate left in a pair; BackendStalledError if one
+        stays."""
+        end = time.monotonic() + _WORKER_JOIN_S
+        for worker in self._old_workers:
+            worker.join(max(end - time.monotonic(), 0.0))
+        self._old_workers = [worker for worker in self._old_workers if worker.is_alive()]
+        if not self._old_workers:
+            return
+        stalled = self._stall_s()
+        busy = f" for {stalled:.0f} s" if stalled is not None else ""
+        name = self.processor.backend.name if self.processor is not None else "?"
+        raise BackendStalledError(
+            f"backend {name} is still inside a pair from before the deactivate{busy} and runs in the "
+            "node's process, so it cannot be stopped: activate again once it returns, or cleanup and "
+            "configure for a new backend")
+
+    # the stall watch (executor thread) -------------------------------------------------------
+    def _backend_deadline(self) -> ComputeDeadline:
+        """The deadline of a backend that keeps its own (a child process), else the node's."""
+        backend = self.processor.backend if self.processor is not None else None
+        own = getattr(backend, "deadline", None)
+        return own if isinstance(own, ComputeDeadline) else self._deadline
+
+    def _stall_s(self) -> float | None:
+        """Seconds the oldest pair in progress has taken, when past its deadline; None otherwise."""
+        starts = list(self._computing.values())
+        if not starts:
+            return None
+        elapsed = time.monotonic() - min(starts)
+        return elapsed if elapsed > self._backend_deadline().seconds() else None
+
+    def _watch_backend(self) -> None:
+        """Warn (throttled) about a pair past its deadline in a backend nothing can stop."""
+        stalled = self._stall_s()
+        backend = self.processor.backend if self.processor is not None else None
+        if stalled is None or backend is None or getattr(backend, "watchdog", False):
+            return   # a child backend kills and replaces itself at its deadline, and says so
+        self._warn(InputError(
+            backend.name, f"stalled: no answer for {stalled:.0f} s ({self._deadline.describe()}); it runs "
+            "in the node's process and cannot be stopped, depth resumes if it returns (backend_process "
+            "child runs it in a process that is killed and replaced)", "stalled"))
 
     def start_status(self) -> None:
         """Status line and /diagnostics every status_period_s (none when it is 0)."""
@@ -663,12 +764,14 @@ class DepthNode(Node):
             outputs_per_s=outputs / seconds, pairs=pairs, outputs=outputs, dropped_newer=dropped,
             dropped_newer_total=dropped_total, dropped_unpaired_total=self.processor.dropped_unpaired,
             median_latency_s=statistics.median(latencies) if latencies else None,
-            backend=self.processor.backend.name, idle=not selection.any,
+            backend=self.processor.backend.name, idle=not selection.any, stalled_s=self._stall_s(),
             input_publishers=sum(self.count_publishers(self._inputs[side].topic)
                                  for side in SIDES if side in self._inputs),
             input_warnings=problems.input, backend_failures=problems.backend, last_problem=problems.last)
         latency = "n/a" if figures.median_latency_s is None else f"{1e3 * figures.median_latency_s:.0f} ms"
         idle = " (idle: no subscribers)" if figures.idle else ""
+        if figures.stalled_s is not None:
+            idle += f" (stalled: no answer for {figures.stalled_s:.0f} s)"
         self.get_logger().info(
             f"status: input {figures.left_images_per_s:.1f}/{figures.right_images_per_s:.1f} img/s (L/R), "
             f"{figures.pairs_per_s:.1f} pairs/s; output {figures.outputs_per_s:.1f}/s; "
@@ -706,9 +809,12 @@ class DepthNode(Node):
         self.get_logger().warning(f"{err}{more}")
 
     # worker thread -------------------------------------------------------------------------
-    def _work(self) -> None:
+    def _work(self, mailbox: LatestMailbox | None = None) -> None:
+        """The worker thread's loop over `mailbox` (the node's current one by default) until it closes."""
+        mailbox = mailbox if mailbox is not None else self._mailbox
+        me = threading.get_ident()
         while True:
-            pair = self._mailbox.get()
+            pair = mailbox.get()
             if pair is None:
                 return
             try:
@@ -716,7 +822,12 @@ class DepthNode(Node):
                 selection = self._selection()
                 if not selection.any:
                     continue
-                out = self.processor.process(pair, selection, self._info_wait_s)
+                start = self._computing[me] = time.monotonic()
+                try:
+                    out = self.processor.process(pair, selection, self._info_wait_s)
+                finally:
+                    self._computing.pop(me, None)
+                self._deadline.record(time.monotonic() - start)
             except InputError as err:
                 self._warn(err)
                 continue
@@ -724,17 +835,17 @@ class DepthNode(Node):
                 self._mask_size_error(err)
                 continue
             except Exception as err:  # the worker must outlive any backend failure (e.g. out of memory)
-                if self._shutting_down():  # destroy_node / SIGINT invalidated the publishers
+                if self._shutting_down(mailbox):  # destroy_node / SIGINT invalidated the publishers
                     return
                 problem = f"backend failed: {type(err).__name__}: {err}"
                 self._warn(InputError(self.processor.backend.name, problem, "backend"))
                 continue
-            if self._mailbox.closed:
+            if mailbox.closed:   # deactivated meanwhile: a late result is dropped
                 return
             try:
                 self._publish(out)
             except Exception as err:  # a shutdown (SIGINT) can invalidate the context mid-publish
-                if self._shutting_down():
+                if self._shutting_down(mailbox):
                     return
                 self._warn(InputError("publish", f"{type(err).__name__}: {err}", "publish"))
                 continue
@@ -756,8 +867,8 @@ class DepthNode(Node):
             self.get_logger().error(f"{err}; nothing is published until mask_image fits "
                                     "(ros2 param set ... mask_image PATH)")
 
-    def _shutting_down(self) -> bool:
-        return self._mailbox.closed or not self.context.ok()
+    def _shutting_down(self, mailbox: LatestMailbox | None = None) -> bool:
+        return (mailbox or self._mailbox).closed or not self.context.ok()
 
     def _log_recovery(self) -> None:
         """`input is good again` after warnings, throttled like them (a looping bag recovers every loop)."""
@@ -793,6 +904,7 @@ class DepthNode(Node):
                 f"{self.processor.dropped_unpaired} unpaired images")
 
     def destroy_node(self) -> None:
+        self._closing = True
         if self.processor is not None:
             self.stop_worker()
             close_backend(self.processor.backend)

@@ -4,7 +4,9 @@ Follows diagnostic_updater's conventions: one DiagnosticStatus per node named
 `<node name>: <namespace>`, a hardware_id (the camera's frame_id, "none" until an image came),
 the figures as string key/values, and a level with a one-line message:
 
-    ERROR  the backend failed on a pair in this period (and none was published)
+    ERROR  the backend is stalled: the pair in progress is past its deadline (a stuck or stopped
+           backend, not a busy one); the backend failed on a pair in this period (and none
+           was published)
     WARN   no input for a whole period while the input topics have publishers;
            more than `drop_share_warn` of the period's pairs dropped because the backend was busy;
            input warnings in this period and nothing published
@@ -47,12 +49,16 @@ class StatusFigures:
     input_warnings: int             # input problems (bad image, calibration, stamps, ...) this period
     backend_failures: int           # backend exceptions this period
     last_problem: str = ""          # the newest warning text, for the message
+    stalled_s: float | None = None  # seconds the pair in progress has taken, once past its deadline
 
 
 def level_and_message(figures: StatusFigures,
                       drop_share_warn: float = DEFAULT_DROP_SHARE_WARN) -> tuple[bytes, str]:
     """(DiagnosticStatus level, one-line message) of one period, by the rules in the module docstring."""
     f = figures
+    if f.stalled_s is not None:   # before the drop rule: pairs pile up behind a stall, not a slow backend
+        return DiagnosticStatus.ERROR, (f"backend {f.backend} stalled: no answer for {f.stalled_s:.0f} s "
+                                        "(past its deadline)")
     if f.backend_failures and not f.outputs:
         return DiagnosticStatus.ERROR, f"backend {f.backend} failed: {f.last_problem}".rstrip(": ")
     images = f.left_images_per_s + f.right_images_per_s
@@ -86,6 +92,7 @@ def _values(figures: StatusFigures) -> list[KeyValue]:
         "input publishers": str(f.input_publishers),
         "input warnings (period)": str(f.input_warnings),
         "backend failures (period)": str(f.backend_failures),
+        "stalled (s)": "no" if f.stalled_s is None else f"{f.stalled_s:.1f}",
         "period (s)": f"{f.period_s:.2f}",
     }
     return [KeyValue(key=key, value=value) for key, value in pairs.items()]

@@ -12,6 +12,15 @@ so a lifecycle cleanup returns the node to its unconfigured size, and a backend 
 (killed for memory, a fault in a native library) takes only the child with it: the pair in flight
 fails with BackendProcessError and the next one starts a new child.
 
+Liveness: every answer is awaited against a deadline (`ComputeDeadline`): loading and the first pair
+after a start get the start-up deadline (STARTUP_DEADLINE_S), later pairs max(STALL_FLOOR_S,
+STALL_FACTOR x the 95th percentile of the last pairs' compute times), and a child the kernel shows
+stopped (SIGSTOP, state T) for _STOPPED_GRACE_S is stalled at once. A stalled child is SIGKILLed
+(SIGTERM would wait for a SIGCONT) and BackendStalledError raised; the next pair starts a new one.
+The child ends when the node does through a pipe it watches (EOF when the parent is gone), not only
+PR_SET_PDEATHSIG: that signal follows the *thread* that started the child, and a restart happens on
+the node's worker thread, which ends at every deactivate.
+
 Costs: those copies and a socket round trip per pair (see docs/BENCHMARKS.md), and a start-up
 that imports torch in the child. POSIX only (the socket is inherited by fd). Errors raised by the
 backend in the child (BackendError, CheckpointError, ModelInputError, ...) are raised again in the
@@ -20,6 +29,8 @@ caller, with the same class where it pickles.
 
 from __future__ import annotations
 
+import collections
+import math
 import mmap
 import os
 import pickle
@@ -41,6 +52,76 @@ from .backend import BackendConfig
 
 _STOP_WAIT_S = 5.0   # a child that has not left this long after "close" is killed
 _ALIGN = 64          # bytes; each array in the shared buffer starts on a cache line
+
+# The watchdog's deadline (ComputeDeadline). Loading torch and the weights takes seconds, much more
+# on a loaded machine, so loading and the first pair after a start get STARTUP_DEADLINE_S; after that
+# a pair may take STALL_FACTOR times the 95th percentile of the last _HISTORY pairs, never less than
+# STALL_FLOOR_S (a busy machine, a page-in, the garbage collector).
+STARTUP_DEADLINE_S = 120.0
+STALL_FLOOR_S = 5.0
+STALL_FACTOR = 10.0
+_HISTORY = 50
+_POLL_S = 0.2            # how often a wait for the child looks at its state
+_STOPPED_GRACE_S = 1.0   # a child stopped (SIGSTOP, state T) this long computes nothing: stalled
+
+
+class ComputeDeadline:
+    """How long one backend answer may take (s), from the compute times it has measured.
+
+    seconds(): `startup_s` until a pair has been recorded since the last reset() (loading, the first
+    pair: lazy initialisation); then max(floor_s, factor x the 95th percentile of the last `kept`
+    compute times). record(seconds) adds one pair's compute time; reset() for a new backend.
+    Safe to read from another thread than the one recording.
+    """
+
+    def __init__(self, floor_s: float = STALL_FLOOR_S, factor: float = STALL_FACTOR,
+                 startup_s: float = STARTUP_DEADLINE_S, kept: int = _HISTORY) -> None:
+        self.floor_s, self.factor, self.startup_s = float(floor_s), float(factor), float(startup_s)
+        self._times: collections.deque[float] = collections.deque(maxlen=kept)
+
+    def record(self, seconds: float) -> None:
+        if math.isfinite(seconds) and seconds >= 0:
+            self._times.append(float(seconds))
+
+    def reset(self) -> None:
+        self._times.clear()
+
+    @property
+    def started(self) -> bool:
+        """A pair has been recorded since the last reset (the start-up deadline is over)."""
+        return bool(self._times)
+
+    def percentile_s(self) -> float | None:
+        """95th percentile of the recorded compute times (s); None before the first."""
+        times = sorted(self._times)
+        if not times:
+            return None
+        return times[min(len(times) - 1, math.ceil(0.95 * len(times)) - 1)]
+
+    def seconds(self) -> float:
+        high = self.percentile_s()
+        if high is None:
+            return self.startup_s
+        return max(self.floor_s, self.factor * high)
+
+    def describe(self) -> str:
+        """The deadline and where it comes from, for a warning."""
+        high = self.percentile_s()
+        if high is None:
+            return f"start-up deadline {self.startup_s:.0f} s"
+        return (f"deadline {self.seconds():.1f} s: {self.factor:g} x {high:.3f} s (95th percentile of the "
+                f"last {len(self._times)} pairs), at least {self.floor_s:g} s")
+
+
+def process_stopped(pid: int | None) -> bool:
+    """Linux: the process is stopped by a signal (state T in /proc/<pid>/stat); False elsewhere."""
+    if pid is None:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as stat:
+            return stat.read().rsplit(b")", 1)[1].split()[0] == b"T"
+    except (OSError, IndexError):
+        return False
 
 
 def _aligned(nbytes: int) -> int:
@@ -69,6 +150,10 @@ class BackendProcessError(CCNeXtError, RuntimeError):
     """The backend's child process could not start, or ended while it held a pair."""
 
 
+class BackendStalledError(BackendProcessError, TimeoutError):
+    """A backend did not answer within its deadline (stuck, or stopped by a signal)."""
+
+
 class ChildProcessBackend:
     """The backend of `config`, built and run in a child process; same interface as the backends.
 
@@ -78,51 +163,85 @@ class ChildProcessBackend:
     describe(): the child backend's line plus its pid. ``pid``: the child's process id (None once
     closed). ``starts``: how many children have been started (1 + restarts after a crash).
     ``last_compute_s``: seconds the backend itself took in the child for the last pair (the rest of
-    a `compute` call is the hand-over).
-    Construction raises the backend's own errors (bad weights, unsupported precision) or
-    BackendProcessError; it blocks until the child has built the backend (weights loaded).
+    a `compute` call is the hand-over). ``deadline``: the ComputeDeadline every answer is awaited
+    against (give one to change its floor, factor or start-up time); ``watchdog`` True says so.
+    Construction raises the backend's own errors (bad weights, unsupported precision),
+    BackendStalledError (loading stuck or stopped) or BackendProcessError; it blocks until the
+    child has built the backend (weights loaded). cancel() kills the child from another thread.
     """
 
-    def __init__(self, config: BackendConfig) -> None:
+    watchdog = True   # the node's own stall watch leaves this backend to its deadline
+
+    def __init__(self, config: BackendConfig, deadline: ComputeDeadline | None = None) -> None:
         self.config = config
+        self.deadline = deadline if deadline is not None else ComputeDeadline()
         self._lock = threading.Lock()   # one request and its answer at a time
+        self._close_lock = threading.RLock()   # close() may come from another thread than a request
         self._process: subprocess.Popen | None = None
         self._connection: Connection | None = None
         self._socket: socket.socket | None = None   # the same socket, for passing the buffer's fd
+        self._alive_pipe: int | None = None   # write end; the child ends when it closes (we died)
         self._shared: mmap.mmap | None = None
         self._ranges: dict[int, tuple[float, float]] = {}
+        self._loading = False
         self.starts = 0
         self.last_compute_s = float("nan")
         self._start()
 
     # the child's life ---------------------------------------------------------------------
+    def _command(self, socket_fd: int, alive_fd: int) -> list[str]:
+        """The child's command line (a test may run another entry point)."""
+        # PR_SET_PDEATHSIG fires when the starting *thread* ends: only asked for from the main thread.
+        main_thread = threading.current_thread() is threading.main_thread()
+        return [sys.executable, "-m", __name__, str(socket_fd), str(alive_fd),
+                "pdeathsig" if main_thread else "-"]
+
     def _start(self) -> None:
         parent_end, child_end = socket.socketpair()
+        alive_read, alive_write = os.pipe()
         try:
             self._process = subprocess.Popen(
-                [sys.executable, "-m", __name__, str(child_end.fileno())],
-                pass_fds=(child_end.fileno(),), stdin=subprocess.DEVNULL, close_fds=True)
+                self._command(child_end.fileno(), alive_read),
+                pass_fds=(child_end.fileno(), alive_read), stdin=subprocess.DEVNULL, close_fds=True)
         except OSError as err:
             parent_end.close()
+            os.close(alive_write)
             raise BackendProcessError(f"cannot start the backend process: {err}") from err
         finally:
             child_end.close()
+            os.close(alive_read)
         self._socket = parent_end
+        self._alive_pipe = alive_write
         self._connection = Connection(os.dup(parent_end.fileno()))
         self.starts += 1
+        self.deadline.reset()   # a new backend: loading and its first pair are a start-up
+        self._loading = True
         try:
             self._connection.send(self.config)
             self.name, self.delta_d, self._describe = self._answer()
         except BaseException:
             self.close()
             raise
+        finally:
+            self._loading = False
 
     @property
     def pid(self) -> int | None:
-        return None if self._process is None else self._process.pid
+        process = self._process
+        return None if process is None else process.pid
+
+    def cancel(self) -> None:
+        """Kill the child now (any thread): the request in flight fails, the next pair starts a new one."""
+        process = self._process
+        if process is not None and process.poll() is None:
+            process.kill()
 
     def close(self) -> None:
-        """End the child (asked first, killed after a few seconds); safe to call twice."""
+        """End the child (asked first, killed after a few seconds, at once if stopped); safe to call twice."""
+        with self._close_lock:
+            self._close()
+
+    def _close(self) -> None:
         connection, process = self._connection, self._process
         self._connection, self._process = None, None
         if connection is not None:
@@ -140,11 +259,16 @@ class ChildProcessBackend:
                 pass
         self._socket = self._shared = None
         if process is not None:
+            if process_stopped(process.pid):   # it would never read "close"
+                process.kill()
             try:
                 process.wait(timeout=_STOP_WAIT_S)
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
+        if self._alive_pipe is not None:
+            os.close(self._alive_pipe)
+            self._alive_pipe = None
 
     def __del__(self) -> None:
         if getattr(self, "_process", None) is not None:
@@ -152,21 +276,62 @@ class ChildProcessBackend:
 
     # requests -----------------------------------------------------------------------------
     def _answer(self) -> Any:
-        """The child's answer to the last request; raises what the child raised."""
+        """The child's answer to the last request within the deadline; raises what the child raised."""
+        connection = self._connection
+        if connection is None:   # closed by another thread (a shutdown) meanwhile
+            raise self._ended()
+        self._wait_for_answer(connection)
         try:
-            kind, value = self._connection.recv()
+            kind, value = connection.recv()
         except (EOFError, OSError) as err:
             raise self._ended() from err
         if kind == "error":
             raise _exception_from(value)
         return value
 
+    def _wait_for_answer(self, connection: Connection) -> None:
+        """Return once an answer (or the end of the child) can be read; BackendStalledError when the
+        deadline passes or the child stays stopped, the child killed."""
+        start = time.monotonic()
+        limit = self.deadline.seconds()
+        stopped_since = None
+        while True:
+            try:
+                if connection.poll(_POLL_S):
+                    return
+            except (EOFError, OSError):   # closed: recv reports the end
+                return
+            now = time.monotonic()
+            stopped = process_stopped(self.pid)
+            stopped_since = (stopped_since or now) if stopped else None
+            if stopped_since is not None and now - stopped_since >= _STOPPED_GRACE_S:
+                why = f"is stopped (state T, e.g. SIGSTOP) for {now - stopped_since:.1f} s"
+            elif now - start >= limit:
+                why = f"did not answer for {now - start:.1f} s ({self.deadline.describe()})"
+            else:
+                continue
+            raise self._stalled(why)
+
+    def _stalled(self, why: str) -> BackendStalledError:
+        """Kill a stuck child (SIGKILL: a stopped one gets no SIGTERM before SIGCONT); the error to raise."""
+        pid, loading = self.pid, self._loading
+        self.cancel()
+        self.close()
+        what = "while loading the backend" if loading else "with a pair"
+        advice = "" if loading and self.starts == 1 else ", a new one starts with the next pair"
+        return BackendStalledError(f"the backend process {pid} {why} {what}; killed{advice}")
+
     def _ended(self) -> BackendProcessError:
         """The error for a child that is gone; the next request starts a new one."""
-        process = self._process
+        process, loading = self._process, self._loading
         self.close()   # waits for the child (killing it if it hangs)
         code = process.returncode if process is not None else None
         how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+        if loading and self.starts == 1:   # the constructor fails: there is no next pair to promise
+            return BackendProcessError(f"the backend process ended while loading the backend ({how})")
+        if loading:
+            return BackendProcessError(f"the backend process ended while loading the backend ({how}); "
+                                       "the next pair tries again")
         return BackendProcessError(f"the backend process ended ({how}); a new one starts with the next pair")
 
     def _request(self, message: tuple) -> Any:
@@ -199,7 +364,9 @@ class ChildProcessBackend:
         return self._shared
 
     def compute(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """(H, W, 3) uint8 RGB pair -> (H, W) float32 disparity px of the left view, computed in the child."""
+        """(H, W, 3) uint8 RGB pair -> (H, W) float32 disparity px of the left view, computed in the child.
+
+        BackendStalledError when the child does not answer within `deadline` (it is killed)."""
         right_at, disparity_at, size = _layout(left.shape, right.shape)
         with self._lock:
             shared = self._buffer(size)
@@ -207,6 +374,7 @@ class ChildProcessBackend:
             np.ndarray(right.shape, right.dtype, shared, right_at)[...] = right
             self.last_compute_s = self._request(
                 ("compute", left.shape, str(left.dtype), right.shape, str(right.dtype)))
+            self.deadline.record(self.last_compute_s)
             return np.array(np.ndarray(left.shape[:2], np.float32, shared, disparity_at))
 
     def disparity_search_range(self, width: int) -> tuple[float, float]:
@@ -228,8 +396,25 @@ def _exception_from(value: Any) -> BaseException:
 
 
 # the child ---------------------------------------------------------------------------------
-def _end_with_parent() -> None:
-    """Linux: the kernel kills this process when its parent dies, even in the middle of a pair."""
+def _end_with_parent(alive_fd: int | None, pdeathsig: bool) -> None:
+    """End this process when the parent dies, even in the middle of a pair.
+
+    `alive_fd`: the read end of a pipe only the parent holds open; a thread waits for its EOF (the
+    parent is gone, whichever of its threads started us). `pdeathsig`: also ask the kernel
+    (PR_SET_PDEATHSIG, Linux), which acts even while this process is stuck in native code but
+    follows the parent *thread* that started us: the parent asks for it only from its main thread.
+    """
+    if alive_fd is not None:
+        def watch() -> None:
+            try:
+                while os.read(alive_fd, 1):
+                    pass
+            except OSError:
+                pass
+            os._exit(0)   # the parent is gone: nobody is left to answer
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    if not pdeathsig:
+        return
     try:
         import ctypes
 
@@ -300,10 +485,14 @@ def _answer_to(message: tuple, backend: Any, shared: mmap.mmap | None) -> Any:
 
 
 def main(argv: list[str]) -> int:
-    """Child entry point: serve the backend over the socket whose fd is argv[0] until it closes."""
+    """Child entry point: serve the backend over the socket whose fd is argv[0] until it closes.
+
+    argv[1] (optional): the fd of the pipe whose EOF says the parent is gone; argv[2]: "pdeathsig"
+    to also set PR_SET_PDEATHSIG (the default without argv[1]), "-" not to."""
     # Ctrl-C in a terminal reaches the whole process group: the parent decides when this ends.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _end_with_parent()
+    alive_fd = int(argv[1]) if len(argv) > 1 else None
+    _end_with_parent(alive_fd, len(argv) < 3 or argv[2] == "pdeathsig")
     sock = socket.socket(fileno=int(argv[0]))
     connection = Connection(os.dup(sock.fileno()))
     try:
