@@ -220,9 +220,11 @@ def test_a_child_stopped_while_loading_fails_construction_with_the_cause():
         (pid,) = _wait_for(lambda: _children(os.getpid(), b"slow-child-marker"), 20.0)
         os.kill(pid, signal.SIGSTOP)
         thread.join(20.0)
+        assert not thread.is_alive(), "construction never returned for a stopped child"
     finally:
         _SlowChild.load_s = 0.0
-    assert not thread.is_alive(), "construction never returned for a stopped child"
+        for left in _children(os.getpid(), b"slow-child-marker"):
+            os.kill(left, signal.SIGKILL)
     error = outcome.get("error")
     assert isinstance(error, BackendStalledError), outcome
     assert "is stopped" in str(error) and "while loading" in str(error)
@@ -349,7 +351,7 @@ def test_deactivate_then_activate_during_a_slow_pair_brings_depth_back(harness_f
     assert harness.depth_for(10 * SECOND, timeout=30.0) is not None
     _block_one_pair(harness, backend, 20 * SECOND)
     node.deactivate_pipeline()
-    assert node._old_workers, "the pair should outlast deactivate's wait"
+    assert node._worker.is_alive(), "the pair should outlast deactivate's wait"
     opener = threading.Timer(0.3, backend.gate.set)   # the slow pair ends while activate waits
     opener.start()
     backend.blocking = False
@@ -451,6 +453,16 @@ def lifecycle_ccnext(random_checkpoint):
         rclpy.try_shutdown(context=context)
 
 
+def _active(process, rig, client):
+    """Drive the node to active with depth flowing (each node-process test can run alone)."""
+    steps = {State.PRIMARY_STATE_UNCONFIGURED: Transition.TRANSITION_CONFIGURE,
+             State.PRIMARY_STATE_INACTIVE: Transition.TRANSITION_ACTIVATE}
+    while (now := client.state()) != State.PRIMARY_STATE_ACTIVE:
+        assert now in steps and client.by_id(steps[now]), process.output()[-3000:]
+    assert rig.wait_connected(process), process.output()[-3000:]
+    assert _depth_after(rig, rig.stamp, 60.0), process.output()[-3000:]
+
+
 def _depth_after(rig, stamp, timeout):
     """Stream good pairs until a depth stamped >= `stamp` arrives; True if one did."""
     rig.stamp = max(rig.stamp, stamp)
@@ -487,11 +499,7 @@ def test_node_child_stopped_while_loading_fails_configure_and_the_node_answers(l
 @pytest.mark.timeout(240)
 def test_node_stopped_child_is_replaced_and_depth_returns_without_a_transition(lifecycle_ccnext):
     process, rig, client = lifecycle_ccnext
-    if client.state() == State.PRIMARY_STATE_UNCONFIGURED:
-        assert client.by_id(Transition.TRANSITION_CONFIGURE)
-    assert client.by_id(Transition.TRANSITION_ACTIVATE)
-    assert rig.wait_connected(process), process.output()[-3000:]
-    assert _depth_after(rig, rig.stamp, 60.0), process.output()[-3000:]
+    _active(process, rig, client)
     (first,) = _children(process.process.pid)
     mark = process.mark()
     os.kill(first, signal.SIGSTOP)
@@ -509,11 +517,15 @@ def test_node_stopped_child_is_replaced_and_depth_returns_without_a_transition(l
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_node_child_restarted_by_the_worker_survives_deactivate(lifecycle_ccnext):
-    """The child now running was started on the worker thread (the replacement above); deactivate
-    ends that thread, and the child must live on: activate gives depth without a restart."""
+    """A child the worker thread restarted (after a crash); deactivate ends that thread, and the child
+    must live on: activate gives depth without a restart."""
     process, rig, client = lifecycle_ccnext
-    assert client.state() == State.PRIMARY_STATE_ACTIVE
+    _active(process, rig, client)
+    (crashed,) = _children(process.process.pid)
+    os.kill(crashed, signal.SIGKILL)   # the next pair restarts it, on the worker thread
+    assert _depth_after(rig, rig.stamp + 5 * SECOND, 120.0), process.output()[-3000:]
     (child,) = _children(process.process.pid)
+    assert child != crashed
     mark = process.mark()
     assert client.by_id(Transition.TRANSITION_DEACTIVATE)
     time.sleep(1.5)
@@ -529,8 +541,7 @@ def test_node_child_restarted_by_the_worker_survives_deactivate(lifecycle_ccnext
 @pytest.mark.timeout(120)
 def test_node_sigint_with_a_stopped_child_ends_within_5_s(lifecycle_ccnext):
     process, rig, client = lifecycle_ccnext
-    assert client.state() == State.PRIMARY_STATE_ACTIVE
-    assert _depth_after(rig, rig.stamp, 60.0), process.output()[-3000:]
+    _active(process, rig, client)
     (child,) = _children(process.process.pid)
     os.kill(child, signal.SIGSTOP)
     rig.stream(0.5)   # a pair is in the stopped child now
