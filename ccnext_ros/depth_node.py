@@ -519,10 +519,11 @@ class DepthNode(Node):
         backend = self.processor.backend if self.processor is not None else None
         if stalled is None or backend is None or getattr(backend, "watchdog", False):
             return   # a child backend kills and replaces itself at its deadline, and says so
+        hint = (" (backend_process child runs it in a process that is killed and replaced)"
+                if backend.name == "ccnext" else "")
         self._warn(InputError(
             backend.name, f"stalled: no answer for {stalled:.0f} s ({self._deadline.describe()}); it runs "
-            "in the node's process and cannot be stopped, depth resumes if it returns (backend_process "
-            "child runs it in a process that is killed and replaced)", "stalled"))
+            f"in the node's process and cannot be stopped, depth resumes if it returns{hint}", "stalled"))
 
     def start_status(self) -> None:
         """Status line and /diagnostics every status_period_s (none when it is 0)."""
@@ -827,7 +828,8 @@ class DepthNode(Node):
                     out = self.processor.process(pair, selection, self._info_wait_s)
                 finally:
                     self._computing.pop(me, None)
-                self._deadline.record(time.monotonic() - start)
+                if not mailbox.closed:   # a pair deactivate gave up on says nothing about the next ones
+                    self._deadline.record(time.monotonic() - start)
             except InputError as err:
                 self._warn(err)
                 continue
@@ -868,7 +870,7 @@ class DepthNode(Node):
                                     "(ros2 param set ... mask_image PATH)")
 
     def _shutting_down(self, mailbox: LatestMailbox | None = None) -> bool:
-        return (mailbox or self._mailbox).closed or not self.context.ok()
+        return (mailbox if mailbox is not None else self._mailbox).closed or not self.context.ok()
 
     def _log_recovery(self) -> None:
         """`input is good again` after warnings, throttled like them (a looping bag recovers every loop)."""

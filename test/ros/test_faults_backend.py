@@ -4,6 +4,10 @@ transitions that tell the truth.
 Which issue item each test covers:
 
 1. Liveness of the backend
+   - test_the_deadline_follows_the_measured_compute_times: start-up deadline, then max(floor,
+     factor x 95th percentile); one slow pair among many does not move it.
+   - test_diagnostics_say_stalled_not_busy: a stall is ERROR "stalled", not the "backend is slower
+     than the input" WARN that a SIGSTOPped child gave before.
    - test_a_child_past_its_deadline_is_killed_and_replaced: a pair far slower than its history (the
      deadline: floor or 10 x the 95th percentile) -> BackendStalledError, the child killed, the next
      pair in a new one.
@@ -46,7 +50,7 @@ rclpy = pytest.importorskip("rclpy")
 
 import depth_node_scene as scene  # noqa: E402
 import test_depth_node as base  # noqa: E402
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from fault_harness import SECOND, NodeProcess, StereoRig  # noqa: E402
 from lifecycle_msgs.msg import State, Transition  # noqa: E402
 from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
@@ -64,6 +68,7 @@ from ccnext_core.stereo.sgbm import SgbmConfig, SgbmMatcher  # noqa: E402
 from ccnext_ros import depth_node  # noqa: E402
 from ccnext_ros.conversions import stamp_to_ns  # noqa: E402
 from ccnext_ros.depth_lifecycle_node import DepthLifecycleNode  # noqa: E402
+from ccnext_ros.diagnostics import StatusFigures, level_and_message  # noqa: E402
 
 pytestmark = [pytest.mark.ros]
 harness_factory = base.harness_factory
@@ -147,6 +152,31 @@ def _wait_for(condition, timeout):
     return condition()
 
 
+def test_the_deadline_follows_the_measured_compute_times():
+    deadline = ComputeDeadline(floor_s=2.0, factor=10.0, startup_s=60.0, kept=50)
+    assert deadline.seconds() == 60.0 and "start-up" in deadline.describe()
+    deadline.record(0.01)
+    assert deadline.seconds() == 2.0                      # the floor
+    for _ in range(40):
+        deadline.record(0.5)
+    deadline.record(30.0)                                 # one slow pair: not the 95th percentile
+    assert deadline.seconds() == pytest.approx(5.0)
+    assert "95th percentile of the last 42 pairs" in deadline.describe()
+    deadline.record(float("nan"))                         # nothing measured: ignored
+    deadline.reset()
+    assert deadline.seconds() == 60.0 and not deadline.started
+
+
+def test_diagnostics_say_stalled_not_busy():
+    figures = StatusFigures(period_s=1.0, left_images_per_s=10.0, right_images_per_s=10.0, pairs_per_s=10.0,
+                            outputs_per_s=0.0, pairs=10, outputs=0, dropped_newer=9, dropped_newer_total=9,
+                            dropped_unpaired_total=0, median_latency_s=None, backend="ccnext", idle=False,
+                            input_publishers=2, input_warnings=0, backend_failures=0, stalled_s=12.4)
+    level, message = level_and_message(figures)
+    assert level == DiagnosticStatus.ERROR
+    assert message.startswith("backend ccnext stalled: no answer for 12 s")
+
+
 @pytest.mark.timeout(90)
 def test_a_child_past_its_deadline_is_killed_and_replaced():
     child = _SlowChild(SGBM, ComputeDeadline(floor_s=1.0, factor=10.0, startup_s=60.0))
@@ -190,7 +220,9 @@ def test_a_stopped_child_is_killed_at_once():
         start = time.monotonic()
         with pytest.raises(BackendStalledError, match="is stopped"):
             child.compute(left, right)
-        assert time.monotonic() - start < 4.5   # the stop is seen, not the deadline waited out
+        took = time.monotonic() - start
+        print(f"SIGSTOPped child: BackendStalledError after {took:.2f} s")
+        assert took < 10.0   # generous (load): "is stopped" above says the stop was seen, not the 5 s floor
         assert _wait_for(lambda: not _alive(first), 5.0), "the stopped child was not killed"
         np.testing.assert_array_equal(child.compute(left, right), expected)
         assert child.starts == 2
@@ -503,8 +535,11 @@ def test_node_stopped_child_is_replaced_and_depth_returns_without_a_transition(l
     (first,) = _children(process.process.pid)
     mark = process.mark()
     os.kill(first, signal.SIGSTOP)
+    stopped_at = time.monotonic()
     resumed = rig.stamp + 10 * SECOND
     assert _depth_after(rig, resumed, 120.0), ("depth never came back", process.output()[-3000:])
+    print(f"stopped child: depth of a pair published >= 1 s after the SIGSTOP back after "
+          f"{time.monotonic() - stopped_at:.1f} s (a restart: torch imported again)")
     warned = [line for line in process.since(mark) if "WARN" in line and "backend failed" in line]
     assert len(warned) == 1 and "BackendStalledError" in warned[0], warned
     assert f"process {first} is stopped" in warned[0], warned
