@@ -259,7 +259,7 @@ class ChildProcessBackend:
                 pass
         self._socket = self._shared = None
         if process is not None:
-            if process_stopped(process.pid):   # it would never read "close"
+            if self._loading or process_stopped(process.pid):   # it would not read "close" soon
                 process.kill()
             try:
                 process.wait(timeout=_STOP_WAIT_S)

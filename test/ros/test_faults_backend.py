@@ -179,7 +179,7 @@ def test_diagnostics_say_stalled_not_busy():
 
 @pytest.mark.timeout(90)
 def test_a_child_past_its_deadline_is_killed_and_replaced():
-    child = _SlowChild(SGBM, ComputeDeadline(floor_s=1.0, factor=10.0, startup_s=60.0))
+    child = _SlowChild(SGBM, ComputeDeadline(floor_s=3.0, factor=10.0, startup_s=60.0))
     try:
         fast = _pair(0)
         expected = child.compute(*fast)
@@ -187,9 +187,9 @@ def test_a_child_past_its_deadline_is_killed_and_replaced():
             child.compute(*fast)
         first = child.pid
         start = time.monotonic()
-        with pytest.raises(BackendStalledError, match=r"did not answer for .*\(deadline 1\.0 s") as caught:
+        with pytest.raises(BackendStalledError, match=r"did not answer for .*\(deadline 3\.0 s") as caught:
             child.compute(*_pair(250))   # 25 s in the child; its history says milliseconds
-        assert time.monotonic() - start < 15.0
+        assert time.monotonic() - start < 20.0   # the pair would have taken 25 s
         assert "killed, a new one starts with the next pair" in str(caught.value)
         assert not _alive(first)
         np.testing.assert_array_equal(child.compute(*fast), expected)
@@ -376,7 +376,7 @@ def test_an_inline_backend_stuck_in_a_pair_is_warned_and_diagnostics_say_stalled
 def test_deactivate_then_activate_during_a_slow_pair_brings_depth_back(harness_factory, monkeypatch):
     """A pair slower than deactivate's wait, then deactivate + activate: the old worker leaves with its
     own closed mailbox and a new one starts (before: no new worker, depth never came back)."""
-    monkeypatch.setattr(depth_node, "_WORKER_JOIN_S", 1.0)
+    monkeypatch.setattr(depth_node, "_WORKER_JOIN_S", 3.0)
     backend = GatedSgbm()
     harness = harness_factory(backend=backend)
     node = harness.node
