@@ -6,7 +6,8 @@ Holds: ``backend`` (``CCNeXtBackend``: images in, disparity px at image resoluti
 (ONNX Runtime / OpenVINO runners with the torch model's call contract: ``build_exported``,
 ``time_runners``), ``quantize`` (int8 static quantization calibrated on a bag), ``memory``
 (``release_freed_memory``: freed memory back to the system after a lifecycle cleanup),
-``isolated`` (``ChildProcessBackend``: a backend in a child process, whose memory a close gives back).
+``isolated`` (``ChildProcessBackend``: a backend in a child process, whose memory a close gives back,
+killed and replaced when it stalls past its ``ComputeDeadline``: ``BackendStalledError``).
 
 May import: ``model``, ``stereo`` and ``bags`` (int8 calibration reads its pairs from a recorded bag;
 ``bags`` itself sits below and imports only ``stereo``), and ``ccnext_core.errors``.
