@@ -204,9 +204,6 @@ def cmd_process(args: argparse.Namespace) -> int:
                               stop=args.stop)
     except TopicError as err:   # names the bag's topics and types: escaped
         raise UsageError(printable(str(err), 1000)) from err
-    except CCNeXtError as err:   # an unreadable bag: the line may quote its text
-        return _error(printable(str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__,
-                                1000))
     for line in summary.lines():
         print(line)
     written = ", ".join(printable(summary.output_topics[n]) for n in OUTPUT_TYPES

@@ -92,15 +92,24 @@ def test_backend_runtime_auto_measures_once_then_reads_the_cache(faithful, cache
     left = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
     right = np.roll(left, -3, axis=1)
     reference = CCNeXtBackend(faithful, W, H, "cpu", "fp32").compute(left, right)
-    first = CCNeXtBackend(faithful, W, H, "cpu", "auto", "auto")
+    # precision fp32: on a CPU with native bf16, precision auto is the bf16 path, which the exported
+    # (fp32-only) runtimes never compete with (test_runtime_auto_keeps_torch_for_bf16 below)
+    first = CCNeXtBackend(faithful, W, H, "cpu", "fp32", "auto")
     measured = {n for n in first.runtime_timings if n in runtime.RUNTIMES}
     assert "torch" in measured and first.runtime in measured
     assert "runtime " + first.runtime in first.describe()
     assert np.abs(first.compute(left, right) - reference).max() < 1e-2  # px
     choices = json.loads((cache / "runtime-choice.json").read_text())
     assert [v["runtime"] for v in choices.values()] == [first.runtime]
-    second = CCNeXtBackend(faithful, W, H, "cpu", "auto", "auto")
+    second = CCNeXtBackend(faithful, W, H, "cpu", "fp32", "auto")
     assert second.runtime == first.runtime and second.runtime_timings == {}  # read, not measured
+
+
+@pytest.mark.requires_bf16
+def test_runtime_auto_keeps_torch_for_bf16(faithful, cache, monkeypatch):
+    monkeypatch.setenv("CCNEXT_CACHE_DIR", str(cache))
+    backend = CCNeXtBackend(faithful, W, H, "cpu", "bf16", "auto")
+    assert backend.runtime == "torch" and backend.runtime_timings == {}
 
 
 def test_exported_runtime_refuses_low_precision(faithful):
