@@ -64,7 +64,14 @@ from ccnext_core.stereo.sgbm import SgbmMatcher
 from . import qos
 from .conversions import stamp_to_ns
 from .diagnostics import StatusFigures, build_diagnostics, calibration_status
-from .params import DepthNodeConfig, ParameterError, declare_parameters, is_ros_own, live_update
+from .params import (
+    DepthNodeConfig,
+    ParameterError,
+    check_params_files,
+    declare_parameters,
+    is_ros_own,
+    live_update,
+)
 from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, MaskSizeError, OutputSelection
 from .qos import AutoReliability, ReliabilityChange, SubscriptionHandover
 from .topics import input_topics
@@ -464,7 +471,7 @@ class DepthNode(Node):
         except ParameterError as err:
             self.get_logger().warning(f"parameter change refused: {err}")
             return SetParametersResult(successful=False, reason=str(err))
-        if config.mask_image != self.config.mask_image:
+        if "mask_image" in {p.name for p in parameters}:   # a new path, or the same path read again
             problem = self.processor.mask_problem(config)
             if problem:
                 reason = f"parameter 'mask_image': {problem}"
@@ -824,6 +831,11 @@ def run_node(node_class: type[DepthNode], args: list[str] | None = None) -> int:
 
 
 def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
+    try:   # before rcl reads them: it blocks on a FIFO and ignores what it cannot parse
+        check_params_files(sys.argv if args is None else args)
+    except ParameterError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     try:
         rclpy.init(args=args)
     except _rclpy.RCLError as err:  # e.g. an unreadable --params-file

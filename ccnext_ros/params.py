@@ -17,13 +17,18 @@ from pathlib import Path
 from typing import Any
 
 from ccnext_core.bags.params_file import read_params_file
-from ccnext_core.errors import ParamsFileError
+from ccnext_core.cli import printable
+from ccnext_core.errors import MaskError, ParamsFileError
+from ccnext_core.paths import check_file_or_directory
 from ccnext_core.runtime.backend import BackendConfig
 from ccnext_core.stereo.sgbm import PARAMETER_NAMES as SGBM_PARAMETER_NAMES
 from ccnext_core.stereo.sgbm import SgbmConfig
 
 _SGBM_DEFAULTS = SgbmConfig()
 MIN_STATUS_PERIOD_S = 0.1   # a shorter period floods the log and takes a core (0.001: 800 lines/s)
+# A smaller weight would let a new frame in only after millions of frames; below ~1e-16, 1 - alpha is
+# 1.0 and the warm-up of a split run divided by log(1) = 0.
+MIN_TEMPORAL_ALPHA = 1e-3
 
 
 class ParameterError(ValueError):
@@ -117,7 +122,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "nearer right side), else left invalid; filled pixels get a confidence <= 0.5; 0 off",
               min=0, max=4096, live=True),
     ParamSpec("temporal_alpha", 0.0, "temporal filter: weight of the new frame in a per-pixel moving "
-              "average of the disparity, (0, 1]; 0 off", min=0.0, max=1.0, live=True),
+              "average of the disparity, [0.001, 1]; 0 off", min=0.0, max=1.0, live=True),
     ParamSpec("temporal_delta", 0.25, "temporal filter: a disparity change larger than this (px) is taken "
               "at once instead of averaged", min=0.0, max=1e4, live=True),
     ParamSpec("temporal_hold_frames", 0, "temporal filter: an invalid pixel keeps its last valid disparity "
@@ -187,6 +192,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
 # Names the ROS tooling itself puts into params files; accepted and ignored (qos_overrides.* too).
 _ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
+_UNKNOWN_NAMED = 5   # unknown names an error lists (a file may hold thousands)
 
 @dataclass(frozen=True)
 class DepthNodeConfig:
@@ -219,6 +225,10 @@ class DepthNodeConfig:
     temporal_delta: float = 0.25
     temporal_hold_frames: int = 0
     values: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)  # every raw value
+    # The robot mask read when mask_image was set: (H, W) bool, True = keep; None without one. A live
+    # change of another parameter carries it over unread (live_update), so an edited file on disk never
+    # changes a running node.
+    mask: Any = field(default=None, compare=False, repr=False)
 
     # Clouds, calibration health and robot mask (read from values: see the parameter table).
     @property
@@ -252,10 +262,10 @@ def _check_value(spec: ParamSpec, value: Any) -> Any:
     if type(value) is not expected:
         hint = f" (write {float(value)!r})" if expected is float and type(value) is int else ""
         raise ParameterError(f"parameter '{spec.name}' must be {expected.__name__}, got "
-                             f"{type(value).__name__} {value!r}{hint}")
+                             f"{type(value).__name__} {shown(value)}{hint}")
     if spec.choices and value not in spec.choices:
         raise ParameterError(
-            f"parameter '{spec.name}' must be one of {', '.join(spec.choices)}; got {value!r}")
+            f"parameter '{spec.name}' must be one of {', '.join(spec.choices)}; got {shown(value)}")
     if expected is float and not math.isfinite(value):
         raise ParameterError(f"parameter '{spec.name}' must be finite, got {value!r}")
     if spec.min is not None and value < spec.min or spec.max is not None and value > spec.max:
@@ -264,6 +274,16 @@ def _check_value(spec: ParamSpec, value: Any) -> Any:
         raise ParameterError(
             f"parameter '{spec.name}' = {value} must be a positive multiple of {spec.multiple_of}")
     return value
+
+
+def shown(value: Any, limit: int = 80) -> str:
+    """`repr(value)` for an error line, escaped and cut to `limit` characters (a value from a file may be
+    megabytes long)."""
+    if isinstance(value, str) and len(value) > limit:   # never build the repr of a huge string
+        return printable(repr(value[:limit]), limit) + f"... ({len(value)} characters)"
+    if isinstance(value, (list, tuple, dict)) and len(value) > 8:
+        return f"a {type(value).__name__} of {len(value)} items"
+    return printable(repr(value), limit)
 
 
 def is_ros_own(name: str) -> bool:
@@ -277,20 +297,32 @@ def check_known(names: Iterable[str]) -> None:
     if not unknown:
         return
     described = []
-    for name in unknown:
+    for name in unknown[:_UNKNOWN_NAMED]:
         close = difflib.get_close_matches(name, list(SPECS), n=1, cutoff=0.6)
-        described.append(f"'{name}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
-    raise ParameterError(f"unknown parameter{'s' if len(unknown) > 1 else ''}: {', '.join(described)}")
+        described.append(f"'{printable(name, 80)}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+    more = f" and {len(unknown) - _UNKNOWN_NAMED} more" if len(unknown) > _UNKNOWN_NAMED else ""
+    raise ParameterError(f"unknown parameter{'s' if len(unknown) > 1 else ''}: {', '.join(described)}{more}")
 
 
-def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
-    """Validate `values` (missing names take their defaults) -> DepthNodeConfig; raises ParameterError."""
+def build_config(values: Mapping[str, Any], running: DepthNodeConfig | None = None,
+                 changed: Iterable[str] = ()) -> DepthNodeConfig:
+    """Validate `values` (missing names take their defaults) -> DepthNodeConfig; raises ParameterError.
+
+    running, changed: a live change to the config in use: the files `running` read (mask_image, the
+    weights check) are kept as they are, unread, unless their parameter is in `changed`. Without
+    `running` every file named is checked and read (start, params files, the bag tools).
+    """
     check_known(values)
     v = default_values()
     for name, value in values.items():
         if name in SPECS:
             v[name] = _check_value(SPECS[name], value)
-    _check_mask_image(v["mask_image"])
+    changed = set(changed)
+
+    def read_again(name: str) -> bool:
+        return running is None or name in changed or v[name] != running.values.get(name)
+
+    mask = _read_mask(v["mask_image"], v["max_image_pixels"]) if read_again("mask_image") else running.mask
 
     backend = v["backend"]
     weights = v["weights"].strip()
@@ -301,10 +333,13 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         if not weights:
             raise ParameterError("backend 'ccnext' needs the 'weights' parameter (a checkpoint file or the "
                                  "directory of the authors' release files)")
-        if not Path(weights).expanduser().exists():
-            raise ParameterError(f"parameter 'weights': {weights} does not exist")
+        if read_again("weights"):   # a file or a release folder; a FIFO or device would block the load
+            check_file_or_directory(Path(weights).expanduser(), "parameter 'weights':", ParameterError)
         if v["precision"] == "fp16" and v["device"] == "cpu":
             raise ParameterError("precision fp16 needs device cuda; use bf16 or fp32 on the CPU")
+    if 0 < v["temporal_alpha"] < MIN_TEMPORAL_ALPHA:
+        raise ParameterError(f"parameter 'temporal_alpha' must be 0 (off) or >= {MIN_TEMPORAL_ALPHA:g}, got "
+                             f"{v['temporal_alpha']!r} (a smaller weight never lets a new frame in)")
     if 0 < v["status_period_s"] < MIN_STATUS_PERIOD_S:
         raise ParameterError(f"parameter 'status_period_s' must be 0 (off) or >= {MIN_STATUS_PERIOD_S:g} s, "
                              f"got {v['status_period_s']}")
@@ -343,18 +378,18 @@ def build_config(values: Mapping[str, Any]) -> DepthNodeConfig:
         min_confidence=v["min_confidence"], post_process=v["post_process"],
         fill_holes_max_px=v["fill_holes_max_px"], temporal_alpha=v["temporal_alpha"],
         temporal_delta=v["temporal_delta"], temporal_hold_frames=v["temporal_hold_frames"],
-        values=dict(v))
+        values=dict(v), mask=mask)
 
 
-def _check_mask_image(path: str) -> None:
-    """A given robot mask must be a readable image (its size is checked against the images)."""
+def _read_mask(path: str, max_pixels: int) -> Any:
+    """The (H, W) bool robot mask of `path` (None for ""), read once; its size against the images is
+    checked when they come. Over `max_pixels` it is refused from its header, before decoding."""
     if not path.strip():
-        return
-    from ccnext_core.errors import MaskError
+        return None
     from ccnext_core.stereo.mask import load_mask
 
     try:
-        load_mask(path.strip())
+        return load_mask(Path(path.strip()).expanduser(), max_pixels)
     except MaskError as err:
         raise ParameterError(f"parameter 'mask_image': {err}") from err
 
@@ -373,6 +408,35 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
         return build_config(values)
     except ParameterError as err:
         raise ParameterError(f"{path}: {err}") from err
+
+
+def ros_params_files(argv: Iterable[str]) -> list[str]:
+    """The paths of the `--params-file PATH` arguments inside the `--ros-args ... [--]` parts of `argv`."""
+    paths, in_ros_args, args = [], False, list(argv)
+    for i, arg in enumerate(args):
+        if arg == "--ros-args":
+            in_ros_args = True
+        elif arg == "--":
+            in_ros_args = False
+        elif in_ros_args and arg == "--params-file" and i + 1 < len(args):
+            paths.append(args[i + 1])
+    return paths
+
+
+def check_params_files(argv: Iterable[str]) -> None:
+    """Read every `--params-file` of a node's command line as the project reads params files, before rcl
+    does: rcl would block on a FIFO and start on defaults from a file it cannot make sense of.
+
+    Raises ParameterError (one line naming the file): not a regular file, unreadable, not UTF-8,
+    not YAML within the limits (ccnext_core.bags.params_file), not a mapping of node names.
+    """
+    from ccnext_core.bags.params_file import check_params_file
+
+    for path in ros_params_files(argv):
+        try:
+            check_params_file(path)
+        except ParamsFileError as err:
+            raise ParameterError(str(err)) from err
 
 
 def declare_parameters(node, configure_time_writable: bool = False) -> DepthNodeConfig:
@@ -425,6 +489,9 @@ def live_update(config: DepthNodeConfig, changes: Mapping[str, Any],
                 fixed_when: str = "at start (read-only)") -> DepthNodeConfig:
     """The config with `changes` (name -> value) applied, validated as at start; raises ParameterError.
 
+    Files are read again only for the parameters in `changes` (setting mask_image to its own path
+    reads the edited file); the rest keep what `config` read.
+
     Only `live` parameters may change: the rest (backend, weights, device, sizes, QoS, ...) are read
     at start only; `fixed_when` says when they can be set, in the error.
     """
@@ -432,7 +499,9 @@ def live_update(config: DepthNodeConfig, changes: Mapping[str, Any],
     if fixed:
         raise ParameterError(f"parameter{'s' if len(fixed) > 1 else ''} {', '.join(fixed)} can only be set "
                              f"{fixed_when}")
-    return build_config({**config.values, **{k: v for k, v in changes.items() if k in SPECS}})
+    # Only what changes is validated against the disk again: the running mask stays as it was read.
+    return build_config({**config.values, **{k: v for k, v in changes.items() if k in SPECS}}, config,
+                        changes)
 
 
 _TYPE_NAMES = {bool: "bool", int: "int", float: "double", str: "string"}

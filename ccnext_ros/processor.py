@@ -213,6 +213,7 @@ class DepthProcessor:
         self._health_key: tuple | None = None
         self._health_stamp = 0
         self._health_said: set[str] = set()           # checks whose failure was said for this calibration
+        self._all_invalid_said: OrderedDict[tuple, None] = OrderedDict()   # calibrations: "all invalid" said
         self._mask = _robot_mask(config)
         if not config.rectify:
             for side in SIDES:
@@ -481,6 +482,8 @@ class DepthProcessor:
             disparity = apply_mask(disparity, keep)
             confidence = None if confidence is None else apply_mask(confidence, keep, 0.0)
         depth = camera.disparity_to_depth(disparity, cfg.min_depth, cfg.max_depth).astype(np.float32)
+        self._check_all_invalid(depth, disparity, camera,
+                                (calibration_key(left_data), calibration_key(right_data)))
         header = left.header
 
         depth_msg = depth_info = disparity_msg = cloud = None
@@ -573,6 +576,28 @@ class DepthProcessor:
             self.backend = backend
 
 
+    def _check_all_invalid(self, depth: np.ndarray, disparity: np.ndarray, camera: StereoCamera,
+                           key: tuple) -> None:
+        """Say once per calibration when the backend found disparities but not one of them gives a
+        depth inside [min_depth, max_depth]: an absurd calibration (fx = 1e300, a baseline in mm) would
+        otherwise publish all-invalid depth without a word."""
+        if key in self._all_invalid_said or np.isfinite(depth).any():
+            return
+        valid = disparity[np.isfinite(disparity) & (disparity > 0)]
+        if valid.size == 0:
+            return
+        self._all_invalid_said[key] = None
+        while len(self._all_invalid_said) > _CALIBRATIONS_NOTED:
+            self._all_invalid_said.popitem(last=False)
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            median = float(camera.fx) * float(camera.baseline) / float(np.median(valid))
+        topics = f"{self.topics['left_info']} + {self.topics['right_info']}"
+        geometry = f"fx {float(camera.fx):.6g} px x baseline {float(camera.baseline):.6g} m / disparity"
+        self._note(f"{topics}: all depth is invalid: the {valid.size} valid disparities give depths "
+                   f"around {median:.3g} m ({geometry}), outside min_depth..max_depth "
+                   f"({self.config.min_depth:g}..{self.config.max_depth:g} m): check the calibration (K, P) "
+                   "and the depth limits")
+
     # clouds, calibration health, robot mask ---------------------------------------------------
     def _cloud_due(self, stamp: int) -> bool:
         """Whether the pair of `stamp` gets a cloud: `points_period_s` after the last one (by stamp;
@@ -624,11 +649,15 @@ class DepthProcessor:
 
 
 def _robot_mask(config: DepthNodeConfig) -> np.ndarray | None:
-    """The (H, W) bool robot mask of `config` (True = keep), None without one; build_config read it."""
+    """The (H, W) bool robot mask of `config` (True = keep), None without one. build_config read it
+    when mask_image was set (config.mask); the file is never read again here, so a mask file edited on
+    disk does not reach a running pipeline until mask_image is set again."""
     if not config.mask_image:
         return None
-    try:
-        return load_mask(config.mask_image)
+    if config.mask is not None:
+        return config.mask
+    try:   # a config built without build_config
+        return load_mask(config.mask_image, config.max_image_pixels)
     except MaskError as err:
         raise ParameterError(f"parameter 'mask_image': {err}") from err
 

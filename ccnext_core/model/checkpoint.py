@@ -17,14 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import stat
 import warnings
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import BinaryIO
 
 import torch
 
 from ccnext_core.errors import CheckpointError
+from ccnext_core.paths import kind_of
 
 from .config import CCNeXtConfig
 from .convention import DisparityConvention
@@ -160,24 +163,52 @@ def load_state_strict(model: torch.nn.Module, state: Mapping[str, torch.Tensor],
     model.load_state_dict(state, strict=True)
 
 
-def _torch_load(path: Path) -> object:
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint file not found: {path}")
+def _open_weights(path: Path) -> BinaryIO:
+    """`path` opened for reading if it is a regular file; CheckpointError naming it otherwise, at once.
+
+    Opened with O_NONBLOCK and checked with fstat on that descriptor (ccnext_core.paths does the same
+    for the other user paths): a FIFO or a device given as weights would block torch.load forever.
+    """
     try:
-        with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": noise before our own error
-            warnings.simplefilter("ignore", UserWarning)
-            return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types (pickle, zip, runtime) for one cause: unreadable
-        problem = _load_problem(path, err)
-        raise CheckpointError(f"cannot read {path} as a torch weights file: {problem}") from err
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError as err:
+        raise CheckpointError(f"checkpoint file not found: {path}") from err
+    except OSError as err:   # a socket cannot be opened (ENXIO): say what it is
+        try:
+            kind = kind_of(os.stat(path).st_mode)
+        except OSError:
+            kind = ""
+        problem = f"is {kind}, not a regular file" if kind and kind != "a regular file" else \
+            f"cannot be read: {err.strerror or err}"
+        raise CheckpointError(f"weights {path} {problem}") from err
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise CheckpointError(f"weights {path} is {kind_of(mode)}, not a regular file")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
 
 
-def _load_problem(path: Path, err: Exception) -> str:
+def _torch_load(path: Path) -> object:
+    with _open_weights(path) as file:
+        try:
+            with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": noise before our own error
+                warnings.simplefilter("ignore", UserWarning)
+                return torch.load(file, map_location="cpu", weights_only=True)
+        except Exception as err:  # torch raises many types (pickle, zip, runtime) for one cause: unreadable
+            problem = _load_problem(file, err)
+            raise CheckpointError(f"cannot read {path} as a torch weights file: {problem}") from err
+
+
+def _load_problem(file: BinaryIO, err: Exception) -> str:
     """Why torch.load failed, in one line and without torch's advice to load with weights_only=False:
     that would run whatever code the file holds, and no weights file this package reads needs it."""
-    with path.open("rb") as file:
-        is_zip_like = file.read(2) == b"PK"
-    if is_zip_like and zipfile.is_zipfile(path) and "Weights only load failed" in str(err):
+    file.seek(0)
+    is_zip_like = file.read(2) == b"PK"
+    if is_zip_like and zipfile.is_zipfile(file) and "Weights only load failed" in str(err):
         return ("it holds pickled Python objects besides tensors and plain data (not a ccnext_ros "
                 "checkpoint or an authors' release file); refused, as loading them would run code "
                 "from the file")

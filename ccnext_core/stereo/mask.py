@@ -1,45 +1,60 @@
 """Robot mask: an image of the left view whose zero pixels are never given a depth (the robot's body).
 
-A mask is any image OpenCV reads (PNG, meant to be lossless) of the left image's size, as the
-outputs see it (rectified with `rectify: true`). A pixel whose colour channels are all zero is
-masked (alpha ignored); any other value keeps the pixel.
+A mask is a PNG (meant: lossless; JPEG is read too) of the left image's size, as the outputs see it
+(rectified with `rectify: true`). A pixel whose colour channels are all zero is masked (alpha
+ignored); any other value keeps the pixel.
+
+`load_mask` reads the file through `ccnext_core.paths.read_regular_file` (a FIFO, socket or device is
+refused at once, never waited on) and takes its size from the header (`image_header.compressed_size`,
+as the decoder reads it) before decoding: a mask of more than `max_pixels` pixels, the limit images
+from topics have (`max_image_pixels`), is refused without allocating its pixels. Nothing is cached:
+the caller keeps the mask it uses, so a refused one leaves nothing in memory.
 """
 
 from __future__ import annotations
 
-import functools
-import os
 from pathlib import Path
 
 import numpy as np
 
-from ccnext_core.errors import MaskError
+from ccnext_core.errors import ImageEncodingError, MaskError
+from ccnext_core.paths import check_regular_file, read_regular_file
 
-_MASKS_CACHED = 4
+from .image_header import compressed_size
 
-
-def load_mask(path: str | Path) -> np.ndarray:
-    """(H, W) bool of the image at `path`: True = keep, False = masked (zero). Raises MaskError.
-
-    Cached by path, modification time and size, so validating a mask and then using it reads the
-    file once; an edited file is read again.
-    """
-    path = Path(path).expanduser()
-    try:
-        stat = os.stat(path)
-    except OSError as err:
-        raise MaskError(f"{path}: cannot read the mask ({err.strerror or err})") from err
-    return _load(str(path), stat.st_mtime_ns, stat.st_size)
+DEFAULT_MAX_PIXELS = 16_777_216
+# A PNG of max_pixels RGBA 16-bit pixels that does not compress is about 8 bytes a pixel.
+_BYTES_PER_PIXEL_MAX = 8
+_WHAT = "mask"
 
 
-@functools.lru_cache(maxsize=_MASKS_CACHED)
-def _load(path: str, mtime_ns: int, size: int) -> np.ndarray:
+def load_mask(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """(H, W) bool of the image at `path`: True = keep, False = masked (zero). Raises MaskError naming
+    the file: not a regular file, unreadable, not PNG / JPEG, over `max_pixels`, undecodable."""
     import cv2
 
-    del mtime_ns, size  # cache key only
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    path = Path(path).expanduser()
+    try:
+        check_regular_file(path, _WHAT, MaskError)   # stat only: a FIFO is not even opened
+        data = read_regular_file(path, _WHAT, MaskError, _BYTES_PER_PIXEL_MAX * max_pixels + (1 << 20))
+    except MaskError as err:
+        reason = str(err).removeprefix(f"{_WHAT} {path} ")
+        raise MaskError(f"{path}: cannot read the mask: {reason}") from err
+    try:
+        width, height = compressed_size(data)
+    except ImageEncodingError as err:
+        raise MaskError(f"{path}: not an image OpenCV can read as a mask ({err}); expected a PNG of the "
+                        "left image's size") from err
+    if width * height > max_pixels:
+        raise MaskError(f"{path}: the mask is {width}x{height} = {width * height / 1e6:.1f} MP, over "
+                        f"max_image_pixels ({max_pixels / 1e6:.1f} MP); refused without decoding")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    del data
     if image is None or image.size == 0:
         raise MaskError(f"{path}: not an image OpenCV can read (expected a PNG of the left image's size)")
+    if image.shape[:2] != (height, width):
+        raise MaskError(f"{path}: the mask decoded to {image.shape[1]}x{image.shape[0]}, its header says "
+                        f"{width}x{height}")
     if image.ndim == 3:
         colour = image[..., :3] if image.shape[2] >= 3 else image[..., :1]
         keep = np.any(colour != 0, axis=2)

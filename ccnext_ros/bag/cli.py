@@ -124,16 +124,17 @@ def _verify(reader: BagReader) -> list:
 
 
 def _param_value(item: str) -> tuple[str, object]:
-    import yaml
+    from ccnext_core.bags.params_file import parse_param_value
+    from ccnext_core.cli import printable
+    from ccnext_core.errors import ParamsFileError
 
     name, sep, text = item.partition("=")
     if not sep or not name:
         raise UsageError(f"--param must look like NAME=VALUE, got {item!r}")
-    try:
-        return name, yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        problem = " ".join(str(getattr(err, "problem", None) or err).split())
-        raise UsageError(f"--param {item}: the value is not valid YAML ({problem})") from err
+    try:   # typed as `-p name:=value` types it (1e-20 is a float), not by PyYAML's YAML 1.1 rules
+        return name, parse_param_value(text, f"--param {printable(item, 100)}")
+    except ParamsFileError as err:
+        raise UsageError(str(err)) from err
 
 
 def _process_config(args: argparse.Namespace):

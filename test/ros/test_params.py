@@ -161,7 +161,8 @@ def test_rclpy_rejections_become_parameter_errors(ros_context, override, message
     (["-p", "backend:=magic"], "error: parameter 'backend' must be one of auto, ccnext, sgbm"),
     (["-p", "input_width:=100"], "error: parameter 'input_width'"),
     (["-p", "backend:=ccnext", "-p", "weights:=/nonexistent.pt"], "error: parameter 'weights'"),
-    (["--params-file", "/nonexistent/params.yaml"], "error: cannot start ROS"),
+    (["--params-file", "/nonexistent/params.yaml"],
+     "error: cannot read params file /nonexistent/params.yaml: does not exist"),
 ])
 def test_node_exits_with_one_error_line(ros_args, message):
     result = subprocess.run([sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args", *ros_args],
