@@ -12,7 +12,8 @@ Which issue item each test covers:
   test_live_changes_revalidate_only_what_they_change (mask overwritten with a wrong size on disk, then
   point_stride set: accepted, depth goes on; mask_image set again: refused, the running mask stays)
 - item 10 (a params file the node cannot read is an error):
-  test_node_refuses_an_unreadable_params_file[garbage], test_bag_process_names_a_garbage_params_file
+  test_node_refuses_an_unreadable_params_file[garbage] and [text] (text started the node on defaults),
+  test_bag_process_names_a_garbage_params_file
 - bounded (masks get the topic size guard before decoding; nothing kept):
   test_huge_mask_is_refused_from_its_header
 - clear (ROS typing on --param; no ZeroDivisionError for tiny values):
@@ -189,15 +190,18 @@ def _garbage(path: Path) -> Path:
 
 
 @pytest.mark.timeout(2 * START_S)
-@pytest.mark.parametrize("kind", ["fifo", "garbage"])
+@pytest.mark.parametrize("kind", ["fifo", "garbage", "text"])
 def test_node_refuses_an_unreadable_params_file(tmp_path, kind):
     path = tmp_path / "params.yaml"
     if kind == "fifo":
         os.mkfifo(path)
         expected = "is a FIFO, not a regular file"
-    else:
+    elif kind == "garbage":   # rcl refused it too, without saying what is wrong
         _garbage(path)
         expected = "is not UTF-8 text"
+    else:   # one YAML scalar: rcl started the node on all defaults without a word
+        path.write_text("GIF89a;;; not a params file at all\n")
+        expected = "must hold a mapping of node names (found str)"
     result = _node("--params-file", str(path))
     assert result.returncode == 1, result.stderr[-3000:]
     _one_error_line(result, str(path), expected)
