@@ -134,30 +134,31 @@ def _build(text: str, source: str, not_yaml: str = " is not valid YAML") -> Any:
         if len(line) > MAX_LINE_CHARS:
             raise fail(f"line {number} is {len(line)} characters long, more than the {MAX_LINE_CHARS} "
                        "allowed")
-    # Each open collection: [container, pending key (mappings), start mark].
+    # Each open collection: [container, its pending key (mappings; _NO_KEY while a key is due)].
     stack: list[list[Any]] = []
     root: Any = None
     documents = nodes = 0
 
-    def add(value: Any, mark: Any, is_key_candidate: bool = False, key_text: str | None = None) -> None:
+    def place(value: Any, mark: Any, key_text: str | None = None) -> None:
+        """Put a built value where the innermost open collection wants it; `key_text`: a scalar's
+        text, taken as the key where a mapping waits for one."""
         nonlocal root
         if not stack:
             root = value
             return
         top = stack[-1]
-        container = top[0]
-        if isinstance(container, list):
-            container.append(value)
+        if isinstance(top[0], list):
+            top[0].append(value)
         elif top[1] is _NO_KEY:
-            if not is_key_candidate:
+            if key_text is None:
                 raise fail("a mapping key must be a plain name, not a mapping or list", mark)
             top[1] = key_text
         else:
-            container[top[1]] = value
+            top[0][top[1]] = value
             top[1] = _NO_KEY
 
     try:
-        for event in yaml.parse(text, Loader=_Loader):
+        for event in yaml.parse(text, Loader=_Loader):   # an event stream: no recursion, any depth
             if isinstance(event, yaml.AliasEvent):
                 raise fail(f"YAML alias *{printable(event.anchor, 40)} (ROS 2 params files cannot use "
                            "aliases or merge keys; write the values out)", event.start_mark)
@@ -171,20 +172,22 @@ def _build(text: str, source: str, not_yaml: str = " is not valid YAML") -> Any:
                 if nodes > MAX_NODES:
                     raise fail(f"holds more than {MAX_NODES} YAML values", event.start_mark)
             if isinstance(event, yaml.ScalarEvent):
-                top = stack[-1] if stack else None
-                is_key = top is not None and isinstance(top[0], dict) and top[1] is _NO_KEY
-                add(None if is_key else _scalar_value(event), event.start_mark, True, event.value)
+                waits_for_key = bool(stack) and isinstance(stack[-1][0], dict) and stack[-1][1] is _NO_KEY
+                place(None if waits_for_key else _scalar_value(event), event.start_mark, event.value)
             elif isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
                 if len(stack) >= MAX_DEPTH:
                     raise fail(f"nests deeper than {MAX_DEPTH} levels", event.start_mark)
                 container: Any = {} if isinstance(event, yaml.MappingStartEvent) else []
-                add(container, event.start_mark)
-                stack.append([container, _NO_KEY, event.start_mark])
+                place(container, event.start_mark)
+                stack.append([container, _NO_KEY])
             elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
                 stack.pop()
     except yaml.YAMLError as err:
-        problem = printable(" ".join(str(getattr(err, "problem", None) or err).split()), 300)
-        raise ParamsFileError(f"{source}{not_yaml} ({problem})") from err
+        # PyYAML's own text quotes the line; the problem and its line number are enough here.
+        problem = printable(" ".join(str(getattr(err, "problem", None) or err).split()), 200)
+        mark = getattr(err, "problem_mark", None)
+        where = f", line {mark.line + 1}" if mark is not None else ""
+        raise ParamsFileError(f"{source}{not_yaml} ({problem}{where})") from err
     return root
 
 
