@@ -71,6 +71,7 @@ from .params import (
     declare_parameters,
     is_ros_own,
     live_update,
+    unused_params_files,
 )
 from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, MaskSizeError, OutputSelection
 from .qos import AutoReliability, ReliabilityChange, SubscriptionHandover
@@ -832,7 +833,7 @@ def run_node(node_class: type[DepthNode], args: list[str] | None = None) -> int:
 
 def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
     try:   # before rcl reads them: it blocks on a FIFO and ignores what it cannot parse
-        check_params_files(sys.argv if args is None else args)
+        params_files = check_params_files(sys.argv if args is None else args)
     except ParameterError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
@@ -852,6 +853,8 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
     node = None
     try:
         node = node_class()
+        for line in unused_params_files(params_files, node.get_fully_qualified_name()):
+            node.get_logger().warning(line)
         executor.add_node(node)
         executor.spin()
     except (ParameterError, CCNeXtError) as err:

@@ -423,20 +423,41 @@ def ros_params_files(argv: Iterable[str]) -> list[str]:
     return paths
 
 
-def check_params_files(argv: Iterable[str]) -> None:
+def check_params_files(argv: Iterable[str]) -> dict[str, Any]:
     """Read every `--params-file` of a node's command line as the project reads params files, before rcl
     does: rcl would block on a FIFO and start on defaults from a file it cannot make sense of.
 
-    Raises ParameterError (one line naming the file): not a regular file, unreadable, not UTF-8,
-    not YAML within the limits (ccnext_core.bags.params_file), not a mapping of node names.
+    Returns {path: document}. Raises ParameterError (one line naming the file): not a regular file,
+    unreadable, not UTF-8, not YAML within the limits (ccnext_core.bags.params_file), not a mapping of
+    node names.
     """
     from ccnext_core.bags.params_file import check_params_file
 
+    documents = {}
     for path in ros_params_files(argv):
         try:
-            check_params_file(path)
+            documents[path] = check_params_file(path)
         except ParamsFileError as err:
             raise ParameterError(str(err)) from err
+    return documents
+
+
+def unused_params_files(documents: Mapping[str, Any], node_fqn: str) -> list[str]:
+    """A warning line for each params file none of whose sections applies to the node `node_fqn`: the
+    node would run on the defaults of everything that file meant to set (e.g. a bare `depth_node:`
+    section, which matches `/depth_node` only, while the node runs in a namespace)."""
+    from ccnext_core.bags.params_file import section_applies, section_names
+
+    lines = []
+    for path, document in documents.items():
+        names = section_names(document)
+        if not any(section_applies(name, node_fqn) for name in names):
+            listed = ", ".join(f"'{printable(name, 60)}'" for name in names[:5]) or "none"
+            any_namespace = "/**/" + node_fqn.rsplit("/", 1)[-1]
+            lines.append(f"params file {path} has no section for {node_fqn} (its sections: {listed}); "
+                         f"none of its parameters apply. Use '{any_namespace}:' to match the node in any "
+                         "namespace")
+    return lines
 
 
 def declare_parameters(node, configure_time_writable: bool = False) -> DepthNodeConfig:

@@ -239,6 +239,32 @@ def node_sections(document: Mapping[str, Any], node_name: str,
     return wildcard + specific
 
 
+def section_names(document: Mapping[str, Any]) -> list[str]:
+    """The node names of a params document's `ros__parameters` sections, as written, with the
+    namespaces of the nested form (`ns: {node: {ros__parameters: ...}}` is `ns/node`)."""
+    names, pending = [], [("", document)]
+    while pending:
+        prefix, mapping = pending.pop()
+        for key, value in mapping.items():
+            if not isinstance(value, Mapping):
+                continue
+            name = f"{prefix}/{str(key).strip('/')}" if prefix else str(key)
+            if "ros__parameters" in value:
+                names.append(name)
+            else:
+                pending.append((name, value))
+    return names
+
+
+def section_applies(name: str, node_fqn: str) -> bool:
+    """Whether the section `name` of a params file applies to the node `node_fqn` (`/ns/node`), with
+    rcl's wildcards: `/**` any number of namespace tokens, `*` one token; a name without a leading
+    `/` is absolute all the same (`depth_node` is `/depth_node` only)."""
+    full = name if name.startswith("/") else f"/{name}"
+    pattern = re.escape(full).replace(r"/\*\*", r"(/[^/]+)*").replace(r"\*", r"[^/]+")
+    return re.fullmatch(pattern, node_fqn) is not None
+
+
 def flatten(block: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """Nested mappings -> ROS's dotted names (`a: {b: 1}` is parameter a.b)."""
     flat = {}

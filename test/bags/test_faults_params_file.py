@@ -185,3 +185,17 @@ def test_every_params_file_error_names_the_file(tmp_path, text, message):
     missing = tmp_path / "missing.yaml"
     with pytest.raises(ParamsFileError, match=f"cannot read params file {missing}: does not exist"):
         read_params_file(missing, "depth_node")
+
+
+@pytest.mark.parametrize("name, fqn, applies", [
+    ("/**", "/kitti/depth_node", True), ("/**/depth_node", "/depth_node", True),
+    ("/**/depth_node", "/kitti/depth_node", True), ("depth_node", "/depth_node", True),
+    ("depth_node", "/kitti/depth_node", False), ("/kitti/*", "/kitti/depth_node", True),
+    ("/*/depth_node", "/depth_node", False), ("kitti/depth_node", "/kitti/depth_node", True),
+])
+def test_which_sections_apply_to_a_node(name, fqn, applies):
+    # what the node's start-up warning ("no section for ...") relies on; item 10
+    assert params_file.section_applies(name, fqn) is applies
+    document = params_file.parse_params_text("kitti:\n  depth_node:\n    ros__parameters:\n      a: 1\n"
+                                             "/**:\n  ros__parameters:\n    b: 2\n")
+    assert sorted(params_file.section_names(document)) == ["/**", "kitti/depth_node"]

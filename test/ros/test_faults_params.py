@@ -14,6 +14,7 @@ Which issue item each test covers:
 - item 10 (a params file the node cannot read is an error):
   test_node_refuses_an_unreadable_params_file[garbage] and [text] (text started the node on defaults),
   test_bag_process_names_a_garbage_params_file
+  test_params_file_for_another_node_is_warned (no section applies: the node would run on defaults)
 - bounded (masks get the topic size guard before decoding; nothing kept):
   test_huge_mask_is_refused_from_its_header
 - clear (ROS typing on --param; no ZeroDivisionError for tiny values):
@@ -205,6 +206,22 @@ def test_node_refuses_an_unreadable_params_file(tmp_path, kind):
     result = _node("--params-file", str(path))
     assert result.returncode == 1, result.stderr[-3000:]
     _one_error_line(result, str(path), expected)
+
+
+@pytest.mark.timeout(2 * START_S)
+def test_params_file_for_another_node_is_warned(tmp_path):
+    # A bare `depth_node:` section matches /depth_node only: in a namespace rcl ignored it silently.
+    path = tmp_path / "params.yaml"
+    path.write_text("depth_node:\n  ros__parameters:\n    point_stride: 3\n")
+    process = NodeProcess("depth_node", NS, PARAMS, extra_args=("--params-file", str(path)))
+    try:
+        text = f"params file {path} has no section for {NS}/depth_node (its sections: 'depth_node')"
+        assert process.wait_line(text, timeout=START_S), process.output()[-3000:]
+        warning = next(line for line in process.lines if text in line)
+        assert "WARN" in warning and "Use '/**/depth_node:'" in warning
+        assert process.alive() and not process.tracebacks()
+    finally:
+        process.stop()
 
 
 @pytest.mark.timeout(2 * START_S)
