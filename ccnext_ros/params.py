@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import reprlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -277,13 +278,14 @@ def _check_value(spec: ParamSpec, value: Any) -> Any:
 
 
 def shown(value: Any, limit: int = 80) -> str:
-    """`repr(value)` for an error line, escaped and cut to `limit` characters (a value from a file may be
-    megabytes long)."""
-    if isinstance(value, str) and len(value) > limit:   # never build the repr of a huge string
-        return printable(repr(value[:limit]), limit) + f"... ({len(value)} characters)"
-    if isinstance(value, (list, tuple, dict)) and len(value) > 8:
-        return f"a {type(value).__name__} of {len(value)} items"
-    return printable(repr(value), limit)
+    """`repr(value)` for an error line, escaped and cut to `limit` characters: a value from a file may be
+    megabytes long, or a list nested in itself many times, so the repr itself is bounded (reprlib)."""
+    bounded = reprlib.Repr()   # attributes, not keywords: Python 3.11
+    bounded.maxlevel, bounded.maxlist, bounded.maxtuple, bounded.maxdict = 3, 6, 6, 6
+    bounded.maxstring = bounded.maxother = limit
+    text = bounded.repr(value)
+    more = f" ({len(value)} characters)" if isinstance(value, str) and len(value) > limit else ""
+    return printable(text, limit) + more
 
 
 def is_ros_own(name: str) -> bool:

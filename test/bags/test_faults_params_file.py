@@ -135,6 +135,15 @@ def test_an_error_never_shows_a_huge_value(tmp_path):
         load_params_file(path)
     message = str(info.value)
     assert len(message) < 400 and "\u202e" not in message and "characters)" in message, message[:500]
+    # A list nested in itself (what aliases make): the repr itself is bounded, not only cut afterwards.
+    from ccnext_ros.params import build_config
+
+    nested = ["lol"]
+    for _ in range(20):                     # 2^20 leaves: a 9 MB repr
+        nested = [nested, nested]
+    with pytest.raises(ParameterError, match="parameter 'sync_slop' must be float, got list") as info:
+        build_config({"sync_slop": nested})
+    assert len(str(info.value)) < 400
 
 
 @pytest.mark.parametrize("text, value", [
