@@ -575,7 +575,6 @@ class DepthProcessor:
         if backend is not None:
             self.backend = backend
 
-
     def _check_all_invalid(self, depth: np.ndarray, disparity: np.ndarray, camera: StereoCamera,
                            key: tuple) -> None:
         """Say once per calibration when the backend found disparities but not one of them gives a
