@@ -72,7 +72,15 @@ from ccnext_core.stereo.sgbm import SgbmMatcher
 from . import qos
 from .conversions import stamp_to_ns
 from .diagnostics import StatusFigures, build_diagnostics, calibration_status
-from .params import DepthNodeConfig, ParameterError, declare_parameters, is_ros_own, live_update
+from .params import (
+    DepthNodeConfig,
+    ParameterError,
+    check_params_files,
+    declare_parameters,
+    is_ros_own,
+    live_update,
+    unused_params_files,
+)
 from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, MaskSizeError, OutputSelection
 from .qos import AutoReliability, ReliabilityChange, SubscriptionHandover
 from .topics import input_topics
@@ -566,7 +574,7 @@ class DepthNode(Node):
         except ParameterError as err:
             self.get_logger().warning(f"parameter change refused: {err}")
             return SetParametersResult(successful=False, reason=str(err))
-        if config.mask_image != self.config.mask_image:
+        if "mask_image" in {p.name for p in parameters}:   # a new path, or the same path read again
             problem = self.processor.mask_problem(config)
             if problem:
                 reason = f"parameter 'mask_image': {problem}"
@@ -938,6 +946,11 @@ def run_node(node_class: type[DepthNode], args: list[str] | None = None) -> int:
 
 
 def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
+    try:   # before rcl reads them: it blocks on a FIFO and ignores what it cannot parse
+        params_files = check_params_files(sys.argv if args is None else args)
+    except ParameterError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     try:
         rclpy.init(args=args)
     except _rclpy.RCLError as err:  # e.g. an unreadable --params-file
@@ -954,6 +967,8 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
     node = None
     try:
         node = node_class()
+        for line in unused_params_files(params_files, node.get_fully_qualified_name()):
+            node.get_logger().warning(line)
         executor.add_node(node)
         executor.spin()
     except (ParameterError, CCNeXtError) as err:
