@@ -119,6 +119,9 @@ class CCNeXtBackend:
             self.cpu = cpu_info()
         except ValueError as err:
             raise BackendError(str(err)) from err
+        if precision == "auto" and runtime not in ("torch", "auto"):
+            # an exported runtime computes fp32 only: auto means fp32 there, even where the CPU has bf16
+            precision = "fp32"
         self.choice = choose_precision(precision, self.device, self.cpu, torch.backends.mkldnn.is_available())
         if runtime in ("torch", "auto"):  # an exported runtime refuses bf16 itself (it computes fp32)
             ensure_runs(self.choice, self.cpu)

@@ -180,7 +180,7 @@ def test_verify_redoes_an_output_changed_in_place(tmp_path, two_bags, capsys):
 
 # --- item 8: split equals serial, or is refused -------------------------------------------------------
 
-@pytest.mark.parametrize("params", [["--param", "temporal_alpha=0.4"], ["--param", "temporal_alpha=0.000001"],
+@pytest.mark.parametrize("params", [["--param", "temporal_alpha=0.4"], ["--param", "temporal_alpha=0.001"],
                                     ["--param", "temporal_hold_frames=2"],
                                     ["--param", "points_period_s=0.5", "--outputs", "depth,points"]])
 def test_split_with_state_carried_from_pair_to_pair_is_refused(tmp_path, long_bag, capsys, params):

@@ -129,3 +129,15 @@ def test_export_cli(tmp_path, faithful, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "multiples of 32" in err[0]
     assert export.main(["onnx", "--weights", str(tmp_path / "absent.pt"), "-o", out]) == 2
+
+
+def test_exported_runtime_takes_precision_auto_as_fp32_on_a_bf16_cpu(faithful, exported, cache, monkeypatch):
+    """On a CPU with native bf16, precision auto is bf16 for torch; an exported runtime (fp32 only) asked
+    for by name must run, not refuse "use precision fp32 or auto (got auto)" (seen on an AMD EPYC Zen 4)."""
+    pytest.importorskip("onnxruntime")
+    from ccnext_core.runtime.hardware import NATIVE_BF16_ENV
+
+    monkeypatch.setenv("CCNEXT_CACHE_DIR", str(cache))
+    monkeypatch.setenv(NATIVE_BF16_ENV, "1")
+    backend = CCNeXtBackend(faithful, W, H, "cpu", "auto", "onnxruntime")
+    assert backend.runtime == "onnxruntime" and backend.precision == "fp32"
