@@ -6,7 +6,8 @@ and a character device can be read forever, so the check runs on the opened desc
 (`O_NONBLOCK`, then `fstat`): there is no window between checking and reading that a swap of the path
 could use.
 
-The functions raise the caller's own error class (`error=`), so each subsystem keeps its errors.
+The functions raise the caller's own error class (`error=`), so each subsystem keeps its errors. The
+path in an error is `shown_path`: escaped and bounded, since it may come from a remote parameter change.
 """
 
 from __future__ import annotations
@@ -15,9 +16,19 @@ import os
 import stat
 from pathlib import Path
 
+from ccnext_core.cli import printable
+
+_PATH_SHOWN = 300   # characters of a path in an error (PATH_MAX is 4096; a longer one is an attack)
+
 # What `fstat` says a path is, for the error line.
 _KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
           (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"), (stat.S_ISREG, "a regular file"))
+
+
+def shown_path(path: str | os.PathLike) -> str:
+    """`path` for an error line: control characters escaped, at most _PATH_SHOWN characters (then its
+    length): a path set by a parameter may hold terminal escapes or be megabytes long."""
+    return printable(os.fspath(path), _PATH_SHOWN)
 
 
 def kind_of(mode: int) -> str:
@@ -38,11 +49,11 @@ def check_regular_file(path: str | os.PathLike, what: str = "file",
     try:
         mode = p.stat().st_mode
     except FileNotFoundError as err:
-        raise error(f"{what} {p} does not exist") from err
+        raise error(f"{what} {shown_path(p)} does not exist") from err
     except OSError as err:
-        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
     if not stat.S_ISREG(mode):
-        raise error(f"{what} {p} is {kind_of(mode)}, not a regular file")
+        raise error(f"{what} {shown_path(p)} is {kind_of(mode)}, not a regular file")
     return p
 
 
@@ -53,11 +64,11 @@ def check_directory(path: str | os.PathLike, what: str = "folder",
     try:
         mode = p.stat().st_mode
     except FileNotFoundError as err:
-        raise error(f"{what} {p} does not exist") from err
+        raise error(f"{what} {shown_path(p)} does not exist") from err
     except OSError as err:
-        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
     if not stat.S_ISDIR(mode):
-        raise error(f"{what} {p} is {kind_of(mode)}, not a folder")
+        raise error(f"{what} {shown_path(p)} is {kind_of(mode)}, not a folder")
     return p
 
 
@@ -68,11 +79,11 @@ def check_file_or_directory(path: str | os.PathLike, what: str = "path",
     try:
         mode = p.stat().st_mode
     except FileNotFoundError as err:
-        raise error(f"{what} {p} does not exist") from err
+        raise error(f"{what} {shown_path(p)} does not exist") from err
     except OSError as err:
-        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
     if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
-        raise error(f"{what} {p} is {kind_of(mode)}, not a file or folder")
+        raise error(f"{what} {shown_path(p)} is {kind_of(mode)}, not a file or folder")
     return p
 
 
@@ -86,21 +97,21 @@ def read_regular_file(path: str | os.PathLike, what: str = "file", error: type[E
     try:
         fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError as err:
-        raise error(f"{what} {p} does not exist") from err
+        raise error(f"{what} {shown_path(p)} does not exist") from err
     except OSError as err:
         try:   # a socket cannot be opened at all (ENXIO): say what it is
             mode = os.stat(p).st_mode
         except OSError:
             mode = stat.S_IFREG
         if not stat.S_ISREG(mode):
-            raise error(f"{what} {p} is {kind_of(mode)}, not a regular file") from err
-        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+            raise error(f"{what} {shown_path(p)} is {kind_of(mode)}, not a regular file") from err
+        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
-            raise error(f"{what} {p} is {kind_of(info.st_mode)}, not a regular file")
+            raise error(f"{what} {shown_path(p)} is {kind_of(info.st_mode)}, not a regular file")
         if max_bytes is not None and info.st_size > max_bytes:
-            raise error(f"{what} {p} is {info.st_size} bytes, more than the {max_bytes} allowed")
+            raise error(f"{what} {shown_path(p)} is {info.st_size} bytes, more than the {max_bytes} allowed")
         chunks, left = [], (max_bytes + 1 if max_bytes is not None else None)
         while True:
             chunk = os.read(fd, 1 << 20 if left is None else min(1 << 20, left))
@@ -110,10 +121,10 @@ def read_regular_file(path: str | os.PathLike, what: str = "file", error: type[E
             if left is not None:
                 left -= len(chunk)
                 if left <= 0:
-                    raise error(f"{what} {p} grew past the {max_bytes} bytes allowed while read")
+                    raise error(f"{what} {shown_path(p)} grew past the {max_bytes} bytes allowed while read")
         return b"".join(chunks)
     except OSError as err:
-        raise error(f"{what} {p} cannot be read: {err.strerror or err}") from err
+        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
     finally:
         os.close(fd)
 
@@ -127,6 +138,7 @@ def check_not_symlink(path: str | os.PathLike, what: str = "path",
     """
     p = Path(path)
     if p.is_symlink():
-        raise error(f"{what} {p} is a symbolic link (to {os.readlink(p)}); refusing to write "
-                           "through it: remove it or choose another path")
+        target = shown_path(os.readlink(p))
+        raise error(f"{what} {shown_path(p)} is a symbolic link (to {target}); refusing to write through it: "
+                    "remove it or choose another path")
     return p

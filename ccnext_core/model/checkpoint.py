@@ -27,7 +27,7 @@ from typing import BinaryIO
 import torch
 
 from ccnext_core.errors import CheckpointError
-from ccnext_core.paths import kind_of
+from ccnext_core.paths import kind_of, shown_path
 
 from .config import CCNeXtConfig
 from .convention import DisparityConvention
@@ -172,7 +172,7 @@ def _open_weights(path: Path) -> BinaryIO:
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError as err:
-        raise CheckpointError(f"checkpoint file not found: {path}") from err
+        raise CheckpointError(f"checkpoint file not found: {shown_path(path)}") from err
     except OSError as err:   # a socket cannot be opened (ENXIO): say what it is
         try:
             kind = kind_of(os.stat(path).st_mode)
@@ -180,11 +180,11 @@ def _open_weights(path: Path) -> BinaryIO:
             kind = ""
         problem = f"is {kind}, not a regular file" if kind and kind != "a regular file" else \
             f"cannot be read: {err.strerror or err}"
-        raise CheckpointError(f"weights {path} {problem}") from err
+        raise CheckpointError(f"weights {shown_path(path)} {problem}") from err
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
-            raise CheckpointError(f"weights {path} is {kind_of(mode)}, not a regular file")
+            raise CheckpointError(f"weights {shown_path(path)} is {kind_of(mode)}, not a regular file")
         os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
     except BaseException:
@@ -200,7 +200,8 @@ def _torch_load(path: Path) -> object:
                 return torch.load(file, map_location="cpu", weights_only=True)
         except Exception as err:  # torch raises many types (pickle, zip, runtime) for one cause: unreadable
             problem = _load_problem(file, err)
-            raise CheckpointError(f"cannot read {path} as a torch weights file: {problem}") from err
+            shown = shown_path(path)
+            raise CheckpointError(f"cannot read {shown} as a torch weights file: {problem}") from err
 
 
 def _load_problem(file: BinaryIO, err: Exception) -> str:

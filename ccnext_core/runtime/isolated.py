@@ -17,9 +17,12 @@ after a start get the start-up deadline (STARTUP_DEADLINE_S), later pairs max(ST
 STALL_FACTOR x the 95th percentile of the last pairs' compute times), and a child the kernel shows
 stopped (SIGSTOP, state T) for _STOPPED_GRACE_S is stalled at once. A stalled child is SIGKILLed
 (SIGTERM would wait for a SIGCONT) and BackendStalledError raised; the next pair starts a new one.
-The child ends when the node does through a pipe it watches (EOF when the parent is gone), not only
-PR_SET_PDEATHSIG: that signal follows the *thread* that started the child, and a restart happens on
-the node's worker thread, which ends at every deactivate.
+The child ends when the node does through a pipe it watches (EOF when the parent is gone) and
+PR_SET_PDEATHSIG (which also ends a stopped child, whose watch cannot run): that signal follows the
+*thread* that started the child, so every child is started from one thread that lives as long as the
+process (`_spawn`), never from the node's worker thread, which ends at every deactivate. A child that
+SIGKILL does not end at once (frozen by a cgroup freezer, in uninterruptible sleep: the signal waits
+until it leaves the kernel) is waited for _KILL_WAIT_S only, then left to die when it can.
 
 Costs: those copies and a socket round trip per pair (see docs/BENCHMARKS.md), and a start-up
 that imports torch in the child. POSIX only (the socket is inherited by fd). Errors raised by the
@@ -30,6 +33,7 @@ caller, with the same class where it pickles.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import math
 import mmap
 import os
@@ -51,6 +55,7 @@ from ccnext_core.errors import CCNeXtError
 from .backend import BackendConfig
 
 _STOP_WAIT_S = 5.0   # a child that has not left this long after "close" is killed
+_KILL_WAIT_S = 1.0   # a killed child still there after this is frozen or in uninterruptible sleep
 _ALIGN = 64          # bytes; each array in the shared buffer starts on a cache line
 
 # The watchdog's deadline (ComputeDeadline). Loading torch and the weights takes seconds, much more
@@ -124,6 +129,22 @@ def process_stopped(pid: int | None) -> bool:
         return False
 
 
+_spawner: concurrent.futures.ThreadPoolExecutor | None = None
+_spawner_lock = threading.Lock()
+
+
+def _spawn(command: list[str], pass_fds: tuple[int, ...]) -> subprocess.Popen:
+    """Popen(command) from one thread that lives as long as this process: the child's PR_SET_PDEATHSIG
+    follows the thread that started it, so a restart from a worker thread would lose it when that
+    thread ends (and a stopped child cannot run its pipe watch: it would outlive a killed parent)."""
+    global _spawner
+    with _spawner_lock:
+        if _spawner is None:
+            _spawner = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ccnext-backend-spawner")
+    return _spawner.submit(subprocess.Popen, command, pass_fds=pass_fds, stdin=subprocess.DEVNULL,
+                           close_fds=True).result()
+
+
 def _aligned(nbytes: int) -> int:
     return -(-nbytes // _ALIGN) * _ALIGN
 
@@ -184,6 +205,7 @@ class ChildProcessBackend:
         self._shared: mmap.mmap | None = None
         self._ranges: dict[int, tuple[float, float]] = {}
         self._loading = False
+        self._cancelled = False   # cancel() killed the child of this start
         self.starts = 0
         self.last_compute_s = float("nan")
         self._start()
@@ -191,18 +213,15 @@ class ChildProcessBackend:
     # the child's life ---------------------------------------------------------------------
     def _command(self, socket_fd: int, alive_fd: int) -> list[str]:
         """The child's command line (a test may run another entry point)."""
-        # PR_SET_PDEATHSIG fires when the starting *thread* ends: only asked for from the main thread.
-        main_thread = threading.current_thread() is threading.main_thread()
-        return [sys.executable, "-m", __name__, str(socket_fd), str(alive_fd),
-                "pdeathsig" if main_thread else "-"]
+        # PR_SET_PDEATHSIG: _spawn starts every child from a thread that lives as long as the process.
+        return [sys.executable, "-m", __name__, str(socket_fd), str(alive_fd), "pdeathsig"]
 
     def _start(self) -> None:
         parent_end, child_end = socket.socketpair()
         alive_read, alive_write = os.pipe()
         try:
-            self._process = subprocess.Popen(
-                self._command(child_end.fileno(), alive_read),
-                pass_fds=(child_end.fileno(), alive_read), stdin=subprocess.DEVNULL, close_fds=True)
+            self._process = _spawn(self._command(child_end.fileno(), alive_read),
+                                   (child_end.fileno(), alive_read))
         except OSError as err:
             parent_end.close()
             os.close(alive_write)
@@ -214,6 +233,7 @@ class ChildProcessBackend:
         self._alive_pipe = alive_write
         self._connection = Connection(os.dup(parent_end.fileno()))
         self.starts += 1
+        self._cancelled = False
         self.deadline.reset()   # a new backend: loading and its first pair are a start-up
         self._loading = True
         try:
@@ -234,14 +254,19 @@ class ChildProcessBackend:
         """Kill the child now (any thread): the request in flight fails, the next pair starts a new one."""
         process = self._process
         if process is not None and process.poll() is None:
+            self._cancelled = True
             process.kill()
 
     def close(self) -> None:
-        """End the child (asked first, killed after a few seconds, at once if stopped); safe to call twice."""
+        """End the child (asked first, killed after a few seconds, at once if stopped); safe to call twice.
+
+        Never waits more than _STOP_WAIT_S + _KILL_WAIT_S: a child that SIGKILL does not end at once
+        (frozen, in uninterruptible sleep) is left to die when it can."""
         with self._close_lock:
             self._close()
 
-    def _close(self) -> None:
+    def _close(self) -> bool:
+        """close(); True when the child has ended (or there was none)."""
         connection, process = self._connection, self._process
         self._connection, self._process = None, None
         if connection is not None:
@@ -258,17 +283,22 @@ class ChildProcessBackend:
             except BufferError:   # a view of it is still alive: unmapped when that goes
                 pass
         self._socket = self._shared = None
+        ended = True
         if process is not None:
-            if self._loading or process_stopped(process.pid):   # it would not read "close" soon
+            if self._loading or self._cancelled or process_stopped(process.pid):   # would not read "close"
                 process.kill()
             try:
-                process.wait(timeout=_STOP_WAIT_S)
+                process.wait(timeout=_KILL_WAIT_S if self._loading or self._cancelled else _STOP_WAIT_S)
             except subprocess.TimeoutExpired:
                 process.kill()
-                process.wait()
-        if self._alive_pipe is not None:
+                try:
+                    process.wait(timeout=_KILL_WAIT_S)
+                except subprocess.TimeoutExpired:   # SIGKILL pending (frozen, uninterruptible sleep)
+                    ended = False
+        if self._alive_pipe is not None:   # closed: the child's watch ends it once it runs again
             os.close(self._alive_pipe)
             self._alive_pipe = None
+        return ended
 
     def __del__(self) -> None:
         if getattr(self, "_process", None) is not None:
@@ -301,6 +331,8 @@ class ChildProcessBackend:
                     return
             except (EOFError, OSError):   # closed: recv reports the end
                 return
+            if self._cancelled:   # killed by cancel(): a frozen child keeps its socket open until it dies
+                raise self._ended()
             now = time.monotonic()
             stopped = process_stopped(self.pid)
             stopped_since = (stopped_since or now) if stopped else None
@@ -316,10 +348,13 @@ class ChildProcessBackend:
         """Kill a stuck child (SIGKILL: a stopped one gets no SIGTERM before SIGCONT); the error to raise."""
         pid, loading = self.pid, self._loading
         self.cancel()
-        self.close()
+        with self._close_lock:
+            ended = self._close()
         what = "while loading the backend" if loading else "with a pair"
+        killed = "killed" if ended else (f"SIGKILL sent, but it has not ended after {_KILL_WAIT_S:g} s "
+                                         "(frozen, or in uninterruptible sleep: it ends when it runs again)")
         advice = "" if loading and self.starts == 1 else ", a new one starts with the next pair"
-        return BackendStalledError(f"the backend process {pid} {why} {what}; killed{advice}")
+        return BackendStalledError(f"the backend process {pid} {why} {what}; {killed}{advice}")
 
     def _ended(self) -> BackendProcessError:
         """The error for a child that is gone; the next request starts a new one."""
@@ -327,6 +362,8 @@ class ChildProcessBackend:
         self.close()   # waits for the child (killing it if it hangs)
         code = process.returncode if process is not None else None
         how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+        if code is None and process is not None:   # killed, SIGKILL still pending
+            how = "killed; not ended yet: frozen, or in uninterruptible sleep"
         if loading and self.starts == 1:   # the constructor fails: there is no next pair to promise
             return BackendProcessError(f"the backend process ended while loading the backend ({how})")
         if loading:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ccnext_core.errors import ImageEncodingError, MaskError
-from ccnext_core.paths import check_regular_file, read_regular_file
+from ccnext_core.paths import check_regular_file, read_regular_file, shown_path
 
 from .image_header import compressed_size
 
@@ -34,26 +34,27 @@ def load_mask(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndar
     import cv2
 
     path = Path(path).expanduser()
+    shown = shown_path(path)   # escaped and bounded: the path may come from a remote parameter change
     try:
         check_regular_file(path, _WHAT, MaskError)   # stat only: a FIFO is not even opened
         data = read_regular_file(path, _WHAT, MaskError, _BYTES_PER_PIXEL_MAX * max_pixels + (1 << 20))
     except MaskError as err:
-        reason = str(err).removeprefix(f"{_WHAT} {path} ")
-        raise MaskError(f"{path}: cannot read the mask: {reason}") from err
+        reason = str(err).removeprefix(f"{_WHAT} {shown} ")
+        raise MaskError(f"{shown}: cannot read the mask: {reason}") from err
     try:
         width, height = compressed_size(data)
     except ImageEncodingError as err:
-        raise MaskError(f"{path}: not an image OpenCV can read as a mask ({err}); expected a PNG of the "
+        raise MaskError(f"{shown}: not an image OpenCV can read as a mask ({err}); expected a PNG of the "
                         "left image's size") from err
     if width * height > max_pixels:
-        raise MaskError(f"{path}: the mask is {width}x{height} = {width * height / 1e6:.1f} MP, over "
+        raise MaskError(f"{shown}: the mask is {width}x{height} = {width * height / 1e6:.1f} MP, over "
                         f"max_image_pixels ({max_pixels / 1e6:.1f} MP); refused without decoding")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     del data
     if image is None or image.size == 0:
-        raise MaskError(f"{path}: not an image OpenCV can read (expected a PNG of the left image's size)")
+        raise MaskError(f"{shown}: not an image OpenCV can read (expected a PNG of the left image's size)")
     if image.shape[:2] != (height, width):
-        raise MaskError(f"{path}: the mask decoded to {image.shape[1]}x{image.shape[0]}, its header says "
+        raise MaskError(f"{shown}: the mask decoded to {image.shape[1]}x{image.shape[0]}, its header says "
                         f"{width}x{height}")
     if image.ndim == 3:
         colour = image[..., :3] if image.shape[2] >= 3 else image[..., :1]
@@ -68,8 +69,8 @@ def mask_size_problem(keep: np.ndarray, width: int, height: int, path: str | Pat
     """None when `keep` (H, W) fits images of width x height, else the one-line problem."""
     if keep.shape == (height, width):
         return None
-    return (f"{path} is {keep.shape[1]}x{keep.shape[0]} but the left images are {width}x{height}; "
-            "the mask must have the left image's size")
+    return (f"{shown_path(path)} is {keep.shape[1]}x{keep.shape[0]} but the left images are "
+            f"{width}x{height}; the mask must have the left image's size")
 
 
 def apply_mask(values: np.ndarray, keep: np.ndarray | None, fill: float = np.nan) -> np.ndarray:
