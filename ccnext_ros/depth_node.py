@@ -63,6 +63,7 @@ from rclpy.qos_overriding_options import InvalidQosOverridesError, QoSOverriding
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
+from ccnext_core.cli import printable
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.runtime.backend import close_backend, make_backend
 from ccnext_core.runtime.isolated import BackendStalledError, ChildProcessBackend, ComputeDeadline
@@ -955,6 +956,10 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
         rclpy.init(args=args)
     except _rclpy.RCLError as err:  # e.g. an unreadable --params-file
         print(f"error: cannot start ROS: {str(err).splitlines()[0]}", file=sys.stderr)
+        return 1
+    except _rclpy.UnknownROSArgsError as err:  # e.g. --params-file=PATH: rcl takes the path as the next word
+        print(f"error: unknown ROS arguments after --ros-args: {printable(err)} (ROS takes "
+              "--params-file PATH, -p NAME:=VALUE, -r FROM:=TO)", file=sys.stderr)
         return 1
     # The executor exists before the node: a SIGTERM that ends the context right after the node
     # is built would otherwise break rclpy.spin's lazy executor construction (a traceback on exit).

@@ -16,6 +16,8 @@ tests, each case failing on the code before its fix.
 - test_a_path_from_a_parameter_is_escaped_and_bounded_in_errors: mask_image / weights set (live, over
   ROS, by anyone) to a path with terminal escapes or 100 000 characters long: the warning line carried
   the escapes raw and the whole path (a 100 kB log line).
+- test_an_unknown_ros_argument_is_one_error_line: `--ros-args --params-file=PATH` (rcl wants the path
+  as the next word) or any unknown word after --ros-args ended in an UnknownROSArgsError traceback.
 """
 
 from __future__ import annotations
@@ -180,3 +182,19 @@ def test_a_path_from_a_parameter_is_escaped_and_bounded_in_errors(name):
             assert "100005 characters" in text, text[-200:]
         else:
             assert absent not in text and "\\x1b[31mred\\x07" in text, repr(text)
+
+
+# the node's command line ---------------------------------------------------------------------------
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("module", ["ccnext_ros.depth_node", "ccnext_ros.depth_lifecycle_node"])
+def test_an_unknown_ros_argument_is_one_error_line(module, tmp_path):
+    pytest.importorskip("rclpy")
+    params = tmp_path / "params.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    status_period_s: 0.0\n")
+    for wrong in ([f"--params-file={params}"], ["--bogus", "\x1b[31m"]):
+        result = subprocess.run([sys.executable, "-m", module, "--ros-args", *wrong], capture_output=True,
+                                text=True, timeout=90, cwd=ROOT)
+        assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-3000:]
+        errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+        assert len(errors) == 1 and "unknown ROS arguments" in errors[0], result.stderr[-3000:]
+        assert "\x1b" not in result.stderr and "--params-file PATH" in errors[0], repr(errors[0])
