@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import stat
+from collections.abc import Callable
 from pathlib import Path
 
 from ccnext_core.cli import printable
@@ -88,10 +89,13 @@ def check_file_or_directory(path: str | os.PathLike, what: str = "path",
 
 
 def read_regular_file(path: str | os.PathLike, what: str = "file", error: type[Exception] = ValueError,
-                      max_bytes: int | None = None) -> bytes:
+                      max_bytes: int | None = None,
+                      head_limit: Callable[[bytes], int | None] | None = None) -> bytes:
     """The bytes of the regular file `path`; `error` naming it for anything else, never blocking.
 
     max_bytes: refuse a file larger than this (checked on the descriptor before reading).
+    head_limit: called with the first chunk read (up to 1 MiB) before the rest is read; may raise,
+    or return a tighter max_bytes (e.g. from an image header), so a huge file is refused unread.
     """
     p = Path(path)
     try:
@@ -118,6 +122,16 @@ def read_regular_file(path: str | os.PathLike, what: str = "file", error: type[E
             if not chunk:
                 break
             chunks.append(chunk)
+            if head_limit is not None and len(chunks) == 1:
+                tighter = head_limit(chunk)
+                if tighter is not None and info.st_size > tighter:
+                    raise error(f"{what} {shown_path(p)} is {info.st_size} bytes, more than the {tighter} "
+                                "its header allows")
+                if tighter is not None and left is not None:
+                    left = min(left, tighter + 1)
+                elif tighter is not None:
+                    left = tighter + 1
+                max_bytes = tighter if tighter is not None else max_bytes
             if left is not None:
                 left -= len(chunk)
                 if left <= 0:

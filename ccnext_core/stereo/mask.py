@@ -20,12 +20,16 @@ import numpy as np
 from ccnext_core.errors import ImageEncodingError, MaskError
 from ccnext_core.paths import check_regular_file, read_regular_file, shown_path
 
-from .image_header import compressed_size
+from .image_header import compressed_size, image_format
 
 DEFAULT_MAX_PIXELS = 16_777_216
 # A PNG of max_pixels RGBA 16-bit pixels that does not compress is about 8 bytes a pixel.
 _BYTES_PER_PIXEL_MAX = 8
 _WHAT = "mask"
+
+
+class _HeaderError(MaskError):
+    """The mask's header refuses it (not PNG / JPEG, too many pixels): said as it is, not as unreadable."""
 
 
 def load_mask(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
@@ -35,20 +39,39 @@ def load_mask(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndar
 
     path = Path(path).expanduser()
     shown = shown_path(path)   # escaped and bounded: the path may come from a remote parameter change
+
+    def pixels(data: bytes) -> tuple[int, int]:
+        try:
+            width, height = compressed_size(data)
+        except ImageEncodingError as err:
+            raise _HeaderError(f"{shown}: not an image OpenCV can read as a mask ({err}); expected a PNG "
+                               "of the left image's size") from err
+        if width * height > max_pixels:
+            raise _HeaderError(f"{shown}: the mask is {width}x{height} = {width * height / 1e6:.1f} MP, over "
+                               f"max_image_pixels ({max_pixels / 1e6:.1f} MP); refused without decoding")
+        return width, height
+
+    def head_limit(head: bytes) -> int | None:
+        """From the first MiB: refused there (not PNG/JPEG, too many pixels), or the bytes its size
+        allows; so a huge file is never read whole (max_image_pixels may be set to 2^31)."""
+        try:
+            width, height = pixels(head)
+        except _HeaderError:
+            if image_format(head) == "jpeg":   # its size may come after a long EXIF: read whole, check then
+                return None
+            raise
+        return _BYTES_PER_PIXEL_MAX * width * height + (1 << 20)
+
     try:
         check_regular_file(path, _WHAT, MaskError)   # stat only: a FIFO is not even opened
-        data = read_regular_file(path, _WHAT, MaskError, _BYTES_PER_PIXEL_MAX * max_pixels + (1 << 20))
+        data = read_regular_file(path, _WHAT, MaskError, _BYTES_PER_PIXEL_MAX * max_pixels + (1 << 20),
+                                 head_limit)
+    except _HeaderError:
+        raise
     except MaskError as err:
         reason = str(err).removeprefix(f"{_WHAT} {shown} ")
         raise MaskError(f"{shown}: cannot read the mask: {reason}") from err
-    try:
-        width, height = compressed_size(data)
-    except ImageEncodingError as err:
-        raise MaskError(f"{shown}: not an image OpenCV can read as a mask ({err}); expected a PNG of the "
-                        "left image's size") from err
-    if width * height > max_pixels:
-        raise MaskError(f"{shown}: the mask is {width}x{height} = {width * height / 1e6:.1f} MP, over "
-                        f"max_image_pixels ({max_pixels / 1e6:.1f} MP); refused without decoding")
+    width, height = pixels(data)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     del data
     if image is None or image.size == 0:

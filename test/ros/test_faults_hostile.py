@@ -16,6 +16,12 @@ tests, each case failing on the code before its fix.
 - test_a_path_from_a_parameter_is_escaped_and_bounded_in_errors: mask_image / weights set (live, over
   ROS, by anyone) to a path with terminal escapes or 100 000 characters long: the warning line carried
   the escapes raw and the whole path (a 100 kB log line).
+- test_a_huge_mask_file_is_refused_from_its_first_bytes: with max_image_pixels raised (up to 2^31 is
+  allowed) the mask file's size limit is gigabytes, and the whole file was read before its header was
+  looked at: a 1 GiB file (a 100x100 PNG and zeros after it, or no image at all) took the node to twice
+  its size in memory (measured 6.4 GB peak for 3 GB, 24 s of a blocked executor) and the padded PNG was
+  even accepted. Now the first MiB decides: not an image, too many pixels, or more bytes than its size
+  can need, before the rest is read.
 - test_an_unknown_ros_argument_is_one_error_line: `--ros-args --params-file=PATH` (rcl wants the path
   as the next word) or any unknown word after --ros-args ended in an UnknownROSArgsError traceback.
 """
@@ -182,6 +188,44 @@ def test_a_path_from_a_parameter_is_escaped_and_bounded_in_errors(name):
             assert "100005 characters" in text, text[-200:]
         else:
             assert absent not in text and "\\x1b[31mred\\x07" in text, repr(text)
+
+
+# a mask file far larger than its header ----------------------------------------------------------
+_MASK_READER = """
+import resource, sys
+from ccnext_core.errors import MaskError
+from ccnext_core.stereo.mask import load_mask
+for path in sys.argv[1:]:
+    try:
+        load_mask(path, 2**31 - 1)
+        print("accepted", path)
+    except MaskError as err:
+        print("refused", err)
+print("peak_kb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+@pytest.mark.timeout(120)
+def test_a_huge_mask_file_is_refused_from_its_first_bytes(tmp_path):
+    from test_faults_params import _one_bit_png
+
+    padded, zeros = tmp_path / "padded.png", tmp_path / "zeros.png"
+    with padded.open("wb") as file:   # sparse: no disk used
+        file.write(_one_bit_png(100, 100))
+        file.truncate(1 << 30)
+    with zeros.open("wb") as file:
+        file.truncate(1 << 30)
+    start = time.monotonic()
+    result = subprocess.run([sys.executable, "-c", _MASK_READER, str(padded), str(zeros)],
+                            capture_output=True, text=True, timeout=100, cwd=ROOT)
+    took = time.monotonic() - start
+    lines = result.stdout.splitlines()
+    peak_mb = int(lines[-1].split()[1]) / 1024
+    print(f"1 GiB mask files: {took:.1f} s, peak RSS {peak_mb:.0f} MB")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert lines[0].startswith("refused") and "its header allows" in lines[0], lines
+    assert lines[1].startswith("refused") and "not an image" in lines[1], lines
+    assert peak_mb < 400, peak_mb   # the code before: over 2 GB (the file read whole, then joined)
 
 
 # the node's command line ---------------------------------------------------------------------------
