@@ -130,6 +130,7 @@ def process_stopped(pid: int | None) -> bool:
 
 
 _spawner: concurrent.futures.ThreadPoolExecutor | None = None
+_spawner_pid = 0   # the process the spawner's thread runs in: a fork has no such thread
 _spawner_lock = threading.Lock()
 
 
@@ -137,10 +138,11 @@ def _spawn(command: list[str], pass_fds: tuple[int, ...]) -> subprocess.Popen:
     """Popen(command) from one thread that lives as long as this process: the child's PR_SET_PDEATHSIG
     follows the thread that started it, so a restart from a worker thread would lose it when that
     thread ends (and a stopped child cannot run its pipe watch: it would outlive a killed parent)."""
-    global _spawner
+    global _spawner, _spawner_pid
     with _spawner_lock:
-        if _spawner is None:
+        if _spawner is None or _spawner_pid != os.getpid():
             _spawner = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ccnext-backend-spawner")
+            _spawner_pid = os.getpid()
     return _spawner.submit(subprocess.Popen, command, pass_fds=pass_fds, stdin=subprocess.DEVNULL,
                            close_fds=True).result()
 
