@@ -124,11 +124,19 @@ def test_a_frozen_child_is_replaced_and_close_returns():
         (group / "freezer.state").write_text("THAWED")
         for pid in (frozen, locals().get("second")):
             if pid is not None:
-                assert _wait_for(lambda p=pid: not _alive(p), 10.0), f"child {pid} outlived its thaw"
+                assert _wait_for(lambda p=pid: _reaped(p), 10.0), f"child {pid} outlived its thaw"
         try:
             group.rmdir()
         except OSError:
             pass
+
+
+def _reaped(pid: int) -> bool:
+    """True once `pid` (a child close() gave up on: nobody waits for it) has ended and been reaped."""
+    try:
+        return os.waitpid(pid, os.WNOHANG)[0] == pid
+    except ChildProcessError:   # reaped already (by subprocess)
+        return True
 
 
 # a stopped child of a killed parent -------------------------------------------------------------
