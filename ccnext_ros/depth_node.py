@@ -955,7 +955,7 @@ def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
     try:
         rclpy.init(args=args)
     except _rclpy.RCLError as err:  # e.g. an unreadable --params-file
-        print(f"error: cannot start ROS: {str(err).splitlines()[0]}", file=sys.stderr)
+        print(f"error: cannot start ROS: {printable(str(err).splitlines()[0], 500)}", file=sys.stderr)
         return 1
     except _rclpy.UnknownROSArgsError as err:  # e.g. --params-file=PATH: rcl takes the path as the next word
         print(f"error: unknown ROS arguments after --ros-args: {printable(err)} (ROS takes "

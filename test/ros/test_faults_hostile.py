@@ -23,7 +23,8 @@ tests, each case failing on the code before its fix.
   even accepted. Now the first MiB decides: not an image, too many pixels, or more bytes than its size
   can need, before the rest is read.
 - test_an_unknown_ros_argument_is_one_error_line: `--ros-args --params-file=PATH` (rcl wants the path
-  as the next word) or any unknown word after --ros-args ended in an UnknownROSArgsError traceback.
+  as the next word) or any unknown word after --ros-args ended in an UnknownROSArgsError traceback; a
+  `-p` value rcl cannot parse (a control character) reached the terminal raw in rcl's error.
 """
 
 from __future__ import annotations
@@ -243,10 +244,11 @@ def test_an_unknown_ros_argument_is_one_error_line(module, tmp_path):
     pytest.importorskip("rclpy")
     params = tmp_path / "params.yaml"
     params.write_text("/**:\n  ros__parameters:\n    status_period_s: 0.0\n")
-    for wrong in ([f"--params-file={params}"], ["--bogus", "\x1b[31m"]):
+    for wrong in ([f"--params-file={params}"], ["--bogus", "\x1b[31m"], ["-p", "mask_image:=\x1b[31m"]):
         result = subprocess.run([sys.executable, "-m", module, "--ros-args", *wrong], capture_output=True,
                                 text=True, timeout=90, cwd=ROOT)
         assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-3000:]
         errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
-        assert len(errors) == 1 and "unknown ROS arguments" in errors[0], result.stderr[-3000:]
-        assert "\x1b" not in result.stderr and "--params-file PATH" in errors[0], repr(errors[0])
+        assert len(errors) == 1 and "\x1b" not in result.stderr, result.stderr[-3000:]
+        if wrong[0] != "-p":   # rcl cannot parse the value: its own message, escaped
+            assert "unknown ROS arguments" in errors[0] and "--params-file PATH" in errors[0], errors[0]
