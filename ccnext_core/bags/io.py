@@ -111,7 +111,9 @@ def _storage_files(path: Path) -> list[Path]:
         return [path]
     listed = listed_files(path)
     if listed is not None and all((path / name).is_file() for name in listed):
-        return [path / name for name in listed]
+        # each file once: a metadata.yaml naming one 10000 times would multiply its messages (and open
+        # descriptors) 10000-fold
+        return [path / name for name in dict.fromkeys(listed)]
     found = [f for f in path.iterdir() if f.suffix in (".mcap", ".db3")]
     return sorted(found, key=lambda f: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", f.name)])
 

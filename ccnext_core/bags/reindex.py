@@ -114,6 +114,7 @@ def _reindex_mcap(file: Path) -> tuple[FileRecord, list[TopicRecord], bool, int]
     (damaged chunks and no intact message: the file is left as it is). A file killed before its first
     chunk (channels, no message, no damage) is rewritten: the copy holds all it held."""
     damage: list[Damage] = []
+    before = _identity(file)
     source = McapFile(file, damage.append)
     tmp = file.with_name(file.name + TMP_SUFFIX)
     out = None
@@ -148,6 +149,11 @@ def _reindex_mcap(file: Path) -> tuple[FileRecord, list[TopicRecord], bool, int]
         record = FileRecord(file.name, sum(counts.values()), out.start_ns or 0, out.end_ns or 0)
         topics = _topics(source, counts)
         _check_holds(file, tmp, held)
+        if _identity(file) != before:
+            # still being written (a recorder that is alive): what it appends after the scan would go
+            # to the replaced file and be lost
+            raise BagError(f"{file}: the file changed while it was reindexed (is it still being "
+                           "recorded?); it is left unchanged: reindex it once its writer has ended")
         os.replace(tmp, file)
         sync_directory(file.parent)
     except OSError as err:              # disk full, I/O error: os.write's error names no file
@@ -163,6 +169,11 @@ def _reindex_mcap(file: Path) -> tuple[FileRecord, list[TopicRecord], bool, int]
     return record, topics, True, dropped
 
 
+def _identity(file: Path) -> tuple[int, int, int, int]:
+    info = os.stat(file)
+    return info.st_dev, info.st_ino, info.st_size, info.st_mtime_ns
+
+
 def _discard(out: McapWriter | None, tmp: Path) -> None:
     """Close and remove an unfinished copy (the original was not replaced)."""
     if out is not None and not out.closed:
@@ -170,7 +181,10 @@ def _discard(out: McapWriter | None, tmp: Path) -> None:
             out.abandon()
         except OSError:
             pass    # its buffered rest cannot be written either; the file is removed all the same
-    tmp.unlink(missing_ok=True)
+    try:
+        tmp.unlink(missing_ok=True)
+    except OSError:
+        pass    # a read-only folder (EROFS even for an absent file): the error that led here is said
 
 
 def _check_holds(file: Path, tmp: Path, held: dict[str, int]) -> None:

@@ -29,10 +29,12 @@ import numpy as np
 import yaml
 
 from ccnext_core.bags.io import BagWriter, camera_info_msg, compressed_image_msg, image_msg
-from ccnext_core.errors import CalibrationError, DatasetError
+from ccnext_core.errors import CalibrationError, DatasetError, ImageEncodingError
 from ccnext_core.paths import check_directory, check_regular_file, read_regular_file
 from ccnext_core.stereo.calibration import read_kitti_cam_to_cam
 from ccnext_core.stereo.geometry import CameraInfoData
+from ccnext_core.stereo.image_encoding import DEFAULT_MAX_PIXELS
+from ccnext_core.stereo.image_header import compressed_size, image_format
 
 from .signals import StopRequest
 
@@ -40,6 +42,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tif
 PAIRS_START_NS = 1_000_000_000_000_000_000  # an arbitrary fixed epoch, so conversions are reproducible
 _IMAGE_MAX_BYTES = 1 << 30     # an image file larger than this is no camera frame
 _TEXT_MAX_BYTES = 16 << 20     # timestamps.txt and calibration files are kilobytes
+_STAMP_MAX_S = 2**31 - 1       # builtin_interfaces/Time.sec is an int32
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,17 @@ def parse_kitti_timestamp(text: str) -> int:
 def _read_image(path: Path, colour: bool) -> np.ndarray:
     # read through paths.read_regular_file: cv2.imread would block on a FIFO named like an image
     data = read_regular_file(path, "image", DatasetError, _IMAGE_MAX_BYTES)
+    if image_format(data) in ("jpeg", "png"):
+        # OpenCV allocates what the header announces: a 1 MB png of 20000x20000 zeros took 8 GB
+        try:
+            width, height = compressed_size(data)
+        except ImageEncodingError as err:
+            raise DatasetError(f"{path}: cannot read image ({err})") from err
+        if width * height > DEFAULT_MAX_PIXELS:
+            raise DatasetError(f"{path}: a {width}x{height} image ({width * height / 1e6:.1f} MP), over "
+                               f"the {DEFAULT_MAX_PIXELS / 1e6:.1f} MP a depth node takes "
+                               "(max_image_pixels), "
+                               "refused without decoding")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise DatasetError(f"{path}: cannot read image")
@@ -255,9 +269,15 @@ def convert_pairs(folder: str | Path, calib: str | Path, out: str | Path, rate_h
     """Write the image pairs of ``folder`` as a stereo sequence at ``rate_hz``; returns the pair count
     written (fewer than found when ``stop`` was requested)."""
     stop = stop or StopRequest()
-    if not rate_hz > 0:
-        raise DatasetError(f"--rate must be > 0, got {rate_hz}")
+    if not 0 < rate_hz <= 1e9:   # above 1 GHz two pairs would share a nanosecond stamp (inf: all of them)
+        raise DatasetError(f"--rate must be > 0 and at most 1e9 Hz, got {rate_hz}")
     pairs = find_pairs(folder)
+    last_s = (PAIRS_START_NS + (len(pairs) - 1) * 1e9 / rate_hz) / 1e9
+    if last_s >= _STAMP_MAX_S:
+        raise DatasetError(f"--rate {rate_hz:g}: the last of {len(pairs)} pairs would be stamped "
+                           "later than a "
+                           "ROS stamp holds (int32 seconds); give --rate "
+                           f"{(len(pairs) - 1) / (_STAMP_MAX_S - PAIRS_START_NS / 1e9):.3g} or more")
     first = _read_image(pairs[0][0], True)
     left_info, right_info = read_pair_calibration(calib, first.shape[1], first.shape[0])
     ns = namespace.rstrip("/")

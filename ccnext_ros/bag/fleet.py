@@ -40,7 +40,7 @@ import stat
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -106,16 +106,21 @@ def is_bag(path: Path) -> bool:
     return bool(storage) and all(c.stem.startswith(path.name) for c in storage)
 
 
-def _bags_below(folder: Path, exclude: Path | None) -> list[Path]:
-    """The bags inside ``folder`` (any depth, hidden folders and ``exclude`` skipped), sorted."""
+def _bags_below(folder: Path, exclude: Path | None, seen: set[Path] | None = None) -> list[Path]:
+    """The bags inside ``folder`` (any depth, hidden folders and ``exclude`` skipped), sorted.
+
+    Each real folder is searched once: a symbolic link back up the tree (``up -> ..``) would
+    otherwise be followed 40 levels deep, twice as often for each such link."""
+    seen = set() if seen is None else seen
+    seen.add(folder.resolve())
     found = []
     for child in sorted(folder.iterdir()):
         if child.name.startswith(".") or exclude is not None and child.resolve() == exclude:
             continue
         if is_bag(child):
             found.append(child)
-        elif child.is_dir():
-            found.extend(_bags_below(child, exclude))
+        elif child.is_dir() and child.resolve() not in seen:
+            found.extend(_bags_below(child, exclude, seen))
     return found
 
 
@@ -167,6 +172,9 @@ def output_names(inputs: Iterable[Path]) -> dict[Path, str]:
     names: dict[str, Path] = {}
     for path in inputs:
         name = input_name(path)
+        if name in (PARTIAL_DIR, MANIFEST_NAME):   # its output would replace the run's own folder or file
+            raise FleetError(f"{path}: its output folder would be OUT_DIR/{name}, which the run uses itself; "
+                             "rename the input or process it on its own")
         if name in names:
             raise FleetError(f"{names[name]} and {path} would both be written to {name}/; process them "
                              "into different output folders or rename one")
@@ -315,6 +323,11 @@ def output_intact(path: Path, files: dict[str, list] | None, verify: bool = Fals
                 return False
         except OSError:   # gone, unreadable: not the output recorded
             return False
+    from ccnext_core.bags.metadata import listed_files
+
+    # an edited manifest that leaves a storage file out would let a truncated one pass unchecked
+    if not set(listed_files(path) or ()) <= set(files):
+        return False
     return output_complete(path)
 
 
@@ -1017,6 +1030,31 @@ def _fsync_tree_dir(folder: Path) -> None:
         os.close(fd)
 
 
+@contextlib.contextmanager
+def output_lock(out: Path | None) -> Iterator[None]:
+    """Hold an exclusive lock on the output folder ``out`` (flock on the folder itself, let go when
+    the run ends, also by SIGKILL); FleetError when another run holds it: two runs on one folder
+    remove each other's unfinished outputs. ``None``: nothing to lock (a single bag's -o)."""
+    import fcntl
+
+    if out is None:
+        yield
+        return
+    fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY | getattr(os, "O_CLOEXEC", 0))
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            raise FleetError(f"{out}: another `ccnext-bag process` is writing this output folder; wait for "
+                             "it to end or choose another -o (two runs on one folder would remove each "
+                             "other's unfinished outputs)") from err
+        except OSError:
+            pass   # a filesystem without flock (some NFS mounts): the run goes on unguarded
+        yield
+    finally:
+        os.close(fd)
+
+
 def _remove(root: Path, *paths: Path) -> None:
     """Delete the folders ``paths`` below ``root``; OutputPathError (nothing deleted) when one of
     them or a folder on the way is a symbolic link."""
@@ -1041,6 +1079,9 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
         output = request.outputs[path]
         report = InputReport(path, input_name(path), output)
         reports.append(report)
+        if stop.requested:   # planning many inputs (digests, opening each bag) takes a while
+            report.status = "interrupted"
+            continue
         try:   # a file of the input gone or unreadable since it was found fails that input only
             identity = input_identity(path, request.verify)
         except OSError as err:
@@ -1211,34 +1252,36 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         include_input=args.include_input, output_ns=args.output_ns, strict=args.strict,
         threads=threads if (jobs > 1 or args.ray is not None or args.threads_per_job) else 0)
     (out.parent if single else out).mkdir(parents=True, exist_ok=True)
-    request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
-                           split_seconds=args.split_seconds or 0.0, verify=args.verify,
-                           progress=not args.quiet, progress_interval_s=args.progress_interval, root=root)
-    stop: StopRequest = args.stop
-    if args.ray is not None:
-        if ray_executor is None:
-            raise FleetError("--ray needs a Ray executor (ccnext-bag passes ray_runner.RayExecutor)")
-        address = None if args.ray == "local" else args.ray
-        executor: Any = ray_executor(address, settings, num_cpus=ray_cpus, threads=threads)
-    elif jobs > 1:
-        executor = ProcessPool(jobs, settings, cores if pool_warns else None)
-    else:
-        executor = InlineExecutor(settings, stop)
-    outcome = run_fleet(request, executor, stop)
-    for line in summary_table(outcome.reports):
-        print(line)
-    for report in outcome.failed:
-        if report.error:
-            print(f"error: {printable(report.name)}: {printable(report.error, _LINE_LIMIT)}", file=sys.stderr)
-    if not single:
-        print(f"manifest: {request.manifest}")
-    return 1 if outcome.failed and not outcome.interrupted else 0
+    with output_lock(None if single else out):
+        request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
+                               split_seconds=args.split_seconds or 0.0, verify=args.verify,
+                               progress=not args.quiet, progress_interval_s=args.progress_interval, root=root)
+        stop: StopRequest = args.stop
+        if args.ray is not None:
+            if ray_executor is None:
+                raise FleetError("--ray needs a Ray executor (ccnext-bag passes ray_runner.RayExecutor)")
+            address = None if args.ray == "local" else args.ray
+            executor: Any = ray_executor(address, settings, num_cpus=ray_cpus, threads=threads)
+        elif jobs > 1:
+            executor = ProcessPool(jobs, settings, cores if pool_warns else None)
+        else:
+            executor = InlineExecutor(settings, stop)
+        outcome = run_fleet(request, executor, stop)
+        for line in summary_table(outcome.reports):
+            print(line)
+        for report in outcome.failed:
+            if report.error:
+                print(f"error: {printable(report.name)}: {printable(report.error, _LINE_LIMIT)}",
+                      file=sys.stderr)
+        if not single:
+            print(f"manifest: {request.manifest}")
+        return 1 if outcome.failed and not outcome.interrupted else 0
 
 
 __all__ = ["MANIFEST_MAX_BYTES", "MANIFEST_MAX_DEPTH", "MANIFEST_MAX_LINE", "OutputPathError", "check_owned",
            "json_depth", "output_files", "output_intact", "owned_paths", "parse_entry", "write_failure",
            "FleetError", "FleetOutcome", "FleetProgress", "FleetRequest", "FleetSettings", "FleetTask",
            "InlineExecutor", "InputIdentity", "Manifest", "ManifestEntry", "ProcessPool", "TaskResult",
-           "cpu_count", "expand_inputs", "input_identity", "input_name", "output_complete", "output_names",
-           "progress_line", "run_fleet", "run_task", "summary_table", "thread_plan", "weights_digest",
-           "is_bag", "digest_files", "process_many"]
+           "cpu_count", "expand_inputs", "input_identity", "input_name", "output_lock", "output_complete",
+           "output_names", "progress_line", "run_fleet", "run_task", "summary_table", "thread_plan",
+           "weights_digest", "is_bag", "digest_files", "process_many"]
