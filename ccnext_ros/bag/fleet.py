@@ -124,6 +124,22 @@ def _bags_below(folder: Path, exclude: Path | None, seen: set[Path] | None = Non
     return found
 
 
+def _glob(pattern: str) -> list[Path]:
+    """The paths a quoted glob matches, sorted; ``**`` as a whole component matches any number of
+    folders (none too), as in a shell with globstar. ``glob.glob`` without ``recursive`` took it for
+    ``*`` (one folder exactly), and with it follows symbolic links to folders (a loop back up runs
+    40 levels deep); pathlib's ``**`` does not enter them."""
+    if "**" not in pattern:
+        return [Path(p) for p in sorted(glob.glob(pattern))]
+    parts = Path(pattern).parts
+    first = next(i for i, part in enumerate(parts) if any(c in part for c in _GLOB_CHARS))
+    base = Path(*parts[:first]) if first else Path(".")
+    try:
+        return sorted(base.glob(str(Path(*parts[first:]))))
+    except ValueError:   # pathlib refuses '**' inside a component (a**b): glob's reading of it
+        return [Path(p) for p in sorted(glob.glob(pattern))]
+
+
 def expand_inputs(items: Sequence[str], exclude: str | Path | None = None) -> list[Path]:
     """Bag paths of the command line's inputs, in order, each once.
 
@@ -138,7 +154,7 @@ def expand_inputs(items: Sequence[str], exclude: str | Path | None = None) -> li
         if path.exists():
             matches = [path]
         elif any(c in item for c in _GLOB_CHARS):
-            matches = [Path(p) for p in sorted(glob.glob(item))]
+            matches = _glob(item)
             if not matches:
                 raise FleetError(f"{item}: no file or folder matches this pattern")
         else:

@@ -10,6 +10,8 @@ test/bags/test_faults_bags.py). Each test failed on the code before its fix.
 - test_symlink_loops_in_an_input_folder_are_searched_once: two ``up -> ..`` links below an input
   folder made the search follow them 40 levels deep, 2^40 folders (a run still scanning after 10
   minutes at 550 MB, deaf to its first SIGTERM).
+- test_a_globstar_pattern_finds_bags_at_any_depth_without_following_loops: a quoted
+  ``'day2/**/*.db3'`` (BAG_TOOLS.md's example) matched only ``day2/*/*.db3``.
 - test_a_stop_while_planning_ends_the_planning: SIGINT/SIGTERM while the inputs are planned
   (identities, sha256 with --verify, each bag opened) was only seen once every input was planned.
 - test_an_edited_manifest_cannot_skip_a_truncated_output: a manifest line whose ``files`` left out
@@ -120,6 +122,17 @@ def test_symlink_loops_in_an_input_folder_are_searched_once(tmp_path, long_bag, 
     found = fleet.expand_inputs([str(folder)])
     assert [p.resolve() for p in found] == [(folder / "sub" / "bag1").resolve()]
     assert len(calls) < 20
+
+
+def test_a_globstar_pattern_finds_bags_at_any_depth_without_following_loops(tmp_path, long_bag):
+    """BAG_TOOLS.md's ``'day2/**/*.db3'``: glob.glob without recursive read ``**`` as ``*``."""
+    day = tmp_path / "day2"
+    (day / "x" / "y").mkdir(parents=True)
+    for bag in (day / "top.mcap", day / "x" / "y" / "deep.mcap"):
+        shutil.copyfile(long_bag / "drive_long.mcap", bag)
+    (day / "x" / "up").symlink_to("..", target_is_directory=True)
+    (day / "x" / "up2").symlink_to("..", target_is_directory=True)
+    assert fleet.expand_inputs([f"{day}/**/*.mcap"]) == [day / "top.mcap", day / "x" / "y" / "deep.mcap"]
 
 
 def test_a_stop_while_planning_ends_the_planning(tmp_path, two_bags, capsys, monkeypatch):
