@@ -23,6 +23,7 @@ one-line note; the output bag is closed (readable) and the exit code is 128 + th
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -61,6 +62,17 @@ def _new_output(path: str) -> None:
 def _positive(value: float | None, option: str) -> None:
     if value is not None and not value > 0:
         raise UsageError(f"{option} must be > 0, got {value:g}")
+
+
+_SECONDS_MAX = 1e9   # 31 years: more than any bag lasts, and its nanoseconds fit an int64
+
+
+def _seconds(value: float, option: str, forever: bool = False) -> None:
+    """A duration option: >= 0 and not NaN, at most _SECONDS_MAX unless ``forever`` (inf: wait without
+    end). --start-offset 1e300 was an OverflowError traceback, nan a line naming no option."""
+    if math.isnan(value) or value < 0 or (value > _SECONDS_MAX and not (forever and math.isinf(value))):
+        raise UsageError(f"{option} must be a number of seconds from 0 to {_SECONDS_MAX:g}"
+                         f"{' (or inf)' if forever else ''}, got {value:g}")
 
 
 def _report_skipped(skipped: list, bag: str, kept: str) -> int:
@@ -254,6 +266,9 @@ def cmd_play(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from err
     _positive(args.rate, "--rate")
+    _seconds(args.start_offset, "--start-offset")
+    _seconds(args.delay, "--delay")
+    _seconds(args.wait_for_subscribers, "--wait-for-subscribers", forever=True)
     options = PlayOptions(rate=args.rate, loop=args.loop, topics=tuple(args.topics), remaps=remaps,
                           clock=args.clock, start_offset_s=args.start_offset,
                           wait_for_subscribers_s=args.wait_for_subscribers, delay_s=args.delay,

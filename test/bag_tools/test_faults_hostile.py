@@ -29,6 +29,9 @@ Storage tools:
   per listing (counts x5000, 5000 descriptors; 16 MB of metadata.yaml could list it 1.3 M times).
 - test_convert_pairs_refuses_an_image_over_the_pixel_limit_without_decoding: a 1.1 MB png of
   20000x20000 zeros took 8.3 GB and 52 s (OpenCV allocates what the header says).
+- test_play_durations_out_of_range_are_one_error_line_before_ros_starts: --start-offset 1e300 was
+  an OverflowError traceback, nan a line naming no option, -5 played anyway (after 5 s); --delay nan
+  named no option, --delay inf waited for ever.
 - test_convert_pairs_rate_whose_stamps_do_not_fit_is_one_error_line: --rate 1e-20 was a
   struct.error traceback; inf / 1e300 stamped every pair alike.
 """
@@ -306,3 +309,15 @@ def test_convert_pairs_rate_whose_stamps_do_not_fit_is_one_error_line(tmp_path, 
     assert len(_errors(captured.err)) == 1 and "--rate" in _errors(captured.err)[0], captured.err
     assert "Traceback" not in captured.err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("option, value", [("--start-offset", "1e300"), ("--start-offset", "nan"),
+                                           ("--start-offset", "-5"), ("--delay", "nan"), ("--delay", "inf"),
+                                           ("--wait-for-subscribers", "nan")])
+def test_play_durations_out_of_range_are_one_error_line_before_ros_starts(tmp_path, capsys, option, value):
+    bag = write_mcap_bag(tmp_path / "small", frames=2)
+    assert main(["play", str(bag), option, value]) == 2
+    captured = capsys.readouterr()
+    errors = _errors(captured.err)
+    assert len(errors) == 1 and errors[0].startswith(f"error: {option} must be"), captured.err
+    assert "published" not in captured.err
