@@ -1223,8 +1223,11 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
             raise FleetError(refusal)
     if args.jobs < 0:
         raise FleetError(f"--jobs must be >= 0 (0: one per core), got {args.jobs}")
-    if args.threads_per_job is not None and args.threads_per_job < 0:
-        raise FleetError(f"--threads-per-job must be >= 0, got {args.threads_per_job}")
+    from ccnext_ros.params import SPECS
+
+    most = SPECS["num_threads"].max   # each worker's num_threads: refused here, not once per input
+    if args.threads_per_job is not None and not 0 <= args.threads_per_job <= most:
+        raise FleetError(f"--threads-per-job must be 0 to {most}, got {args.threads_per_job}")
     out = Path(args.out)
     single = len(args.bags) == 1 and Path(args.bags[0]).exists() and is_bag(Path(args.bags[0]))
     if single:

@@ -19,6 +19,9 @@ test/bags/test_faults_bags.py). Each test failed on the code before its fix.
 - test_a_second_run_on_one_output_folder_is_refused: two runs on one OUT_DIR removed each other's
   ``.partial`` outputs (an input lost, false "free space" advice); the second now stops at once.
 
+- test_threads_per_job_over_the_limit_is_one_usage_error: --threads-per-job 100000 failed each
+  input (exit 1) after the workers started, instead of one usage error.
+
 Storage tools:
 - test_reindex_refuses_a_file_that_grows_while_it_is_reindexed: a bag still being recorded was
   replaced by the copy of what was there at the scan; what the recorder wrote after went to the
@@ -198,6 +201,17 @@ def test_a_second_run_on_one_output_folder_is_refused(tmp_path, two_bags, capsys
         os.close(fd)
     assert main(["process", str(two_bags), "-o", str(out), *SGBM_PARAMS, "--quiet"]) == 0   # let go: runs
     assert _status(capsys.readouterr().out) == {"a": "ok", "b": "ok"}
+
+
+def test_threads_per_job_over_the_limit_is_one_usage_error(tmp_path, two_bags, capsys):
+    """It failed every input, one error line each (exit 1), after starting the workers."""
+    out = tmp_path / "out"
+    code = main(["process", str(two_bags), "-o", str(out), *SGBM_PARAMS, "--jobs", "2", "--threads-per-job",
+                 "100000", "--quiet"])
+    errors = _errors(capsys.readouterr().err)
+    assert code == 2
+    assert errors == ["error: --threads-per-job must be 0 to 256, got 100000"]
+    assert not out.exists()
 
 
 # --- storage tools ----------------------------------------------------------------------------------------
