@@ -168,6 +168,20 @@ def _process_config(args: argparse.Namespace):
     return build_config(values)
 
 
+def _check_output_ns(ns: str) -> None:
+    """UsageError unless the outputs' topics under ``ns`` are names ROS 2 accepts: a bag written with
+    others (a space, a control character, a relative or 3000-character name) cannot be played."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+
+    longest = f"{ns.rstrip('/')}/depth/camera_info"
+    try:
+        validate_full_topic_name(longest)
+    except InvalidTopicNameException as err:
+        raise UsageError(printable(f"--output-ns {ns}: {longest} is not a valid topic name "
+                                   f"({str(err).splitlines()[0]})", 300)) from err
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     from ccnext_core.cli import printable
     from ccnext_ros.processor import OutputSelection
@@ -180,6 +194,8 @@ def cmd_process(args: argparse.Namespace) -> int:
     if any(given) and not all(given):
         raise UsageError("give all four of --left-image, --right-image, --left-info, --right-info, or none")
     topics = StereoTopics(*given) if all(given) else None
+    if args.output_ns is not None:
+        _check_output_ns(args.output_ns)
     wanted = set(args.outputs.split(","))
     unknown = wanted - set(_OUTPUT_NAMES)
     if unknown:

@@ -22,6 +22,9 @@ test/bags/test_faults_bags.py). Each test failed on the code before its fix.
 - test_threads_per_job_over_the_limit_is_one_usage_error: --threads-per-job 100000 failed each
   input (exit 1) after the workers started, instead of one usage error.
 
+- test_an_output_namespace_ros_refuses_is_one_usage_error: --output-ns with a space, a control
+  character, no leading slash or 3000 characters wrote a bag no player accepts.
+
 Storage tools:
 - test_reindex_refuses_a_file_that_grows_while_it_is_reindexed: a bag still being recorded was
   replaced by the copy of what was there at the scan; what the recorder wrote after went to the
@@ -211,6 +214,18 @@ def test_threads_per_job_over_the_limit_is_one_usage_error(tmp_path, two_bags, c
     errors = _errors(capsys.readouterr().err)
     assert code == 2
     assert errors == ["error: --threads-per-job must be 0 to 256, got 100000"]
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("ns", ["/a b", "relative", "/st\x1b[31m", "/" + "a" * 3000])
+def test_an_output_namespace_ros_refuses_is_one_usage_error(tmp_path, long_bag, capsys, ns):
+    """Such a bag was written (exit 0) and then refused by `ccnext-bag play` and `ros2 bag play`."""
+    out = tmp_path / "out"
+    code = main(["process", str(long_bag), "-o", str(out), *SGBM_PARAMS, "--output-ns", ns, "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(_errors(err)) == 1 and _errors(err)[0].startswith("error: --output-ns "), err
+    assert "\x1b" not in err and len(_errors(err)[0]) < 400   # escaped, bounded
     assert not out.exists()
 
 
