@@ -416,30 +416,36 @@ def parse_entry(line: bytes) -> ManifestEntry:
 class Manifest:
     """OUT_DIR/manifest.jsonl: read once, appended one complete line at a time (O_APPEND, fsync).
 
-    ``problems``: after ``entries``, one line per manifest line that was ignored (line number and
-    why; never its content)."""
+    ``problems``: after ``entries``, one line for each of the first manifest lines that were ignored
+    (line number and why; never its content); ``ignored``: how many were ignored in all."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.problems: list[str] = []
+        self.ignored = 0
 
     def entries(self) -> dict[str, ManifestEntry]:
         """input (absolute path) -> its last entry. A line that is not an entry (torn by a crash
         mid-write, too long, too deep, not UTF-8, wrong fields) is ignored and said in ``problems``;
         FleetError naming the file when it cannot be read at all (not a regular file, too big)."""
         found: dict[str, ManifestEntry] = {}
-        self.problems = []
+        self.problems, self.ignored = [], 0
         if not os.path.lexists(self.path):
             return found
         data = read_regular_file(self.path, "manifest", FleetError, max_bytes=MANIFEST_MAX_BYTES)
-        for number, line in enumerate(data.split(b"\n"), start=1):
+        # lines one at a time and only the first problems kept: 10 MB of "x\n" lines took 1 GB as a
+        # list of lines and one message each (the 256 MiB allowed would have taken some 26 GB)
+        for number, line in enumerate(io.BytesIO(data), start=1):
+            line = line.rstrip(b"\n")
             if not line.strip():
                 continue
             try:
                 entry = parse_entry(line)
             except ValueError as err:
-                self.problems.append(f"{self.path} line {number}: {err}; ignored (its input is processed "
-                                     "again)")
+                self.ignored += 1
+                if len(self.problems) < _PROBLEMS_SHOWN:
+                    self.problems.append(f"{self.path} line {number}: {err}; ignored (its input is "
+                                         "processed again)")
                 continue
             found[entry.input] = entry
         return found
@@ -1087,7 +1093,7 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
     ray_runner.RayExecutor: ``slots``, ``submit``, ``wait``, ``stop``, ``close``)."""
     manifest = Manifest(request.manifest) if request.manifest is not None else None
     done_before = manifest.entries() if manifest is not None else {}
-    early = _manifest_notes(manifest.problems) if manifest is not None else []
+    early = _manifest_notes(manifest.problems, manifest.ignored) if manifest is not None else []
     weights = weights_digest(request.settings.values.get("weights", ""))
     params = request.settings.params_hash()
     reports, identities, queue = [], {}, []
@@ -1174,11 +1180,11 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
     return FleetOutcome(reports, interrupted=stop.requested)
 
 
-def _manifest_notes(problems: list[str]) -> list[str]:
+def _manifest_notes(problems: list[str], ignored: int) -> list[str]:
     """warning: lines for the manifest lines ignored, the first few one by one."""
     lines = [f"warning: {printable(p, _LINE_LIMIT)}" for p in problems[:_PROBLEMS_SHOWN]]
-    if len(problems) > _PROBLEMS_SHOWN:
-        lines.append(f"warning: {len(problems) - _PROBLEMS_SHOWN} more manifest lines ignored")
+    if ignored > len(lines):
+        lines.append(f"warning: {ignored - len(lines)} more manifest lines ignored")
     return lines
 
 

@@ -16,6 +16,8 @@ test/bags/test_faults_bags.py). Each test failed on the code before its fix.
   (identities, sha256 with --verify, each bag opened) was only seen once every input was planned.
 - test_an_edited_manifest_cannot_skip_a_truncated_output: a manifest line whose ``files`` left out
   the storage file let a truncated output be skipped as complete.
+- test_a_manifest_of_many_bad_lines_is_read_in_bounded_memory: one kept message per ignored line
+  (and a list of every line): 10 MB of bad lines took 1 GB of memory.
 - test_a_second_run_on_one_output_folder_is_refused: two runs on one OUT_DIR removed each other's
   ``.partial`` outputs (an input lost, false "free space" advice); the second now stops at once.
 
@@ -183,6 +185,26 @@ def test_an_edited_manifest_cannot_skip_a_truncated_output(tmp_path, two_bags, c
     assert _status(capsys.readouterr().out) == {"a": "ok", "b": "skipped"}
     assert mcap.stat().st_size > 1000
     assert not read_all(out / "a")[1]   # no damage: the output was written again
+
+
+def test_a_manifest_of_many_bad_lines_is_read_in_bounded_memory(tmp_path):
+    """Every ignored line kept its message (and the file was split into a list of lines): 10 MB of
+    ``x`` lines took 1 GB (108 MB now), the 256 MiB allowed would have taken some 26 GB."""
+    import tracemalloc
+
+    path = tmp_path / "manifest.jsonl"
+    path.write_bytes(b"x\n" * 200_000)
+    manifest = fleet.Manifest(path)
+    tracemalloc.start()
+    try:
+        assert manifest.entries() == {}
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert len(manifest.problems) == 5 and manifest.ignored == 200_000
+    assert peak < 8 << 20, peak   # the file's 400 kB a few times, not a message per line
+    notes = fleet._manifest_notes(manifest.problems, manifest.ignored)
+    assert len(notes) == 6 and notes[-1] == "warning: 199995 more manifest lines ignored"
 
 
 def test_a_second_run_on_one_output_folder_is_refused(tmp_path, two_bags, capsys):
