@@ -186,7 +186,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     from ccnext_core.cli import printable
     from ccnext_ros.processor import OutputSelection
 
-    from .fleet import FleetError, is_bag, process_many
+    from .fleet import FleetError, check_outside_inputs, is_bag, process_many
     from .process import OUTPUT_TYPES, TopicError, output_selected, process_bag
 
     config = _process_config(args)
@@ -226,6 +226,10 @@ def cmd_process(args: argparse.Namespace) -> int:
         except FleetError as err:   # may quote a file's text (a path, a topic): escaped
             raise UsageError(printable(str(err), 1000)) from err
     args.bag = args.bags[0]
+    try:
+        check_outside_inputs(Path(args.out), [Path(args.bag)])
+    except FleetError as err:
+        raise UsageError(printable(str(err), 1000)) from err
     _new_output(args.out)
     try:
         summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,

@@ -183,6 +183,16 @@ def input_name(path: Path) -> str:
     return path.stem if path.is_file() else path.resolve().name
 
 
+def check_outside_inputs(out: Path, inputs: Iterable[Path]) -> None:
+    """FleetError when ``out`` is an input bag folder or lies inside one: the output would change the
+    input (a fleet input then never matches its manifest line) and the run write into the user's bag."""
+    where = out.resolve()
+    for path in inputs:
+        bag = path.resolve()
+        if path.is_dir() and (where == bag or bag in where.parents):
+            raise FleetError(f"{out}: inside the input bag {path}; write the output elsewhere")
+
+
 def output_names(inputs: Iterable[Path]) -> dict[Path, str]:
     """input -> name of its folder in OUT_DIR; raises FleetError when two inputs share a name."""
     names: dict[str, Path] = {}
@@ -1252,6 +1262,7 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         final = {path: out / name for path, name in output_names(inputs).items()}
         root = out
         check_owned(root, out / MANIFEST_NAME, "manifest")
+    check_outside_inputs(out, inputs)
     for output in final.values():   # nothing of the run may go through a symbolic link
         for path, what in owned_paths(output):
             check_owned(root, path, what)
@@ -1304,6 +1315,7 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
 
 
 __all__ = ["MANIFEST_MAX_BYTES", "MANIFEST_MAX_DEPTH", "MANIFEST_MAX_LINE", "OutputPathError", "check_owned",
+           "check_outside_inputs",
            "json_depth", "output_files", "output_intact", "owned_paths", "parse_entry", "write_failure",
            "FleetError", "FleetOutcome", "FleetProgress", "FleetRequest", "FleetSettings", "FleetTask",
            "InlineExecutor", "InputIdentity", "Manifest", "ManifestEntry", "ProcessPool", "TaskResult",

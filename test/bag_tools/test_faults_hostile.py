@@ -16,6 +16,8 @@ test/bags/test_faults_bags.py). Each test failed on the code before its fix.
   (identities, sha256 with --verify, each bag opened) was only seen once every input was planned.
 - test_an_edited_manifest_cannot_skip_a_truncated_output: a manifest line whose ``files`` left out
   the storage file let a truncated output be skipped as complete.
+- test_an_output_inside_an_input_bag_is_refused: ``-o`` inside (or equal to) an input bag folder
+  wrote the outputs, ``.partial`` and the manifest into the user's bag.
 - test_a_manifest_of_many_bad_lines_is_read_in_bounded_memory: one kept message per ignored line
   (and a list of every line): 10 MB of bad lines took 1 GB of memory.
 - test_a_second_run_on_one_output_folder_is_refused: two runs on one OUT_DIR removed each other's
@@ -185,6 +187,23 @@ def test_an_edited_manifest_cannot_skip_a_truncated_output(tmp_path, two_bags, c
     assert _status(capsys.readouterr().out) == {"a": "ok", "b": "skipped"}
     assert mcap.stat().st_size > 1000
     assert not read_all(out / "a")[1]   # no damage: the output was written again
+
+
+@pytest.mark.parametrize("case", ["one bag", "one bag --jobs 2", "fleet"])
+def test_an_output_inside_an_input_bag_is_refused(tmp_path, two_bags, capsys, case):
+    """It was written into the user's bag folder (OUT_DIR = an input: .partial, manifest and outputs
+    among its files, and that input, changed by its own output, never skipped again)."""
+    bag = two_bags / "a"
+    before = sorted(p.name for p in bag.iterdir())
+    if case == "fleet":
+        args, out = [str(bag), str(two_bags / "b"), "-o", str(bag)], bag
+    else:
+        args, out = [str(bag), "-o", str(bag / "depth")], bag / "depth"
+        args += ["--jobs", "2"] if case.endswith("--jobs 2") else []
+    assert main(["process", *args, *SGBM_PARAMS, "--quiet"]) == 2
+    errors = _errors(capsys.readouterr().err)
+    assert errors == [f"error: {out}: inside the input bag {bag}; write the output elsewhere"]
+    assert sorted(p.name for p in bag.iterdir()) == before
 
 
 def test_a_manifest_of_many_bad_lines_is_read_in_bounded_memory(tmp_path):
