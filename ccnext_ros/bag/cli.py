@@ -23,6 +23,7 @@ one-line note; the output bag is closed (readable) and the exit code is 128 + th
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -61,6 +62,17 @@ def _new_output(path: str) -> None:
 def _positive(value: float | None, option: str) -> None:
     if value is not None and not value > 0:
         raise UsageError(f"{option} must be > 0, got {value:g}")
+
+
+_SECONDS_MAX = 1e9   # 31 years: more than any bag lasts, and its nanoseconds fit an int64
+
+
+def _seconds(value: float, option: str, forever: bool = False) -> None:
+    """A duration option: >= 0 and not NaN, at most _SECONDS_MAX unless ``forever`` (inf: wait without
+    end). --start-offset 1e300 was an OverflowError traceback, nan a line naming no option."""
+    if math.isnan(value) or value < 0 or (value > _SECONDS_MAX and not (forever and math.isinf(value))):
+        raise UsageError(f"{option} must be a number of seconds from 0 to {_SECONDS_MAX:g}"
+                         f"{' (or inf)' if forever else ''}, got {value:g}")
 
 
 def _report_skipped(skipped: list, bag: str, kept: str) -> int:
@@ -156,11 +168,25 @@ def _process_config(args: argparse.Namespace):
     return build_config(values)
 
 
+def _check_output_ns(ns: str) -> None:
+    """UsageError unless the outputs' topics under ``ns`` are names ROS 2 accepts: a bag written with
+    others (a space, a control character, a relative or 3000-character name) cannot be played."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+
+    longest = f"{ns.rstrip('/')}/depth/camera_info"
+    try:
+        validate_full_topic_name(longest)
+    except InvalidTopicNameException as err:
+        raise UsageError(printable(f"--output-ns {ns}: {longest} is not a valid topic name "
+                                   f"({str(err).splitlines()[0]})", 300)) from err
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     from ccnext_core.cli import printable
     from ccnext_ros.processor import OutputSelection
 
-    from .fleet import FleetError, is_bag, process_many
+    from .fleet import FleetError, check_outside_inputs, is_bag, process_many
     from .process import OUTPUT_TYPES, TopicError, output_selected, process_bag
 
     config = _process_config(args)
@@ -168,6 +194,8 @@ def cmd_process(args: argparse.Namespace) -> int:
     if any(given) and not all(given):
         raise UsageError("give all four of --left-image, --right-image, --left-info, --right-info, or none")
     topics = StereoTopics(*given) if all(given) else None
+    if args.output_ns is not None:
+        _check_output_ns(args.output_ns)
     wanted = set(args.outputs.split(","))
     unknown = wanted - set(_OUTPUT_NAMES)
     if unknown:
@@ -198,6 +226,10 @@ def cmd_process(args: argparse.Namespace) -> int:
         except FleetError as err:   # may quote a file's text (a path, a topic): escaped
             raise UsageError(printable(str(err), 1000)) from err
     args.bag = args.bags[0]
+    try:
+        check_outside_inputs(Path(args.out), [Path(args.bag)])
+    except FleetError as err:
+        raise UsageError(printable(str(err), 1000)) from err
     _new_output(args.out)
     try:
         summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
@@ -254,6 +286,9 @@ def cmd_play(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from err
     _positive(args.rate, "--rate")
+    _seconds(args.start_offset, "--start-offset")
+    _seconds(args.delay, "--delay")
+    _seconds(args.wait_for_subscribers, "--wait-for-subscribers", forever=True)
     options = PlayOptions(rate=args.rate, loop=args.loop, topics=tuple(args.topics), remaps=remaps,
                           clock=args.clock, start_offset_s=args.start_offset,
                           wait_for_subscribers_s=args.wait_for_subscribers, delay_s=args.delay,

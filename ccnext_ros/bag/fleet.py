@@ -40,7 +40,7 @@ import stat
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -106,17 +106,38 @@ def is_bag(path: Path) -> bool:
     return bool(storage) and all(c.stem.startswith(path.name) for c in storage)
 
 
-def _bags_below(folder: Path, exclude: Path | None) -> list[Path]:
-    """The bags inside ``folder`` (any depth, hidden folders and ``exclude`` skipped), sorted."""
+def _bags_below(folder: Path, exclude: Path | None, seen: set[Path] | None = None) -> list[Path]:
+    """The bags inside ``folder`` (any depth, hidden folders and ``exclude`` skipped), sorted.
+
+    Each real folder is searched once: a symbolic link back up the tree (``up -> ..``) would
+    otherwise be followed 40 levels deep, twice as often for each such link."""
+    seen = set() if seen is None else seen
+    seen.add(folder.resolve())
     found = []
     for child in sorted(folder.iterdir()):
         if child.name.startswith(".") or exclude is not None and child.resolve() == exclude:
             continue
         if is_bag(child):
             found.append(child)
-        elif child.is_dir():
-            found.extend(_bags_below(child, exclude))
+        elif child.is_dir() and child.resolve() not in seen:
+            found.extend(_bags_below(child, exclude, seen))
     return found
+
+
+def _glob(pattern: str) -> list[Path]:
+    """The paths a quoted glob matches, sorted; ``**`` as a whole component matches any number of
+    folders (none too), as in a shell with globstar. ``glob.glob`` without ``recursive`` took it for
+    ``*`` (one folder exactly), and with it follows symbolic links to folders (a loop back up runs
+    40 levels deep); pathlib's ``**`` does not enter them."""
+    if "**" not in pattern:
+        return [Path(p) for p in sorted(glob.glob(pattern))]
+    parts = Path(pattern).parts
+    first = next(i for i, part in enumerate(parts) if any(c in part for c in _GLOB_CHARS))
+    base = Path(*parts[:first]) if first else Path(".")
+    try:
+        return sorted(base.glob(str(Path(*parts[first:]))))
+    except ValueError:   # pathlib refuses '**' inside a component (a**b): glob's reading of it
+        return [Path(p) for p in sorted(glob.glob(pattern))]
 
 
 def expand_inputs(items: Sequence[str], exclude: str | Path | None = None) -> list[Path]:
@@ -133,7 +154,7 @@ def expand_inputs(items: Sequence[str], exclude: str | Path | None = None) -> li
         if path.exists():
             matches = [path]
         elif any(c in item for c in _GLOB_CHARS):
-            matches = [Path(p) for p in sorted(glob.glob(item))]
+            matches = _glob(item)
             if not matches:
                 raise FleetError(f"{item}: no file or folder matches this pattern")
         else:
@@ -162,11 +183,24 @@ def input_name(path: Path) -> str:
     return path.stem if path.is_file() else path.resolve().name
 
 
+def check_outside_inputs(out: Path, inputs: Iterable[Path]) -> None:
+    """FleetError when ``out`` is an input bag folder or lies inside one: the output would change the
+    input (a fleet input then never matches its manifest line) and the run write into the user's bag."""
+    where = out.resolve()
+    for path in inputs:
+        bag = path.resolve()
+        if path.is_dir() and (where == bag or bag in where.parents):
+            raise FleetError(f"{out}: inside the input bag {path}; write the output elsewhere")
+
+
 def output_names(inputs: Iterable[Path]) -> dict[Path, str]:
     """input -> name of its folder in OUT_DIR; raises FleetError when two inputs share a name."""
     names: dict[str, Path] = {}
     for path in inputs:
         name = input_name(path)
+        if name in (PARTIAL_DIR, MANIFEST_NAME):   # its output would replace the run's own folder or file
+            raise FleetError(f"{path}: its output folder would be OUT_DIR/{name}, which the run uses itself; "
+                             "rename the input or process it on its own")
         if name in names:
             raise FleetError(f"{names[name]} and {path} would both be written to {name}/; process them "
                              "into different output folders or rename one")
@@ -315,6 +349,11 @@ def output_intact(path: Path, files: dict[str, list] | None, verify: bool = Fals
                 return False
         except OSError:   # gone, unreadable: not the output recorded
             return False
+    from ccnext_core.bags.metadata import listed_files
+
+    # an edited manifest that leaves a storage file out would let a truncated one pass unchecked
+    if not set(listed_files(path) or ()) <= set(files):
+        return False
     return output_complete(path)
 
 
@@ -387,30 +426,36 @@ def parse_entry(line: bytes) -> ManifestEntry:
 class Manifest:
     """OUT_DIR/manifest.jsonl: read once, appended one complete line at a time (O_APPEND, fsync).
 
-    ``problems``: after ``entries``, one line per manifest line that was ignored (line number and
-    why; never its content)."""
+    ``problems``: after ``entries``, one line for each of the first manifest lines that were ignored
+    (line number and why; never its content); ``ignored``: how many were ignored in all."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.problems: list[str] = []
+        self.ignored = 0
 
     def entries(self) -> dict[str, ManifestEntry]:
         """input (absolute path) -> its last entry. A line that is not an entry (torn by a crash
         mid-write, too long, too deep, not UTF-8, wrong fields) is ignored and said in ``problems``;
         FleetError naming the file when it cannot be read at all (not a regular file, too big)."""
         found: dict[str, ManifestEntry] = {}
-        self.problems = []
+        self.problems, self.ignored = [], 0
         if not os.path.lexists(self.path):
             return found
         data = read_regular_file(self.path, "manifest", FleetError, max_bytes=MANIFEST_MAX_BYTES)
-        for number, line in enumerate(data.split(b"\n"), start=1):
+        # lines one at a time and only the first problems kept: 10 MB of "x\n" lines took 1 GB as a
+        # list of lines and one message each (the 256 MiB allowed would have taken some 26 GB)
+        for number, line in enumerate(io.BytesIO(data), start=1):
+            line = line.rstrip(b"\n")
             if not line.strip():
                 continue
             try:
                 entry = parse_entry(line)
             except ValueError as err:
-                self.problems.append(f"{self.path} line {number}: {err}; ignored (its input is processed "
-                                     "again)")
+                self.ignored += 1
+                if len(self.problems) < _PROBLEMS_SHOWN:
+                    self.problems.append(f"{self.path} line {number}: {err}; ignored (its input is "
+                                         "processed again)")
                 continue
             found[entry.input] = entry
         return found
@@ -1017,6 +1062,31 @@ def _fsync_tree_dir(folder: Path) -> None:
         os.close(fd)
 
 
+@contextlib.contextmanager
+def output_lock(out: Path | None) -> Iterator[None]:
+    """Hold an exclusive lock on the output folder ``out`` (flock on the folder itself, let go when
+    the run ends, also by SIGKILL); FleetError when another run holds it: two runs on one folder
+    remove each other's unfinished outputs. ``None``: nothing to lock (a single bag's -o)."""
+    import fcntl
+
+    if out is None:
+        yield
+        return
+    fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY | getattr(os, "O_CLOEXEC", 0))
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            raise FleetError(f"{out}: another `ccnext-bag process` is writing this output folder; wait for "
+                             "it to end or choose another -o (two runs on one folder would remove each "
+                             "other's unfinished outputs)") from err
+        except OSError:
+            pass   # a filesystem without flock (some NFS mounts): the run goes on unguarded
+        yield
+    finally:
+        os.close(fd)
+
+
 def _remove(root: Path, *paths: Path) -> None:
     """Delete the folders ``paths`` below ``root``; OutputPathError (nothing deleted) when one of
     them or a folder on the way is a symbolic link."""
@@ -1033,7 +1103,7 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
     ray_runner.RayExecutor: ``slots``, ``submit``, ``wait``, ``stop``, ``close``)."""
     manifest = Manifest(request.manifest) if request.manifest is not None else None
     done_before = manifest.entries() if manifest is not None else {}
-    early = _manifest_notes(manifest.problems) if manifest is not None else []
+    early = _manifest_notes(manifest.problems, manifest.ignored) if manifest is not None else []
     weights = weights_digest(request.settings.values.get("weights", ""))
     params = request.settings.params_hash()
     reports, identities, queue = [], {}, []
@@ -1041,6 +1111,9 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
         output = request.outputs[path]
         report = InputReport(path, input_name(path), output)
         reports.append(report)
+        if stop.requested:   # planning many inputs (digests, opening each bag) takes a while
+            report.status = "interrupted"
+            continue
         try:   # a file of the input gone or unreadable since it was found fails that input only
             identity = input_identity(path, request.verify)
         except OSError as err:
@@ -1117,11 +1190,11 @@ def run_fleet(request: FleetRequest, executor: Any, stop: StopRequest,
     return FleetOutcome(reports, interrupted=stop.requested)
 
 
-def _manifest_notes(problems: list[str]) -> list[str]:
+def _manifest_notes(problems: list[str], ignored: int) -> list[str]:
     """warning: lines for the manifest lines ignored, the first few one by one."""
     lines = [f"warning: {printable(p, _LINE_LIMIT)}" for p in problems[:_PROBLEMS_SHOWN]]
-    if len(problems) > _PROBLEMS_SHOWN:
-        lines.append(f"warning: {len(problems) - _PROBLEMS_SHOWN} more manifest lines ignored")
+    if ignored > len(lines):
+        lines.append(f"warning: {ignored - len(lines)} more manifest lines ignored")
     return lines
 
 
@@ -1166,8 +1239,11 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
             raise FleetError(refusal)
     if args.jobs < 0:
         raise FleetError(f"--jobs must be >= 0 (0: one per core), got {args.jobs}")
-    if args.threads_per_job is not None and args.threads_per_job < 0:
-        raise FleetError(f"--threads-per-job must be >= 0, got {args.threads_per_job}")
+    from ccnext_ros.params import SPECS
+
+    most = SPECS["num_threads"].max   # each worker's num_threads: refused here, not once per input
+    if args.threads_per_job is not None and not 0 <= args.threads_per_job <= most:
+        raise FleetError(f"--threads-per-job must be 0 to {most}, got {args.threads_per_job}")
     out = Path(args.out)
     single = len(args.bags) == 1 and Path(args.bags[0]).exists() and is_bag(Path(args.bags[0]))
     if single:
@@ -1186,6 +1262,7 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         final = {path: out / name for path, name in output_names(inputs).items()}
         root = out
         check_owned(root, out / MANIFEST_NAME, "manifest")
+    check_outside_inputs(out, inputs)
     for output in final.values():   # nothing of the run may go through a symbolic link
         for path, what in owned_paths(output):
             check_owned(root, path, what)
@@ -1211,34 +1288,37 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         include_input=args.include_input, output_ns=args.output_ns, strict=args.strict,
         threads=threads if (jobs > 1 or args.ray is not None or args.threads_per_job) else 0)
     (out.parent if single else out).mkdir(parents=True, exist_ok=True)
-    request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
-                           split_seconds=args.split_seconds or 0.0, verify=args.verify,
-                           progress=not args.quiet, progress_interval_s=args.progress_interval, root=root)
-    stop: StopRequest = args.stop
-    if args.ray is not None:
-        if ray_executor is None:
-            raise FleetError("--ray needs a Ray executor (ccnext-bag passes ray_runner.RayExecutor)")
-        address = None if args.ray == "local" else args.ray
-        executor: Any = ray_executor(address, settings, num_cpus=ray_cpus, threads=threads)
-    elif jobs > 1:
-        executor = ProcessPool(jobs, settings, cores if pool_warns else None)
-    else:
-        executor = InlineExecutor(settings, stop)
-    outcome = run_fleet(request, executor, stop)
-    for line in summary_table(outcome.reports):
-        print(line)
-    for report in outcome.failed:
-        if report.error:
-            print(f"error: {printable(report.name)}: {printable(report.error, _LINE_LIMIT)}", file=sys.stderr)
-    if not single:
-        print(f"manifest: {request.manifest}")
-    return 1 if outcome.failed and not outcome.interrupted else 0
+    with output_lock(None if single else out):
+        request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
+                               split_seconds=args.split_seconds or 0.0, verify=args.verify,
+                               progress=not args.quiet, progress_interval_s=args.progress_interval, root=root)
+        stop: StopRequest = args.stop
+        if args.ray is not None:
+            if ray_executor is None:
+                raise FleetError("--ray needs a Ray executor (ccnext-bag passes ray_runner.RayExecutor)")
+            address = None if args.ray == "local" else args.ray
+            executor: Any = ray_executor(address, settings, num_cpus=ray_cpus, threads=threads)
+        elif jobs > 1:
+            executor = ProcessPool(jobs, settings, cores if pool_warns else None)
+        else:
+            executor = InlineExecutor(settings, stop)
+        outcome = run_fleet(request, executor, stop)
+        for line in summary_table(outcome.reports):
+            print(line)
+        for report in outcome.failed:
+            if report.error:
+                print(f"error: {printable(report.name)}: {printable(report.error, _LINE_LIMIT)}",
+                      file=sys.stderr)
+        if not single:
+            print(f"manifest: {request.manifest}")
+        return 1 if outcome.failed and not outcome.interrupted else 0
 
 
 __all__ = ["MANIFEST_MAX_BYTES", "MANIFEST_MAX_DEPTH", "MANIFEST_MAX_LINE", "OutputPathError", "check_owned",
+           "check_outside_inputs",
            "json_depth", "output_files", "output_intact", "owned_paths", "parse_entry", "write_failure",
            "FleetError", "FleetOutcome", "FleetProgress", "FleetRequest", "FleetSettings", "FleetTask",
            "InlineExecutor", "InputIdentity", "Manifest", "ManifestEntry", "ProcessPool", "TaskResult",
-           "cpu_count", "expand_inputs", "input_identity", "input_name", "output_complete", "output_names",
-           "progress_line", "run_fleet", "run_task", "summary_table", "thread_plan", "weights_digest",
-           "is_bag", "digest_files", "process_many"]
+           "cpu_count", "expand_inputs", "input_identity", "input_name", "output_lock", "output_complete",
+           "output_names", "progress_line", "run_fleet", "run_task", "summary_table", "thread_plan",
+           "weights_digest", "is_bag", "digest_files", "process_many"]
