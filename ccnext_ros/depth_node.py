@@ -29,6 +29,11 @@ next pair); one in the node's process cannot be stopped, so the node warns (thro
 progress, then kills a child backend; activate refuses (the transition fails, saying why) while an
 in-process backend is still inside a pair from before.
 
+Several cameras (parameter `rigs`, docs/DEPTH_NODE.md "Several cameras"): one rig per name (rig.py),
+each with its own topics under `<rig>/`, worker thread, warnings and /diagnostics entry, around one
+backend: ccnext passes of rigs ready together go through one batched forward
+(ccnext_core.runtime.batching), sgbm pairs run one at a time in the order they came (FairTurn).
+
 Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`.
 """
 
@@ -36,164 +41,94 @@ from __future__ import annotations
 
 import collections
 import signal
-import statistics
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import (
-    DurabilityPolicy,
-    HistoryPolicy,
-    QoSPolicyKind,
-    QoSProfile,
-    ReliabilityPolicy,
-    qos_policy_name_from_kind,
-)
-from rclpy.qos_overriding_options import InvalidQosOverridesError, QoSOverridingOptions
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
-from stereo_msgs.msg import DisparityImage
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.runtime.backend import close_backend, make_backend
+from ccnext_core.runtime.batching import BatchingBackend
 from ccnext_core.runtime.isolated import BackendStalledError, ChildProcessBackend, ComputeDeadline
 from ccnext_core.runtime.memory import release_freed_memory
 from ccnext_core.stereo.sgbm import SgbmMatcher
 
 from . import qos
-from .conversions import stamp_to_ns
-from .diagnostics import StatusFigures, build_diagnostics, calibration_status
+from .diagnostics import build_diagnostics, calibration_status
 from .params import (
+    RIGS,
     DepthNodeConfig,
     ParameterError,
     check_params_files,
     declare_parameters,
+    declare_rig_parameters,
+    declared_rigs,
     is_ros_own,
     live_update,
+    rig_config,
+    split_rig_values,
     unused_params_files,
 )
-from .processor import SIDES, DepthOutputs, DepthProcessor, InputError, MaskSizeError, OutputSelection
-from .qos import AutoReliability, ReliabilityChange, SubscriptionHandover
-from .topics import input_topics
-from .transport_diagnosis import Diagnosis, InputContext, InputMonitor
+from .processor import DepthOutputs, DepthProcessor, InputError, MaskSizeError, OutputSelection
+from .qos import ReliabilityChange
+from .rig import LatestMailbox, PeriodProblems, Rig
+from .transport_diagnosis import Diagnosis
 
 _NS_PER_S = 1e9
 _WORKER_JOIN_S = 10.0    # deactivate (and activate after it) waits this long for the pair in progress
 _CANCEL_JOIN_S = 2.0     # then a backend that can be cancelled (a child process) is killed: this long
 _SHUTDOWN_JOIN_S = 1.0   # at shutdown (SIGINT) the pair in progress gets this long before the cancel
 _WATCH_PERIOD_S = 1.0    # how often the stall watch looks at the pair in progress
-_LATENCIES_KEPT = 1000   # per status period; bounded even with the status line off
 _GRAPH_POLL_S = 1.0      # how often auto reliability looks at the input topics' publishers
-_HANDOVER_MAX_S = 5.0    # an old subscription goes by then even if the new one never overlapped it
 _DIAGNOSIS_PERIOD_S = 2.0
-_INFO_WAIT_MIN_S, _INFO_WAIT_MAX_S = 0.05, 0.5
 
 
-class LatestMailbox:
-    """One-slot hand-over between threads: `put` replaces an unread item, `get` blocks for one.
-
-    dropped counts the items replaced before anybody read them.
-    """
+class FairTurn:
+    """A lock taken in the order it was asked for (threading.Lock is not fair): rigs whose backend
+    runs one pair at a time (sgbm) take turns, so none waits for more than one pair of each other."""
 
     def __init__(self) -> None:
         self._condition = threading.Condition()
-        self._item: Any = None
-        self._closed = False
-        self.dropped = 0
+        self._next_ticket = 0
+        self._serving = 0
 
-    def put(self, item: Any) -> bool:
-        """Leave `item` for the reader; True when it replaced an unread one."""
+    def __enter__(self) -> FairTurn:
         with self._condition:
-            replaced = self._item is not None
-            self.dropped += replaced
-            self._item = item
-            self._condition.notify()
-            return replaced
+            ticket, self._next_ticket = self._next_ticket, self._next_ticket + 1
+            self._condition.wait_for(lambda: self._serving == ticket)
+        return self
 
-    def get(self, timeout: float | None = None) -> Any:
-        """The newest item, waiting up to `timeout` s; None on timeout or once closed."""
+    def __exit__(self, *exc: Any) -> None:
         with self._condition:
-            self._condition.wait_for(lambda: self._item is not None or self._closed, timeout)
-            if self._closed:
-                return None
-            item, self._item = self._item, None
-            return item
-
-    def close(self) -> None:
-        with self._condition:
-            self._closed = True
+            self._serving += 1
             self._condition.notify_all()
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
+
+def _rig_attribute(name: str, doc: str) -> property:
+    """A node attribute that is the first rig's (the single-rig node's names from before rigs)."""
+    def get(self: DepthNode) -> Any:
+        return getattr(self._rigs[0], name) if self._rigs else None
+
+    def put(self: DepthNode, value: Any) -> None:
+        setattr(self._rigs[0], name, value)
+
+    return property(get, put, doc=doc)
 
 
-class _Stats:
-    """Counters of one status period (and totals), shared by the executor and the worker thread."""
+def _rig_publisher(name: str) -> property:
+    def get(self: DepthNode) -> Any:
+        return self._rigs[0].publishers[name] if self._rigs else None
 
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.images = dict.fromkeys(SIDES, 0)
-        self.pairs = 0
-        self.outputs = 0
-        self.latencies_s: collections.deque[float] = collections.deque(maxlen=_LATENCIES_KEPT)
-        self.total_outputs = 0
-        self.period_start = time.monotonic()
-
-    def take(self) -> tuple[float, dict[str, int], int, int, collections.deque[float]]:
-        """(seconds, images per side, pairs, outputs, latencies) since the last take; resets them."""
-        with self.lock:
-            now = time.monotonic()
-            snapshot = (now - self.period_start, dict(self.images), self.pairs, self.outputs,
-                        self.latencies_s)
-            self.images, self.pairs, self.outputs = dict.fromkeys(SIDES, 0), 0, 0
-            self.latencies_s = collections.deque(maxlen=_LATENCIES_KEPT)
-            self.period_start = now
-        return snapshot
-
-
-class _PeriodProblems:
-    """Warnings of one status period, for /diagnostics (guarded by the node's warning lock)."""
-
-    def __init__(self) -> None:
-        self.input = 0
-        self.backend = 0
-        self.last = ""
-
-    def add(self, err: InputError) -> None:
-        if err.kind == "backend":
-            self.backend += 1
-        else:
-            self.input += 1
-        self.last = str(err)
-
-
-@dataclass
-class _Input:
-    """One input subscription: what it reads and the reliability it has now."""
-
-    role: str                      # "left", "right", "left_info", "right_info"
-    topic: str                     # resolved topic subscribed
-    msg_type: Any
-    callback: Any
-    reliability: str
-    auto: AutoReliability | None   # None: fixed by the parameter or an explicit qos_override
-    override_reliability: bool     # qos_overrides.<topic>.subscription.reliability was given
-    handover: SubscriptionHandover
-    subscription: Any = None
-    generation: int = 0            # of `subscription`; callbacks of older ones come from `retiring`
-    retiring: Any = None           # the subscription before the last auto change, until handed over
-    retire_by: float = 0.0         # time.monotonic() when `retiring` goes regardless
+    return property(get, doc=f"the first rig's {name} publisher")
 
 
 class DepthNode(Node):
@@ -205,10 +140,14 @@ class DepthNode(Node):
     (publishers, subscriptions, worker, status), `deactivate_pipeline`, `release_pipeline`.
     Live parameters (params.LIVE_PARAMETERS) are validated when set and reach the processor
     between two pairs.
+    Rigs (rig.py): one per name of parameter `rigs`, or the single rig "" on the plain topics; each
+    has its inputs, processor, publishers, worker thread and status entry; the backend is shared
+    (ccnext: concurrent passes batched, runtime/batching.py; sgbm: one pair at a time, FairTurn).
     Test hooks: `warnings` (every input problem, logged or throttled), `warning_counts` (per
     kind), `pairs_total` (complete pairs received), `published` (pairs published),
     `diagnoses` (transport / stamp diagnoses made), `qos_changes` (auto reliability changes),
-    `duplicates_dropped` (messages both subscriptions of a handover delivered, taken once).
+    `duplicates_dropped` (messages both subscriptions of a handover delivered, taken once);
+    `rigs` ({name: Rig}); `processor`, `_inputs`, `_mailbox`, ... are the first rig's.
     """
 
     # True: the node configures and activates itself at construction; DepthLifecycleNode waits for
@@ -220,10 +159,19 @@ class DepthNode(Node):
     # When the parameters that are not live can be set (the refusal says it).
     _fixed_parameters_when = "at start (read-only)"
 
+    processor = _rig_attribute("processor", "the first rig's DepthProcessor (None unconfigured)")
+    input_topics = _rig_attribute("input_topics", "the first rig's resolved input topics per side")
+    _inputs = _rig_attribute("inputs", "the first rig's input subscriptions by role")
+    _mailbox = _rig_attribute("mailbox", "the first rig's one-slot mailbox")
+    _worker = _rig_attribute("worker", "the first rig's worker thread")
+    _info_wait_s = _rig_attribute("info_wait_s", "the first rig's camera_info wait, s")
+    _pub_depth = _rig_publisher("depth")
+    _pub_points = _rig_publisher("points")
+
     def __init__(self, node_name: str = "depth_node", backend: Any = None, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._given_backend = backend
-        self.processor: DepthProcessor | None = None
+        self._rigs: list[Rig] = []
         self._status_timer: Any = None
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._pub_diagnostics: Any = None
@@ -240,29 +188,46 @@ class DepthNode(Node):
                 self.destroy_node()
                 raise
 
+    @property
+    def rigs(self) -> dict[str, Rig]:
+        """{rig name: Rig}; the single-rig node's one rig is named ""."""
+        return {rig.name: rig for rig in self._rigs}
+
     def configure_pipeline(self) -> None:
-        """Parameters and backend (weights loaded), the processor and the counters; nothing opened.
+        """Parameters and backend (weights loaded), the rigs with their processors and counters;
+        nothing opened.
 
         Raises ParameterError for bad parameters and CCNeXtError when the backend cannot be built.
         """
-        self.config: DepthNodeConfig = declare_parameters(self, not self._starts_active)
+        writable = not self._starts_active
+        self.config: DepthNodeConfig = declare_parameters(self, writable)
         cfg = self.config
-        self.input_topics = {side: input_topics(self.resolve_topic_name, side, cfg.image_transport)
-                             for side in SIDES}
-        topics = {}
-        for side, names in self.input_topics.items():
-            topics[side], topics[f"{side}_info"] = names.subscribed_image, names.info
-        problems = qos.override_problems(self._given_overrides(), topics.values())
+        names = declared_rigs(self, writable)
+        overrides = declare_rig_parameters(self, names, writable)
+        rigs = [Rig(self, name, rig_config(cfg.values, overrides[name], name) if overrides.get(name) else cfg,
+                    overrides.get(name)) for name in names or ("",)]
+        problems = qos.override_problems(self._given_overrides(),
+                                         [topic for rig in rigs for topic in rig.topics.values()])
         if problems:
             raise ParameterError("; ".join(problems))
         backend = self._given_backend if self._given_backend is not None else self._build_backend(cfg)
+        self._serial_turn: FairTurn | None = None
         try:
-            self.processor = DepthProcessor(cfg, backend, topics, notify=self.get_logger().warning)
+            shared = backend
+            if len(rigs) > 1 and not isinstance(backend, SgbmMatcher):
+                shared = BatchingBackend(backend)   # one forward for the rigs ready together
+            elif len(rigs) > 1:
+                self._serial_turn = FairTurn()
+            for rig in rigs:
+                rig_backend = shared
+                if isinstance(backend, SgbmMatcher) and rig.config.backend.sgbm != cfg.backend.sgbm:
+                    rig_backend = SgbmMatcher(rig.config.backend.sgbm)   # a rig's own search settings
+                rig.processor = DepthProcessor(rig.config, rig_backend, rig.topics,
+                                               notify=lambda text: self.get_logger().warning(text))
         except BaseException:
             close_backend(backend)   # a backend process must not outlive a failed configure
             raise
-        # A camera_info written after its image (a separate driver thread) is waited for this long.
-        self._info_wait_s = min(max(cfg.sync_slop, _INFO_WAIT_MIN_S), _INFO_WAIT_MAX_S)
+        self._rigs = rigs
 
         self.warnings: collections.deque[str] = collections.deque(maxlen=200)
         self.warning_counts: collections.Counter[str] = collections.Counter()
@@ -276,33 +241,18 @@ class DepthNode(Node):
         self._suppressed: collections.Counter[tuple[str, str]] = collections.Counter()
         self._unhealthy = False
         self._last_recovery_log = -float("inf")
-        self._stats = _Stats()
-        self._period = _PeriodProblems()
-        self._dropped_reported = 0
         self._hardware_id = ""
-        self._pending: DepthNodeConfig | None = None   # live parameters for the next pair
-        self._mailbox = LatestMailbox()
-        self._worker: threading.Thread | None = None
         # Workers that deactivate could not stop (an in-process backend inside a pair): activate waits.
         self._old_workers: list[threading.Thread] = []
         self._computing: dict[int, float] = {}   # worker thread id -> monotonic start of its pair
         self._deadline = ComputeDeadline()      # of the pairs measured here (in-process backends)
-        self._inputs: dict[str, _Input] = {}
         self._input_timers: list[Any] = []
-        self._monitor = InputMonitor(cfg.approximate_sync, cfg.sync_slop)
-        self._stamps_warned = False
-        self._publishers_offer: str | None = None
-        self._image_bytes = 0
-        self._pub_depth = self._pub_depth_info = self._pub_disparity = self._pub_points = None
-        self._pub_confidence = None
-        self._pub_uncertainty = None
-        self._pub_color = None
         self._mask_errors_said: set[str] = set()
         if self._parameters_callback is None:
             self._parameters_callback = self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def activate_pipeline(self) -> None:
-        """Publishers, subscriptions, the worker, the status line and /diagnostics: the node works.
+        """Publishers, subscriptions, the workers, the status line and /diagnostics: the node works.
 
         On failure whatever was opened is closed again before the error propagates.
         Raises BackendStalledError, opening nothing, while an in-process backend is still inside a
@@ -335,15 +285,21 @@ class DepthNode(Node):
             return ChildProcessBackend(cfg.backend)
         return make_backend(cfg.backend)
 
+    def _close_backends(self) -> None:
+        """Close every backend the rigs hold, each once (they share one)."""
+        backends = {id(rig.processor.backend): rig.processor.backend for rig in self._rigs
+                    if rig.processor is not None}
+        for backend in backends.values():
+            close_backend(backend)
+
     def release_pipeline(self) -> None:
-        """Drop the processor and with it the backend (its process ended); the freed memory goes back."""
-        if self.processor is not None:
-            close_backend(self.processor.backend)
-        self.processor = None
-        self._pending = None
-        self._mailbox = LatestMailbox()   # a pair left in the old one holds images
-        # A worker still stuck in the old backend publishes nothing (its mailbox is closed); the next
-        # configure builds a new backend that does not wait for it.
+        """Drop the rigs with their processors and the backend (its process ended); the freed memory
+        goes back."""
+        self._close_backends()
+        # A pair left in a rig's mailbox holds images; a worker still stuck in the old backend
+        # publishes nothing (its mailbox is closed); the next configure builds a new backend that
+        # does not wait for it.
+        self._rigs = []
         self._old_workers = []
         self._computing = {}
         release_freed_memory()
@@ -356,8 +312,10 @@ class DepthNode(Node):
             describe = getattr(self.processor.backend, "describe", None)  # device, precision choice, CPU
             detail = describe() if describe else f"{cfg.backend.device}, {cfg.backend.precision}"
             backend_line += f" ({cfg.backend.weights}, {size}, {detail})"
+        if len(self._rigs) > 1:
+            backend_line += f"; rigs {', '.join(rig.name for rig in self._rigs)}"
         inputs = ", ".join(f"{i.topic} ({i.reliability}{' auto' if i.auto else ''})"
-                           for i in self._inputs.values())
+                           for rig in self._rigs for i in rig.inputs.values())
         self.get_logger().info(f"{backend_line}; sync {'approximate' if cfg.approximate_sync else 'exact'}; "
                                f"image QoS {cfg.image_qos_reliability} depth {cfg.image_qos_depth}, "
                                f"transport {cfg.image_transport}; inputs {inputs}")
@@ -369,48 +327,19 @@ class DepthNode(Node):
 
     # set-up and tear-down (a lifecycle node calls these from its transitions) ----------------
     def open_outputs(self) -> None:
-        """Create the output publishers (reliable, keep last 1)."""
-        output_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                                reliability=ReliabilityPolicy.RELIABLE)
-        self._pub_depth = self.create_publisher(Image, "depth", output_qos)
-        self._pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", output_qos)
-        self._pub_disparity = self.create_publisher(DisparityImage, "disparity", output_qos)
-        self._pub_points = self.create_publisher(PointCloud2, "points2", output_qos)
-        self._pub_confidence = self.create_publisher(Image, "confidence", output_qos)
-        self._pub_uncertainty = self.create_publisher(Image, "depth/uncertainty", output_qos)
-        self._pub_color = self.create_publisher(Image, "depth/color", output_qos)
+        """Create every rig's output publishers (reliable, keep last 1)."""
+        for rig in self._rigs:
+            rig.open_outputs()
 
     def close_outputs(self) -> None:
-        # points first: _selection reads it to tell whether the outputs are open
-        for name in ("_pub_points", "_pub_depth", "_pub_depth_info", "_pub_disparity", "_pub_confidence",
-                     "_pub_uncertainty", "_pub_color"):
-            publisher = getattr(self, name)
-            if publisher is not None:
-                self.destroy_publisher(publisher)
-                setattr(self, name, None)
+        for rig in self._rigs:
+            rig.close_outputs()
 
     def open_inputs(self) -> None:
-        """Subscribe the images and camera_infos with their QoS; poll the graph for auto reliability."""
-        cfg = self.config
-        self._monitor.reset()
-        image_type = CompressedImage if cfg.image_transport == "compressed" else Image
-        overrides = self._given_overrides()
-        for side, names in self.input_topics.items():
-            for role, topic, msg_type, callback in (
-                    (side, names.subscribed_image, image_type, lambda msg, s=side: self._on_image(s, msg)),
-                    (f"{side}_info", names.info, CameraInfo, lambda msg, s=side: self._on_info(s, msg))):
-                given = qos.explicit_override(overrides, topic, "reliability")
-                mode = cfg.image_qos_reliability
-                if given is not None and qos.policy_name(given) == qos.AUTO:
-                    given, mode = None, qos.AUTO
-                if given is None:
-                    self._declare_reliability(topic, mode)
-                reliability = qos.initial_reliability(mode, given)
-                auto = AutoReliability(topic, reliability) if given is None and mode == qos.AUTO else None
-                entry = _Input(role, topic, msg_type, callback, reliability, auto, given is not None,
-                               SubscriptionHandover(kept=2 * cfg.image_qos_depth + 2))
-                self._inputs[role] = entry
-                self._subscribe(entry)
+        """Subscribe every rig's images and camera_infos with their QoS; poll the graph for auto
+        reliability."""
+        for rig in self._rigs:
+            rig.open_inputs()
         self._input_timers = [self._housekeeping_timer(_GRAPH_POLL_S, self._poll_publishers),
                               self._housekeeping_timer(_DIAGNOSIS_PERIOD_S, self._diagnose)]
 
@@ -434,55 +363,59 @@ class DepthNode(Node):
         for timer in self._input_timers:
             self.destroy_timer(timer)
         self._input_timers = []
-        for entry in self._inputs.values():
-            self._retire(entry)
-            if entry.subscription is not None:
-                self.destroy_subscription(entry.subscription)
-        self._inputs = {}
+        for rig in self._rigs:
+            rig.close_inputs()
 
     def start_worker(self) -> None:
-        """Start the inference thread with a fresh one-slot mailbox, and the stall watch.
+        """Start each rig's inference thread with a fresh one-slot mailbox, and the stall watch.
 
         A previous worker still alive keeps its own (closed) mailbox and ends after its pair: it is
         never reused, since it leaves at the closed mailbox it holds.
         """
-        if self._worker is not None and self._worker.is_alive():
-            if not self._mailbox.closed:
-                return   # running already
-            self._old_workers.append(self._worker)
-        mailbox = self._mailbox = LatestMailbox()
-        self._dropped_reported = 0
-        self._worker = threading.Thread(target=self._work, args=(mailbox,), name="depth_node_worker",
-                                        daemon=True)
-        self._worker.start()
+        for rig in self._rigs:
+            if rig.worker is not None and rig.worker.is_alive():
+                if not rig.mailbox.closed:
+                    continue   # running already
+                self._old_workers.append(rig.worker)
+            mailbox = rig.mailbox = LatestMailbox()
+            rig.dropped_reported = 0
+            name = "depth_node_worker" + (f"_{rig.name}" if rig.name else "")
+            rig.worker = threading.Thread(target=self._work, args=(mailbox, rig), name=name, daemon=True)
+            rig.worker.start()
         if self._watch_timer is None:
             self._watch_timer = self._housekeeping_timer(_WATCH_PERIOD_S, self._watch_backend)
 
     def stop_worker(self) -> None:
-        """Close the mailbox and let the worker finish its pair: _WORKER_JOIN_S (at shutdown
+        """Close the mailboxes and let the workers finish their pairs: _WORKER_JOIN_S (at shutdown
         _SHUTDOWN_JOIN_S), then a backend that can be cancelled (a child process) is killed; a worker
         still inside a pair after that (an in-process backend) is left to finish it, its result
         dropped, and activate_pipeline waits for it."""
         if self._watch_timer is not None:
             self.destroy_timer(self._watch_timer)
             self._watch_timer = None
-        self._mailbox.close()
-        worker = self._worker
-        if worker is None or not worker.is_alive():
+        for rig in self._rigs:
+            rig.mailbox.close()
+        workers = [rig.worker for rig in self._rigs if rig.worker is not None and rig.worker.is_alive()]
+        if not workers:
             return
         waited = _SHUTDOWN_JOIN_S if self._closing else _WORKER_JOIN_S
-        worker.join(waited)
+        end = time.monotonic() + waited
+        for worker in workers:
+            worker.join(max(end - time.monotonic(), 0.0))
         backend = self.processor.backend if self.processor is not None else None
         cancel = getattr(backend, "cancel", None)
-        if worker.is_alive() and cancel is not None:
+        if any(worker.is_alive() for worker in workers) and cancel is not None:
             if not self._closing:
                 self.get_logger().warning(
                     f"backend {backend.name}: the pair in progress did not finish within {waited:g} s; "
                     "its process is killed (a new one starts with the next pair)")
             cancel()
-            worker.join(_CANCEL_JOIN_S)
-        if worker.is_alive():
-            self._old_workers.append(worker)
+            end = time.monotonic() + _CANCEL_JOIN_S
+            for worker in workers:
+                worker.join(max(end - time.monotonic(), 0.0))
+        stuck = [worker for worker in workers if worker.is_alive()]
+        if stuck:
+            self._old_workers.extend(stuck)
             if not self._closing:
                 self.get_logger().warning(
                     f"backend {getattr(backend, 'name', '?')} is still inside a pair after {waited:g} s "
@@ -564,27 +497,52 @@ class DepthNode(Node):
 
     # live parameters ----------------------------------------------------------------------------
     def _on_set_parameters(self, parameters: list[Any]) -> SetParametersResult:
-        """Accept live parameters that validate (applied from the next pair on); refuse the rest."""
+        """Accept live parameters that validate (applied from the next pair on); refuse the rest.
+
+        A node-wide name reaches every rig that does not override it; `<rig>.<name>` that rig only."""
         parameters = [p for p in parameters if not is_ros_own(p.name)]  # qos_overrides: declared at start
         if self.processor is None or not parameters:  # not configured: configure reads and checks them
             return SetParametersResult(successful=True)
+        changes = {p.name: p.value for p in parameters}
         try:
-            config = live_update(self.config, {p.name: p.value for p in parameters},
-                                 self._fixed_parameters_when)
+            if RIGS in changes:
+                raise ParameterError(f"parameter {RIGS} can only be set {self._fixed_parameters_when}")
+            plain, per_rig = split_rig_values(changes, self.rigs)
+            config = live_update(self.config, plain, self._fixed_parameters_when) if plain else self.config
+            updates = {}
+            for rig in self._rigs:
+                own = {name: value for name, value in plain.items() if name not in rig.overrides}
+                own.update(per_rig.get(rig.name, {}))
+                if not own:
+                    continue
+                if rig.config is self.config and not per_rig.get(rig.name):
+                    updates[rig.name] = config   # no overrides: the rig runs the node-wide config
+                else:
+                    updates[rig.name] = _for_rig(rig, lambda r=rig, o=own: live_update(
+                        r.config, o, self._fixed_parameters_when))
         except ParameterError as err:
             self.get_logger().warning(f"parameter change refused: {err}")
             return SetParametersResult(successful=False, reason=str(err))
-        if "mask_image" in {p.name for p in parameters}:   # a new path, or the same path read again
-            problem = self.processor.mask_problem(config)
-            if problem:
-                reason = f"parameter 'mask_image': {problem}"
-                self.get_logger().warning(f"parameter change refused: {reason}")
-                return SetParametersResult(successful=False, reason=reason)
+        for rig in self._rigs:
+            if rig.name not in updates:
+                continue
+            own = set(plain) - set(rig.overrides) | set(per_rig.get(rig.name, {}))
+            if "mask_image" in own:   # a new path, or the same path read again
+                problem = rig.processor.mask_problem(updates[rig.name])
+                if problem:
+                    per = "mask_image" in per_rig.get(rig.name, {})
+                    name = f"{rig.name}.mask_image" if per else "mask_image"
+                    reason = f"parameter '{name}': {problem}"
+                    self.get_logger().warning(f"parameter change refused: {reason}")
+                    return SetParametersResult(successful=False, reason=reason)
         period_changed = config.status_period_s != self.config.status_period_s
         with self._warn_lock:
             # The worker compares with what the processor runs, so a later set before the next pair
             # (rclpy sets the parameters of one request one at a time) cannot hide an sgbm change.
-            self._pending = config
+            for rig in self._rigs:
+                if rig.name in updates:
+                    rig.pending = rig.config = updates[rig.name]
+                    rig.overrides.update(per_rig.get(rig.name, {}))
             self.config = config
         if period_changed and self._pub_depth is not None:
             self.start_status()
@@ -592,219 +550,90 @@ class DepthNode(Node):
         self.get_logger().info(f"parameters set: {changed} (applied from the next pair on)")
         return SetParametersResult(successful=True)
 
-    def _apply_pending(self) -> None:
+    def _apply_pending(self, rig: Rig | None = None) -> None:
         """Worker thread, between two pairs: hand the newest accepted parameters to the processor."""
+        rig = rig if rig is not None else self._rigs[0]
         with self._warn_lock:
-            pending, self._pending = self._pending, None
+            pending, rig.pending = rig.pending, None
         if pending is None:
             return
         backend = None
-        running = self.processor.backend
+        running = rig.processor.backend
         if isinstance(running, SgbmMatcher) and running.config != pending.backend.sgbm:
             backend = SgbmMatcher(pending.backend.sgbm)
-        self.processor.reconfigure(pending, backend)
+        rig.processor.reconfigure(pending, backend)
 
     @property
     def input_reliability(self) -> dict[str, str]:
         """{resolved input topic: "reliable" / "best_effort"} of the subscriptions now."""
-        return {entry.topic: entry.reliability for entry in self._inputs.values()}
-
-    def _subscribe(self, entry: _Input) -> None:
-        """(Re-)create the subscription of `entry` with its current reliability, make-before-break:
-        a replaced one stays as `retiring` until the new one overlaps it (destroying it first lost
-        the messages still in its queue: those of a busy executor, or a burst)."""
-        profile = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=self.config.image_qos_depth,
-            durability=DurabilityPolicy.VOLATILE,
-            reliability=(ReliabilityPolicy.RELIABLE if entry.reliability == qos.RELIABLE
-                         else ReliabilityPolicy.BEST_EFFORT))
-        # An explicit reliability override is declared (and wins); otherwise auto owns the policy.
-        kinds = [QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH]
-        if entry.override_reliability:
-            kinds.append(QoSPolicyKind.RELIABILITY)
-        role = entry.role
-        events = {"incompatible_qos": lambda event, r=role: self._on_incompatible_qos(r, event)}
-        if entry.role in SIDES:
-            events["message_lost"] = lambda event, r=role: self._on_message_lost(r, event)
-        generation = entry.generation + 1
-        try:
-            try:
-                subscription = self._create_input_subscription(entry, generation, profile, kinds, events)
-            except UnsupportedEventTypeError:  # an RMW without message-lost events: stamps decide alone
-                events.pop("message_lost")
-                subscription = self._create_input_subscription(entry, generation, profile, kinds, events)
-        except (RuntimeError, InvalidQosOverridesError) as err:  # rclpy's errors for a bad qos_override
-            raise ParameterError(f"qos_overrides.{entry.topic}.subscription: {err}") from err
-        if entry.subscription is not None:
-            self._retire(entry)   # a handover still under way: its old one goes now
-            entry.retiring, entry.retire_by = entry.subscription, time.monotonic() + _HANDOVER_MAX_S
-            entry.handover.start()
-        entry.subscription, entry.generation = subscription, generation
-        entry.reliability = qos.policy_name(subscription.qos_profile.reliability)
-
-    def _create_input_subscription(self, entry: _Input, generation: int, profile: QoSProfile,
-                                   kinds: list[Any], events: dict[str, Any]) -> Any:
-        return self.create_subscription(
-            entry.msg_type, entry.topic, lambda msg: self._take_input(entry, generation, msg), profile,
-            qos_overriding_options=QoSOverridingOptions(kinds),
-            event_callbacks=SubscriptionEventCallbacks(**events))
-
-    def _take_input(self, entry: _Input, generation: int, msg: Any) -> None:
-        """A message from one of `entry`'s subscriptions: to its callback unless the other one of a
-        handover delivered it already; the first such duplicate from the new one ends the overlap."""
-        take, retire_old = entry.handover.offer(stamp_to_ns(msg.header.stamp), generation == entry.generation)
-        if retire_old:
-            self._retire(entry)
-        if take:
-            entry.callback(msg)
-        else:
-            self.duplicates_dropped += 1
-
-    def _retire(self, entry: _Input) -> None:
-        """Destroy the old subscription of a handover, if any."""
-        if entry.retiring is not None:
-            self.destroy_subscription(entry.retiring)
-            entry.retiring = None
-            entry.handover.old_gone()
+        return {entry.topic: entry.reliability for rig in self._rigs for entry in rig.inputs.values()}
 
     # executor thread: QoS and transport diagnosis ---------------------------------------------
     def _poll_publishers(self) -> None:
-        offers = {}
-        for entry in list(self._inputs.values()):
-            if entry.retiring is not None and time.monotonic() >= entry.retire_by:
-                self._retire(entry)   # no overlap seen (the publishers went quiet): nothing to lose
-            infos = self.get_publishers_info_by_topic(entry.topic)
-            offered = [qos.policy_name(info.qos_profile.reliability) for info in infos]
-            offers[entry.role] = qos.offered_reliability(offered)
-            change = entry.auto.update(offered) if entry.auto is not None else None
-            if change is not None:
-                entry.reliability = change.new
-                self._subscribe(entry)
-                self.qos_changes.append(change)
-                self.get_logger().info(change.describe())
-        image_offers = {offers.get(side) for side in SIDES} - {None}
-        self._publishers_offer = (None if not image_offers else
-                                  qos.RELIABLE if image_offers == {qos.RELIABLE} else qos.BEST_EFFORT)
+        for rig in self._rigs:
+            rig.poll_publishers()
 
     def _diagnose(self) -> None:
-        cfg = self.config
-        reliabilities = {self._inputs[side].reliability for side in SIDES if side in self._inputs}
-        context = InputContext(
-            subscription_reliability=qos.RELIABLE if reliabilities == {qos.RELIABLE} else qos.BEST_EFFORT,
-            publishers_offer=self._publishers_offer, image_bytes=self._image_bytes,
-            approximate_sync=cfg.approximate_sync, sync_slop_s=cfg.sync_slop)
-        topics = f"{self.processor.topics['left']} + {self.processor.topics['right']}"
-        for diagnosis in self._monitor.diagnose(context):
-            if diagnosis.kind == "one_camera":
-                self.diagnoses.append(diagnosis)
-                self._warn(InputError(self.processor.topics[diagnosis.side], diagnosis.message, "one_camera"),
-                           unhealthy=True)
-                continue
-            if diagnosis.kind == "stamps":
-                if self._stamps_warned:
-                    continue
-                self._stamps_warned = True
-            self.diagnoses.append(diagnosis)
-            self._warn(InputError(topics, diagnosis.message, diagnosis.kind), unhealthy=False)
-
-    def _on_message_lost(self, side: str, event: Any) -> None:
-        self._monitor.lost(side, event.total_count_change)
-
-    def _on_incompatible_qos(self, role: str, event: Any) -> None:
-        entry = self._inputs.get(role)
-        if entry is None or entry.auto is not None:
-            return  # auto re-decides at the next graph poll
-        policy = str(qos_policy_name_from_kind(event.last_policy_kind)).lower()
-        self._warn(InputError(entry.topic, f"a publisher offers an incompatible QoS ({policy}); no messages "
-                              f"from it reach the {entry.reliability} subscription (image_qos_reliability "
-                              "auto follows the publishers)", "qos"), unhealthy=False)
+        for rig in self._rigs:
+            rig.diagnose()
 
     # executor thread -----------------------------------------------------------------------
     def _selection(self) -> OutputSelection:
-        if self._pub_points is None:  # outputs closed
-            return OutputSelection(False, False, False)
-        return OutputSelection(
-            depth=self._pub_depth.get_subscription_count() > 0
-            or self._pub_depth_info.get_subscription_count() > 0,
-            disparity=self._pub_disparity.get_subscription_count() > 0,
-            points=self._pub_points.get_subscription_count() > 0,
-            confidence=self._pub_confidence.get_subscription_count() > 0,
-            uncertainty=self._pub_uncertainty.get_subscription_count() > 0,
-            color=self._pub_color.get_subscription_count() > 0)
+        """The first rig's outputs with subscribers."""
+        return self._rigs[0].selection()
 
     def _on_info(self, side: str, msg: CameraInfo) -> None:
-        try:
-            self.processor.add_info(side, msg)
-        except InputError as err:
-            self._warn(err)
+        self._rigs[0].on_info(side, msg)
 
     def _on_image(self, side: str, msg: Image | CompressedImage) -> None:
-        receive = time.monotonic_ns()
-        with self._stats.lock:
-            self._stats.images[side] += 1
-        self._monitor.image(side, stamp_to_ns(msg.header.stamp))
-        self._image_bytes = len(msg.data)
-        if side == "left":
-            self._hardware_id = msg.header.frame_id
-        if not self._selection().any:
-            return
-        try:
-            pair = self.processor.add_image(side, msg, receive)
-        except InputError as err:
-            self._warn(err)
-            return
-        if pair is not None:
-            with self._stats.lock:
-                self._stats.pairs += 1
-            self.pairs_total += 1
-            self._mailbox.put(pair)
+        self._rigs[0].on_image(side, msg)
 
     def _log_status(self) -> None:
-        seconds, images, pairs, outputs, latencies = self._stats.take()
-        seconds = max(seconds, 1e-9)
-        with self._warn_lock:
-            problems, self._period = self._period, _PeriodProblems()
-        dropped_total = self._mailbox.dropped
-        dropped, self._dropped_reported = max(dropped_total - self._dropped_reported, 0), dropped_total
-        selection = self._selection()
-        figures = StatusFigures(
-            period_s=seconds, left_images_per_s=images["left"] / seconds,
-            right_images_per_s=images["right"] / seconds, pairs_per_s=pairs / seconds,
-            outputs_per_s=outputs / seconds, pairs=pairs, outputs=outputs, dropped_newer=dropped,
-            dropped_newer_total=dropped_total, dropped_unpaired_total=self.processor.dropped_unpaired,
-            median_latency_s=statistics.median(latencies) if latencies else None,
-            backend=self.processor.backend.name, idle=not selection.any, stalled_s=self._stall_s(),
-            input_publishers=sum(self.count_publishers(self._inputs[side].topic)
-                                 for side in SIDES if side in self._inputs),
-            input_warnings=problems.input, backend_failures=problems.backend, last_problem=problems.last)
-        latency = "n/a" if figures.median_latency_s is None else f"{1e3 * figures.median_latency_s:.0f} ms"
-        idle = " (idle: no subscribers)" if figures.idle else ""
-        if figures.stalled_s is not None:
-            idle += f" (stalled: no answer for {figures.stalled_s:.0f} s)"
-        self.get_logger().info(
-            f"status: input {figures.left_images_per_s:.1f}/{figures.right_images_per_s:.1f} img/s (L/R), "
-            f"{figures.pairs_per_s:.1f} pairs/s; output {figures.outputs_per_s:.1f}/s; "
-            f"dropped {dropped_total} "
-            f"pairs (newer arrived) + {figures.dropped_unpaired_total} unpaired images; median latency "
-            f"{latency}; backend {figures.backend}{idle}")
-        if self._pub_diagnostics is not None:
-            array = build_diagnostics(figures, self.get_name(), self.get_namespace(), self._hardware_id,
-                                      self.get_clock().now().to_msg())
-            health = self.processor.calibration_health
+        """Each rig's status line and /diagnostics entry (+ its calibration health), in one array."""
+        array = None
+        for rig in self._rigs:
+            with self._warn_lock:
+                problems, rig.period = rig.period, PeriodProblems()
+            figures = rig.figures(problems, self._stall_s())
+            median = figures.median_latency_s
+            latency = "n/a" if median is None else f"{1e3 * median:.0f} ms"
+            idle = " (idle: no subscribers)" if figures.idle else ""
+            if figures.stalled_s is not None:
+                idle += f" (stalled: no answer for {figures.stalled_s:.0f} s)"
+            named = f"{rig.describe()}: " if rig.name else ""
+            self.get_logger().info(
+                f"{named}status: input {figures.left_images_per_s:.1f}/{figures.right_images_per_s:.1f} "
+                f"img/s (L/R), {figures.pairs_per_s:.1f} pairs/s; output {figures.outputs_per_s:.1f}/s; "
+                f"dropped {figures.dropped_newer_total} "
+                f"pairs (newer arrived) + {figures.dropped_unpaired_total} unpaired images; median latency "
+                f"{latency}; backend {figures.backend}{idle}")
+            if self._pub_diagnostics is None:
+                continue
+            rig_array = build_diagnostics(figures, self.get_name(), self.get_namespace(), rig.hardware_id,
+                                          self.get_clock().now().to_msg(), rig=rig.name)
+            if array is None:
+                array = rig_array
+            else:
+                array.status.extend(rig_array.status)
+            health = rig.processor.calibration_health
             if health is not None:
                 array.status.append(calibration_status(health, self.get_name(), self.get_namespace(),
-                                                       self._hardware_id))
+                                                       rig.hardware_id, rig.name))
+        if self._pub_diagnostics is not None and array is not None:
             self._pub_diagnostics.publish(array)
 
     # both threads --------------------------------------------------------------------------
-    def _warn(self, err: InputError, unhealthy: bool = True) -> None:
-        """Log `err` throttled per (topic, kind); `unhealthy` arms the "input is good again" line."""
+    def _warn(self, err: InputError, unhealthy: bool = True, rig: Rig | None = None) -> None:
+        """Log `err` throttled per (topic, kind); `unhealthy` arms the "input is good again" line;
+        it counts in `rig`'s /diagnostics entry (the first rig's by default)."""
         key = (err.topic, err.kind)
         now = time.monotonic()
+        rig = rig if rig is not None else (self._rigs[0] if self._rigs else None)
         with self._warn_lock:
             self.warnings.append(str(err))
             self.warning_counts[err.kind] += 1
-            self._period.add(err)
+            if rig is not None:
+                rig.period.add(err)
             self._unhealthy = self._unhealthy or unhealthy
             # Throttled per (topic, kind): one call site logs many different problems, and
             # rclpy's own throttle (per call site) would let one problem hide another.
@@ -817,65 +646,77 @@ class DepthNode(Node):
         more = f" ({suppressed} more since the last report)" if suppressed else ""
         self.get_logger().warning(f"{err}{more}")
 
-    # worker thread -------------------------------------------------------------------------
-    def _work(self, mailbox: LatestMailbox | None = None) -> None:
-        """The worker thread's loop over `mailbox` (the node's current one by default) until it closes."""
-        mailbox = mailbox if mailbox is not None else self._mailbox
+    # worker threads, one per rig ---------------------------------------------------------------
+    def _work(self, mailbox: LatestMailbox | None = None, rig: Rig | None = None) -> None:
+        """A rig's worker loop (the first rig's by default) over `mailbox` (the rig's current one by
+        default) until it closes."""
+        rig = rig if rig is not None else self._rigs[0]
+        mailbox = mailbox if mailbox is not None else rig.mailbox
         me = threading.get_ident()
         while True:
             pair = mailbox.get()
             if pair is None:
                 return
             try:
-                self._apply_pending()
-                selection = self._selection()
+                self._apply_pending(rig)
+                selection = rig.selection()
                 if not selection.any:
                     continue
                 start = self._computing[me] = time.monotonic()
                 try:
-                    out = self.processor.process(pair, selection, self._info_wait_s)
+                    out = self._process(rig, pair, selection)
                 finally:
                     self._computing.pop(me, None)
                 if not mailbox.closed:   # a pair deactivate gave up on says nothing about the next ones
                     self._deadline.record(time.monotonic() - start)
             except InputError as err:
-                self._warn(err)
+                self._warn(err, rig=rig)
                 continue
             except MaskSizeError as err:
-                self._mask_size_error(err)
+                self._mask_size_error(err, rig)
                 continue
             except Exception as err:  # the worker must outlive any backend failure (e.g. out of memory)
                 if self._shutting_down(mailbox):  # destroy_node / SIGINT invalidated the publishers
                     return
                 problem = f"backend failed: {type(err).__name__}: {err}"
-                self._warn(InputError(self.processor.backend.name, problem, "backend"))
+                self._warn(InputError(rig.processor.backend.name, problem, "backend"), rig=rig)
                 continue
             if mailbox.closed:   # deactivated meanwhile: a late result is dropped
                 return
             try:
-                self._publish(out)
+                rig.publish(out)
             except Exception as err:  # a shutdown (SIGINT) can invalidate the context mid-publish
                 if self._shutting_down(mailbox):
                     return
-                self._warn(InputError("publish", f"{type(err).__name__}: {err}", "publish"))
+                self._warn(InputError("publish", f"{type(err).__name__}: {err}", "publish"), rig=rig)
                 continue
             latency_s = (time.monotonic_ns() - out.receive_time_ns) / _NS_PER_S
-            with self._stats.lock:
-                self._stats.outputs += 1
-                self._stats.latencies_s.append(latency_s)
+            with rig.stats.lock:
+                rig.stats.outputs += 1
+                rig.stats.latencies_s.append(latency_s)
+            rig.published += 1
             self.published += 1
             self._log_recovery()
 
-    def _mask_size_error(self, err: MaskSizeError) -> None:
+    def _process(self, rig: Rig, pair: Any, selection: OutputSelection) -> DepthOutputs:
+        """One pair of `rig`; with several rigs on sgbm, one pair at a time in the order they came."""
+        if self._serial_turn is None:
+            return rig.processor.process(pair, selection, rig.info_wait_s)
+        with self._serial_turn:
+            return rig.processor.process(pair, selection, rig.info_wait_s)
+
+    def _mask_size_error(self, err: MaskSizeError, rig: Rig | None = None) -> None:
         """A robot mask of the wrong size: one error line per problem; the pair is not published (the
         robot's body would be in it) until mask_image is set to a fitting mask."""
+        rig = rig if rig is not None else self._rigs[0]
         with self._warn_lock:
-            self._period.add(InputError("mask_image", str(err), "mask"))
+            rig.period.add(InputError("mask_image", str(err), "mask"))
             said = str(err) in self._mask_errors_said
             self._mask_errors_said.add(str(err))
         if not said:
+            where = f"{rig.name}." if "mask_image" in rig.overrides else ""
             self.get_logger().error(f"{err}; nothing is published until mask_image fits "
-                                    "(ros2 param set ... mask_image PATH)")
+                                    f"(ros2 param set ... {where}mask_image PATH)")
 
     def _shutting_down(self, mailbox: LatestMailbox | None = None) -> bool:
         return (mailbox if mailbox is not None else self._mailbox).closed or not self.context.ok()
@@ -891,34 +732,30 @@ class DepthNode(Node):
         self.get_logger().info("input is good again: depth published")
 
     def _publish(self, out: DepthOutputs) -> None:
-        if out.depth is not None:
-            self._pub_depth.publish(out.depth)
-            self._pub_depth_info.publish(out.depth_info)
-        if out.disparity is not None:
-            self._pub_disparity.publish(out.disparity)
-        if out.points is not None:
-            self._pub_points.publish(out.points)
-        if out.confidence is not None:
-            self._pub_confidence.publish(out.confidence)
-        if out.uncertainty is not None:
-            self._pub_uncertainty.publish(out.uncertainty)
-        if out.color is not None:
-            self._pub_color.publish(out.color)
+        self._rigs[0].publish(out)
 
     def totals_line(self) -> str | None:
         """One line with the totals since start (the node logs it when it stops); None unconfigured."""
         if self.processor is None:
             return None
         return (f"totals: {self.pairs_total} pairs received, {self.published} published, "
-                f"{self._mailbox.dropped} dropped (newer arrived), "
-                f"{self.processor.dropped_unpaired} unpaired images")
+                f"{sum(rig.mailbox.dropped for rig in self._rigs)} dropped (newer arrived), "
+                f"{sum(rig.processor.dropped_unpaired for rig in self._rigs)} unpaired images")
 
     def destroy_node(self) -> None:
         self._closing = True
         if self.processor is not None:
             self.stop_worker()
-            close_backend(self.processor.backend)
+            self._close_backends()
         super().destroy_node()
+
+
+def _for_rig(rig: Rig, build: Any) -> DepthNodeConfig:
+    """`build()` for `rig`, a ParameterError prefixed with the rig's name."""
+    try:
+        return build()
+    except ParameterError as err:
+        raise ParameterError(f"rig {rig.name}: {err}") from err
 
 
 def ignore_stop_signals() -> None:

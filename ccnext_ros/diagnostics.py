@@ -12,6 +12,7 @@ the figures as string key/values, and a level with a one-line message:
            input warnings in this period and nothing published
     OK     otherwise (also while idle: no subscribers, nothing to compute)
 
+With several rigs (parameter `rigs`) each rig has its own pair of statuses, `... rig <name>`.
 `calibration_status` is a second status, `<node name>: <namespace> calibration`: the newest
 calibration health check (ccnext_core.stereo.calibration_health), WARN with the failed checks' figures
 and likely causes, OK with the figures.
@@ -98,16 +99,19 @@ def _values(figures: StatusFigures) -> list[KeyValue]:
     return [KeyValue(key=key, value=value) for key, value in pairs.items()]
 
 
-def diagnostic_name(node_name: str, namespace: str) -> str:
-    """`depth_node: /stereo` (the namespace as the node sees it, "/" at the root)."""
-    return f"{node_name}: {namespace or '/'}"
+def diagnostic_name(node_name: str, namespace: str, rig: str = "") -> str:
+    """`depth_node: /stereo` (the namespace as the node sees it, "/" at the root); one rig of several
+    (parameter `rigs`): `depth_node: /stereo rig front`."""
+    return f"{node_name}: {namespace or '/'}" + (f" rig {rig}" if rig else "")
 
 
 def build_diagnostics(figures: StatusFigures, node_name: str, namespace: str, hardware_id: str,
-                      stamp: object, drop_share_warn: float = DEFAULT_DROP_SHARE_WARN) -> DiagnosticArray:
-    """DiagnosticArray with one status for the node; `stamp` is a builtin_interfaces/Time."""
+                      stamp: object, drop_share_warn: float = DEFAULT_DROP_SHARE_WARN,
+                      rig: str = "") -> DiagnosticArray:
+    """DiagnosticArray with one status for the node (or its rig `rig`); `stamp` is a
+    builtin_interfaces/Time."""
     level, message = level_and_message(figures, drop_share_warn)
-    status = DiagnosticStatus(level=level, name=diagnostic_name(node_name, namespace), message=message,
+    status = DiagnosticStatus(level=level, name=diagnostic_name(node_name, namespace, rig), message=message,
                               hardware_id=hardware_id or "none", values=_values(figures))
     array = DiagnosticArray(status=[status])
     array.header.stamp = stamp
@@ -115,10 +119,10 @@ def build_diagnostics(figures: StatusFigures, node_name: str, namespace: str, ha
 
 
 def calibration_status(health: CalibrationHealth, node_name: str, namespace: str,
-                       hardware_id: str) -> DiagnosticStatus:
+                       hardware_id: str, rig: str = "") -> DiagnosticStatus:
     """DiagnosticStatus of one calibration health check: WARN naming every failed check, else OK;
     one key/value per check (its figure)."""
     level = DiagnosticStatus.OK if health.ok else DiagnosticStatus.WARN
-    return DiagnosticStatus(level=level, name=f"{diagnostic_name(node_name, namespace)} calibration",
+    return DiagnosticStatus(level=level, name=f"{diagnostic_name(node_name, namespace, rig)} calibration",
                             message=health.summary(), hardware_id=hardware_id or "none",
                             values=[KeyValue(key=check.name, value=check.figure) for check in health.checks])

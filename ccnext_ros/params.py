@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 import reprlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -191,6 +192,18 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 )
 
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
+# Several stereo rigs in one node (docs/DEPTH_NODE.md, "Several cameras"): `rigs` names them (a string
+# array, outside the table: it selects the topics, it configures no camera); `<rig>.<name>` overrides a
+# per-camera parameter for one rig. The shared model's parameters and the node's status line are node-wide.
+RIGS = "rigs"
+RIGS_DESCRIPTION = ("stereo rigs served by this node, one per name: inputs <rig>/left/image_rect ..., "
+                    "outputs <rig>/depth ...; <rig>.<parameter> overrides a per-camera parameter for one "
+                    "rig; empty: one rig on the plain topics")
+NODE_WIDE = ("backend", "weights", "device", "precision", "runtime", "input_width", "input_height",
+             "backend_process", "num_threads", "status_period_s", "warning_throttle_s")
+PER_RIG = tuple(spec.name for spec in PARAMETERS if spec.name not in NODE_WIDE)
+MAX_RIGS = 16
+_RIG_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}\Z")
 # Names the ROS tooling itself puts into params files; accepted and ignored (qos_overrides.* too).
 _ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
 _UNKNOWN_NAMED = 5   # unknown names an error lists (a file may hold thousands)
@@ -293,9 +306,73 @@ def is_ros_own(name: str) -> bool:
     return name in _ROS_OWN or name.startswith("qos_overrides.")
 
 
+def check_rig_names(rigs: Iterable[Any]) -> tuple[str, ...]:
+    """The rig names of parameter `rigs`, checked: ROS name tokens, unique, no parameter's name, at most
+    MAX_RIGS. Raises ParameterError naming the first bad one."""
+    names = tuple(rigs)
+    if len(names) > MAX_RIGS:
+        raise ParameterError(f"parameter 'rigs' names {len(names)} rigs; at most {MAX_RIGS}")
+    for name in names:
+        if not isinstance(name, str) or not _RIG_NAME.match(name):
+            raise ParameterError(f"parameter 'rigs': {shown(name)} is not a rig name (a letter, then "
+                                 "letters, digits or _; it becomes a topic namespace)")
+        if name in SPECS or name == RIGS or is_ros_own(name):
+            raise ParameterError(f"parameter 'rigs': {name!r} is a parameter's name; name the rig otherwise")
+    if len(set(names)) != len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise ParameterError(f"parameter 'rigs' names {', '.join(twice)} more than once")
+    return names
+
+
+def split_rig_values(values: Mapping[str, Any], rigs: Iterable[str]) -> tuple[dict[str, Any],
+                                                                               dict[str, dict[str, Any]]]:
+    """(node-wide values, {rig: {parameter: value}}) of `values`, whose `<rig>.<parameter>` names are
+    one rig's overrides (the ROS 2 YAML `front: {max_depth: 40.0}` -> `front.max_depth`).
+
+    Raises ParameterError with one line for a node-wide parameter set for one rig, and for an unknown
+    parameter (of a rig too, with the closest valid name); `rigs` itself is left out of both.
+    """
+    rigs = tuple(rigs)
+    plain: dict[str, Any] = {}
+    per_rig: dict[str, dict[str, Any]] = {rig: {} for rig in rigs}
+    for name, value in values.items():
+        rig, dot, parameter = name.partition(".")
+        if name == RIGS:
+            continue
+        if dot and rig in per_rig:
+            if parameter in NODE_WIDE:
+                raise ParameterError(
+                    f"parameter '{printable(name, 80)}': {parameter} belongs to the shared model or the "
+                    f"node and is node-wide; set it once, without '{rig}.'")
+            if parameter not in SPECS:
+                close = difflib.get_close_matches(parameter, list(PER_RIG), n=1, cutoff=0.6)
+                hint = f" (did you mean '{rig}.{close[0]}'?)" if close else ""
+                raise ParameterError(f"unknown parameter '{printable(name, 80)}'{hint}")
+            per_rig[rig][parameter] = value
+        else:
+            plain[name] = value
+    check_known(plain)
+    return plain, per_rig
+
+
+def rig_config(node_values: Mapping[str, Any], overrides: Mapping[str, Any], rig: str) -> DepthNodeConfig:
+    """The config of one rig: the node-wide values with the rig's overrides; ParameterError names the
+    rig's parameter (`front.max_depth`) when an override is the problem."""
+    try:
+        return build_config({**node_values, **overrides})
+    except ParameterError as err:
+        if not overrides:
+            raise
+        text = str(err)
+        for parameter in overrides:
+            text = text.replace(f"'{parameter}'", f"'{rig}.{parameter}'")
+        raise ParameterError(f"rig {rig}: {text}") from err
+
+
 def check_known(names: Iterable[str]) -> None:
     """Raise ParameterError naming every unknown parameter with the closest valid name."""
-    unknown = sorted(name for name in set(names) if name not in SPECS and not is_ros_own(name))
+    unknown = sorted(name for name in set(names)
+                     if name not in SPECS and name != RIGS and not is_ros_own(name))
     if not unknown:
         return
     described = []
@@ -402,12 +479,22 @@ def load_params_file(path: str | Path, node_name: str = "depth_node") -> DepthNo
     Later sections override earlier ones, node-specific ones override wildcards, as with
     `--ros-args --params-file`. Raises ParameterError (missing file, bad YAML, bad values).
     """
+    return load_rig_configs(path, node_name)[0]
+
+
+def load_rig_configs(path: str | Path, node_name: str = "depth_node") -> tuple[DepthNodeConfig,
+                                                                                dict[str, DepthNodeConfig]]:
+    """(node-wide config, {rig: its config}) of a params file, as `load_params_file` reads it: with
+    `rigs` each named rig's config has its `<rig>.<name>` overrides; without, {} . Raises ParameterError."""
     try:
         values = read_params_file(path, node_name)
     except ParamsFileError as err:
         raise ParameterError(str(err)) from err
     try:
-        return build_config(values)
+        rigs = check_rig_names(values.get(RIGS) or ())
+        plain, per_rig = split_rig_values(values, rigs)
+        config = build_config(plain)
+        return config, {rig: rig_config(plain, per_rig[rig], rig) if per_rig[rig] else config for rig in rigs}
     except ParameterError as err:
         raise ParameterError(f"{path}: {err}") from err
 
@@ -468,34 +555,25 @@ def declare_parameters(node, configure_time_writable: bool = False) -> DepthNode
     Parameters with `live` are declared writable (see `live_update`), the others read-only unless
     `configure_time_writable` (a lifecycle node: they are set while unconfigured and read at
     configure; the node refuses them while configured). A parameter the node has already is read,
-    not declared again (lifecycle: configure after cleanup).
+    not declared again (lifecycle: configure after cleanup). `rigs` is declared too (`declared_rigs`
+    reads it) and the user's `<rig>.<name>` names are checked (`declare_rig_parameters` declares them).
     Raises ParameterError for any value rclpy or build_config rejects, and for a parameter the
     user set (params file, `-p`, parameter_overrides) that the node does not have.
     """
-    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
     from rclpy.exceptions import InvalidParameterTypeException, ParameterException
 
+    rigs = declared_rigs(node, configure_time_writable)
     # rclpy keeps every override meant for this node (params file sections matching its name, -p)
     # and silently ignores the undeclared ones; it has no public accessor for them.
-    check_known(getattr(node, "_parameter_overrides", {}))
+    split_rig_values(getattr(node, "_parameter_overrides", {}), rigs)
     values = {}
     for spec in PARAMETERS:
         if node.has_parameter(spec.name):  # a lifecycle node configured again: declared already
             values[spec.name] = node.get_parameter(spec.name).value
             continue
-        descriptor = ParameterDescriptor(description=spec.description,
-                                         read_only=not (spec.live or configure_time_writable))
-        if spec.choices:
-            descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
-        if spec.type is float and spec.min is not None:
-            descriptor.floating_point_range = [FloatingPointRange(
-                from_value=float(spec.min), to_value=float(spec.max), step=0.0)]
-        elif spec.type is int and spec.min is not None:
-            step = spec.multiple_of if spec.multiple_of > 1 else 0
-            descriptor.integer_range = [
-                IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=step)]
         try:
-            values[spec.name] = node.declare_parameter(spec.name, spec.default, descriptor).value
+            values[spec.name] = node.declare_parameter(
+                spec.name, spec.default, _descriptor(spec, configure_time_writable)).value
         except InvalidParameterTypeException as err:
             hint = " (write a decimal point, e.g. 1.0)" if spec.type is float else ""
             expected = spec.type.__name__
@@ -503,6 +581,74 @@ def declare_parameters(node, configure_time_writable: bool = False) -> DepthNode
         except ParameterException as err:
             raise ParameterError(f"parameter '{spec.name}': {err}") from err
     return build_config(values)
+
+
+def _descriptor(spec: ParamSpec, configure_time_writable: bool) -> Any:
+    """The rclpy ParameterDescriptor of `spec`."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    descriptor = ParameterDescriptor(description=spec.description,
+                                     read_only=not (spec.live or configure_time_writable))
+    if spec.choices:
+        descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
+    if spec.type is float and spec.min is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(spec.min), to_value=float(spec.max), step=0.0)]
+    elif spec.type is int and spec.min is not None:
+        step = spec.multiple_of if spec.multiple_of > 1 else 0
+        descriptor.integer_range = [
+            IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=step)]
+    return descriptor
+
+
+def declared_rigs(node, configure_time_writable: bool = False) -> tuple[str, ...]:
+    """Declare `rigs` (a string array, read-only unless `configure_time_writable`) and return its
+    checked names; () for the single-rig node. Raises ParameterError."""
+    from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterException
+    from rclpy.parameter import Parameter
+
+    try:
+        if not node.has_parameter(RIGS):
+            # Declared by type: an empty list has no ROS type of its own.
+            node.declare_parameter(RIGS, Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+                description=RIGS_DESCRIPTION, type=ParameterType.PARAMETER_STRING_ARRAY,
+                read_only=not configure_time_writable))
+        value = node.get_parameter(RIGS).value
+    except InvalidParameterTypeException as err:
+        raise ParameterError(f"parameter 'rigs' must be a list of names: {err}") from err
+    except ParameterException as err:   # uninitialized: not given
+        if type(err).__name__ != "ParameterUninitializedException":
+            raise ParameterError(f"parameter 'rigs': {err}") from err
+        value = None
+    return check_rig_names(value or ())
+
+
+def declare_rig_parameters(node, rigs: Iterable[str],
+                           configure_time_writable: bool = False) -> dict[str, dict[str, Any]]:
+    """Declare each `<rig>.<name>` the user gave (ranges and live-ness of `<name>`) -> {rig: {name:
+    value}}; only given ones exist, so a rig without one follows the node-wide value, live changes
+    too. Raises ParameterError (a node-wide parameter per rig, an unknown name, a bad value)."""
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterException
+
+    given = getattr(node, "_parameter_overrides", {})
+    _, per_rig = split_rig_values(given, rigs)
+    values: dict[str, dict[str, Any]] = {}
+    for rig, names in per_rig.items():
+        values[rig] = {}
+        for parameter in names:
+            name, spec = f"{rig}.{parameter}", SPECS[parameter]
+            try:
+                if node.has_parameter(name):
+                    values[rig][parameter] = node.get_parameter(name).value
+                    continue
+                values[rig][parameter] = node.declare_parameter(
+                    name, spec.default, _descriptor(spec, configure_time_writable)).value
+            except InvalidParameterTypeException as err:
+                raise ParameterError(f"parameter '{name}' must be {spec.type.__name__}: {err}") from err
+            except ParameterException as err:
+                raise ParameterError(f"parameter '{name}': {err}") from err
+    return values
 
 
 LIVE_PARAMETERS = tuple(spec.name for spec in PARAMETERS if spec.live)

@@ -3,6 +3,7 @@
 - The image topic is `<side>/image_rect` after remapping (`-r left/image_rect:=/cam/left/image_raw`).
 - The camera_info topic sits beside the *resolved* image topic: `<image namespace>/camera_info`
   (image_transport's getCameraInfoTopic), unless `<side>/camera_info` itself is remapped.
+- With parameter `rigs`, each rig's names are under `<rig>/` (`front/left/image_rect`), remappable alike.
 - `image_transport: compressed` reads `<resolved image topic>/compressed` (sensor_msgs/CompressedImage);
   camera_info stays beside the base image topic.
 
@@ -41,10 +42,12 @@ class InputTopics:
     info_remapped: bool    # `<side>/camera_info` was remapped explicitly
 
 
-def input_topics(resolve: Resolver, side: str, transport: str = "raw") -> InputTopics:
-    """Resolved topics of camera `side` ("left" / "right") for a node whose resolver is `resolve`."""
-    image = resolve(f"{side}/image_rect")
-    info_name = f"{side}/camera_info"
+def input_topics(resolve: Resolver, side: str, transport: str = "raw", rig: str = "") -> InputTopics:
+    """Resolved topics of camera `side` ("left" / "right") for a node whose resolver is `resolve`;
+    `rig` (parameter `rigs`) puts them under `<rig>/` (`front/left/image_rect`), relative as well."""
+    prefix = f"{rig}/" if rig else ""
+    image = resolve(f"{prefix}{side}/image_rect")
+    info_name = f"{prefix}{side}/camera_info"
     remapped_info = resolve(info_name)
     info_remapped = remapped_info != resolve(info_name, only_expand=True)
     info = remapped_info if info_remapped else camera_info_beside(image)

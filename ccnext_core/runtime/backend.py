@@ -233,6 +233,32 @@ class CCNeXtBackend:
             small = disparity[0, 0].cpu().numpy().astype(np.float32)
         return resize_disparity(small, left.shape[1], left.shape[0])
 
+    def compute_batch(self, lefts: list[np.ndarray], rights: list[np.ndarray]) -> list[np.ndarray]:
+        """Several pairs (each (H_i, W_i, 3) uint8 RGB; sizes may differ between pairs) in one forward
+        of batch len(lefts) at the network input size -> [(H_i, W_i) float32 disparity px]. Exported
+        runtimes are fixed at batch 1: there one forward per pair (what `compute` gives)."""
+        from ccnext_core.model.convention import sigmoid_to_disparity
+        from ccnext_core.stereo.geometry import resize_disparity
+
+        if self.runtime != "torch" or len(lefts) == 1:
+            return [self.compute(left, right) for left, right in zip(lefts, rights, strict=True)]
+        for left, right in zip(lefts, rights, strict=True):
+            for side, image in (("left", left), ("right", right)):
+                if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                    raise ModelInputError(
+                        f"{side} image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+            if left.shape != right.shape:
+                raise ModelInputError(f"left and right images differ in size: {left.shape} vs {right.shape}")
+        torch = self._torch
+        with torch.inference_mode():
+            left_t = torch.cat([self._to_tensor(left) for left in lefts])
+            right_t = torch.cat([self._to_tensor(right) for right in rights])
+            with self._autocast():
+                sigma = self.model(left_t, right_t)[0]
+            disparity = sigmoid_to_disparity(sigma.float(), self.input_width, self.model.convention)
+            small = disparity[:, 0].cpu().numpy().astype(np.float32)
+        return [resize_disparity(small[i], left.shape[1], left.shape[0]) for i, left in enumerate(lefts)]
+
 
 def close_backend(backend: Any) -> None:
     """Release what a backend holds outside Python objects (a child process); a no-op for the others."""

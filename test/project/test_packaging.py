@@ -59,8 +59,9 @@ def test_fastdds_profile_allows_only_loopback_udp_and_shared_memory():
     assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
 
 
-PARAMS_FILES = ("config/depth_node.yaml", "config/kitti.yaml", "bags/synthetic_stereo.params.yaml")
-LAUNCH_FILES = ("launch/depth.launch.py", "launch/kitti_bag.launch.py")
+PARAMS_FILES = ("config/depth_node.yaml", "config/kitti.yaml", "config/multi_rig.yaml",
+                "bags/synthetic_stereo.params.yaml")
+LAUNCH_FILES = ("launch/depth.launch.py", "launch/kitti_bag.launch.py", "launch/multi_rig.launch.py")
 TOOLS = ("ccnext-bag", "ccnext-eval", "ccnext-train", "ccnext-bench", "ccnext-depth-node",
          "ccnext-depth-lifecycle-node")
 

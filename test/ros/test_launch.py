@@ -170,6 +170,20 @@ def test_depth_launch_can_start_the_lifecycle_node(monkeypatch):
         _evaluate(LAUNCH_DIR / "depth.launch.py", {"lifecycle": "maybe"}, monkeypatch)
 
 
+def test_multi_rig_launch_runs_one_node_with_the_three_rig_params_file(monkeypatch):
+    from ccnext_ros.params import load_rig_configs
+
+    [node] = _evaluate(LAUNCH_DIR / "multi_rig.launch.py", {"weights": "/w.pt"}, monkeypatch)
+    assert node["executable"] == "depth_node" and node["name"] == "depth_node"
+    params_file, weights = node["parameters"]
+    assert Path(params_file).resolve() == REPO / "config" / "multi_rig.yaml"
+    assert weights == {"weights": "/w.pt"}
+    _, rigs = load_rig_configs(params_file)
+    assert list(rigs) == ["front", "rear", "left"]
+    [managed] = _evaluate(LAUNCH_DIR / "multi_rig.launch.py", {"lifecycle": "true"}, monkeypatch)
+    assert managed["executable"] == "depth_lifecycle_node"
+
+
 def test_kitti_launch_uses_kitti_yaml_and_the_kitti2mcap_topics(monkeypatch):
     from ccnext_ros.params import load_params_file
 

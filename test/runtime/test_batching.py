@@ -1,0 +1,114 @@
+"""Several rigs through one backend: batched ccnext equals unbatched, and the shared backend's
+scheduling (one forward for the calls that wait together, errors kept per call)."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ccnext_core.runtime.batching import BatchingBackend
+
+
+class _SlowBatcher:
+    """A backend whose forward takes `delay_s`; disparity = left's mean per pixel (tells the calls apart)."""
+
+    name = "fake"
+    delta_d = 0.5
+
+    def __init__(self, delay_s=0.2):
+        self.delay_s, self.batches = delay_s, []
+
+    def compute(self, left, right):
+        return self.compute_batch([left], [right])[0]
+
+    def compute_batch(self, lefts, rights):
+        if any(left.shape[0] == 1 for left in lefts):
+            raise ValueError("a one-row image")
+        self.batches.append(len(lefts))
+        time.sleep(self.delay_s)
+        return [left.mean(axis=2).astype(np.float32) for left in lefts]
+
+
+def _pair(value, rows=4):
+    left = np.full((rows, 6, 3), value, dtype=np.uint8)
+    return left, left.copy()
+
+
+def _in_threads(backend, pairs):
+    """compute() of each pair in its own thread, all started together -> results / errors by index."""
+    results, errors = {}, {}
+    start = threading.Barrier(len(pairs))
+
+    def call(i, pair):
+        start.wait()
+        try:
+            results[i] = backend.compute(*pair)
+        except Exception as err:
+            errors[i] = err
+
+    threads = [threading.Thread(target=call, args=(i, p)) for i, p in enumerate(pairs)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(10.0)
+    return results, errors
+
+
+def test_calls_waiting_together_share_one_forward_and_each_gets_its_own_result():
+    inner = _SlowBatcher()
+    shared = BatchingBackend(inner)
+    results, errors = _in_threads(shared, [_pair(10 * (i + 1)) for i in range(4)])
+    assert not errors
+    assert [float(results[i][0, 0]) for i in range(4)] == [10.0, 20.0, 30.0, 40.0]
+    # the first call runs alone at once; the three that came during it go through one forward
+    assert sorted(inner.batches) == [1, 3] and shared.forwards == 2
+    assert shared.name == "fake" and shared.delta_d == 0.5   # the wrapped backend's attributes
+
+
+def test_one_rigs_bad_pair_fails_that_call_only():
+    inner = _SlowBatcher(delay_s=0.1)
+    shared = BatchingBackend(inner)
+    pairs = [_pair(1), _pair(2), _pair(3, rows=1), _pair(4)]
+    results, errors = _in_threads(shared, pairs)
+    assert set(errors) == {2} and "one-row" in str(errors[2])
+    assert {i: float(r[0, 0]) for i, r in results.items()} == {0: 1.0, 1: 2.0, 3: 4.0}
+
+
+def test_a_backend_without_batches_runs_the_waiting_calls_one_after_another():
+    class Serial:
+        name = "serial"
+
+        def __init__(self):
+            self.inside, self.most = 0, 0
+
+        def compute(self, left, right):
+            self.inside += 1
+            self.most = max(self.most, self.inside)
+            time.sleep(0.05)
+            self.inside -= 1
+            return left[..., 0].astype(np.float32)
+
+    inner = Serial()
+    results, errors = _in_threads(BatchingBackend(inner), [_pair(i) for i in range(3)])
+    assert not errors and inner.most == 1 and sorted(float(r[0, 0]) for r in results.values()) == [0, 1, 2]
+
+
+def test_batched_ccnext_disparity_is_within_1e_5_px_of_unbatched(random_checkpoint):
+    pytest.importorskip("torch")
+    from ccnext_core.model.checkpoint import load_model
+    from ccnext_core.runtime.backend import CCNeXtBackend
+
+    # The goal's size (640x192): oneDNN picks the same kernels for batch 1 and 3 there (bit-identical
+    # here); at 128x64 they differ by ~2 float32 ulps, still within 1e-5 px at the same size.
+    backend = CCNeXtBackend(load_model(random_checkpoint), 640, 192, device="cpu", precision="fp32")
+    rng = np.random.default_rng(3)
+    sizes = [(192, 640), (240, 800), (192, 640)]   # rigs of different resolutions share one input size
+    lefts = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in sizes]
+    rights = [np.ascontiguousarray(np.roll(left, -5, axis=1)) for left in lefts]
+    batched = backend.compute_batch(lefts, rights)
+    for left, right, together in zip(lefts, rights, batched, strict=True):
+        alone = backend.compute(left, right)
+        assert together.shape == alone.shape == left.shape[:2] and together.dtype == np.float32
+        assert np.max(np.abs(together - alone)) <= 1e-5
+    assert np.max(np.abs(batched[0] - batched[2])) > 0   # different pairs: different disparities
