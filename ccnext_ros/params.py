@@ -499,6 +499,18 @@ def load_rig_configs(path: str | Path, node_name: str = "depth_node") -> tuple[D
         raise ParameterError(f"{path}: {err}") from err
 
 
+def load_rig_overrides(path: str | Path, node_name: str = "depth_node") -> dict[str, dict[str, Any]]:
+    """{rig: {parameter: value}} of the `<rig>.<parameter>` names of a params file with `rigs` ({}
+    without); raises ParameterError like `load_params_file`."""
+    try:
+        values = read_params_file(path, node_name)
+        return split_rig_values(values, check_rig_names(values.get(RIGS) or ()))[1]
+    except ParamsFileError as err:
+        raise ParameterError(str(err)) from err
+    except ParameterError as err:
+        raise ParameterError(f"{path}: {err}") from err
+
+
 def ros_params_files(argv: Iterable[str]) -> list[str]:
     """The paths of the `--params-file PATH` arguments inside the `--ros-args ... [--]` parts of `argv`."""
     paths, in_ros_args, args = [], False, list(argv)

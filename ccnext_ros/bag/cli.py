@@ -6,7 +6,8 @@
     ccnext-bag record -o OUT TOPIC ... [--duration S] [--max-messages N] [--chunk-interval S]
     ccnext-bag reindex BAG
     ccnext-bag process BAG -o OUT [--backend B] [--weights W] [--params-file F] [--strict]
-                        [--left-image T --right-image T --left-info T --right-info T] ...
+                        [--left-image T --right-image T --left-info T --right-info T]
+                        [--rigs auto|NAME,...] ...
     ccnext-bag process IN... -o OUT_DIR [--jobs N] [--ray [ADDRESS]] [--split-seconds S] [--verify]
     ccnext-bag convert kitti --kitti-dir D --date 2011_09_26 --drive 0001 -o OUT [--frames N] [--gray]
                         [--compress jpeg|png]
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from ccnext_core.bags.io import BagReader, StereoTopics, stereo_rigs
 from ccnext_core.cli import printable
@@ -156,6 +158,30 @@ def _process_config(args: argparse.Namespace):
     return build_config(values)
 
 
+def _process_rigs(args: argparse.Namespace, config: Any, topics: Any) -> tuple[Any, dict[str, Any]]:
+    """(rigs for process_bag: None, "auto" or names; {rig: its config}) of --rigs and the params
+    file's `<rig>:` sections (each over the same values as the node-wide config)."""
+    from ccnext_ros.params import ParameterError, check_rig_names, load_rig_overrides, rig_config
+
+    if args.rigs is None:
+        return None, {}
+    if topics is not None:
+        raise UsageError("--rigs finds each rig's topics itself; give it or the four topic options, not both")
+    if args.rigs.strip() == "auto":
+        rigs: Any = "auto"
+    else:
+        try:
+            rigs = check_rig_names(name.strip() for name in args.rigs.split(","))
+        except ParameterError as err:
+            raise UsageError(f"--rigs: {err}") from err
+    overrides = load_rig_overrides(args.params_file) if args.params_file else {}
+    try:
+        return rigs, {rig: rig_config(config.values, values, rig)
+                      for rig, values in overrides.items() if values}
+    except ParameterError as err:
+        raise UsageError(str(err)) from err
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     from ccnext_core.cli import printable
     from ccnext_ros.processor import OutputSelection
@@ -184,6 +210,10 @@ def cmd_process(args: argparse.Namespace) -> int:
     item = Path(args.bags[0])
     many = len(args.bags) > 1 or (item.is_dir() and not is_bag(item)) or (
         not item.exists() and any(c in args.bags[0] for c in "*?["))
+    rigs, rig_configs = _process_rigs(args, config, topics)
+    if rigs is not None and (fleet or many):
+        raise UsageError("--rigs processes one bag in one run so far (not with --jobs, --ray, "
+                         "--split-seconds or several inputs)")
     if fleet or many:
         ray_executor = None
         if args.ray is not None:
@@ -202,12 +232,16 @@ def cmd_process(args: argparse.Namespace) -> int:
     try:
         summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
                               output_ns=args.output_ns, progress=not args.quiet, strict=args.strict,
-                              stop=args.stop)
+                              stop=args.stop, rigs=rigs, rig_configs=rig_configs)
     except TopicError as err:   # names the bag's topics and types: escaped
         raise UsageError(printable(str(err), 1000)) from err
+    for name, part in summary.rigs.items():
+        print(f"rig {printable(name)}: {part.pairs} pairs from {part.images} images, {part.unpaired} "
+              f"unpaired, {part.input_errors} unusable messages")
     for line in summary.lines():
         print(line)
-    written = ", ".join(printable(summary.output_topics[n]) for n in OUTPUT_TYPES
+    every = list(summary.rigs.values()) or [summary]
+    written = ", ".join(printable(part.output_topics[n]) for part in every for n in OUTPUT_TYPES
                         if output_selected(n, outputs))
     print(f"output: {args.out} ({written})")
     if summary.interrupted:
@@ -411,6 +445,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sync-slop", type=float, help="approximate sync tolerance, seconds")
     for name in ("left-image", "right-image", "left-info", "right-info"):
         p.add_argument(f"--{name}", metavar="TOPIC", help="input topic (default: detected)")
+    p.add_argument("--rigs", metavar="auto|NAME,...",
+                   help="several stereo rigs in one pass: auto (every rig `info` finds) or a comma list of "
+                   "rig names (the last part of a rig's namespace); each rig's outputs under its namespace, "
+                   "its overrides from the params file's <rig>: sections")
     p.add_argument("--outputs", default="depth,disparity,points",
                    help="comma list of " + ", ".join(_OUTPUT_NAMES) + " (confidence: confidence_method "
                    "lr_check, a second backend pass; uncertainty: depth/uncertainty, sigma_z metres; "

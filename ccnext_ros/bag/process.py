@@ -7,6 +7,10 @@ MCAP bag. Pairs are processed one after another as fast as the machine allows, s
 dropped for lack of time (only images without a partner are). A pair whose camera_info comes later
 in the file (some converters write it after its image) is held back until that camera_info has been
 read (`DepthProcessor.calibration_ready`), so the write order of the file loses no pair.
+
+Several rigs (`--rigs auto|NAME,...`): every selected rig in one pass over the bag, each with its own
+processor around one backend and its outputs under its namespace; pairs are processed in the bag's
+order, one after another (a single thread: no batched forward here yet).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import importlib
 import statistics
 import sys
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,9 +35,12 @@ from ccnext_core.bags.io import (
     BagWriter,
     StereoTopics,
     detect_stereo_topics,
+    stereo_rigs,
 )
 from ccnext_core.cli import printable
 from ccnext_core.errors import BagError
+from ccnext_core.runtime.backend import make_backend
+from ccnext_core.stereo.sgbm import SgbmMatcher
 from ccnext_ros.params import DepthNodeConfig
 from ccnext_ros.processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
 
@@ -87,6 +95,7 @@ class ProcessSummary:
     skipped: list[Any] = field(default_factory=list)   # bagio.Damage of every piece skipped
     interrupted: str | None = None                     # name of the signal that stopped the run
     output_topics: dict[str, str] = field(default_factory=dict)
+    rigs: dict[str, ProcessSummary] = field(default_factory=dict)   # --rigs: each rig's own summary
     stamps_ns: dict[str, list[int]] = field(default_factory=lambda: {"left": [], "right": []})
     # pairs waiting for their camera_info, oldest first: (pair, log time, read time of the image)
     held: collections.deque[tuple[Any, int, float]] = field(default_factory=collections.deque, repr=False)
@@ -189,11 +198,71 @@ def check_input_topics(reader: BagReader, topics: StereoTopics) -> None:
         raise TopicError(f"{reader.path}: {'; '.join(wrong)}; {reader.describe_camera_topics()}")
 
 
+@dataclass(frozen=True)
+class BagRig:
+    """One stereo rig of a run: its name, input topics, config and the namespace of its outputs."""
+
+    name: str
+    topics: StereoTopics
+    config: DepthNodeConfig
+    output_ns: str
+
+
+def rig_name(topics: StereoTopics) -> str:
+    """The name of a bag's rig: the last part of its output namespace (`/robot/front` -> `front`)."""
+    return output_namespace(topics).rsplit("/", 1)[-1]
+
+
+def bag_rigs(reader: BagReader, rigs: str | Sequence[str], config: DepthNodeConfig,
+             rig_configs: Mapping[str, DepthNodeConfig] | None = None,
+             output_ns: str | None = None) -> list[BagRig]:
+    """The rigs `rigs` selects in the bag: "auto" every stereo rig `ccnext-bag info` finds (one per
+    camera namespace, the best topics of each), else the named ones (a rig's name or its namespace).
+    Each takes `rig_configs[name]` when given, else `config`; outputs go under the rig's namespace
+    (`output_ns/<name>` when `output_ns` is given). Raises TopicError naming what the bag has."""
+    found: dict[str, StereoTopics] = {}
+    for topics in stereo_rigs(reader):   # best first: the first of a namespace wins
+        if output_namespace(topics) and rig_name(topics) not in found:
+            found[rig_name(topics)] = topics
+    listed = ", ".join(f"{name} ({output_namespace(t)})" for name, t in found.items()) or "none"
+    if rigs == "auto":
+        names = list(found)
+        if not names:
+            raise TopicError(f"{reader.path}: --rigs auto found no stereo rig in a namespace of its own; "
+                             f"{reader.describe_camera_topics()}")
+    else:
+        names = []
+        for wanted in rigs:
+            name = next((n for n, t in found.items() if wanted in (n, output_namespace(t))), None)
+            if name is None:
+                raise TopicError(f"{reader.path}: no stereo rig {printable(wanted, 100)!r} (rigs found: "
+                                 f"{printable(listed, _LINE_LIMIT)})")
+            names.append(name)
+    rig_configs = rig_configs or {}
+
+    def namespace(name: str) -> str:
+        return f"{output_ns.rstrip('/')}/{name}" if output_ns is not None else output_namespace(found[name])
+
+    return [BagRig(name, found[name], rig_configs.get(name, config), namespace(name))
+            for name in dict.fromkeys(names)]
+
+
+@dataclass
+class _RigRun:
+    """One rig's state in a run: its processor, its summary (held pairs, output topics) and gate."""
+
+    rig: BagRig
+    processor: DepthProcessor
+    summary: ProcessSummary
+    gate: WindowGate | None = None
+
+
 def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeConfig,
                 topics: StereoTopics | None = None, outputs: OutputSelection = ALL_OUTPUTS,
                 include_input: bool = False, output_ns: str | None = None, backend: Any = None,
                 progress: bool = True, strict: bool = False, stop: StopRequest | None = None,
-                window: TimeWindow | None = None) -> ProcessSummary:
+                window: TimeWindow | None = None, rigs: str | Sequence[str] | None = None,
+                rig_configs: Mapping[str, DepthNodeConfig] | None = None) -> ProcessSummary:
     """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
 
     topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
@@ -210,35 +279,65 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     window: only the pairs completed in this log-time range are written, and only the copied input
     messages logged in it (``ranges``: the windows' outputs in order are the whole run's); raises
     ``SplitError`` (before the output exists) for settings that carry state from pair to pair.
+    rigs: "auto" or rig names (``bag_rigs``): every selected rig in the same pass over the bag, each
+    with its own processor (``rig_configs[name]`` or ``config``) around one backend, its outputs under
+    its namespace; ``summary.rigs`` then holds each rig's summary (the totals are their sums).
     """
     if window is not None:
         refusal = split_refusal(config.values, bool(outputs.points))
         if refusal:
             raise SplitError(refusal)
+        if rigs is not None:
+            raise SplitError("--split-seconds with --rigs is not supported yet: process the rigs of a "
+                             "split run one per run (--left-image ... of each)")
     summary = ProcessSummary()
     stop = stop or StopRequest()
     with (BagReader(bag_path, strict=True) if strict else BagReader(bag_path)) as reader:
-        topics = topics or detect_stereo_topics(reader)
-        check_input_topics(reader, topics)
-        input_topics = [topics.left_image, topics.right_image, topics.left_info, topics.right_info]
-        ns = output_namespace(topics) if output_ns is None else output_ns.rstrip("/")
-        summary.output_topics = {name: f"{ns}/{name}" for name in OUTPUT_TYPES}
-        processor = DepthProcessor(config, backend, {
-            "left": topics.left_image, "right": topics.right_image,
-            "left_info": topics.left_info, "right_info": topics.right_info}, notify=_notice)
-        side_of = {topics.left_image: ("image", "left"), topics.right_image: ("image", "right"),
-                   topics.left_info: ("info", "left"), topics.right_info: ("info", "right")}
-        gate = _window_gate(window, reader, topics, config, processor, outputs) if window else None
+        if rigs is None:
+            topics = topics or detect_stereo_topics(reader)
+            ns = output_namespace(topics) if output_ns is None else output_ns.rstrip("/")
+            chosen = [BagRig("", topics, config, ns)]
+        else:
+            chosen = bag_rigs(reader, rigs, config, rig_configs, output_ns)
+            backend = backend if backend is not None else make_backend(config.backend)
+        for rig in chosen:
+            check_input_topics(reader, rig.topics)
+        runs = []
+        for rig in chosen:
+            run_summary = summary if rigs is None else ProcessSummary()
+            run_summary.output_topics = {name: f"{rig.output_ns}/{name}" for name in OUTPUT_TYPES}
+            rig_backend = backend
+            if isinstance(backend, SgbmMatcher) and rig.config.backend.sgbm != backend.config:
+                rig_backend = SgbmMatcher(rig.config.backend.sgbm)   # the rig's own search settings
+            processor = DepthProcessor(rig.config, rig_backend, {
+                "left": rig.topics.left_image, "right": rig.topics.right_image,
+                "left_info": rig.topics.left_info, "right_info": rig.topics.right_info}, notify=_notice)
+            runs.append(_RigRun(rig, processor, run_summary))
+            if rigs is not None:
+                summary.rigs[rig.name] = run_summary
+        if rigs is None:
+            summary.output_topics = runs[0].summary.output_topics
+        side_of = {}
+        for run in runs:
+            t = run.rig.topics
+            side_of.update({t.left_image: (run, "image", "left"), t.right_image: (run, "image", "right"),
+                            t.left_info: (run, "info", "left"), t.right_info: (run, "info", "right")})
+        gate = None
+        if window:
+            run = runs[0]
+            gate = run.gate = _window_gate(window, reader, run.rig.topics, config, run.processor, outputs)
+        input_topics = set(side_of)
         copied = set(t.topic for t in reader.topics) if include_input else set()
-        wanted = set(input_topics) | copied
+        wanted = input_topics | copied
         total = sum(t.count for t in reader.topics if t.topic in wanted)
         bar = _Progress(total, progress)
         start = time.perf_counter()
         with BagWriter(out_path) as bag:
             writer = _Output(bag)
-            for name, msgtype in OUTPUT_TYPES.items():
-                if output_selected(name, outputs):
-                    writer.add_topic(summary.output_topics[name], msgtype)
+            for run in runs:
+                for name, msgtype in OUTPUT_TYPES.items():
+                    if output_selected(name, outputs):
+                        writer.add_topic(run.summary.output_topics[name], msgtype)
             done = 0
             try:
                 for raw in reader.messages(wanted, None if gate is None else gate.read_from_ns):
@@ -253,8 +352,9 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                     if raw.topic in copied and (gate is None or gate.window.contains(raw.log_time_ns)):
                         writer.write(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
                     if raw.topic in side_of:
-                        _feed(processor, side_of[raw.topic], raw, read_at, outputs, writer, summary, gate)
-                    bar.update(done, summary.pairs)
+                        run, kind, side = side_of[raw.topic]
+                        _feed(run.processor, (kind, side), raw, read_at, outputs, writer, run.summary, gate)
+                    bar.update(done, sum(run.summary.pairs for run in runs))
             except OutputWriteError:
                 raise   # the output, not the input: no "damage" of the bag to report
             except BagError as err:
@@ -263,10 +363,29 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             if summary.skipped and summary.damage is None:
                 summary.damage = reader.damage
             bar.finish()
-            _release(processor, outputs, writer, summary, final=True, gate=gate)  # pairs still held
+            for run in runs:   # the pairs still held
+                _release(run.processor, outputs, writer, run.summary, final=True, gate=gate)
         summary.wall_s = time.perf_counter() - start
-        summary.unpaired = processor.dropped_unpaired
+        for run in runs:
+            run.summary.unpaired = run.processor.dropped_unpaired
+            run.summary.wall_s = summary.wall_s
+        if rigs is not None:
+            _add_up(summary, [run.summary for run in runs])
     return summary
+
+
+def _add_up(total: ProcessSummary, parts: list[ProcessSummary]) -> None:
+    """The totals of several rigs' summaries into `total`."""
+    for part in parts:
+        total.pairs += part.pairs
+        total.pairs_formed += part.pairs_formed
+        total.images += part.images
+        total.unpaired += part.unpaired
+        total.input_errors += part.input_errors
+        total.latencies_s += part.latencies_s
+        total.compute_s += part.compute_s
+        for side in ("left", "right"):
+            total.stamps_ns[side] += part.stamps_ns[side]
 
 
 def output_selected(name: str, outputs: OutputSelection) -> bool:
@@ -371,5 +490,6 @@ def _warn(summary: ProcessSummary, text: str) -> None:
         print("warning: more unusable messages; counted in the summary", file=sys.stderr)
 
 
-__all__ = ["OUTPUT_TYPES", "OutputWriteError", "ProcessSummary", "TopicError", "check_input_topics",
-           "message_class", "output_namespace", "output_selected", "process_bag", "report_damage"]
+__all__ = ["OUTPUT_TYPES", "BagRig", "OutputWriteError", "ProcessSummary", "TopicError", "bag_rigs",
+           "check_input_topics", "message_class", "output_namespace", "output_selected", "process_bag",
+           "report_damage", "rig_name"]

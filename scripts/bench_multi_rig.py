@@ -1,0 +1,242 @@
+#!/usr/bin/env python3
+"""Several stereo rigs: one depth_node with `rigs` against one single-rig depth_node per rig, side by side.
+
+Issue 25's goals, measured from outside the nodes in one run on this machine:
+- memory: peak RSS (VmHWM) of the one process serving every rig vs that of one single-rig process
+  (goal with ccnext: <= 1.3x; N single-rig processes take about N x);
+- throughput: depth images per second of all rigs, the one process vs the N single-rig processes
+  fed the same pairs (goals: ccnext >= 1.15x, sgbm >= 1.0x);
+- fairness: each rig's output rate within 20 % of the others' (the one process);
+- outputs: sgbm, every depth image of the one process bit-identical to the single-rig node's of the same
+  rig and stamp; ccnext fp32, the batched disparity of the rigs' pairs within 1e-5 px of the unbatched.
+
+    python scripts/bench_multi_rig.py --backend sgbm
+    python scripts/bench_multi_rig.py --backend ccnext                 # random weights, fp32
+    python scripts/bench_multi_rig.py --backend sgbm --size 160x64 --seconds 3 --warmup 2   # a quick try
+
+Each rig `rN` gets its own textured 640x192 pair (and calibration) at --rate Hz; the single-rig nodes run
+in namespaces /rN, so both set-ups read and write the same topic names. Prints the CPU, the load average
+(the figures move with it on a shared machine) and one line per goal. DDS stays on this machine (the
+variables of scripts/ros_env.sh are set when missing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("FASTDDS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds_localhost.xml"))
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+os.environ.setdefault("ROS_DOMAIN_ID", str(90 + os.getpid() % 10))
+if (REPO / ".venv").is_dir():
+    os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join(
+        p for p in (str(REPO / ".venv"), os.environ.get("AMENT_PREFIX_PATH", "")) if p)
+sys.path.insert(0, str(REPO))  # the checkout, whether or not the package is pip-installed
+
+import numpy as np  # noqa: E402
+
+
+def cpu_name() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown CPU"
+
+
+def peak_rss_mib(pid: int) -> float:
+    """VmHWM (peak resident set) of a running process, MiB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmHWM for pid {pid}")
+
+
+def rig_scene(index: int, width: int, height: int) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(left, right RGB, fx px, baseline m) of rig `index`: its own texture, disparity and calibration."""
+    import cv2
+
+    noise = np.random.default_rng(index).integers(0, 256, size=(height, width, 3), dtype=np.uint8)
+    left = cv2.GaussianBlur(noise, (3, 3), 0.7)
+    disparity = max(4, width // 32 + 3 * index)
+    fx = 0.58 * width * (1 + 0.1 * index)
+    return left, np.ascontiguousarray(np.roll(left, -disparity, axis=1)), fx, 0.5
+
+
+def random_checkpoint(directory: str) -> str:
+    import torch
+
+    from ccnext_core.model.checkpoint import save_model
+    from ccnext_core.model.network import CCNeXt
+
+    torch.manual_seed(0)
+    path = os.path.join(directory, "random_untrained.pt")
+    save_model(CCNeXt(), path, note="randomly initialised, untrained: for the benchmark only")
+    return path
+
+
+def node_command(args: argparse.Namespace, weights: str, rigs: list[str], namespace: str = "") -> list[str]:
+    command = [sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args",
+               "-p", f"backend:={args.backend}", "-p", f"input_width:={args.input_width}",
+               "-p", f"input_height:={args.input_height}", "-p", "image_qos_reliability:=reliable",
+               "-p", f"disparity_range:={args.disparity_range}", "-p", "status_period_s:=0.0"]
+    if args.backend == "ccnext":
+        command += ["-p", f"weights:={weights}", "-p", f"precision:={args.precision}"]
+    if rigs:
+        command += ["-p", f"rigs:=[{','.join(rigs)}]"]
+    if namespace:
+        command += ["-r", f"__ns:={namespace}"]
+    return command
+
+
+def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[str],
+              scenes: dict[str, tuple]) -> dict:
+    """Start the node processes, feed every rig at args.rate for warm-up + measured time, and return
+    {"rates": {rig: outputs/s}, "rss": [peak MiB per process], "depth": {(rig, stamp): bytes}}."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from ccnext_ros.conversions import array_to_image, ns_to_stamp, stamp_to_ns
+
+    processes = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO)
+                 for c in commands]
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    node = Node("bench_multi_rig_driver", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+    received: dict[str, list[int]] = {rig: [] for rig in rigs}
+    depth: dict[tuple[str, int], bytes] = {}
+    try:
+        pubs, messages = {}, {}
+        for rig in rigs:
+            left, right, fx, baseline = scenes[rig]
+            height, width = left.shape[:2]
+            infos = []
+            for tx in (0.0, -fx * baseline):
+                info = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
+                info.k = [fx, 0.0, width / 2, 0.0, fx, height / 2, 0.0, 0.0, 1.0]
+                info.p = [fx, 0.0, width / 2, tx, 0.0, fx, height / 2, 0.0, 0.0, 0.0, 1.0, 0.0]
+                info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+                infos.append(info)
+            messages[rig] = (*infos, array_to_image(left, "rgb8"), array_to_image(right, "rgb8"))
+            pubs[rig] = [node.create_publisher(t, f"/{rig}/{name}", qos) for name, t in (
+                ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo),
+                ("left/image_rect", Image), ("right/image_rect", Image))]
+
+            def on_depth(msg: Image, rig: str = rig) -> None:
+                stamp = stamp_to_ns(msg.header.stamp)
+                received[rig].append(time.monotonic_ns())
+                depth[(rig, stamp)] = bytes(msg.data)
+
+            node.create_subscription(Image, f"/{rig}/depth", on_depth, 5)
+        deadline = time.monotonic() + 120
+        while any(p[2].get_subscription_count() == 0 for p in pubs.values()) and time.monotonic() < deadline:
+            for process in processes:
+                if process.poll() is not None:
+                    raise RuntimeError(f"a depth_node exited: {process.stderr.read().strip()}")
+            executor.spin_once(timeout_sec=0.1)
+        period_ns = int(1e9 / args.rate)
+        start = time.monotonic_ns()
+        measured_from = start + int(args.warmup * 1e9)
+        end = measured_from + int(args.seconds * 1e9)
+        sent = 0
+        while time.monotonic_ns() < end:
+            due = start + sent * period_ns
+            if time.monotonic_ns() >= due:
+                stamp = 1_000_000_000 + sent * period_ns
+                for rig in rigs:
+                    for publisher, msg in zip(pubs[rig], messages[rig], strict=True):
+                        msg.header.stamp = ns_to_stamp(stamp)
+                        msg.header.frame_id = f"{rig}_left"
+                        publisher.publish(msg)
+                sent += 1
+            executor.spin_once(timeout_sec=max(0.0, (start + sent * period_ns - time.monotonic_ns()) / 1e9))
+        rss = [peak_rss_mib(p.pid) for p in processes]
+    finally:
+        for process in processes:
+            process.send_signal(2)
+        for process in processes:
+            try:
+                process.wait(15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    rates = {rig: sum(measured_from <= t < end for t in times) / args.seconds
+             for rig, times in received.items()}
+    return {"rates": rates, "rss": rss, "depth": depth}
+
+
+def batched_difference(args: argparse.Namespace, weights: str, scenes: dict[str, tuple]) -> float:
+    """Largest |batched - unbatched| disparity px over the rigs' pairs (ccnext, fp32)."""
+    from ccnext_core.model.checkpoint import load_model
+    from ccnext_core.runtime.backend import CCNeXtBackend
+
+    backend = CCNeXtBackend(load_model(weights), args.input_width, args.input_height, "cpu", "fp32")
+    lefts = [scene[0] for scene in scenes.values()]
+    rights = [scene[1] for scene in scenes.values()]
+    together = backend.compute_batch(lefts, rights)
+    return max(float(np.max(np.abs(t - backend.compute(left, right))))
+               for t, left, right in zip(together, lefts, rights, strict=True))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backend", choices=("sgbm", "ccnext"), default="sgbm")
+    parser.add_argument("--weights", default="", help="ccnext checkpoint (default: random, untrained)")
+    parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
+    parser.add_argument("--rigs", type=int, default=3)
+    parser.add_argument("--size", default="640x192", help="image size WxH (the network input too)")
+    parser.add_argument("--rate", type=float, default=5.0, help="pairs per second per rig")
+    parser.add_argument("--seconds", type=float, default=30.0, help="measured time after the warm-up")
+    parser.add_argument("--warmup", type=float, default=10.0)
+    parser.add_argument("--disparity-range", type=int, default=64, help="sgbm disparity_range")
+    args = parser.parse_args(argv)
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    args.input_width, args.input_height = max(64, width // 32 * 32), max(64, height // 32 * 32)
+    rigs = [f"r{i}" for i in range(args.rigs)]
+    scenes = {rig: rig_scene(i, width, height) for i, rig in enumerate(rigs)}
+    print(f"cpu: {cpu_name()} ({os.cpu_count()} cores); load average before {os.getloadavg()[0]:.2f}")
+    print(f"{args.backend}, {args.rigs} rigs of {width}x{height} at {args.rate:g} Hz each, "
+          f"{args.seconds:g} s measured after {args.warmup:g} s")
+    with tempfile.TemporaryDirectory() as tmp:
+        weights = args.weights or (random_checkpoint(tmp) if args.backend == "ccnext" else "")
+        one = run_setup(args, [node_command(args, weights, rigs)], rigs, scenes)
+        separate = run_setup(args, [node_command(args, weights, [], f"/{rig}") for rig in rigs], rigs, scenes)
+        difference = batched_difference(args, weights, scenes) if args.backend == "ccnext" else None
+    print(f"load average after {os.getloadavg()[0]:.2f}")
+    total_one, total_separate = sum(one["rates"].values()), sum(separate["rates"].values())
+    print(f"memory: one process {one['rss'][0]:.0f} MiB peak; single-rig processes "
+          + ", ".join(f"{r:.0f}" for r in separate["rss"]) + f" MiB (sum {sum(separate['rss']):.0f}); "
+          f"ratio to one single-rig process {one['rss'][0] / max(separate['rss']):.2f}x (goal <= 1.3x)")
+    goal = 1.15 if args.backend == "ccnext" else 1.0
+    ratio = total_one / total_separate if total_separate else float("nan")
+    print(f"throughput: one process {total_one:.2f} depth/s, separate {total_separate:.2f} depth/s: "
+          f"{ratio:.2f}x (goal >= {goal:g}x)")
+    rates = one["rates"]
+    spread = (max(rates.values()) - min(rates.values())) / max(max(rates.values()), 1e-9)
+    print("fairness: " + ", ".join(f"{rig} {rate:.2f}/s" for rig, rate in rates.items())
+          + f"; spread {100 * spread:.0f} % (goal <= 20 %)")
+    if args.backend == "sgbm":
+        common = set(one["depth"]) & set(separate["depth"])
+        same = sum(one["depth"][key] == separate["depth"][key] for key in common)
+        print(f"outputs: {same} of {len(common)} depth images of the same rig and stamp bit-identical")
+    else:
+        print(f"outputs: batched fp32 disparity within {difference:.2e} px of unbatched (goal <= 1e-5)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""`ccnext-bag process --rigs`: the stereo rigs of one bag in one pass, each rig's outputs under its
+namespace and equal to a single-rig run over that rig's topics (sgbm: bit for bit)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from ccnext_core.bags.io import BagReader, BagWriter, camera_info_msg, image_msg, serialize  # noqa: E402
+from ccnext_core.scenes.sample import SceneConfig, camera_infos  # noqa: E402
+from ccnext_ros.bag.cli import main  # noqa: E402
+
+# Two rigs with their own size, calibration and disparity.
+RIGS = {"front": (SceneConfig(width=96, height=48, fx=60.0, fy=60.0, cx=47.5, cy=23.5, baseline=0.1), 6),
+        "rear": (SceneConfig(width=80, height=40, fx=50.0, fy=50.0, cx=39.5, cy=19.5, baseline=0.2), 9)}
+FRAMES = 5
+PARAMS = ["--param", "disparity_range=16", "--param", "correlation_window_size=5"]
+
+
+def _write_bag(path):
+    rng = np.random.default_rng(11)
+    with BagWriter(path) as bag:
+        for i in range(FRAMES):
+            stamp = 1_000_000_000 + i * 100_000_000
+            for k, (rig, (scene, disparity)) in enumerate(RIGS.items()):
+                left_info, right_info = camera_infos(scene, frame_ids=(f"{rig}_left", f"{rig}_right"))
+                left = rng.integers(0, 256, (scene.height, scene.width, 3), dtype=np.uint8)
+                right = np.roll(left, -disparity, axis=1)
+                msgs = ((f"/{rig}/left/camera_info", camera_info_msg(left_info, stamp)),
+                        (f"/{rig}/right/camera_info", camera_info_msg(right_info, stamp)),
+                        (f"/{rig}/left/image_rect", image_msg(left, "rgb8", stamp, f"{rig}_left")),
+                        (f"/{rig}/right/image_rect", image_msg(right, "rgb8", stamp, f"{rig}_right")))
+                for j, (topic, msg) in enumerate(msgs):
+                    bag.write(topic, stamp + 1000 * (4 * k + j), serialize(msg), msg.__msgtype__)
+    return path
+
+
+def _messages(path):
+    """{topic: [(log time, rclpy message)]}: compared as messages, since CDR's alignment padding is
+    not zeroed by the serializer (equal messages can differ in those bytes)."""
+    from rclpy.serialization import deserialize_message
+
+    from ccnext_ros.bag.process import message_class
+
+    with BagReader(path) as reader:
+        found = {}
+        for raw in reader.messages():
+            msg = deserialize_message(bytes(raw.data), message_class(raw.msgtype))
+            found.setdefault(raw.topic, []).append((raw.log_time_ns, msg))
+        return found
+
+
+def test_rigs_auto_equals_one_single_rig_run_per_rig(tmp_path, capsys):
+    bag = _write_bag(tmp_path / "in")
+    both_out = tmp_path / "both"
+    assert main(["process", str(bag), "-o", str(both_out), "--rigs", "auto", "--quiet", *PARAMS]) == 0
+    printed = capsys.readouterr().out
+    assert "rig front: 5 pairs" in printed and "rig rear: 5 pairs" in printed
+    both = _messages(both_out)
+    for rig in RIGS:
+        single = tmp_path / f"only_{rig}"
+        topics = ["--left-image", f"/{rig}/left/image_rect", "--right-image", f"/{rig}/right/image_rect",
+                  "--left-info", f"/{rig}/left/camera_info", "--right-info", f"/{rig}/right/camera_info"]
+        assert main(["process", str(bag), "-o", str(single), "--quiet", *topics, *PARAMS]) == 0
+        alone = _messages(single)
+        assert sorted(alone) == [f"/{rig}/{name}" for name in ("depth", "depth/camera_info", "disparity",
+                                                               "points2")]
+        for topic, messages in alone.items():
+            assert len(messages) == FRAMES and both[topic] == messages, topic
+    assert sorted(both) == sorted(f"/{rig}/{name}" for rig in RIGS
+                                  for name in ("depth", "depth/camera_info", "disparity", "points2"))
+
+
+def test_named_rigs_take_their_params_file_overrides(tmp_path, capsys):
+    bag = _write_bag(tmp_path / "in")
+    params = tmp_path / "rigs.yaml"
+    params.write_text("depth_node:\n  ros__parameters:\n    rigs: [front, rear]\n    disparity_range: 16\n"
+                      "    correlation_window_size: 5\n    rear:\n      depth_encoding: 16UC1\n")
+    out = tmp_path / "rear_only"
+    assert main(["process", str(bag), "-o", str(out), "--rigs", "rear", "--quiet",
+                 "--params-file", str(params), "--outputs", "depth"]) == 0
+    found = _messages(out)
+    assert sorted(found) == ["/rear/depth", "/rear/depth/camera_info"]
+    assert {msg.encoding for _, msg in found["/rear/depth"]} == {"16UC1"}
+    assert main(["process", str(bag), "-o", str(tmp_path / "x"), "--rigs", "left", "--quiet"]) == 2
+    error = capsys.readouterr().err
+    assert "no stereo rig 'left' (rigs found: front (/front), rear (/rear))" in error
+    assert main(["process", str(bag), "-o", str(tmp_path / "y"), "--rigs", "auto", "--jobs", "2"]) == 2
+    assert "--rigs processes one bag in one run so far" in capsys.readouterr().err
