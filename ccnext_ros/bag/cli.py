@@ -158,13 +158,14 @@ def _process_config(args: argparse.Namespace):
     return build_config(values)
 
 
-def _process_rigs(args: argparse.Namespace, config: Any, topics: Any) -> tuple[Any, dict[str, Any]]:
-    """(rigs for process_bag: None, "auto" or names; {rig: its config}) of --rigs and the params
-    file's `<rig>:` sections (each over the same values as the node-wide config)."""
+def _process_rigs(args: argparse.Namespace, config: Any, topics: Any) -> tuple[Any, dict[str, Any],
+                                                                             dict[str, Any]]:
+    """(rigs for process_bag: None, "auto" or names; {rig: its overrides} of the params file's `<rig>:`
+    sections; {rig: its config}, each over the node-wide values), checked before anything runs."""
     from ccnext_ros.params import ParameterError, check_rig_names, load_rig_overrides, rig_config
 
     if args.rigs is None:
-        return None, {}
+        return None, {}, {}
     if topics is not None:
         raise UsageError("--rigs finds each rig's topics itself; give it or the four topic options, not both")
     if args.rigs.strip() == "auto":
@@ -176,10 +177,10 @@ def _process_rigs(args: argparse.Namespace, config: Any, topics: Any) -> tuple[A
             raise UsageError(f"--rigs: {err}") from err
     overrides = load_rig_overrides(args.params_file) if args.params_file else {}
     try:
-        return rigs, {rig: rig_config(config.values, values, rig)
-                      for rig, values in overrides.items() if values}
+        configs = {rig: rig_config(config.values, values, rig) for rig, values in overrides.items() if values}
     except ParameterError as err:
         raise UsageError(str(err)) from err
+    return rigs, overrides, configs
 
 
 def cmd_process(args: argparse.Namespace) -> int:
@@ -210,10 +211,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     item = Path(args.bags[0])
     many = len(args.bags) > 1 or (item.is_dir() and not is_bag(item)) or (
         not item.exists() and any(c in args.bags[0] for c in "*?["))
-    rigs, rig_configs = _process_rigs(args, config, topics)
-    if rigs is not None and (fleet or many):
-        raise UsageError("--rigs processes one bag in one run so far (not with --jobs, --ray, "
-                         "--split-seconds or several inputs)")
+    rigs, rig_values, rig_configs = _process_rigs(args, config, topics)
     if fleet or many:
         ray_executor = None
         if args.ray is not None:
@@ -224,7 +222,7 @@ def cmd_process(args: argparse.Namespace) -> int:
             if args.ray is not None:
                 check_address(args.ray)
             chosen = tuple(name for name in OutputSelection.__dataclass_fields__ if getattr(outputs, name))
-            return process_many(args, dict(config.values), topics, chosen, ray_executor)
+            return process_many(args, dict(config.values), topics, chosen, ray_executor, rigs, rig_values)
         except FleetError as err:   # may quote a file's text (a path, a topic): escaped
             raise UsageError(printable(str(err), 1000)) from err
     args.bag = args.bags[0]

@@ -227,6 +227,8 @@ class FleetSettings:
     output_ns: str | None = None
     strict: bool = False
     threads: int = 0        # per task; 0 leaves the libraries' default
+    rigs: Any = None        # --rigs: None, "auto" or a tuple of rig names (process.bag_rigs)
+    rig_values: dict[str, dict[str, Any]] | None = None   # each rig's overrides (params file `<rig>:`)
 
     def selection(self) -> Any:
         """The OutputSelection these settings ask for."""
@@ -245,6 +247,8 @@ class FleetSettings:
         values = {k: v for k, v in self.values.items() if k not in _EXECUTION_ONLY and k != "weights"}
         described = {"values": values, "topics": self.topics, "outputs": self.outputs,
                      "include_input": self.include_input, "output_ns": self.output_ns, "strict": self.strict}
+        if self.rigs is not None:   # only then: the hashes of runs without rigs stay what they were
+            described.update(rigs=self.rigs, rig_values=self.rig_values or {})
         return hashlib.sha256(json.dumps(described, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -501,7 +505,7 @@ def _backend(config: Any, values: dict[str, Any]) -> Any:
 def run_task(settings: FleetSettings, task: FleetTask, stop: StopRequest | None = None) -> TaskResult:
     """Process one task into ``task.out`` (replaced if a crashed run left it); never raises for a bad
     bag: the error comes back in the result, and stderr lines (warnings) in ``result.warnings``."""
-    from ccnext_ros.params import build_config
+    from ccnext_ros.params import build_config, rig_config
 
     from .process import process_bag
 
@@ -520,10 +524,12 @@ def run_task(settings: FleetSettings, task: FleetTask, stop: StopRequest | None 
             config = build_config(values)
             backend = _backend(config, values)
             topics = StereoTopics(*settings.topics) if settings.topics else None
+            rig_configs = {rig: rig_config(values, own, rig)
+                           for rig, own in (settings.rig_values or {}).items() if own}
             summary = process_bag(task.input, out, config, topics, settings.selection(),
                                   include_input=settings.include_input, output_ns=settings.output_ns,
                                   backend=backend, progress=False, strict=settings.strict, stop=stop,
-                                  window=task.window)
+                                  window=task.window, rigs=settings.rigs, rig_configs=rig_configs)
         result.pairs, result.pairs_formed, result.images = summary.pairs, summary.pairs_formed, summary.images
         if summary.interrupted:
             result.interrupted, result.error = True, f"interrupted by {summary.interrupted}"
@@ -1147,8 +1153,10 @@ def cpu_count() -> int:
 
 
 def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
-                 outputs: tuple[str, ...], ray_executor: Callable[..., Any] | None = None) -> int:
-    """`ccnext-bag process` with several inputs or with --jobs / --ray / --split-seconds.
+                 outputs: tuple[str, ...], ray_executor: Callable[..., Any] | None = None,
+                 rigs: Any = None, rig_values: dict[str, dict[str, Any]] | None = None) -> int:
+    """`ccnext-bag process` with several inputs or with --jobs / --ray / --split-seconds (and --rigs:
+    `rigs`, `rig_values` as process_bag takes them; not with --split-seconds yet).
 
     One bag input (a bag path, not a folder of bags or a glob) is written to ``-o`` itself, as
     without these options, and has no manifest; otherwise each input goes to ``OUT_DIR/<name>/``
@@ -1156,6 +1164,8 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     stdout, one ``error:`` line per failed input on stderr; returns 0 when every input succeeded,
     1 otherwise (main turns a stop into 128 + signal). Raises FleetError for a user mistake.
     """
+    if args.split_seconds is not None and rigs is not None:
+        raise FleetError("--split-seconds with --rigs is not supported yet (--jobs and resume are)")
     if args.split_seconds is not None:
         try:
             check_split_seconds(args.split_seconds)
@@ -1209,7 +1219,8 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     settings = FleetSettings(values=values, topics=None if topics is None else (
         topics.left_image, topics.right_image, topics.left_info, topics.right_info), outputs=outputs,
         include_input=args.include_input, output_ns=args.output_ns, strict=args.strict,
-        threads=threads if (jobs > 1 or args.ray is not None or args.threads_per_job) else 0)
+        threads=threads if (jobs > 1 or args.ray is not None or args.threads_per_job) else 0,
+        rigs=rigs, rig_values=rig_values)
     (out.parent if single else out).mkdir(parents=True, exist_ok=True)
     request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
                            split_seconds=args.split_seconds or 0.0, verify=args.verify,

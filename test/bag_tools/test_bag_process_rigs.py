@@ -85,5 +85,30 @@ def test_named_rigs_take_their_params_file_overrides(tmp_path, capsys):
     assert main(["process", str(bag), "-o", str(tmp_path / "x"), "--rigs", "left", "--quiet"]) == 2
     error = capsys.readouterr().err
     assert "no stereo rig 'left' (rigs found: front (/front), rear (/rear))" in error
-    assert main(["process", str(bag), "-o", str(tmp_path / "y"), "--rigs", "auto", "--jobs", "2"]) == 2
-    assert "--rigs processes one bag in one run so far" in capsys.readouterr().err
+    split = ["--split-seconds", "1"]
+    assert main(["process", str(bag), "-o", str(tmp_path / "y"), "--rigs", "auto", *split]) == 2
+    assert "--split-seconds with --rigs is not supported yet" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(180)
+def test_rigs_with_jobs_over_several_bags_equal_the_one_bag_run_and_resume(tmp_path, capsys):
+    inputs = tmp_path / "bags"
+    inputs.mkdir()
+    for name in ("a", "b"):
+        _write_bag(inputs / name)
+    alone = tmp_path / "alone"
+    assert main(["process", str(inputs / "a"), "-o", str(alone), "--rigs", "auto", "--quiet", *PARAMS]) == 0
+    out = tmp_path / "fleet"
+    assert main(["process", str(inputs), "-o", str(out), "--rigs", "auto", "--jobs", "2", "--quiet",
+                 *PARAMS]) == 0
+    expected = _messages(alone)
+    for name in ("a", "b"):   # the same generator: both bags hold the same messages
+        assert _messages(out / name) == expected, name
+    manifest = (out / "manifest.jsonl").read_text()
+    capsys.readouterr()
+    assert main(["process", str(inputs), "-o", str(out), "--rigs", "auto", "--quiet", *PARAMS]) == 0
+    assert (out / "manifest.jsonl").read_text() == manifest   # resumed: nothing redone
+    # other rigs are other settings: processed again, not taken for the run above
+    assert main(["process", str(inputs), "-o", str(out), "--rigs", "rear", "--quiet", *PARAMS]) == 0
+    assert sorted(_messages(out / "a")) == ["/rear/depth", "/rear/depth/camera_info", "/rear/disparity",
+                                            "/rear/points2"]
