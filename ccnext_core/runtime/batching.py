@@ -15,7 +15,9 @@ is tried again one call at a time, so one rig's bad pair cannot fail the others'
 from __future__ import annotations
 
 import collections
+import contextlib
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,6 +48,7 @@ class BatchingBackend:
         self._condition = threading.Condition()
         self._queue: list[_Call] = []
         self._busy = False
+        self._taking_part = 0   # threads of a round (gathering): a forward waits for all of them
         self.forwards = 0
         self.batch_sizes: collections.deque[int] = collections.deque(maxlen=1000)
 
@@ -60,7 +63,8 @@ class BatchingBackend:
         call = _Call(left, right)
         with self._condition:
             self._queue.append(call)
-            self._condition.wait_for(lambda: call.done or not self._busy)
+            self._condition.wait_for(
+                lambda: call.done or (not self._busy and len(self._queue) >= self._taking_part))
             lead = not call.done
             if lead:
                 self._busy = True
@@ -78,6 +82,30 @@ class BatchingBackend:
         if call.error is not None:
             raise call.error
         return call.result
+
+    @contextlib.contextmanager
+    def gathering(self, threads: int) -> Iterator[Any]:
+        """Gather mode for a caller that starts `threads` threads' pairs together (`ccnext-bag process
+        --rigs`): until each of them has called the `leave` this yields (when its pair is done), a
+        forward starts only once every one still in the round waits in `compute`, so the passes of
+        one round go through one forward. Without it (the node) a pass that finds the backend free
+        runs at once."""
+        left = [0]
+
+        def leave() -> None:
+            with self._condition:
+                left[0] += 1
+                self._taking_part -= 1
+                self._condition.notify_all()
+
+        with self._condition:
+            self._taking_part += threads
+        try:
+            yield leave
+        finally:
+            with self._condition:   # threads that never left (an error before their start)
+                self._taking_part -= threads - left[0]
+                self._condition.notify_all()
 
     def _run(self, batch: list[_Call]) -> None:
         """One forward for `batch` (compute_batch), or one call after another; results into the calls."""

@@ -9,8 +9,9 @@ in the file (some converters write it after its image) is held back until that c
 read (`DepthProcessor.calibration_ready`), so the write order of the file loses no pair.
 
 Several rigs (`--rigs auto|NAME,...`): every selected rig in one pass over the bag, each with its own
-processor around one backend and its outputs under its namespace; pairs are processed in the bag's
-order, one after another (a single thread: no batched forward here yet).
+processor around one backend and its outputs under its namespace. With ccnext the rigs' ready pairs are
+computed together, their network passes in one batched forward (as in the node); sgbm computes them one
+after another in the bag's order.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import collections
 import importlib
 import statistics
 import sys
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -40,6 +42,7 @@ from ccnext_core.bags.io import (
 from ccnext_core.cli import printable
 from ccnext_core.errors import BagError
 from ccnext_core.runtime.backend import make_backend
+from ccnext_core.runtime.batching import BatchingBackend
 from ccnext_core.stereo.sgbm import SgbmMatcher
 from ccnext_ros.params import DepthNodeConfig
 from ccnext_ros.processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
@@ -57,6 +60,7 @@ _SELECTED_BY = {"depth": "depth", "depth/camera_info": "depth", "disparity": "di
 _WARNINGS_SHOWN = 5
 _LINE_LIMIT = 1000  # characters of a printed line that holds text from the bag (topic names, types)
 _PAIRS_HELD = 100   # decoded pairs waiting for a camera_info written later (KITTI size: ~2.8 MB each)
+_BATCH_WAIT = 3     # --rigs with a batching backend: pairs a rig holds before it goes on without the others
 
 
 def message_class(msgtype: str) -> Any:
@@ -302,6 +306,10 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             backend = backend if backend is not None else make_backend(config.backend)
         for rig in chosen:
             check_input_topics(reader, rig.topics)
+        # ccnext (a backend with compute_batch): the rigs' passes through one batched forward
+        together = len(chosen) > 1 and callable(getattr(backend, "compute_batch", None))
+        if together:
+            backend = BatchingBackend(backend)
         runs = []
         for rig in chosen:
             run_summary = summary if rigs is None else ProcessSummary()
@@ -353,7 +361,10 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                         writer.write(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
                     if raw.topic in side_of:
                         run, kind, side = side_of[raw.topic]
-                        _feed(run.processor, (kind, side), raw, read_at, outputs, writer, run.summary, gate)
+                        _feed(run.processor, (kind, side), raw, read_at, outputs, writer, run.summary, gate,
+                              release=not together)
+                        if together:
+                            _release_together(runs, outputs, writer, final=False)
                     bar.update(done, sum(run.summary.pairs for run in runs))
             except OutputWriteError:
                 raise   # the output, not the input: no "damage" of the bag to report
@@ -363,6 +374,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             if summary.skipped and summary.damage is None:
                 summary.damage = reader.damage
             bar.finish()
+            if together:
+                _release_together(runs, outputs, writer, final=True)
             for run in runs:   # the pairs still held
                 _release(run.processor, outputs, writer, run.summary, final=True, gate=gate)
         summary.wall_s = time.perf_counter() - start
@@ -421,7 +434,9 @@ def _window_gate(window: TimeWindow, reader: BagReader, topics: StereoTopics, co
 
 def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: float,
           outputs: OutputSelection, writer: _Output, summary: ProcessSummary,
-          gate: WindowGate | None = None) -> None:
+          gate: WindowGate | None = None, release: bool = True) -> None:
+    """One input message into its rig's processor; with `release` the held pairs that are ready are
+    processed at once (else the caller releases them: `_release_together`)."""
     kind, side = role
     try:
         msg = deserialize_message(raw.data, message_class(raw.msgtype))
@@ -444,7 +459,51 @@ def _feed(processor: DepthProcessor, role: tuple[str, str], raw: Any, read_at: f
     except InputError as err:
         if gate is None or gate.window.contains(raw.log_time_ns):
             _warn(summary, str(err))
-    _release(processor, outputs, writer, summary, final=False, gate=gate)
+    if release:
+        _release(processor, outputs, writer, summary, final=False, gate=gate)
+
+
+def _compute_into(results: dict[int, Any], i: int, run: _RigRun, pair: Any, outputs: OutputSelection,
+                  leave: Any) -> None:
+    """results[i] = the outputs of `pair`, or the exception it raised (raised again by the caller);
+    `leave()` when done (the batching round goes on without this thread)."""
+    try:
+        results[i] = run.processor.process(pair, outputs)
+    except Exception as err:  # InputError is warned, the rest raised again in the reading thread
+        results[i] = err
+    finally:
+        leave()
+
+
+def _release_together(runs: list[_RigRun], outputs: OutputSelection, writer: _Output, final: bool) -> None:
+    """Several rigs around a batching backend: once every rig has a ready pair (or one rig holds more
+    than _BATCH_WAIT), the oldest ready pair of each rig is computed in a thread of its own, so their
+    backend passes meet in one batched forward (runtime.batching); outputs are written in log-time
+    order. `final`: everything held, round by round."""
+    while True:
+        ready = [run for run in runs if run.summary.held and (
+            final or len(run.summary.held) > _PAIRS_HELD
+            or run.processor.calibration_ready(run.summary.held[0][0]))]
+        if not ready or not (final or len(ready) == len(runs)
+                             or any(len(run.summary.held) > _BATCH_WAIT for run in ready)):
+            return
+        taken = [(run, *run.summary.held.popleft()) for run in ready]
+        results: dict[int, Any] = {}
+        with runs[0].processor.backend.gathering(len(taken)) as leave:   # one forward for the round
+            threads = [threading.Thread(target=_compute_into, args=(results, i, run, pair, outputs, leave),
+                                        daemon=True) for i, (run, pair, _, _) in enumerate(taken)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+        for i, (run, _, log_time, read_at) in sorted(enumerate(taken), key=lambda item: item[1][2]):
+            result = results.get(i)
+            if isinstance(result, InputError):
+                _warn(run.summary, str(result))
+            elif isinstance(result, BaseException):
+                raise result
+            else:
+                _write(result, log_time, read_at, writer, run.summary)
 
 
 def _release(processor: DepthProcessor, outputs: OutputSelection, writer: _Output, summary: ProcessSummary,

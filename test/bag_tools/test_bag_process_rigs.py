@@ -112,3 +112,44 @@ def test_rigs_with_jobs_over_several_bags_equal_the_one_bag_run_and_resume(tmp_p
     assert main(["process", str(inputs), "-o", str(out), "--rigs", "rear", "--quiet", *PARAMS]) == 0
     assert sorted(_messages(out / "a")) == ["/rear/depth", "/rear/depth/camera_info", "/rear/disparity",
                                             "/rear/points2"]
+
+
+def test_ccnext_rigs_go_through_batched_forwards_and_match_single_runs(tmp_path, random_checkpoint):
+    pytest.importorskip("torch")
+    from ccnext_core.bags.io import StereoTopics
+    from ccnext_core.model.checkpoint import load_model
+    from ccnext_core.runtime.backend import CCNeXtBackend
+    from ccnext_ros.bag.process import process_bag
+    from ccnext_ros.conversions import image_to_array
+    from ccnext_ros.params import build_config
+    from ccnext_ros.processor import OutputSelection
+
+    class Counting(CCNeXtBackend):
+        batches: list = []
+
+        def compute_batch(self, lefts, rights):
+            self.batches.append(len(lefts))
+            return super().compute_batch(lefts, rights)
+
+    bag = _write_bag(tmp_path / "in")
+    config = build_config({"backend": "ccnext", "weights": str(random_checkpoint), "input_width": 96,
+                           "input_height": 64, "precision": "fp32", "device": "cpu"})
+    backend = Counting(load_model(random_checkpoint), 96, 64, "cpu", "fp32")
+    selection = OutputSelection(depth=False, disparity=True, points=False)
+    summary = process_bag(bag, tmp_path / "both", config, outputs=selection, backend=backend, progress=False,
+                          rigs="auto")
+    assert summary.pairs == 2 * FRAMES and {r: s.pairs for r, s in summary.rigs.items()} == {
+        "front": FRAMES, "rear": FRAMES}
+    assert backend.batches and max(backend.batches) == 2   # front and rear in one forward
+    both = _messages(tmp_path / "both")
+    for rig in RIGS:
+        topics = StereoTopics(*(f"/{rig}/{name}" for name in ("left/image_rect", "right/image_rect",
+                                                             "left/camera_info", "right/camera_info")))
+        process_bag(bag, tmp_path / rig, config, topics, selection, backend=backend, progress=False)
+        alone = _messages(tmp_path / rig)[f"/{rig}/disparity"]
+        together = both[f"/{rig}/disparity"]
+        assert [t for t, _ in alone] == [t for t, _ in together]
+        for (_, a), (_, b) in zip(alone, together, strict=True):
+            da, db = image_to_array(a.image), image_to_array(b.image)
+            assert np.array_equal(np.isnan(da), np.isnan(db))
+            assert np.nanmax(np.abs(da - db)) <= 1e-4

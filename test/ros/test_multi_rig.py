@@ -290,3 +290,49 @@ def test_the_multi_rig_params_file_gives_each_rig_its_overrides(ros_context):
         assert node.count_publishers("/front/depth") == 1 and node.count_publishers("/depth") == 0
     finally:
         node.destroy_node()
+
+
+class _SlowBatchedSgbm:
+    """A batching backend (not an SgbmMatcher, so the node shares it through its batching queue): sgbm
+    per pair, each forward slowed down so that the other rigs' pairs queue behind it."""
+
+    name = "slow_batched"
+
+    def __init__(self, delay_s=0.3):
+        from ccnext_core.stereo.sgbm import SgbmConfig, SgbmMatcher
+
+        self.inner = SgbmMatcher(SgbmConfig(disparity_range=scene.SGBM_RANGE, correlation_window_size=5))
+        self.delay_s, self.batches = delay_s, []
+
+    def compute(self, left, right):
+        return self.compute_batch([left], [right])[0]
+
+    def compute_batch(self, lefts, rights):
+        self.batches.append(len(lefts))
+        time.sleep(self.delay_s)
+        return [self.inner.compute(left, right) for left, right in zip(lefts, rights, strict=True)]
+
+
+@pytest.mark.timeout(120)
+def test_rigs_ready_together_share_one_forward_and_none_starves(ros_context):
+    backend = _SlowBatchedSgbm()
+    node = DepthNode(context=ros_context, backend=backend,
+                     parameter_overrides=_overrides(_rig_params(RIGS, {})))
+    cameras = Cameras(ros_context, RIGS, [node])
+    try:
+        assert cameras.connected(node, RIGS)
+        shared = node.rigs["front"].processor.backend
+        assert all(rig.processor.backend is shared for rig in node.rigs.values())
+        assert shared.name == "slow_batched"
+        for i in range(12):   # every rig at 5 Hz, faster than one forward each: they must batch
+            for rig in RIGS:
+                cameras.publish(rig, (20 + i) * SECOND // 5)
+            cameras.spin_until(lambda: False, 0.2)
+        assert cameras.spin_until(lambda: all(len(cameras.depth[rig]) >= 3 for rig in RIGS), 15.0), {
+            rig: len(messages) for rig, messages in cameras.depth.items()}
+        assert max(backend.batches) >= 2, backend.batches
+        counts = [len(cameras.depth[rig]) for rig in RIGS]
+        assert max(counts) - min(counts) <= 2, counts   # no rig starves another
+    finally:
+        cameras.close()
+        node.destroy_node()

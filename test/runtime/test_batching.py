@@ -112,3 +112,25 @@ def test_batched_ccnext_disparity_is_within_1e_5_px_of_unbatched(random_checkpoi
         assert together.shape == alone.shape == left.shape[:2] and together.dtype == np.float32
         assert np.max(np.abs(together - alone)) <= 1e-5
     assert np.max(np.abs(batched[0] - batched[2])) > 0   # different pairs: different disparities
+
+
+def test_gathering_waits_for_every_thread_of_the_round():
+    inner = _SlowBatcher(delay_s=0.05)
+    shared = BatchingBackend(inner)
+    results = {}
+
+    def call(i, leave, delay):
+        time.sleep(delay)   # the second starts late: without gathering the first would run alone
+        try:
+            results[i] = shared.compute(*_pair(i + 1))
+        finally:
+            leave()
+
+    with shared.gathering(2) as leave:
+        threads = [threading.Thread(target=call, args=(i, leave, 0.2 * i)) for i in range(2)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(10.0)
+    assert inner.batches == [2] and sorted(float(r[0, 0]) for r in results.values()) == [1.0, 2.0]
+    assert float(shared.compute(*_pair(7))[0, 0]) == 7.0 and inner.batches == [2, 1]   # immediate again
