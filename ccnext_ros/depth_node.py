@@ -241,7 +241,6 @@ class DepthNode(Node):
         self._suppressed: collections.Counter[tuple[str, str]] = collections.Counter()
         self._unhealthy = False
         self._last_recovery_log = -float("inf")
-        self._hardware_id = ""
         # Workers that deactivate could not stop (an in-process backend inside a pair): activate waits.
         self._old_workers: list[threading.Thread] = []
         self._computing: dict[int, float] = {}   # worker thread id -> monotonic start of its pair

@@ -336,3 +336,51 @@ def test_rigs_ready_together_share_one_forward_and_none_starves(ros_context):
     finally:
         cameras.close()
         node.destroy_node()
+
+
+def _backend_children(pid):
+    """pids of `pid`'s live children that run the backend process (python -m ccnext_core.runtime.isolated)."""
+    import os
+
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as stat:
+                fields = stat.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{entry}/cmdline", "rb") as cmdline:
+                command = cmdline.read().split(b"\0")
+        except OSError:   # ended meanwhile
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z" and b"ccnext_core.runtime.isolated" in command:
+            found.append(int(entry))
+    return found
+
+
+@pytest.mark.timeout(240)
+def test_the_lifecycle_node_keeps_one_child_backend_for_three_rigs(ros_context, random_checkpoint):
+    import os
+
+    from ccnext_core.runtime.isolated import ChildProcessBackend
+
+    params = {**_rig_params(RIGS, {}), "backend": "ccnext", "weights": str(random_checkpoint),
+              "device": "cpu", "input_width": 128, "input_height": 64, "backend_process": "child"}
+    node = DepthLifecycleNode(context=ros_context, parameter_overrides=_overrides(params))
+    cameras = Cameras(ros_context, RIGS, [node])
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        shared = {id(rig.processor.backend) for rig in node.rigs.values()}
+        assert len(shared) == 1
+        assert isinstance(node.rigs["front"].processor.backend.backend, ChildProcessBackend)
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        assert cameras.connected(node, RIGS)
+        for rig in RIGS:
+            assert cameras.depth_for(rig, 3 * SECOND, timeout=60.0) is not None, rig
+        assert len(_backend_children(os.getpid())) == 1   # one child process serves every rig
+        assert node.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
+        assert _backend_children(os.getpid()) == []
+    finally:
+        cameras.close()
+        node.destroy_node()
