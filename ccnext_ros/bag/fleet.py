@@ -925,6 +925,20 @@ def _declared_topics(settings: FleetSettings, ns_topics: dict[str, str]) -> list
             if output_selected(name, selection)]
 
 
+def _rig_declared_topics(settings: FleetSettings, bag: Path) -> list[tuple[str, str]]:
+    """What a serial --rigs run declares first: each selected rig's outputs, rig by rig."""
+    from ccnext_ros.params import build_config
+
+    from .process import OUTPUT_TYPES, bag_rigs
+
+    with BagReader(bag) as reader:
+        rigs = bag_rigs(reader, settings.rigs, build_config(settings.values), output_ns=settings.output_ns)
+    declared = []
+    for rig in rigs:
+        declared += _declared_topics(settings, {name: f"{rig.output_ns}/{name}" for name in OUTPUT_TYPES})
+    return declared
+
+
 def _range_topics(part: Path) -> dict[str, str]:
     """The output topic names a range run declared (its namespace), read back from its bag."""
     from .process import OUTPUT_TYPES
@@ -990,7 +1004,9 @@ def _finish(report: InputReport, request: FleetRequest, manifest: Manifest | Non
     if len(results) > 1:
         parts = [Path(r.task.out) for r in results]
         check_owned(root, partial)
-        merge_ranges(parts, partial, _declared_topics(request.settings, _range_topics(parts[0])))
+        declared = (_rig_declared_topics(request.settings, report.path) if request.settings.rigs is not None
+                    else _declared_topics(request.settings, _range_topics(parts[0])))
+        merge_ranges(parts, partial, declared)
     files = _publish(root, partial, report.output)
     _remove(root, ranges)
     report.status = "ok"
@@ -1156,7 +1172,7 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
                  outputs: tuple[str, ...], ray_executor: Callable[..., Any] | None = None,
                  rigs: Any = None, rig_values: dict[str, dict[str, Any]] | None = None) -> int:
     """`ccnext-bag process` with several inputs or with --jobs / --ray / --split-seconds (and --rigs:
-    `rigs`, `rig_values` as process_bag takes them; not with --split-seconds yet).
+    `rigs`, `rig_values` as process_bag takes them).
 
     One bag input (a bag path, not a folder of bags or a glob) is written to ``-o`` itself, as
     without these options, and has no manifest; otherwise each input goes to ``OUT_DIR/<name>/``
@@ -1164,8 +1180,6 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     stdout, one ``error:`` line per failed input on stderr; returns 0 when every input succeeded,
     1 otherwise (main turns a stop into 128 + signal). Raises FleetError for a user mistake.
     """
-    if args.split_seconds is not None and rigs is not None:
-        raise FleetError("--split-seconds with --rigs is not supported yet (--jobs and resume are)")
     if args.split_seconds is not None:
         try:
             check_split_seconds(args.split_seconds)
@@ -1174,6 +1188,10 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         refusal = split_refusal(values, "points" in outputs)
         if refusal:
             raise FleetError(refusal)
+        for rig, own in (rig_values or {}).items():   # a rig's own temporal filter or cloud period
+            refusal = split_refusal({**values, **own}, "points" in outputs) if own else None
+            if refusal:
+                raise FleetError(f"rig {rig}: {refusal}")
     if args.jobs < 0:
         raise FleetError(f"--jobs must be >= 0 (0: one per core), got {args.jobs}")
     if args.threads_per_job is not None and args.threads_per_job < 0:

@@ -291,9 +291,6 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         refusal = split_refusal(config.values, bool(outputs.points))
         if refusal:
             raise SplitError(refusal)
-        if rigs is not None:
-            raise SplitError("--split-seconds with --rigs is not supported yet: process the rigs of a "
-                             "split run one per run (--left-image ... of each)")
     summary = ProcessSummary()
     stop = stop or StopRequest()
     with (BagReader(bag_path, strict=True) if strict else BagReader(bag_path)) as reader:
@@ -307,7 +304,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         for rig in chosen:
             check_input_topics(reader, rig.topics)
         # ccnext (a backend with compute_batch): the rigs' passes through one batched forward
-        together = len(chosen) > 1 and callable(getattr(backend, "compute_batch", None))
+        # (a range of a split run: one after another, since its gates decide pair by pair)
+        together = len(chosen) > 1 and callable(getattr(backend, "compute_batch", None)) and window is None
         if together:
             backend = BatchingBackend(backend)
         runs = []
@@ -330,10 +328,18 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             t = run.rig.topics
             side_of.update({t.left_image: (run, "image", "left"), t.right_image: (run, "image", "right"),
                             t.left_info: (run, "info", "left"), t.right_info: (run, "info", "right")})
-        gate = None
+        gate = None   # the single rig's, or the first rig's (read_from_ns: the earliest of all)
         if window:
-            run = runs[0]
-            gate = run.gate = _window_gate(window, reader, run.rig.topics, config, run.processor, outputs)
+            for run in runs:
+                if rigs is not None:
+                    refusal = split_refusal(run.rig.config.values, bool(outputs.points))
+                    if refusal:
+                        raise SplitError(f"rig {run.rig.name}: {refusal}")
+                run.gate = _window_gate(window, reader, run.rig.topics, run.rig.config if rigs is not None
+                                        else config, run.processor, outputs)
+            gate = runs[0].gate
+            starts = [run.gate.read_from_ns for run in runs]
+            read_from = None if None in starts else min(starts)
         input_topics = set(side_of)
         copied = set(t.topic for t in reader.topics) if include_input else set()
         wanted = input_topics | copied
@@ -348,12 +354,13 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                         writer.add_topic(run.summary.output_topics[name], msgtype)
             done = 0
             try:
-                for raw in reader.messages(wanted, None if gate is None else gate.read_from_ns):
+                for raw in reader.messages(wanted, None if gate is None else read_from):
                     report_damage(reader, summary.skipped)
                     if stop.requested:
                         summary.interrupted = stop.name
                         break
-                    if gate is not None and gate.finished(raw.log_time_ns, summary.held):
+                    if gate is not None and all(run.gate.finished(raw.log_time_ns, run.summary.held)
+                                                for run in runs):
                         break
                     done += 1
                     read_at = time.perf_counter()
@@ -361,8 +368,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                         writer.write(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
                     if raw.topic in side_of:
                         run, kind, side = side_of[raw.topic]
-                        _feed(run.processor, (kind, side), raw, read_at, outputs, writer, run.summary, gate,
-                              release=not together)
+                        _feed(run.processor, (kind, side), raw, read_at, outputs, writer, run.summary,
+                              run.gate, release=not together)
                         if together:
                             _release_together(runs, outputs, writer, final=False)
                     bar.update(done, sum(run.summary.pairs for run in runs))
@@ -377,7 +384,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             if together:
                 _release_together(runs, outputs, writer, final=True)
             for run in runs:   # the pairs still held
-                _release(run.processor, outputs, writer, run.summary, final=True, gate=gate)
+                _release(run.processor, outputs, writer, run.summary, final=True, gate=run.gate)
         summary.wall_s = time.perf_counter() - start
         for run in runs:
             run.summary.unpaired = run.processor.dropped_unpaired

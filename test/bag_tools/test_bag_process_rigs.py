@@ -17,10 +17,10 @@ FRAMES = 5
 PARAMS = ["--param", "disparity_range=16", "--param", "correlation_window_size=5"]
 
 
-def _write_bag(path):
+def _write_bag(path, frames=FRAMES):
     rng = np.random.default_rng(11)
     with BagWriter(path) as bag:
-        for i in range(FRAMES):
+        for i in range(frames):
             stamp = 1_000_000_000 + i * 100_000_000
             for k, (rig, (scene, disparity)) in enumerate(RIGS.items()):
                 left_info, right_info = camera_infos(scene, frame_ids=(f"{rig}_left", f"{rig}_right"))
@@ -85,9 +85,11 @@ def test_named_rigs_take_their_params_file_overrides(tmp_path, capsys):
     assert main(["process", str(bag), "-o", str(tmp_path / "x"), "--rigs", "left", "--quiet"]) == 2
     error = capsys.readouterr().err
     assert "no stereo rig 'left' (rigs found: front (/front), rear (/rear))" in error
-    split = ["--split-seconds", "1"]
+    params.write_text(params.read_text() + "    front:\n      temporal_alpha: 0.5\n")
+    split = ["--split-seconds", "1", "--params-file", str(params)]
     assert main(["process", str(bag), "-o", str(tmp_path / "y"), "--rigs", "auto", *split]) == 2
-    assert "--split-seconds with --rigs is not supported yet" in capsys.readouterr().err
+    error = capsys.readouterr().err
+    assert "rig front: " in error and "--split-seconds would not equal the serial run" in error, error
 
 
 @pytest.mark.timeout(180)
@@ -153,3 +155,16 @@ def test_ccnext_rigs_go_through_batched_forwards_and_match_single_runs(tmp_path,
             da, db = image_to_array(a.image), image_to_array(b.image)
             assert np.array_equal(np.isnan(da), np.isnan(db))
             assert np.nanmax(np.abs(da - db)) <= 1e-4
+
+
+@pytest.mark.timeout(180)
+def test_rigs_split_into_ranges_equal_the_serial_run(tmp_path, capsys):
+    bag = _write_bag(tmp_path / "long", frames=35)   # 3.5 s at 10 Hz: four 1 s ranges
+    serial, split = tmp_path / "serial", tmp_path / "split"
+    assert main(["process", str(bag), "-o", str(serial), "--rigs", "auto", "--quiet", *PARAMS]) == 0
+    assert main(["process", str(bag), "-o", str(split), "--rigs", "auto", "--quiet", "--split-seconds", "1",
+                 "--jobs", "2", *PARAMS]) == 0
+    assert _messages(split) == _messages(serial)
+    with BagReader(serial) as a, BagReader(split) as b:   # declared in the same order
+        assert [t.topic for t in a.topics] == [t.topic for t in b.topics]
+    assert sum(len(m) for m in _messages(split).values()) == 2 * 4 * 35
