@@ -384,3 +384,29 @@ def test_the_lifecycle_node_keeps_one_child_backend_for_three_rigs(ros_context, 
     finally:
         cameras.close()
         node.destroy_node()
+
+
+@pytest.mark.timeout(180)
+def test_three_rigs_share_one_inline_ccnext_network(ros_context, random_checkpoint):
+    from ccnext_core.runtime.backend import CCNeXtBackend
+    from ccnext_core.runtime.batching import BatchingBackend
+
+    params = {**_rig_params(RIGS, {}), "backend": "ccnext", "weights": str(random_checkpoint),
+              "device": "cpu", "input_width": 128, "input_height": 64, "precision": "fp32"}
+    node = DepthNode(context=ros_context, parameter_overrides=_overrides(params))
+    cameras = Cameras(ros_context, RIGS, [node])
+    try:
+        shared = node.rigs["front"].processor.backend
+        assert isinstance(shared, BatchingBackend) and isinstance(shared.backend, CCNeXtBackend)
+        assert all(rig.processor.backend is shared for rig in node.rigs.values())
+        assert cameras.connected(node, RIGS)
+        for i in range(6):   # all rigs at once, several times: passes that meet share a forward
+            for rig in RIGS:
+                cameras.publish(rig, (40 + i) * SECOND)
+            cameras.spin_until(lambda: False, 0.1)
+        for rig in RIGS:
+            assert cameras.depth_for(rig, 50 * SECOND, timeout=60.0) is not None, rig
+        assert sum(shared.batch_sizes) >= len(RIGS) and shared.forwards >= 1
+    finally:
+        cameras.close()
+        node.destroy_node()
