@@ -261,6 +261,8 @@ class FleetSettings:
     output_ns: str | None = None
     strict: bool = False
     threads: int = 0        # per task; 0 leaves the libraries' default
+    rigs: Any = None        # --rigs: None, "auto" or a tuple of rig names (process.bag_rigs)
+    rig_values: dict[str, dict[str, Any]] | None = None   # each rig's overrides (params file `<rig>:`)
 
     def selection(self) -> Any:
         """The OutputSelection these settings ask for."""
@@ -279,6 +281,8 @@ class FleetSettings:
         values = {k: v for k, v in self.values.items() if k not in _EXECUTION_ONLY and k != "weights"}
         described = {"values": values, "topics": self.topics, "outputs": self.outputs,
                      "include_input": self.include_input, "output_ns": self.output_ns, "strict": self.strict}
+        if self.rigs is not None:   # only then: the hashes of runs without rigs stay what they were
+            described.update(rigs=self.rigs, rig_values=self.rig_values or {})
         return hashlib.sha256(json.dumps(described, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -546,7 +550,7 @@ def _backend(config: Any, values: dict[str, Any]) -> Any:
 def run_task(settings: FleetSettings, task: FleetTask, stop: StopRequest | None = None) -> TaskResult:
     """Process one task into ``task.out`` (replaced if a crashed run left it); never raises for a bad
     bag: the error comes back in the result, and stderr lines (warnings) in ``result.warnings``."""
-    from ccnext_ros.params import build_config
+    from ccnext_ros.params import build_config, rig_config
 
     from .process import process_bag
 
@@ -565,10 +569,12 @@ def run_task(settings: FleetSettings, task: FleetTask, stop: StopRequest | None 
             config = build_config(values)
             backend = _backend(config, values)
             topics = StereoTopics(*settings.topics) if settings.topics else None
+            rig_configs = {rig: rig_config(values, own, rig)
+                           for rig, own in (settings.rig_values or {}).items() if own}
             summary = process_bag(task.input, out, config, topics, settings.selection(),
                                   include_input=settings.include_input, output_ns=settings.output_ns,
                                   backend=backend, progress=False, strict=settings.strict, stop=stop,
-                                  window=task.window)
+                                  window=task.window, rigs=settings.rigs, rig_configs=rig_configs)
         result.pairs, result.pairs_formed, result.images = summary.pairs, summary.pairs_formed, summary.images
         if summary.interrupted:
             result.interrupted, result.error = True, f"interrupted by {summary.interrupted}"
@@ -964,6 +970,20 @@ def _declared_topics(settings: FleetSettings, ns_topics: dict[str, str]) -> list
             if output_selected(name, selection)]
 
 
+def _rig_declared_topics(settings: FleetSettings, bag: Path) -> list[tuple[str, str]]:
+    """What a serial --rigs run declares first: each selected rig's outputs, rig by rig."""
+    from ccnext_ros.params import build_config
+
+    from .process import OUTPUT_TYPES, bag_rigs
+
+    with BagReader(bag) as reader:
+        rigs = bag_rigs(reader, settings.rigs, build_config(settings.values), output_ns=settings.output_ns)
+    declared = []
+    for rig in rigs:
+        declared += _declared_topics(settings, {name: f"{rig.output_ns}/{name}" for name in OUTPUT_TYPES})
+    return declared
+
+
 def _range_topics(part: Path) -> dict[str, str]:
     """The output topic names a range run declared (its namespace), read back from its bag."""
     from .process import OUTPUT_TYPES
@@ -1029,7 +1049,9 @@ def _finish(report: InputReport, request: FleetRequest, manifest: Manifest | Non
     if len(results) > 1:
         parts = [Path(r.task.out) for r in results]
         check_owned(root, partial)
-        merge_ranges(parts, partial, _declared_topics(request.settings, _range_topics(parts[0])))
+        declared = (_rig_declared_topics(request.settings, report.path) if request.settings.rigs is not None
+                    else _declared_topics(request.settings, _range_topics(parts[0])))
+        merge_ranges(parts, partial, declared)
     files = _publish(root, partial, report.output)
     _remove(root, ranges)
     report.status = "ok"
@@ -1220,8 +1242,10 @@ def cpu_count() -> int:
 
 
 def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
-                 outputs: tuple[str, ...], ray_executor: Callable[..., Any] | None = None) -> int:
-    """`ccnext-bag process` with several inputs or with --jobs / --ray / --split-seconds.
+                 outputs: tuple[str, ...], ray_executor: Callable[..., Any] | None = None,
+                 rigs: Any = None, rig_values: dict[str, dict[str, Any]] | None = None) -> int:
+    """`ccnext-bag process` with several inputs or with --jobs / --ray / --split-seconds (and --rigs:
+    `rigs`, `rig_values` as process_bag takes them).
 
     One bag input (a bag path, not a folder of bags or a glob) is written to ``-o`` itself, as
     without these options, and has no manifest; otherwise each input goes to ``OUT_DIR/<name>/``
@@ -1237,6 +1261,10 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         refusal = split_refusal(values, "points" in outputs)
         if refusal:
             raise FleetError(refusal)
+        for rig, own in (rig_values or {}).items():   # a rig's own temporal filter or cloud period
+            refusal = split_refusal({**values, **own}, "points" in outputs) if own else None
+            if refusal:
+                raise FleetError(f"rig {rig}: {refusal}")
     if args.jobs < 0:
         raise FleetError(f"--jobs must be >= 0 (0: one per core), got {args.jobs}")
     from ccnext_ros.params import SPECS
@@ -1286,7 +1314,8 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
     settings = FleetSettings(values=values, topics=None if topics is None else (
         topics.left_image, topics.right_image, topics.left_info, topics.right_info), outputs=outputs,
         include_input=args.include_input, output_ns=args.output_ns, strict=args.strict,
-        threads=threads if (jobs > 1 or args.ray is not None or args.threads_per_job) else 0)
+        threads=threads if (jobs > 1 or args.ray is not None or args.threads_per_job) else 0,
+        rigs=rigs, rig_values=rig_values)
     (out.parent if single else out).mkdir(parents=True, exist_ok=True)
     with output_lock(None if single else out):
         request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
