@@ -42,12 +42,7 @@ sys.path.insert(0, str(REPO))  # the checkout, whether or not the package is pip
 
 import numpy as np  # noqa: E402
 
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown CPU"
+from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
 
 
 def peak_rss_mib(pid: int) -> float:
@@ -208,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     args.input_width, args.input_height = max(64, width // 32 * 32), max(64, height // 32 * 32)
     rigs = [f"r{i}" for i in range(args.rigs)]
     scenes = {rig: rig_scene(i, width, height) for i, rig in enumerate(rigs)}
-    print(f"cpu: {cpu_name()} ({os.cpu_count()} cores); load average before {os.getloadavg()[0]:.2f}")
+    print(f"cpu: {read_cpuinfo()[0]} ({os.cpu_count()} cores); load average before {os.getloadavg()[0]:.2f}")
     print(f"{args.backend}, {args.rigs} rigs of {width}x{height} at {args.rate:g} Hz each, "
           f"{args.seconds:g} s measured after {args.warmup:g} s")
     with tempfile.TemporaryDirectory() as tmp:

@@ -44,6 +44,25 @@ def executable(name: str = "depth_node") -> str:
     return path
 
 
+def child_pids(parent: int, marker: bytes = b"ccnext_core.runtime.isolated") -> list[int]:
+    """pids of `parent`'s live (not zombie) children whose command line holds `marker`; by default the
+    backend processes (python -m ccnext_core.runtime.isolated)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as stat:
+                fields = stat.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{entry}/cmdline", "rb") as cmdline:
+                command = cmdline.read()
+        except OSError:   # ended meanwhile
+            continue
+        if int(fields[1]) == parent and fields[0] != "Z" and marker in command:
+            found.append(int(entry))
+    return found
+
+
 def ros_value(value: bool | int | float | str) -> str:
     """A parameter value as `-p name:=value` writes it (YAML)."""
     if isinstance(value, bool):

@@ -221,12 +221,7 @@ class CCNeXtBackend:
         from ccnext_core.model.convention import sigmoid_to_disparity
         from ccnext_core.stereo.geometry import resize_disparity
 
-        for side, image in (("left", left), ("right", right)):
-            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-                raise ModelInputError(
-                    f"{side} image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
-        if left.shape != right.shape:
-            raise ModelInputError(f"left and right images differ in size: {left.shape} vs {right.shape}")
+        _check_pair(left, right)
         torch = self._torch
         with torch.inference_mode():
             left_t, right_t = self._to_tensor(left), self._to_tensor(right)
@@ -246,12 +241,7 @@ class CCNeXtBackend:
         if self.runtime != "torch" or len(lefts) == 1:
             return [self.compute(left, right) for left, right in zip(lefts, rights, strict=True)]
         for left, right in zip(lefts, rights, strict=True):
-            for side, image in (("left", left), ("right", right)):
-                if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-                    raise ModelInputError(
-                        f"{side} image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
-            if left.shape != right.shape:
-                raise ModelInputError(f"left and right images differ in size: {left.shape} vs {right.shape}")
+            _check_pair(left, right)
         torch = self._torch
         with torch.inference_mode():
             left_t = torch.cat([self._to_tensor(left) for left in lefts])
@@ -268,6 +258,16 @@ def close_backend(backend: Any) -> None:
     close = getattr(backend, "close", None)
     if close is not None:
         close()
+
+
+def _check_pair(left: np.ndarray, right: np.ndarray) -> None:
+    """ModelInputError unless left and right are (H, W, 3) uint8 RGB of one size."""
+    for side, image in (("left", left), ("right", right)):
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ModelInputError(
+                f"{side} image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+    if left.shape != right.shape:
+        raise ModelInputError(f"left and right images differ in size: {left.shape} vs {right.shape}")
 
 
 def set_num_threads(num_threads: int, torch_too: bool = True) -> None:

@@ -28,7 +28,6 @@ Which issue item each test covers:
 import errno
 import json
 import os
-import resource
 import shutil
 import signal
 import subprocess
@@ -264,18 +263,22 @@ def test_split_seconds_out_of_range_is_one_line(tmp_path, long_bag, capsys, seco
 def test_split_seconds_1e_9_is_refused_in_bounded_memory(tmp_path, long_bag):
     """Found: 1e-9 grew to 23 GB. Run under a 4 GiB address-space limit, so the old behaviour ends
     in MemoryError (exit 1) instead of taking the machine."""
-    def limit():
-        resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
-
+    # A small Python starts the tool and reads its peak: ru_maxrss of a child forked by pytest itself
+    # would start at pytest's own RSS (kept across exec), which a long suite makes large.
+    wrapper = ("import resource, subprocess, sys\n"
+               "resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))\n"
+               "code = subprocess.run(sys.argv[1:]).returncode\n"
+               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, code)\n")
     start = time.monotonic()
-    result = subprocess.run([*CLI, "process", str(long_bag), "-o", str(tmp_path / "out"), *SGBM_PARAMS,
-                             "--backend", "sgbm", "--split-seconds", "1e-9", "--jobs", "2", "--quiet"],
-                            capture_output=True, text=True, timeout=300, preexec_fn=limit)
+    result = subprocess.run([sys.executable, "-c", wrapper, *CLI, "process", str(long_bag), "-o",
+                             str(tmp_path / "out"), *SGBM_PARAMS, "--backend", "sgbm", "--split-seconds",
+                             "1e-9", "--jobs", "2", "--quiet"], capture_output=True, text=True, timeout=300)
     seconds = time.monotonic() - start
-    assert result.returncode == 2, result.stderr
+    peak_kb, code = (int(v) for v in result.stdout.split()[-2:])
+    assert code == 2, result.stderr
     assert _errors(result.stderr) == [line for line in result.stderr.splitlines() if line.strip()]
     assert "--split-seconds must be a finite number" in result.stderr
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    peak_mb = peak_kb / 1024
     assert peak_mb < 1500 and seconds < 120, (peak_mb, seconds)
 
 

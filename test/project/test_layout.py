@@ -171,3 +171,15 @@ def test_too_many_top_level_modules_are_reported(scratch):
     for i in range(MAX_TOP_LEVEL_CORE_MODULES):
         (scratch / "ccnext_core" / f"extra_{i}.py").write_text('"""x."""\n')
     assert any("top-level modules" in p for p in violations(scratch))
+
+
+def test_test_files_have_unique_names():
+    """pytest imports test files by their base name (no packages under test/): two files of one name in
+    two folders stop the whole run at collection ("import file mismatch")."""
+    seen: dict[str, Path] = {}
+    clashes = []
+    for path in sorted((REPO / "test").rglob("test_*.py")):
+        if path.name in seen:
+            clashes.append(f"{seen[path.name].relative_to(REPO)} and {path.relative_to(REPO)}")
+        seen.setdefault(path.name, path)
+    assert not clashes, clashes

@@ -52,6 +52,7 @@ import depth_node_scene as scene  # noqa: E402
 import test_depth_node as base  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from fault_harness import SECOND, NodeProcess, StereoRig  # noqa: E402
+from fault_harness import child_pids as _children  # noqa: E402
 from lifecycle_msgs.msg import State, Transition  # noqa: E402
 from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
 from rclpy.lifecycle import TransitionCallbackReturn  # noqa: E402
@@ -122,24 +123,6 @@ def _alive(pid):
             return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
-
-
-def _children(parent, marker=b"ccnext_core"):
-    """pids of `parent`'s live children whose command line holds `marker`."""
-    found = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as stat:
-                fields = stat.read().rsplit(")", 1)[1].split()
-            with open(f"/proc/{entry}/cmdline", "rb") as cmdline:
-                command = cmdline.read()
-        except OSError:
-            continue
-        if int(fields[1]) == parent and fields[0] != "Z" and marker in command:
-            found.append(int(entry))
-    return found
 
 
 def _wait_for(condition, timeout):

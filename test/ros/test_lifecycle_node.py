@@ -11,6 +11,7 @@ import pytest
 pytest.importorskip("rclpy")
 
 import depth_node_scene as scene  # noqa: E402
+from fault_harness import child_pids as _backend_children  # noqa: E402
 from lifecycle_msgs.msg import State, Transition  # noqa: E402
 from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -160,24 +161,6 @@ def test_configure_with_unusable_weights_fails_with_the_cause(ros_context, tmp_p
     failures = [line for line in stderr.splitlines() if "configure failed:" in line]
     assert len(failures) == 2 and str(weights) in failures[0], stderr
     assert "Traceback" not in stderr and process.returncode == 0, stderr
-
-
-def _backend_children(pid):
-    """pids of `pid`'s children that run the backend process (python -m ccnext_core.runtime.isolated)."""
-    found = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as stat:
-                fields = stat.read().rsplit(")", 1)[1].split()
-            with open(f"/proc/{entry}/cmdline", "rb") as cmdline:
-                command = cmdline.read().split(b"\0")
-        except OSError:   # ended meanwhile
-            continue
-        if int(fields[1]) == pid and fields[0] != "Z" and b"ccnext_core.runtime.isolated" in command:
-            found.append(int(entry))
-    return found
 
 
 def _start_ccnext(weights, *ros_args):

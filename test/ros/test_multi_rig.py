@@ -14,6 +14,7 @@ pytest.importorskip("rclpy")
 
 import depth_node_scene as scene  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from fault_harness import child_pids as _backend_children  # noqa: E402
 from lifecycle_msgs.msg import State  # noqa: E402
 from rclpy.exceptions import ParameterNotDeclaredException  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -336,26 +337,6 @@ def test_rigs_ready_together_share_one_forward_and_none_starves(ros_context):
     finally:
         cameras.close()
         node.destroy_node()
-
-
-def _backend_children(pid):
-    """pids of `pid`'s live children that run the backend process (python -m ccnext_core.runtime.isolated)."""
-    import os
-
-    found = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as stat:
-                fields = stat.read().rsplit(")", 1)[1].split()
-            with open(f"/proc/{entry}/cmdline", "rb") as cmdline:
-                command = cmdline.read().split(b"\0")
-        except OSError:   # ended meanwhile
-            continue
-        if int(fields[1]) == pid and fields[0] != "Z" and b"ccnext_core.runtime.isolated" in command:
-            found.append(int(entry))
-    return found
 
 
 @pytest.mark.timeout(240)

@@ -201,7 +201,7 @@ def test_a_path_from_a_parameter_is_escaped_and_bounded_in_errors(name):
 
 # a mask file far larger than its header ----------------------------------------------------------
 _MASK_READER = """
-import resource, sys
+import sys
 from ccnext_core.errors import MaskError
 from ccnext_core.stereo.mask import load_mask
 for path in sys.argv[1:]:
@@ -210,7 +210,9 @@ for path in sys.argv[1:]:
         print("accepted", path)
     except MaskError as err:
         print("refused", err)
-print("peak_kb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+# VmHWM, not ru_maxrss: ru_maxrss keeps the RSS from before exec, i.e. that of the forking pytest
+with open("/proc/self/status") as status:
+    print("peak_kb", next(line.split()[1] for line in status if line.startswith("VmHWM:")))
 """
 
 
