@@ -40,52 +40,41 @@ def kind_of(mode: int) -> str:
     return "not a regular file"
 
 
+def _checked(path: str | os.PathLike, what: str, error: type[Exception], accept: Callable[[int], bool],
+             wanted: str) -> Path:
+    """`path` if `accept(st_mode)` (symlinks followed); else `error` naming it and what it is instead."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError as err:
+        raise error(f"{what} {shown_path(p)} does not exist") from err
+    except OSError as err:
+        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
+    if not accept(mode):
+        raise error(f"{what} {shown_path(p)} is {kind_of(mode)}, not {wanted}")
+    return p
+
+
 def check_regular_file(path: str | os.PathLike, what: str = "file",
                        error: type[Exception] = ValueError) -> Path:
     """`path` if it names a regular file (symlinks followed); else `error` naming it, at once.
 
     Never opens the path, so nothing blocks; use `read_regular_file` to read it race-free.
     """
-    p = Path(path)
-    try:
-        mode = p.stat().st_mode
-    except FileNotFoundError as err:
-        raise error(f"{what} {shown_path(p)} does not exist") from err
-    except OSError as err:
-        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
-    if not stat.S_ISREG(mode):
-        raise error(f"{what} {shown_path(p)} is {kind_of(mode)}, not a regular file")
-    return p
+    return _checked(path, what, error, stat.S_ISREG, "a regular file")
 
 
 def check_directory(path: str | os.PathLike, what: str = "folder",
                     error: type[Exception] = ValueError) -> Path:
     """`path` if it names a directory (symlinks followed); else `error` naming it."""
-    p = Path(path)
-    try:
-        mode = p.stat().st_mode
-    except FileNotFoundError as err:
-        raise error(f"{what} {shown_path(p)} does not exist") from err
-    except OSError as err:
-        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
-    if not stat.S_ISDIR(mode):
-        raise error(f"{what} {shown_path(p)} is {kind_of(mode)}, not a folder")
-    return p
+    return _checked(path, what, error, stat.S_ISDIR, "a folder")
 
 
 def check_file_or_directory(path: str | os.PathLike, what: str = "path",
                             error: type[Exception] = ValueError) -> Path:
     """`path` if it names a regular file or a directory (a bag may be either)."""
-    p = Path(path)
-    try:
-        mode = p.stat().st_mode
-    except FileNotFoundError as err:
-        raise error(f"{what} {shown_path(p)} does not exist") from err
-    except OSError as err:
-        raise error(f"{what} {shown_path(p)} cannot be read: {err.strerror or err}") from err
-    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
-        raise error(f"{what} {shown_path(p)} is {kind_of(mode)}, not a file or folder")
-    return p
+    return _checked(path, what, error, lambda mode: stat.S_ISREG(mode) or stat.S_ISDIR(mode),
+                    "a file or folder")
 
 
 def read_regular_file(path: str | os.PathLike, what: str = "file", error: type[Exception] = ValueError,
