@@ -25,8 +25,9 @@ selected or `min_confidence` > 0, which invalidates depth, disparity and points 
 
 camera_info by stamp: each image is paired with the camera_info of the same stamp. A camera_info
 may arrive after its image (bag write order, a separate driver thread); `process` waits up to
-`info_wait_s` for it (the live node's worker thread), `ccnext-bag process` holds a pair back until
-`calibration_ready`. When an image's camera_info cannot come any more (a newer one arrived, or the
+`info_wait_s` for it (the live node's worker thread) unless each camera's newest three camera_infos
+carry one calibration (then the newest is used at once: the late one would repeat it), and
+`ccnext-bag process` holds a pair back until `calibration_ready`. When an image's camera_info cannot come any more (a newer one arrived, or the
 wait ran out), or a driver stamps its camera_infos differently from its images (detected, said
 once), the newest camera_info is used.
 
@@ -101,6 +102,7 @@ _SGBM_DELTA_D = 1.0 / 16.0     # OpenCV's fixed-point disparity step
 _MM_PER_M = 1000.0
 _UINT16_MAX = 65535
 _USED_OTHER_KEPT = 100        # stamps of images that took another camera_info (2 s of late ones at 50 Hz)
+_STABLE_INFOS = 3             # this many equal calibrations in a row: a late camera_info is not waited for
 _INFOS_KEPT_MIN = 10          # camera_infos kept per camera (at least queue_size + 5)
 _CAMERAS_KEPT = 4             # calibrations whose StereoCamera is cached
 _CALIBRATIONS_NOTED = 64      # calibrations remembered for the once-per-calibration remarks
@@ -198,6 +200,9 @@ class DepthProcessor:
         self._used_other: dict[str, collections.deque[int]] = {
             side: collections.deque(maxlen=_USED_OTHER_KEPT) for side in SIDES}
         self._late_said = dict.fromkeys(SIDES, False)
+        # Per camera: calibration keys of the newest camera_infos (a stable stream repeats one).
+        self._recent_keys: dict[str, collections.deque[CalibrationKey]] = {
+            side: collections.deque(maxlen=_STABLE_INFOS) for side in SIDES}
         self._calibrations_noted: OrderedDict[CalibrationKey, None] = OrderedDict()
         self._cameras: OrderedDict[tuple, StereoCamera | CalibrationError] = OrderedDict()
         self._rectifier = Rectifier() if config.rectify else None
@@ -260,6 +265,7 @@ class DepthProcessor:
                 infos.clear()
             infos.pop(stamp, None)
             infos[stamp] = (msg, data)
+            self._recent_keys[side].append(calibration_key(data))
             while len(infos) > self._infos_kept:
                 infos.popitem(last=False)
             self._info_changed.notify_all()
@@ -376,8 +382,13 @@ class DepthProcessor:
     def _calibration(self, pair: StereoPair, wait_s: float) -> tuple[tuple[Any, CameraInfoData], ...]:
         """((left msg, data), (right msg, data)) of `pair`, waiting up to `wait_s` for late ones."""
         stamps = (("left", pair.left_stamp), ("right", pair.right_stamp))
-        deadline = time.monotonic() + max(wait_s, 0.0)
         with self._info_changed:
+            # A camera whose newest camera_infos all carry one calibration would only repeat it: its
+            # late one is not waited for (measured: a late camera_info cost the node the whole
+            # wait, 50 ms, on most pairs of a DDS link busy with points2; docs/BENCHMARKS.md).
+            if all(self._calibration_stable(side) for side, _ in stamps):
+                wait_s = 0.0
+            deadline = time.monotonic() + max(wait_s, 0.0)
             while True:
                 final = time.monotonic() >= deadline
                 found = [self._lookup(side, stamp, final) for side, stamp in stamps]
@@ -388,6 +399,12 @@ class DepthProcessor:
             if info is None:
                 raise InputError(self.topics[f"{side}_info"], "no camera_info received yet", "calibration")
         return tuple(found)
+
+    def _calibration_stable(self, side: str) -> bool:
+        """The newest _STABLE_INFOS camera_infos of `side` carry one calibration. Call with
+        _info_changed held."""
+        keys = self._recent_keys[side]
+        return len(keys) == _STABLE_INFOS and all(key == keys[0] for key in keys)
 
     def _stereo_camera(self, left: CameraInfoData, right: CameraInfoData) -> StereoCamera:
         """StereoCamera of two camera_infos (cached per calibration); raises InputError when degenerate."""

@@ -560,3 +560,33 @@ def test_camera_info_that_becomes_late_after_matching_is_said_once():
             _infos_at(processor, stamp - 20 * frame)
     late = [text for text in processor.notices if "camera_info arrives late" in text]
     assert len(late) == 2, list(processor.notices)
+
+
+def test_a_stable_calibration_is_not_waited_for():
+    """A late camera_info (DDS busy with points2, issue 24) cost the live node its whole wait on most
+    pairs; once each camera's last three camera_infos carry one calibration, the newest is used at once."""
+    import time
+
+    processor = _processor(ConstantDisparity())
+    for n in range(1, 4):
+        _infos_at(processor, n * SECOND, fx=100.0)
+        processor.process(_pair_at(processor, n * SECOND))
+    pair = _pair_at(processor, 4 * SECOND)             # its camera_info is late
+    assert not processor.calibration_ready(pair)       # ccnext-bag process still holds it back
+    start = time.monotonic()
+    out = processor.process(pair, info_wait_s=5.0)
+    assert time.monotonic() - start < 2.0
+    assert out.depth_info.k[0] == 100.0
+    # A calibration that changes is waited for again.
+    _infos_at(processor, 5 * SECOND, fx=130.0)
+    processor.process(_pair_at(processor, 5 * SECOND))
+    pair = _pair_at(processor, 6 * SECOND)
+    import threading
+
+    late = threading.Timer(0.2, _infos_at, (processor, 6 * SECOND, 140.0))
+    late.start()
+    try:
+        out = processor.process(pair, info_wait_s=5.0)
+    finally:
+        late.join()
+    assert out.depth_info.k[0] == 140.0
