@@ -597,6 +597,8 @@ class DepthNode(Node):
             figures = rig.figures(problems, self._stall_s())
             median = figures.median_latency_s
             latency = "n/a" if median is None else f"{1e3 * median:.0f} ms"
+            if median is not None and figures.median_compute_s is not None:
+                latency += f" (backend {1e3 * figures.median_compute_s:.0f} ms)"
             idle = " (idle: no subscribers)" if figures.idle else ""
             if figures.stalled_s is not None:
                 idle += f" (stalled: no answer for {figures.stalled_s:.0f} s)"
@@ -694,6 +696,7 @@ class DepthNode(Node):
             with rig.stats.lock:
                 rig.stats.outputs += 1
                 rig.stats.latencies_s.append(latency_s)
+                rig.stats.compute_s.append(out.compute_s)
             rig.published += 1
             self.published += 1
             self._log_recovery()

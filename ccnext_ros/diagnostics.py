@@ -51,6 +51,7 @@ class StatusFigures:
     backend_failures: int           # backend exceptions this period
     last_problem: str = ""          # the newest warning text, for the message
     stalled_s: float | None = None  # seconds the pair in progress has taken, once past its deadline
+    median_compute_s: float | None = None  # the backend's part of the latency; None: nothing published
 
 
 def level_and_message(figures: StatusFigures,
@@ -88,6 +89,8 @@ def _values(figures: StatusFigures) -> list[KeyValue]:
         "dropped pairs, newer arrived (total)": str(f.dropped_newer_total),
         "unpaired images (total)": str(f.dropped_unpaired_total),
         "median latency": latency,
+        "median backend compute": ("n/a" if f.median_compute_s is None
+                                   else f"{1e3 * f.median_compute_s:.0f} ms"),
         "backend": f.backend,
         "idle (no subscribers)": str(f.idle).lower(),
         "input publishers": str(f.input_publishers),

@@ -27,9 +27,9 @@ camera_info by stamp: each image is paired with the camera_info of the same stam
 may arrive after its image (bag write order, a separate driver thread); `process` waits up to
 `info_wait_s` for it (the live node's worker thread) unless each camera's newest three camera_infos
 carry one calibration (then the newest is used at once: the late one would repeat it), and
-`ccnext-bag process` holds a pair back until `calibration_ready`. When an image's camera_info cannot come any more (a newer one arrived, or the
-wait ran out), or a driver stamps its camera_infos differently from its images (detected, said
-once), the newest camera_info is used.
+`ccnext-bag process` holds a pair back until `calibration_ready`. When an image's camera_info
+cannot come any more (a newer one arrived, or the wait ran out), or a driver stamps its
+camera_infos differently from its images (detected, said once), the newest camera_info is used.
 
 Depth filters (docs/DEPTH_NODE.md, "Depth filters and uncertainty"): hole filling
 (ccnext_core.stereo.holes), the temporal filter (ccnext_core.stereo.temporal; its state lives here, one stream

@@ -101,17 +101,21 @@ class RigStats:
         self.pairs = 0
         self.outputs = 0
         self.latencies_s: collections.deque[float] = collections.deque(maxlen=_LATENCIES_KEPT)
+        self.compute_s: collections.deque[float] = collections.deque(maxlen=_LATENCIES_KEPT)  # backend part
         self.total_outputs = 0
         self.period_start = time.monotonic()
 
-    def take(self) -> tuple[float, dict[str, int], int, int, collections.deque[float]]:
-        """(seconds, images per side, pairs, outputs, latencies) since the last take; resets them."""
+    def take(self) -> tuple[float, dict[str, int], int, int, collections.deque[float],
+                            collections.deque[float]]:
+        """(seconds, images per side, pairs, outputs, latencies, backend compute times) since the last
+        take; resets them."""
         with self.lock:
             now = time.monotonic()
             snapshot = (now - self.period_start, dict(self.images), self.pairs, self.outputs,
-                        self.latencies_s)
+                        self.latencies_s, self.compute_s)
             self.images, self.pairs, self.outputs = dict.fromkeys(SIDES, 0), 0, 0
             self.latencies_s = collections.deque(maxlen=_LATENCIES_KEPT)
+            self.compute_s = collections.deque(maxlen=_LATENCIES_KEPT)
             self.period_start = now
         return snapshot
 
@@ -406,7 +410,7 @@ class Rig:
     # status ----------------------------------------------------------------------------------
     def figures(self, problems: PeriodProblems, stalled_s: float | None) -> StatusFigures:
         """This rig's status figures since the last call (its counters restart)."""
-        seconds, images, pairs, outputs, latencies = self.stats.take()
+        seconds, images, pairs, outputs, latencies, compute = self.stats.take()
         seconds = max(seconds, 1e-9)
         dropped_total = self.mailbox.dropped
         dropped, self.dropped_reported = max(dropped_total - self.dropped_reported, 0), dropped_total
@@ -416,7 +420,8 @@ class Rig:
             right_images_per_s=images["right"] / seconds, pairs_per_s=pairs / seconds,
             outputs_per_s=outputs / seconds, pairs=pairs, outputs=outputs, dropped_newer=dropped,
             dropped_newer_total=dropped_total, dropped_unpaired_total=self.processor.dropped_unpaired,
-            median_latency_s=_median(latencies), backend=self.processor.backend.name,
+            median_latency_s=_median(latencies), median_compute_s=_median(compute),
+            backend=self.processor.backend.name,
             idle=not self.selection().any, stalled_s=stalled_s,
             input_publishers=sum(node.count_publishers(self.inputs[side].topic)
                                  for side in SIDES if side in self.inputs),

@@ -1,6 +1,7 @@
 """depth_node in-process with rclpy (localhost DDS from conftest) and as its installed executable."""
 
 import os
+import re
 import signal
 import subprocess
 import threading
@@ -348,6 +349,8 @@ def test_installed_executable_with_params_file(ros_context, tmp_path):
         assert "Traceback" not in stderr
         assert "backend sgbm" in stderr and "no CCNeXt weights configured" in stderr
         assert "status: input" in stderr and "median latency" in stderr
+        # the backend's part of the latency beside it, once something was published
+        assert re.search(r"median latency \d+ ms \(backend \d+ ms\)", stderr), stderr[-2000:]
     finally:
         if process.poll() is None:
             process.kill()

@@ -31,6 +31,14 @@ def test_healthy_period_is_ok_with_every_figure_as_key_value():
     assert values["input left (img/s)"] == "10.00" and values["output (1/s)"] == "8.00"
     assert values["dropped pairs, newer arrived (total)"] == "12" and values["median latency"] == "42 ms"
     assert values["backend"] == "sgbm" and values["unpaired images (total)"] == "3"
+    assert values["median backend compute"] == "n/a"   # nothing said of the backend's part
+
+
+def test_the_backends_part_of_the_latency_is_a_value_of_its_own():
+    array = build_diagnostics(dataclasses.replace(HEALTHY, median_compute_s=0.0314), "depth_node", "/stereo",
+                              "left", Time())
+    values = {kv.key: kv.value for kv in array.status[0].values}
+    assert values["median backend compute"] == "31 ms" and values["median latency"] == "42 ms"
 
 
 def test_root_namespace_and_missing_hardware_id_follow_diagnostic_updater():
