@@ -598,7 +598,8 @@ class DepthNode(Node):
             median = figures.median_latency_s
             latency = "n/a" if median is None else f"{1e3 * median:.0f} ms"
             if median is not None and figures.median_compute_s is not None:
-                latency += f" (backend {1e3 * figures.median_compute_s:.0f} ms)"
+                latency += (f" (queued {1e3 * figures.median_queued_s:.0f} ms, "
+                            f"backend {1e3 * figures.median_compute_s:.0f} ms)")
             idle = " (idle: no subscribers)" if figures.idle else ""
             if figures.stalled_s is not None:
                 idle += f" (stalled: no answer for {figures.stalled_s:.0f} s)"
@@ -695,8 +696,8 @@ class DepthNode(Node):
             latency_s = (time.monotonic_ns() - out.receive_time_ns) / _NS_PER_S
             with rig.stats.lock:
                 rig.stats.outputs += 1
-                rig.stats.latencies_s.append(latency_s)
-                rig.stats.compute_s.append(out.compute_s)
+                queued_s = max(start - out.receive_time_ns / _NS_PER_S, 0.0)   # both CLOCK_MONOTONIC
+                rig.stats.latencies_s.append((latency_s, queued_s, out.compute_s))
             rig.published += 1
             self.published += 1
             self._log_recovery()

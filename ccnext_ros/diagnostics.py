@@ -52,6 +52,7 @@ class StatusFigures:
     last_problem: str = ""          # the newest warning text, for the message
     stalled_s: float | None = None  # seconds the pair in progress has taken, once past its deadline
     median_compute_s: float | None = None  # the backend's part of the latency; None: nothing published
+    median_queued_s: float | None = None   # ... and the wait behind the previous pair (newest-pair-only)
 
 
 def level_and_message(figures: StatusFigures,
@@ -77,6 +78,10 @@ def level_and_message(figures: StatusFigures,
     return DiagnosticStatus.OK, "ok"
 
 
+def _ms(seconds: float | None) -> str:
+    return "n/a" if seconds is None else f"{1e3 * seconds:.0f} ms"
+
+
 def _values(figures: StatusFigures) -> list[KeyValue]:
     f = figures
     latency = "n/a" if f.median_latency_s is None else f"{1e3 * f.median_latency_s:.0f} ms"
@@ -89,8 +94,8 @@ def _values(figures: StatusFigures) -> list[KeyValue]:
         "dropped pairs, newer arrived (total)": str(f.dropped_newer_total),
         "unpaired images (total)": str(f.dropped_unpaired_total),
         "median latency": latency,
-        "median backend compute": ("n/a" if f.median_compute_s is None
-                                   else f"{1e3 * f.median_compute_s:.0f} ms"),
+        "median backend compute": _ms(f.median_compute_s),
+        "median queued behind the previous pair": _ms(f.median_queued_s),
         "backend": f.backend,
         "idle (no subscribers)": str(f.idle).lower(),
         "input publishers": str(f.input_publishers),

@@ -100,22 +100,20 @@ class RigStats:
         self.images = dict.fromkeys(SIDES, 0)
         self.pairs = 0
         self.outputs = 0
-        self.latencies_s: collections.deque[float] = collections.deque(maxlen=_LATENCIES_KEPT)
-        self.compute_s: collections.deque[float] = collections.deque(maxlen=_LATENCIES_KEPT)  # backend part
+        # Per published pair, seconds: (latency, queued behind the previous pair, backend compute).
+        self.latencies_s: collections.deque[tuple[float, float, float]] = collections.deque(
+            maxlen=_LATENCIES_KEPT)
         self.total_outputs = 0
         self.period_start = time.monotonic()
 
-    def take(self) -> tuple[float, dict[str, int], int, int, collections.deque[float],
-                            collections.deque[float]]:
-        """(seconds, images per side, pairs, outputs, latencies, backend compute times) since the last
-        take; resets them."""
+    def take(self) -> tuple[float, dict[str, int], int, int, collections.deque[tuple[float, float, float]]]:
+        """(seconds, images per side, pairs, outputs, latency samples) since the last take; resets them."""
         with self.lock:
             now = time.monotonic()
             snapshot = (now - self.period_start, dict(self.images), self.pairs, self.outputs,
-                        self.latencies_s, self.compute_s)
+                        self.latencies_s)
             self.images, self.pairs, self.outputs = dict.fromkeys(SIDES, 0), 0, 0
             self.latencies_s = collections.deque(maxlen=_LATENCIES_KEPT)
-            self.compute_s = collections.deque(maxlen=_LATENCIES_KEPT)
             self.period_start = now
         return snapshot
 
@@ -410,7 +408,7 @@ class Rig:
     # status ----------------------------------------------------------------------------------
     def figures(self, problems: PeriodProblems, stalled_s: float | None) -> StatusFigures:
         """This rig's status figures since the last call (its counters restart)."""
-        seconds, images, pairs, outputs, latencies, compute = self.stats.take()
+        seconds, images, pairs, outputs, samples = self.stats.take()
         seconds = max(seconds, 1e-9)
         dropped_total = self.mailbox.dropped
         dropped, self.dropped_reported = max(dropped_total - self.dropped_reported, 0), dropped_total
@@ -420,7 +418,9 @@ class Rig:
             right_images_per_s=images["right"] / seconds, pairs_per_s=pairs / seconds,
             outputs_per_s=outputs / seconds, pairs=pairs, outputs=outputs, dropped_newer=dropped,
             dropped_newer_total=dropped_total, dropped_unpaired_total=self.processor.dropped_unpaired,
-            median_latency_s=_median(latencies), median_compute_s=_median(compute),
+            median_latency_s=_median([s[0] for s in samples]),
+            median_queued_s=_median([s[1] for s in samples]),
+            median_compute_s=_median([s[2] for s in samples]),
             backend=self.processor.backend.name,
             idle=not self.selection().any, stalled_s=stalled_s,
             input_publishers=sum(node.count_publishers(self.inputs[side].topic)
@@ -428,7 +428,7 @@ class Rig:
             input_warnings=problems.input, backend_failures=problems.backend, last_problem=problems.last)
 
 
-def _median(values: collections.deque[float]) -> float | None:
+def _median(values: list[float]) -> float | None:
     import statistics
 
     return statistics.median(values) if values else None

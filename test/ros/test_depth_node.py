@@ -350,7 +350,7 @@ def test_installed_executable_with_params_file(ros_context, tmp_path):
         assert "backend sgbm" in stderr and "no CCNeXt weights configured" in stderr
         assert "status: input" in stderr and "median latency" in stderr
         # the backend's part of the latency beside it, once something was published
-        assert re.search(r"median latency \d+ ms \(backend \d+ ms\)", stderr), stderr[-2000:]
+        assert re.search(r"median latency \d+ ms \(queued \d+ ms, backend \d+ ms\)", stderr), stderr[-2000:]
     finally:
         if process.poll() is None:
             process.kill()

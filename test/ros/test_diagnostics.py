@@ -35,10 +35,11 @@ def test_healthy_period_is_ok_with_every_figure_as_key_value():
 
 
 def test_the_backends_part_of_the_latency_is_a_value_of_its_own():
-    array = build_diagnostics(dataclasses.replace(HEALTHY, median_compute_s=0.0314), "depth_node", "/stereo",
-                              "left", Time())
+    figures = dataclasses.replace(HEALTHY, median_compute_s=0.0314, median_queued_s=0.0021)
+    array = build_diagnostics(figures, "depth_node", "/stereo", "left", Time())
     values = {kv.key: kv.value for kv in array.status[0].values}
     assert values["median backend compute"] == "31 ms" and values["median latency"] == "42 ms"
+    assert values["median queued behind the previous pair"] == "2 ms"
 
 
 def test_root_namespace_and_missing_hardware_id_follow_diagnostic_updater():
