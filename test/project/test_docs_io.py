@@ -20,7 +20,8 @@ def test_the_rviz_config_views_the_sample_outputs_in_their_optical_frame():
     manager = view["Visualization Manager"]
     assert manager["Global Options"]["Fixed Frame"] == _sample_frame_id()
     topics = {d["Class"]: d["Topic"]["Value"] for d in manager["Displays"] if "Topic" in d}
-    assert topics == {"rviz_default_plugins/Image": "/stereo/depth",
+    # the Image display shows depth/color, the set-up-free topic the docs recommend (issue 26)
+    assert topics == {"rviz_default_plugins/Image": "/stereo/depth/color",
                       "rviz_default_plugins/PointCloud2": "/stereo/points2"}
     docs = (REPO / "docs" / "DEPTH_NODE.md").read_text()
     assert "config/depth.rviz" in docs and "publishes no TF" in docs
@@ -61,3 +62,10 @@ def test_the_weights_snippet_gets_its_inputs_from_ccnext_core():
 
     frame = next(iter_stereo_frames(str(REPO / "bags" / "synthetic_stereo")))
     assert frame.left.shape[2] == 3 and frame.left_info is not None
+
+
+def test_the_lifecycle_and_live_parameter_sections_say_no_daemon_may_need_a_second_try():
+    text = (REPO / "docs" / "DEPTH_NODE.md").read_text()
+    for heading in ("## Lifecycle node", "## Live parameters"):
+        section = text.split(heading)[1].split("\n## ")[0]
+        assert "--no-daemon" in section and "second" in section, heading
