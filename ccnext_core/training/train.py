@@ -704,7 +704,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         distributed.shutdown()
     if context.is_main:
         print(f"single-view checkpoint for the node: {single}")
+        note = smoke_note(pairs_trained(Path(args.out)), config.width, config.height)
+        if note:
+            print(note)
     return 0
+
+
+# Below this many training pairs (steps x global batch, all epochs) a run is a smoke test of the pipeline,
+# not a model: the paper's recipe is 30 epochs over KITTI raw (tens of thousands of pairs) at 1280x384. The
+# README's one-epoch run on the 20-pair sample bag sees 20 and scores AbsRel ~0.9 there (untrained level).
+SMOKE_PAIRS = 100_000
+
+
+def pairs_trained(out_dir: Path) -> int:
+    """Training pairs seen by the run in ``out_dir`` (resumed runs too): last logged step x global batch."""
+    steps, batch = 0, 0
+    with contextlib.suppress(OSError):
+        for line in (out_dir / "train_log.jsonl").read_text().splitlines():
+            with contextlib.suppress(ValueError):
+                record = json.loads(line)
+                if record.get("event") == "start":
+                    batch = int(record.get("global_batch", batch))
+                steps = int(record.get("step", steps))
+    return steps * batch
+
+
+def smoke_note(pairs: int, width: int, height: int) -> str | None:
+    """The closing line of a run too small to give a depth model (None for a real run)."""
+    if pairs >= SMOKE_PAIRS:
+        return None
+    return (f"note: smoke weights, not a depth model: {pairs} training pairs at {width}x{height} (AbsRel ~0.9"
+            " on the sample bag from the README's run, an untrained network's level); a real run needs a "
+            "CUDA GPU, KITTI-size data (tens of thousands of pairs, 30 epochs at 1280x384) and hours of "
+            "training: scripts/gpu_train.sh, docs/TRAINING.md")
 
 
 def _synthetic_datasets(args: argparse.Namespace, width: int, height: int) -> tuple[Dataset, Dataset | None]:
