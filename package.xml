@@ -20,8 +20,10 @@
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <exec_depend>python3-torch</exec_depend>
-  <!-- rosbags (bag tools) has no rosdep key: `pip install rosbags` (scripts/setup.sh does). -->
+  <!-- Every key in this file resolves on Ubuntu 24.04 / Jazzy (test/project/rosdep_keys.yaml). torch and rosbags are
+       not declared: rosdep's python3-torch is Ubuntu's own build, not the pinned CPU torch, and
+       python3-rosbags-pip is a pip key that rosdep runs with the system pip, which PEP 668 refuses on
+       Ubuntu 24.04. docs/INSTALLING.md installs both in one pip step (scripts/setup.sh does in the .venv). -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>launch</test_depend>
