@@ -236,3 +236,34 @@ def leading_empty_columns(values: np.ndarray) -> int:
     """How many columns from the left hold no finite value at all (e.g. sgbm's unsearched margin)."""
     empty = ~np.isfinite(values).any(axis=0)
     return int(np.argmin(empty)) if not empty.all() else values.shape[1]
+
+
+def side_by_side_frame(left_bgr: np.ndarray, depth: np.ndarray, near: float, far: float,
+                       left_title: str, depth_title: str, legend_lines: int = 0) -> np.ndarray:
+    """One video frame: the left image beside its depth on the fixed scale [near, far] (metres).
+
+    left_bgr: (H, W, 3) uint8 BGR; depth: (H, W) metres, NaN invalid (grey, as in the demo's picture:
+    `depth_panel`). Below both: the colour bar (`depth_colour_bar`) and the legend (`legend`), each
+    2 W wide. The legend is padded to `legend_lines` lines, so that every frame of a video has the
+    same size: (TITLE_HEIGHT + H + COLOUR_BAR_HEIGHT + LEGEND_LINE_HEIGHT x lines, 2 W, 3) BGR uint8.
+    """
+    height, width = depth.shape
+    panel, entries = depth_panel(depth, near, far)
+    strip = legend(2 * width, entries)
+    lines = max(legend_lines, strip.shape[0] // LEGEND_LINE_HEIGHT)
+    if strip.shape[0] < lines * LEGEND_LINE_HEIGHT:
+        strip = np.vstack([strip, np.zeros((lines * LEGEND_LINE_HEIGHT - strip.shape[0], 2 * width, 3),
+                                           np.uint8)])
+    return np.vstack([
+        np.hstack([title_strip(width, left_title), title_strip(width, depth_title)]),
+        np.hstack([left_bgr, panel]),
+        depth_colour_bar(2 * width, near, far),
+        strip,
+    ])
+
+
+def side_by_side_legend_lines(width: int) -> int:
+    """Legend lines of `side_by_side_frame` for a (., width) depth with every entry it can show (the
+    invalid grey and the hatched margin, at its widest): the height every frame is padded to."""
+    _, entries = depth_panel(np.full((1, width), np.nan), 1.0, 2.0)   # all empty: margin = width px
+    return len(_legend_lines(2 * width, [fit_text(text, 2 * width - SWATCH - 6) for text, _ in entries]))

@@ -7,7 +7,7 @@
     ccnext-bag reindex BAG
     ccnext-bag process BAG -o OUT [--backend B] [--weights W] [--params-file F] [--strict]
                         [--left-image T --right-image T --left-info T --right-info T]
-                        [--rigs auto|NAME,...] ...
+                        [--rigs auto|NAME,...] [--preview FILE.mp4] ...
     ccnext-bag process IN... -o OUT_DIR [--jobs N] [--ray [ADDRESS]] [--split-seconds S] [--verify]
     ccnext-bag convert kitti --kitti-dir D --date 2011_09_26 --drive 0001 -o OUT [--frames N] [--gray]
                         [--compress jpeg|png]
@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -240,6 +242,8 @@ def cmd_process(args: argparse.Namespace) -> int:
     many = len(args.bags) > 1 or (item.is_dir() and not is_bag(item)) or (
         not item.exists() and any(c in args.bags[0] for c in "*?["))
     rigs, rig_values, rig_configs = _process_rigs(args, config, topics)
+    if args.preview is not None:
+        _check_preview(args, fleet or many, wanted)
     if fleet or many:
         ray_executor = None
         if args.ray is not None:
@@ -258,42 +262,107 @@ def cmd_process(args: argparse.Namespace) -> int:
         check_outside_inputs(Path(args.out), [Path(args.bag)])
     except FleetError as err:
         raise UsageError(printable(str(err), 1000)) from err
-    _new_output(args.out)
+    _new_output(args.out)   # so the folder is this run's own from here on: a failure may remove it
+    preview = None if args.preview is None else _preview_writer(args, config, topics)
+    written = []
+
+    def on_pair(pair: Any, out: Any) -> None:
+        written.append(None)
+        if preview is not None:
+            preview.add(pair, out)
+
     try:
         summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
                               output_ns=args.output_ns, progress=not args.quiet, strict=args.strict,
-                              stop=args.stop, rigs=rigs, rig_configs=rig_configs)
+                              stop=args.stop, rigs=rigs, rig_configs=rig_configs, on_pair=on_pair)
     except TopicError as err:   # names the bag's topics and types: escaped
+        _remove_own_output(args.out)
         raise UsageError(printable(str(err), 1000)) from err
+    except Exception:   # a wrong mask, bad parameters: the same command with the fix must run again
+        if not written:
+            _remove_own_output(args.out)
+        raise
+    finally:
+        if preview is not None:
+            preview.close()
     for name, part in summary.rigs.items():
         print(f"rig {printable(name)}: {part.pairs} pairs from {part.images} images, {part.unpaired} "
               f"unpaired, {part.input_errors} unusable messages")
     for line in summary.lines():
         print(line)
-    every = list(summary.rigs.values()) or [summary]
-    written = ", ".join(printable(part.output_topics[n]) for part in every for n in OUTPUT_TYPES
-                        if output_selected(n, outputs))
-    print(f"output: {args.out} ({written})")
+    # Nothing processed (and not stopped by a signal): the empty bag is removed, so that the same
+    # command with the fix does not stop at "output exists".
+    removed = summary.pairs == 0 and not summary.interrupted and _remove_own_output(args.out)
+    if removed:
+        kept = f"nothing was written ({args.out} removed)"
+    else:
+        every = list(summary.rigs.values()) or [summary]
+        topic_list = ", ".join(printable(part.output_topics[n]) for part in every for n in OUTPUT_TYPES
+                               if output_selected(n, outputs))
+        print(f"output: {args.out} ({topic_list})")
+        kept = f"{args.out} holds the {summary.pairs} intact pairs"
+    if preview is not None and preview.frames:
+        print(f"preview: {args.preview} ({preview.frames} frames at {preview.fps:.3g} fps)")
     if summary.interrupted:
         return 0  # main reports the interruption
     if summary.skipped:
-        return _report_skipped(summary.skipped, args.bag,
-                               f"{args.out} holds the {summary.pairs} intact pairs")
+        return _report_skipped(summary.skipped, args.bag, kept)
     if summary.damage:
-        return _error(f"{printable(summary.damage, 1000)}; {args.out} holds the {summary.pairs} pairs "
-                      "processed before it")
+        before = kept if removed else f"{args.out} holds the {summary.pairs} pairs processed before it"
+        return _error(f"{printable(summary.damage, 1000)}; {before}")
     if summary.pairs == 0 and not config.approximate_sync:
         gap = summary.largest_stamp_gap_s()
         if gap is not None and gap > 0:
             lefts, rights = len(summary.stamps_ns["left"]), len(summary.stamps_ns["right"])
             return _error(f"no stereo pairs were formed from {lefts} left and {rights} right images with "
                           f"exact stamp matching; the stamps differ by up to {1e3 * gap:.1f} ms — try "
-                          f"--approximate-sync (and --sync-slop, seconds, at least {gap:.3g})")
+                          f"--approximate-sync (and --sync-slop, seconds, at least {gap:.3g}); {kept}")
     if summary.pairs == 0:
         return _error(f"no stereo pair was processed from {summary.images} images "
                       f"({summary.unpaired} unpaired, {summary.input_errors} unusable messages: see the "
-                      "warnings above)")
+                      f"warnings above); {kept}")
     return 0
+
+
+def _check_preview(args: argparse.Namespace, fleet: bool, outputs: set[str]) -> None:
+    """UsageError unless --preview can be written: one bag, one rig, the depth output, a new .mp4."""
+    from .preview import PreviewError, check_preview_path
+
+    if fleet:   # frames of parallel tasks would come in any order; one video per run of one bag
+        raise UsageError("--preview writes one video of one bag in pair order: not with several inputs, "
+                         "--jobs, --ray or --split-seconds")
+    if args.rigs is not None:
+        raise UsageError("--preview shows one stereo rig: not with --rigs (choose the rig's four topics)")
+    if "depth" not in outputs:
+        raise UsageError("--preview draws the depth output: add depth to --outputs")
+    try:
+        check_preview_path(args.preview)
+    except PreviewError as err:
+        raise UsageError(str(err)) from err
+
+
+def _preview_writer(args: argparse.Namespace, config: Any, topics: StereoTopics | None) -> Any:
+    """The --preview video at the bag's pair rate (the left camera's)."""
+    from ccnext_core.bags.io import detect_stereo_topics
+
+    from .preview import PreviewWriter, pair_rate
+
+    left = topics.left_image if topics is not None else detect_stereo_topics(args.bag).left_image
+    return PreviewWriter(args.preview, pair_rate(args.bag, left), config.backend.name,
+                         config.min_depth, config.max_depth)
+
+
+def _remove_own_output(out: str) -> bool:
+    """Remove the output bag folder ``out`` this run created (``_new_output`` found nothing there);
+    True when it is gone. Never through a symbolic link: a link put in its place is left alone."""
+    path = Path(out)
+    if path.is_symlink() or not path.is_dir():
+        return not os.path.lexists(path)
+    try:
+        shutil.rmtree(path)
+    except OSError:
+        return False
+    return True
 
 
 def _with_rclpy(run) -> int:
@@ -489,6 +558,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output-ns",
                    help="namespace of the output topics (default: the image topics' common one)")
     p.add_argument("--include-input", action="store_true", help="copy every input topic into the output bag")
+    p.add_argument("--preview", metavar="FILE.mp4",
+                   help="also write a video: the left image beside its coloured depth (the demo's scale and "
+                   "legend, invalid pixels grey, the stamp) for every processed pair, at the bag's pair "
+                   "rate; one bag only (not with --jobs, --ray, --split-seconds, --rigs)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--strict", action="store_true", help=_STRICT_HELP)
     p.add_argument("--jobs", type=int, default=1, metavar="N",

@@ -23,7 +23,7 @@ import statistics
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -173,8 +173,9 @@ class _Output:
     """The output BagWriter whose write failures are OutputWriteError, so that a full disk is
     never taken for damage of the input bag being read."""
 
-    def __init__(self, writer: BagWriter) -> None:
+    def __init__(self, writer: BagWriter, on_pair: Callable[[Any, Any], None] | None = None) -> None:
         self._writer = writer
+        self.on_pair = on_pair   # called with (pair, DepthOutputs) after each pair is written
 
     def add_topic(self, topic: str, msgtype: str) -> None:
         self._writer.add_topic(topic, msgtype)
@@ -266,7 +267,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                 include_input: bool = False, output_ns: str | None = None, backend: Any = None,
                 progress: bool = True, strict: bool = False, stop: StopRequest | None = None,
                 window: TimeWindow | None = None, rigs: str | Sequence[str] | None = None,
-                rig_configs: Mapping[str, DepthNodeConfig] | None = None) -> ProcessSummary:
+                rig_configs: Mapping[str, DepthNodeConfig] | None = None,
+                on_pair: Callable[[Any, Any], None] | None = None) -> ProcessSummary:
     """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
 
     topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
@@ -286,6 +288,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     rigs: "auto" or rig names (``bag_rigs``): every selected rig in the same pass over the bag, each
     with its own processor (``rig_configs[name]`` or ``config``) around one backend, its outputs under
     its namespace; ``summary.rigs`` then holds each rig's summary (the totals are their sums).
+    on_pair: called with (StereoPair of Frames, DepthOutputs) after each pair's outputs are written, in
+    the order they are written (the --preview video).
     """
     if window is not None:
         refusal = split_refusal(config.values, bool(outputs.points))
@@ -347,7 +351,7 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         bar = _Progress(total, progress)
         start = time.perf_counter()
         with BagWriter(out_path) as bag:
-            writer = _Output(bag)
+            writer = _Output(bag, on_pair)
             for run in runs:
                 for name, msgtype in OUTPUT_TYPES.items():
                     if output_selected(name, outputs):
@@ -503,14 +507,14 @@ def _release_together(runs: list[_RigRun], outputs: OutputSelection, writer: _Ou
                 thread.start()
             for thread in threads:
                 thread.join()
-        for i, (run, _, log_time, read_at) in sorted(enumerate(taken), key=lambda item: item[1][2]):
+        for i, (run, pair, log_time, read_at) in sorted(enumerate(taken), key=lambda item: item[1][2]):
             result = results.get(i)
             if isinstance(result, InputError):
                 _warn(run.summary, str(result))
             elif isinstance(result, BaseException):
                 raise result
             else:
-                _write(result, log_time, read_at, writer, run.summary)
+                _write(result, log_time, read_at, writer, run.summary, pair)
 
 
 def _release(processor: DepthProcessor, outputs: OutputSelection, writer: _Output, summary: ProcessSummary,
@@ -528,10 +532,11 @@ def _release(processor: DepthProcessor, outputs: OutputSelection, writer: _Outpu
         except InputError as err:
             _warn(summary, str(err))
             continue
-        _write(out, log_time, read_at, writer, summary)
+        _write(out, log_time, read_at, writer, summary, pair)
 
 
-def _write(out: Any, log_time: int, read_at: float, writer: _Output, summary: ProcessSummary) -> None:
+def _write(out: Any, log_time: int, read_at: float, writer: _Output, summary: ProcessSummary,
+           pair: Any = None) -> None:
     topics = summary.output_topics
     for name, msg_out in (("depth", out.depth), ("depth/camera_info", out.depth_info),
                           ("disparity", out.disparity), ("points2", out.points),
@@ -542,6 +547,8 @@ def _write(out: Any, log_time: int, read_at: float, writer: _Output, summary: Pr
     summary.pairs += 1
     summary.compute_s.append(out.compute_s)
     summary.latencies_s.append(time.perf_counter() - read_at)
+    if writer.on_pair is not None:
+        writer.on_pair(pair, out)
 
 
 def _notice(text: str) -> None:
