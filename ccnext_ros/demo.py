@@ -4,6 +4,8 @@ Runs `ccnext-bag process` (same code as the live node) on bags/synthetic_stereo 
 file, then writes into out/demo/:
     depth_<frame>.png   the left image above its depth (turbo on inverse depth, near = red), a colour bar
                         in metres and a legend for invalid pixels and the matcher's unsearched margin
+    depth.mp4           every processed pair as a video frame: the left image beside its depth on the
+                        same colour scale and legend, the stamp (`ccnext-bag process --preview`)
     depth_bag/          the processed rosbag2 bag (depth, depth/camera_info, disparity, points2)
     summary.txt         pairs, fps, latency, and AbsRel / delta<1.25 against the bag's exact ground truth
 No trained CCNeXt weights ship with the repository, so the default backend is OpenCV SGBM;
@@ -25,6 +27,7 @@ from ccnext_core.errors import CCNeXtError
 from ccnext_core.evaluation import pictures
 from ccnext_core.evaluation.metrics import depth_metrics
 
+from .bag.preview import PreviewWriter, pair_rate
 from .bag.process import process_bag
 from .params import ParameterError, build_config, load_params_file
 
@@ -70,7 +73,14 @@ def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS
     processed = out_dir / "depth_bag"
     shutil.rmtree(processed, ignore_errors=True)
     topics = detect_stereo_topics(bag)
-    summary = process_bag(bag, processed, config, topics, progress=progress)
+    video = out_dir / "depth.mp4"
+    video.unlink(missing_ok=True)   # a rerun replaces the video, as it replaces the bag
+    preview = PreviewWriter(video, pair_rate(bag, topics.left_image), config.backend.name, config.min_depth,
+                            config.max_depth)
+    try:
+        summary = process_bag(bag, processed, config, topics, progress=progress, on_pair=preview.add)
+    finally:
+        preview.close()
     if summary.damage:
         raise CCNeXtError(summary.damage)
     if summary.pairs == 0:
@@ -116,6 +126,8 @@ def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS
     else:
         lines.append("no ground-truth depth topic in the bag: metrics skipped")
     lines.append(f"depth image: {png}")
+    lines.append(f"depth video: {video} ({preview.frames} frames at {preview.fps:.3g} fps, the left image "
+                 "beside its depth)")
     lines.append(f"processed bag: {processed}")
     (out_dir / "summary.txt").write_text("\n".join(lines) + "\n")
     return lines

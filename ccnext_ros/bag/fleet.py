@@ -1316,6 +1316,10 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         include_input=args.include_input, output_ns=args.output_ns, strict=args.strict,
         threads=threads if (jobs > 1 or args.ray is not None or args.threads_per_job) else 0,
         rigs=rigs, rig_values=rig_values)
+    # what this run creates itself (and so may remove again when no input gave a pair)
+    created = [] if os.path.lexists(out) else [out]
+    if not os.path.lexists(root / PARTIAL_DIR):
+        created.insert(0, root / PARTIAL_DIR)
     (out.parent if single else out).mkdir(parents=True, exist_ok=True)
     with output_lock(None if single else out):
         request = FleetRequest(tuple(inputs), final, settings, None if single else out / MANIFEST_NAME,
@@ -1332,15 +1336,32 @@ def process_many(args: Any, values: dict[str, Any], topics: StereoTopics | None,
         else:
             executor = InlineExecutor(settings, stop)
         outcome = run_fleet(request, executor, stop)
+        nothing = not outcome.interrupted and all(r.status == "failed" for r in outcome.reports)
+        removed = nothing and _remove_created(root, created, out)
         for line in summary_table(outcome.reports):
             print(line)
         for report in outcome.failed:
             if report.error:
                 print(f"error: {printable(report.name)}: {printable(report.error, _LINE_LIMIT)}",
                       file=sys.stderr)
-        if not single:
+        if removed and not single:
+            print(f"nothing was written: {out} removed")
+        elif not single:
             print(f"manifest: {request.manifest}")
         return 1 if outcome.failed and not outcome.interrupted else 0
+
+
+def _remove_created(root: Path, created: Sequence[Path], out: Path) -> bool:
+    """After a run in which every input failed: remove the folders it created (``created``: its
+    ``.partial`` folder, OUT_DIR when it did not exist before), each only when empty (``rmdir``: a
+    folder holding anything, or a symbolic link put in its place, is left as it is); True when
+    ``out`` is gone, so that the same command with the fix starts afresh."""
+    for path in created:
+        with contextlib.suppress(CCNeXtError, OSError):   # rmdir of a symbolic link fails (ENOTDIR)
+            if path != out:
+                check_owned(root, path)
+            os.rmdir(path)
+    return out in created and not os.path.lexists(out)
 
 
 __all__ = ["MANIFEST_MAX_BYTES", "MANIFEST_MAX_DEPTH", "MANIFEST_MAX_LINE", "OutputPathError", "check_owned",

@@ -25,6 +25,12 @@ def test_demo_writes_depth_png_bag_and_summary(tmp_path):
     png = cv2.imread(str(out / "depth_0010.png"))
     assert png is not None and png.shape[1] == 640 and png.shape[0] > 2 * 192
     assert (out / "depth_bag" / "metadata.yaml").exists()
+    # the video beside the picture: one frame per processed pair, the left image beside its depth
+    video = cv2.VideoCapture(str(out / "depth.mp4"))
+    assert video.isOpened()
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 20
+    assert int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 2 * 640
+    assert f"depth video: {out / 'depth.mp4'} (20 frames at 10 fps" in summary
 
 
 def _demo(tmp_path, *args):
