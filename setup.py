@@ -5,6 +5,7 @@ install_requires: a ROS install provides them (package.xml), a venv gets them fr
 """
 
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
@@ -33,7 +34,12 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config",
          sorted(glob("config/*.yaml") + glob("config/*.xml") + glob("config/*.rviz"))),
-        (f"share/{PACKAGE}/bags", sorted(glob("bags/*.params.yaml"))),
+        # the sample bags (rosbag2 folders and a bare .mcap) beside their params file, so that
+        # `ros2 run ccnext_ros ccnext-bag info $(ros2 pkg prefix ccnext_ros)/share/ccnext_ros/bags/...`
+        # works from a workspace (docs/INSTALLING.md)
+        (f"share/{PACKAGE}/bags", sorted(glob("bags/*.params.yaml") + glob("bags/*.mcap"))),
+        *((f"share/{PACKAGE}/{Path(meta).parent}", sorted(glob(f"{Path(meta).parent}/*")))
+          for meta in sorted(glob("bags/*/metadata.yaml"))),
         # `ros2 launch ccnext_ros depth.launch.py` looks in share/ccnext_ros/launch.
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         # `ros2 run ccnext_ros depth_node` runs <prefix>/lib/ccnext_ros/depth_node; pip ignores

@@ -9,5 +9,10 @@ export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export ROS_DOMAIN_ID="${CCNEXT_ROS_DOMAIN_ID:-57}"
 if [ -d "$_ccnext_root/.venv" ]; then
     export AMENT_PREFIX_PATH="$_ccnext_root/.venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+    # the tools (ccnext-bag, ccnext-eval, ...) as the README and docs call them, without activating the venv
+    case ":$PATH:" in
+        *":$_ccnext_root/.venv/bin:"*) ;;
+        *) export PATH="$_ccnext_root/.venv/bin${PATH:+:$PATH}" ;;
+    esac
 fi
 unset _ccnext_root

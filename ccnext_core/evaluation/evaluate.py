@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from ccnext_core.bags.params_file import read_params_file
+from ccnext_core.cli import quiet_closed_pipe
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.stereo.images import read_rgb
 from ccnext_core.stereo.sgbm import PARAMETER_NAMES as SGBM_PARAMETER_NAMES
@@ -435,6 +436,7 @@ def _compare(paths: Sequence[str]) -> None:
     print(format_comparison(compare(a, b), *compare_labels(paths)))
 
 
+@quiet_closed_pipe
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:

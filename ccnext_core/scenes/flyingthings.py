@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ccnext_core.cli import quiet_closed_pipe
 from ccnext_core.errors import CCNeXtError, DatasetError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -692,6 +693,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+@quiet_closed_pipe
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:

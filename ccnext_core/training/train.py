@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from ccnext_core.cli import quiet_closed_pipe
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.stereo.sync import add_bag_sync_arguments
 
@@ -674,6 +675,7 @@ def build_datasets(args: argparse.Namespace, width: int, height: int) -> tuple[D
     return datasets.StereoPairs(records, height, width), val
 
 
+@quiet_closed_pipe
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     context = DistributedContext()

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from ccnext_core.bags.io import BagReader, StereoTopics, stereo_rigs
-from ccnext_core.cli import printable
+from ccnext_core.cli import printable, quiet_closed_pipe
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.runtime.hardware import UnsupportedPrecisionError
 
@@ -601,6 +601,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@quiet_closed_pipe
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from ccnext_ros.params import ParameterError

@@ -298,7 +298,7 @@ def test_a_lead_in_many_times_the_range_is_refused(tmp_path, long_bag, capsys):
     err = capsys.readouterr().err
     assert code == 1 and len(_errors(err)) == 1, err
     assert "each range would read 43 s before it" in err and "give --split-seconds 11 or more" in err
-    assert not (tmp_path / "out").exists() and not any((tmp_path / ".partial").iterdir())
+    assert not (tmp_path / "out").exists() and not (tmp_path / ".partial").exists()
 
 
 def test_jobs_never_start_more_workers_than_tasks(tmp_path, two_bags, long_bag, capsys, monkeypatch):

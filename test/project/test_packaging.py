@@ -62,6 +62,10 @@ def test_fastdds_profile_allows_only_loopback_udp_and_shared_memory():
 PARAMS_FILES = ("config/depth_node.yaml", "config/kitti.yaml", "config/multi_rig.yaml",
                 "bags/synthetic_stereo.params.yaml")
 LAUNCH_FILES = ("launch/depth.launch.py", "launch/kitti_bag.launch.py", "launch/multi_rig.launch.py")
+SAMPLE_BAG_FILES = ("bags/synthetic_stereo/metadata.yaml", "bags/synthetic_stereo/synthetic_stereo.mcap",
+                    "bags/synthetic_stereo_compressed/metadata.yaml",
+                    "bags/synthetic_stereo_compressed/synthetic_stereo_compressed.mcap",
+                    "bags/synthetic_kitti_bare.mcap")
 TOOLS = ("ccnext-bag", "ccnext-eval", "ccnext-train", "ccnext-bench", "ccnext-depth-node",
          "ccnext-depth-lifecycle-node")
 
@@ -82,6 +86,10 @@ def _assert_ros2_run_layout(prefix: Path) -> Path:
     # `ros2 launch ccnext_ros depth.launch.py` and the params files the README and docs/DEPTH_NODE.md name.
     for name in PARAMS_FILES + LAUNCH_FILES:
         assert (share / name).read_bytes() == (REPO / name).read_bytes(), f"{share / name} not installed"
+    # the sample bags docs/INSTALLING.md names under share/ccnext_ros/bags/ (issue 26: none were installed)
+    for name in SAMPLE_BAG_FILES:
+        assert (share / name).is_file() and (share / name).stat().st_size == (REPO / name).stat().st_size, (
+            f"{share / name} not installed")
     exe = prefix / "lib" / "ccnext_ros" / "depth_node"
     assert exe.is_file() and os.access(exe, os.X_OK), f"{exe} is not an executable file"
     lifecycle = prefix / "lib" / "ccnext_ros" / "depth_lifecycle_node"
