@@ -69,7 +69,13 @@ from ccnext_core.stereo.confidence import (
 )
 from ccnext_core.stereo.geometry import CameraInfoData, StereoCamera
 from ccnext_core.stereo.holes import FilledDisparity, fill_holes, filled_confidence
-from ccnext_core.stereo.image_encoding import ImageTooLargeError, image_message_size, image_message_to_rgb8
+from ccnext_core.stereo.image_encoding import (
+    ImageTooLargeError,
+    image_message_size,
+    image_message_to_rgb8,
+    is_compressed_message,
+    too_many_pixels,
+)
 from ccnext_core.stereo.mask import apply_mask, load_mask, mask_size_problem
 from ccnext_core.stereo.rectify import (
     CalibrationKey,
@@ -317,9 +323,8 @@ class DepthProcessor:
         receive_time_ns = time.monotonic_ns() if receive_time_ns is None else int(receive_time_ns)
         size = image_message_size(msg)
         if size is not None and size[0] * size[1] > self.config.max_image_pixels:
-            raise InputError(topic, f"image of {size[0]}x{size[1]} = {size[0] * size[1] / 1e6:.1f} MP is "
-                             f"over max_image_pixels ({self.config.max_image_pixels / 1e6:.1f} MP); "
-                             "image dropped", "size")
+            raise InputError(topic, too_many_pixels(*size, self.config.max_image_pixels,
+                                                    compressed=is_compressed_message(msg)), "size")
         stamp = stamp_to_ns(msg.header.stamp)
         last = self._last_stamp[side]
         if last is not None and stamp <= last:

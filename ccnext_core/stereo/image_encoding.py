@@ -179,6 +179,27 @@ class ImageTooLargeError(ImageEncodingError):
     """A compressed image's header announces more pixels than the decoder is allowed to allocate."""
 
 
+def megapixels(pixels: int, limit: int) -> tuple[str, str]:
+    """("N MP", "M MP") of an image of ``pixels`` over a bound of ``limit`` pixels, with as many
+    decimals as it takes for the two to differ, and the bound never shown as 0 (up to 6: one pixel):
+    one decimal made 640x192 = 122880 px "0.1 MP is over max_image_pixels (0.1 MP)"."""
+    for decimals in range(1, 7):
+        shown, bound = f"{pixels / 1e6:.{decimals}f}", f"{limit / 1e6:.{decimals}f}"
+        if shown != bound and float(bound) > 0:
+            break
+    return f"{shown} MP", f"{bound} MP"
+
+
+def too_many_pixels(width: int, height: int, limit: int, compressed: bool) -> str:
+    """The line of an image over ``max_image_pixels`` (docs/DEPTH_NODE.md's bad-input table): a
+    CompressedImage is "refused without decoding", a raw Image "dropped"."""
+    shown, bound = megapixels(width * height, limit)
+    if compressed:
+        return (f"compressed image of {width}x{height} = {shown} is over max_image_pixels ({bound}); "
+                "refused without decoding")
+    return f"image of {width}x{height} = {shown} is over max_image_pixels ({bound}); image dropped"
+
+
 # sensor_msgs/CompressedImage: image_transport's compressed plugin writes ``format`` as
 # "<original encoding>; <jpeg|png> compressed <encoding the codec holds>", older drivers just "jpeg" / "png".
 COMPRESSED_FORMATS = ("jpeg", "png")
@@ -224,8 +245,7 @@ def decode_compressed(format_string: str, data: Any, max_pixels: int | None = No
     width, height = compressed_size(flat.tobytes())
     limit = DEFAULT_MAX_PIXELS if max_pixels is None else int(max_pixels)
     if width * height > limit:
-        raise ImageTooLargeError(f"compressed image of {width}x{height} = {width * height / 1e6:.1f} MP is "
-                                 f"over max_image_pixels ({limit / 1e6:.1f} MP); refused without decoding")
+        raise ImageTooLargeError(too_many_pixels(width, height, limit, compressed=True))
     image = cv2.imdecode(flat, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ImageEncodingError(

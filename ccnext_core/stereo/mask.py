@@ -20,6 +20,7 @@ import numpy as np
 from ccnext_core.errors import ImageEncodingError, MaskError
 from ccnext_core.paths import check_regular_file, read_regular_file, shown_path
 
+from .image_encoding import megapixels
 from .image_header import compressed_size, image_format
 
 DEFAULT_MAX_PIXELS = 16_777_216
@@ -47,8 +48,9 @@ def load_mask(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndar
             raise _HeaderError(f"{shown}: not an image OpenCV can read as a mask ({err}); expected a PNG "
                                "of the left image's size") from err
         if width * height > max_pixels:
-            raise _HeaderError(f"{shown}: the mask is {width}x{height} = {width * height / 1e6:.1f} MP, over "
-                               f"max_image_pixels ({max_pixels / 1e6:.1f} MP); refused without decoding")
+            size, bound = megapixels(width * height, max_pixels)
+            raise _HeaderError(f"{shown}: the mask is {width}x{height} = {size}, over "
+                               f"max_image_pixels ({bound}); refused without decoding")
         return width, height
 
     def head_limit(head: bytes) -> int | None:

@@ -206,3 +206,28 @@ def test_preview_refuses_what_it_cannot_draw_in_pair_order(tmp_path, capsys, ext
     errors = _errors(capsys.readouterr().err)
     assert code == 2 and len(errors) == 1 and "--preview" in errors[0], errors
     assert not out.exists() and not video.exists()
+
+
+# oversized images (item 1) -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("bag, line", [
+    ("synthetic_stereo_compressed",
+     "compressed image of 640x192 = 0.12 MP is over max_image_pixels (0.10 MP); refused without decoding"),
+    ("synthetic_stereo", "image of 640x192 = 0.12 MP is over max_image_pixels (0.10 MP); image dropped"),
+])
+def test_an_oversized_image_gets_the_line_depth_node_md_documents(tmp_path, capsys, bag, line):
+    """The CompressedImage line was the raw image's, and one decimal made it "0.1 MP is over (0.1 MP)"."""
+    code = main(["process", str(REPO / "bags" / bag), "-o", str(tmp_path / "out"), *PARAMS,
+                 "--param", "max_image_pixels=100000"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert f"{line}" in err, err
+
+
+def test_megapixels_never_show_an_image_as_small_as_its_bound():
+    from ccnext_core.stereo.image_encoding import megapixels
+
+    for limit in (1, 999, 1000, 100_000, 122_879, 16_777_216, 2_147_483_647):
+        for extra in (1, 7, 500, 49_999, 10_000_000):
+            shown, bound = megapixels(limit + extra, limit)
+            assert float(shown.split()[0]) > float(bound.split()[0]) > 0, (limit, extra, shown, bound)

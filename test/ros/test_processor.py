@@ -478,7 +478,9 @@ def test_images_over_max_image_pixels_are_dropped_before_decoding():
     processor = _processor(ConstantDisparity(), max_image_pixels=1000)
     huge = scene.image_msg(np.zeros((2, 2, 3), np.uint8), SECOND)
     huge.width, huge.height = 8000, 6000          # claims 48 MP; its 12 bytes are never decoded
-    with pytest.raises(InputError, match=r"8000x6000 = 48.0 MP is over max_image_pixels \(0.0 MP\)") as err:
+    # decimals until the bound is not 0 (issue 26: "48.0 MP is over max_image_pixels (0.0 MP)")
+    expected = r"8000x6000 = 48.000 MP is over max_image_pixels \(0.001 MP\)"
+    with pytest.raises(InputError, match=expected) as err:
         processor.add_image("left", huge, 1)
     assert err.value.kind == "size"
 
