@@ -133,7 +133,8 @@ def run_demo(out_dir: Path, bag: Path = SAMPLE_BAG, params: Path = SAMPLE_PARAMS
     return lines
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The demo's options (the README lists every one)."""
     parser = argparse.ArgumentParser(prog="python -m ccnext_ros.demo", description=__doc__.splitlines()[0])
     parser.add_argument("--out-dir", type=Path, default=Path("out/demo"), help="default: out/demo")
     parser.add_argument("--bag", type=Path, default=SAMPLE_BAG, help="default: the bundled sample bag")
@@ -145,7 +146,11 @@ def main(argv: list[str] | None = None) -> int:
                              "bags/synthetic_kitti_bare.mcap)")
     parser.add_argument("--sync-slop", type=float, default=0.01,
                         help="with --approximate-sync, s (default 0.01)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         lines = run_demo(args.out_dir, args.bag, args.params_file, args.weights, args.frame,
                          sync_slop=args.sync_slop if args.approximate_sync else None)

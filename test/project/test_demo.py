@@ -56,3 +56,15 @@ def test_demo_on_the_bare_kitti_bag_needs_and_takes_approximate_sync(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "pairs processed: 8" in result.stdout and "no ground-truth depth topic" in result.stdout
     assert cv2.imread(str(tmp_path / "demo" / "depth_0000.png")) is not None
+
+
+def test_the_readme_lists_every_demo_option():
+    """--approximate-sync / --sync-slop, which the demo's own error asks for, were missing (issue 26)."""
+    from ccnext_ros.demo import build_parser
+
+    readme = (REPO / "README.md").read_text()
+    start = readme.index("`make demo` runs `python -m ccnext_ros.demo` (options:")
+    paragraph = readme[start:readme.index("\n\n", start)]
+    options = [o for action in build_parser()._actions for o in action.option_strings if o.startswith("--")]
+    missing = [o for o in options if o != "--help" and f"`{o}" not in paragraph]
+    assert not missing, f"README's demo options lack {missing}"
