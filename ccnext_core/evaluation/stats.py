@@ -53,7 +53,12 @@ class Comparison:
 
 
 def _shapiro(values: np.ndarray) -> float:
-    return float(stats.shapiro(values).pvalue) if values.size >= 3 else float("nan")
+    """Shapiro-Wilk p of ``values``; NaN (no test) for fewer than 3 values or a constant sample (e.g.
+    a density of 1.0 on every image), whose shape the test cannot judge: scipy warned "Input data has
+    range zero" there and returned a meaningless p = 1."""
+    if values.size < 3 or np.ptp(values) == 0:
+        return float("nan")
+    return float(stats.shapiro(values).pvalue)
 
 
 def compare(
@@ -86,14 +91,21 @@ def compare(
     return comparisons
 
 
+def _p(value: float) -> str:
+    return "n/a" if math.isnan(value) else f"{value:.3g}"
+
+
 def format_comparison(comparisons: list[Comparison], name_a: str = "A", name_b: str = "B") -> str:
-    """A fixed-width table of :func:`compare` results (median columns widen to fit long names)."""
+    """A fixed-width table of :func:`compare` results: every column as wide as its widest cell
+    (a metric name such as disparity_density, long file names), so the header stays above its
+    values; "n/a" where a test was not run (see ``_shapiro``)."""
+    wm = max([len("metric")] + [len(c.metric) for c in comparisons])
     wa, wb = max(14, len(name_a) + 7), max(14, len(name_b) + 7)
-    lines = [f"{'metric':<10} {'n':>5} {'median ' + name_a:>{wa}} {'median ' + name_b:>{wb}} "
+    lines = [f"{'metric':<{wm}} {'n':>5} {'median ' + name_a:>{wa}} {'median ' + name_b:>{wb}} "
              f"{'shapiro A':>10} {'shapiro B':>10} {'wilcoxon':>10} {'bonferroni':>10}"]
     for c in comparisons:
         mark = " *" if c.significant else ""
-        lines.append(f"{c.metric:<10} {c.n:>5} {c.median_a:>{wa}.4f} {c.median_b:>{wb}.4f} "
-                     f"{c.shapiro_p_a:>10.3g} {c.shapiro_p_b:>10.3g} {c.wilcoxon_p:>10.3g} "
-                     f"{c.corrected_p:>10.3g}{mark}")
+        lines.append(f"{c.metric:<{wm}} {c.n:>5} {c.median_a:>{wa}.4f} {c.median_b:>{wb}.4f} "
+                     f"{_p(c.shapiro_p_a):>10} {_p(c.shapiro_p_b):>10} {_p(c.wilcoxon_p):>10} "
+                     f"{_p(c.corrected_p):>10}{mark}")
     return "\n".join(lines)

@@ -1,6 +1,7 @@
 """ccnext-eval: ground-truth readers, per-image metrics, pictures, CLI, and a real KITTI pair."""
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -228,3 +229,32 @@ def test_cli_compare_labels_same_named_files_by_folder(tmp_path, capsys):
     header = capsys.readouterr().out.splitlines()[0]
     assert "median baseline/metrics" in header and "median tuned/metrics" in header
     assert compare_labels(["x/a.csv", "y/b.csv"]) == ("a", "b")
+
+
+def test_cli_compare_of_a_constant_metric_warns_nothing_and_keeps_the_header_aligned(tmp_path, capsys):
+    """A density of 1.0 on every image (a network predicts everywhere) leaked scipy's "Input data has
+    range zero" UserWarning, and a name wider than 10 characters (disparity_density) pushed its row
+    out from under the header (issue 26)."""
+    import warnings
+
+    rng = np.random.default_rng(2)
+    for name, shift, density in (("sgbm", 0.0, None), ("ccnext", 0.05, 1.0)):
+        rows = ["image,abs_rel,disparity_density"] + [
+            f"i{i},{v + shift},{density if density is not None else 0.8 + 0.01 * v}"
+            for i, v in enumerate(rng.random(12))]
+        (tmp_path / f"{name}.csv").write_text("\n".join(rows) + "\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")   # any warning from scipy fails the test
+        assert main(["--compare", str(tmp_path / "sgbm.csv"), str(tmp_path / "ccnext.csv")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header, rows = lines[0], lines[1:]
+    # every column's right edge (its last character) in the header is where the rows' cells end
+    edges, at = [], len("metric")
+    for label in (" n", "median sgbm", "median ccnext", "shapiro A", "shapiro B", "wilcoxon", "bonferroni"):
+        at = header.index(label, at) + len(label)
+        edges.append(at)
+    for row in rows:
+        cells = [m.end() for m in re.finditer(r"\S+", row.replace(" *", ""))][1:]
+        assert cells == edges, f"\n{header}\n{row}"
+    density = next(row for row in rows if row.startswith("disparity_density"))
+    assert density.split()[5] == "n/a"   # shapiro of the constant column: not run
