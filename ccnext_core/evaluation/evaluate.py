@@ -184,8 +184,10 @@ def error_map_picture(left: np.ndarray, pred_depth: np.ndarray, abs_rel: np.ndar
     = the matcher's unsearched margin) | AbsRel map (jet,
     0 - max_abs_rel, colour bar) | legend. Each panel has a title strip. In the AbsRel panel black
     is "no ground truth", magenta "ground truth but no prediction", hatched "outside the protocol's
-    crop" (`gt_depth` and `protocol` tell those apart; without them every NaN is black). Sparse
-    ground truth (KITTI) is dilated so the error points are visible.
+    crop" and the matcher's unsearched margin (the leading columns without any predicted depth,
+    hatched as in the depth panel: docs/EVALUATION.md), `gt_depth` and `protocol` telling those
+    apart (without them every NaN is black). Sparse ground truth (KITTI) is dilated so the error
+    points are visible.
     """
     h, w = abs_rel.shape
     rgb = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
@@ -195,8 +197,10 @@ def error_map_picture(left: np.ndarray, pred_depth: np.ndarray, abs_rel: np.ndar
     error_picture = drawing.colourise_linear(abs_rel, 0.0, max_abs_rel, cv2.COLORMAP_JET)
     missing = np.zeros((h, w), bool)
     outside = np.zeros((h, w), bool)
+    unsearched = np.zeros((h, w), bool)   # what the matcher cannot reach: not its error, hatched
+    unsearched[:, :drawing.leading_empty_columns(pred_depth)] = True
     if gt_depth is not None and protocol is not None:
-        missing = depth_valid_mask(gt_depth, protocol) & ~has_error
+        missing = depth_valid_mask(gt_depth, protocol) & ~has_error & ~unsearched
         if protocol.garg_crop:
             outside = ~garg_crop_mask(h, w)
     error_picture[missing] = drawing.MISSING_BGR
@@ -206,7 +210,7 @@ def error_map_picture(left: np.ndarray, pred_depth: np.ndarray, abs_rel: np.ndar
         grown = cv2.dilate(error_picture, kernel)
         error_picture = np.where(cv2.dilate(shown, kernel)[..., None] > 0,
                                  np.where(shown[..., None] > 0, error_picture, grown), 0).astype(np.uint8)
-    drawing.hatch(error_picture, outside & ~(has_error | missing))
+    drawing.hatch(error_picture, (outside | unsearched) & ~(has_error | missing))
     ticks = [round(max_abs_rel * k / 3, 3) for k in range(4)]
     entries = [("no ground truth", drawing.NO_DATA_BGR), ("no prediction", drawing.MISSING_BGR)]
     if outside.any():

@@ -1,6 +1,8 @@
 """Figures people can read: colour bars in metres, labels that fit, legends
 (ccnext_core.evaluation.pictures, the demo's depth picture and ccnext-eval's error map)."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -83,6 +85,25 @@ def test_error_map_separates_no_ground_truth_no_prediction_and_crop(tmp_path):
     err = cv2.applyColorMap(np.array([[round(255 * 0.1 / 0.3)]], np.uint8), cv2.COLORMAP_JET)[0, 0]
     assert np.abs(panel[80, 200].astype(int) - err.astype(int)).max() <= 3
     assert figure.shape[1] == w and figure.shape[0] > 3 * h + 2 * pictures.COLOUR_BAR_HEIGHT
+
+
+def test_error_map_hatches_the_unsearched_margin_as_evaluation_md_says():
+    """sgbm's unsearched left margin was magenta "no prediction" in the AbsRel panel, while
+    docs/EVALUATION.md (and the depth panel above it) have it hatched (issue 26)."""
+    h, w = 120, 400
+    gt = np.full((h, w), 10.0, np.float32)            # dense ground truth everywhere
+    pred = np.full((h, w), 11.0, np.float32)
+    pred[:, :64] = np.nan                            # the margin sgbm never searches
+    pred[60:70, 200:220] = np.nan                    # a real hole: still "no prediction"
+    abs_rel = np.where(np.isfinite(pred), np.abs(pred - gt) / gt, np.nan).astype(np.float32)
+    figure = error_map_picture(np.zeros((h, w, 3), np.uint8), pred, abs_rel, gt, KITTI_EIGEN, "f")
+    top = 3 * pictures.TITLE_HEIGHT + 2 * h + pictures.COLOUR_BAR_HEIGHT
+    panel = figure[top:top + h]
+    margin = {tuple(p) for p in panel[:, :64].reshape(-1, 3)}
+    assert margin == set(pictures.HATCH_BGR), margin
+    assert tuple(panel[65, 210]) == pictures.MISSING_BGR
+    page = (Path(__file__).resolve().parents[2] / "docs" / "EVALUATION.md").read_text()
+    assert "unsearched margin (hatched" in page
 
 
 def test_eval_pictures_are_named_by_frame_index(tmp_path):
