@@ -135,9 +135,14 @@ def _glob(pattern: str) -> list[Path]:
     first = next(i for i, part in enumerate(parts) if any(c in part for c in _GLOB_CHARS))
     base = Path(*parts[:first]) if first else Path(".")
     try:
-        return sorted(base.glob(str(Path(*parts[first:]))))
+        found = sorted(base.glob(str(Path(*parts[first:]))))
     except ValueError:   # pathlib refuses '**' inside a component (a**b): glob's reading of it
         return [Path(p) for p in sorted(glob.glob(pattern))]
+    if any(part.startswith(".") for part in parts[first:]):
+        return found   # a hidden name the pattern spells out
+    # like the shell (dotglob off), and unlike pathlib: no hidden folder or file, so a run's own
+    # OUT_DIR/.partial/ is never taken for input
+    return [p for p in found if not any(part.startswith(".") for part in p.relative_to(base).parts)]
 
 
 def expand_inputs(items: Sequence[str], exclude: str | Path | None = None) -> list[Path]:
@@ -154,7 +159,9 @@ def expand_inputs(items: Sequence[str], exclude: str | Path | None = None) -> li
         if path.exists():
             matches = [path]
         elif any(c in item for c in _GLOB_CHARS):
-            matches = _glob(item)
+            # the output folder left out, as a folder input leaves it out ('day2/**/*.mcap' -o day2/depth)
+            matches = [m for m in _glob(item) if excluded is None or not (
+                m.resolve() == excluded or excluded in m.resolve().parents)]
             if not matches:
                 raise FleetError(f"{item}: no file or folder matches this pattern")
         else:

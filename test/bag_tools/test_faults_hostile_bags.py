@@ -12,6 +12,8 @@ test/bags/test_faults_bags.py). Each test failed on the code before its fix.
   minutes at 550 MB, deaf to its first SIGTERM).
 - test_a_globstar_pattern_finds_bags_at_any_depth_without_following_loops: a quoted
   ``'day2/**/*.db3'`` (BAG_TOOLS.md's example) matched only ``day2/*/*.db3``.
+- test_a_globstar_pattern_skips_hidden_folders_and_the_output_like_a_shell: pathlib's ``**`` also
+  entered hidden folders (a run's ``.partial/``) and the output folder inside the searched tree.
 - test_a_stop_while_planning_ends_the_planning: SIGINT/SIGTERM while the inputs are planned
   (identities, sha256 with --verify, each bag opened) was only seen once every input was planned.
 - test_an_edited_manifest_cannot_skip_a_truncated_output: a manifest line whose ``files`` left out
@@ -146,6 +148,21 @@ def test_a_globstar_pattern_finds_bags_at_any_depth_without_following_loops(tmp_
     (day / "x" / "up").symlink_to("..", target_is_directory=True)
     (day / "x" / "up2").symlink_to("..", target_is_directory=True)
     assert fleet.expand_inputs([f"{day}/**/*.mcap"]) == [day / "top.mcap", day / "x" / "y" / "deep.mcap"]
+
+
+def test_a_globstar_pattern_skips_hidden_folders_and_the_output_like_a_shell(tmp_path, long_bag, monkeypatch):
+    """Relative ``'day2/**/*.mcap'`` from the working folder, zero folders deep too; hidden folders
+    (a run's ``.partial/``) and the output folder inside the tree are left out, as bash's globstar
+    (dotglob off) and a folder input leave them out (issue 26: pathlib's ``**`` entered them)."""
+    day = tmp_path / "day2"
+    for bag in (day / "top.mcap", day / "x" / "y" / "deep.mcap", day / ".hidden" / "h.mcap",
+                day / "depth" / "top" / "top.mcap", day / "depth" / ".partial" / "p" / "p.mcap"):
+        bag.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(long_bag / "drive_long.mcap", bag)
+    monkeypatch.chdir(tmp_path)
+    found = fleet.expand_inputs(["day2/**/*.mcap"], exclude="day2/depth")
+    assert found == [Path("day2/top.mcap"), Path("day2/x/y/deep.mcap")]
+    assert fleet.expand_inputs(["day2/.hidden/*.mcap"]) == [Path("day2/.hidden/h.mcap")]   # spelled out
 
 
 def test_a_stop_while_planning_ends_the_planning(tmp_path, two_bags, capsys, monkeypatch):
