@@ -264,7 +264,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         raise UsageError(printable(str(err), 1000)) from err
     _new_output(args.out)   # so the folder is this run's own from here on: a failure may remove it
     preview = None if args.preview is None else _preview_writer(args, config, topics)
-    written = []
+    written: list[None] = []
+    created: list[os.stat_result] = []   # the output folder as this run created it
 
     def on_pair(pair: Any, out: Any) -> None:
         written.append(None)
@@ -274,13 +275,13 @@ def cmd_process(args: argparse.Namespace) -> int:
     try:
         summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
                               output_ns=args.output_ns, progress=not args.quiet, strict=args.strict,
-                              stop=args.stop, rigs=rigs, rig_configs=rig_configs, on_pair=on_pair)
+                              stop=args.stop, rigs=rigs, rig_configs=rig_configs, on_pair=on_pair,
+                              on_created=lambda path: created.append(os.lstat(path)))
     except TopicError as err:   # names the bag's topics and types: escaped
-        _remove_own_output(args.out)
         raise UsageError(printable(str(err), 1000)) from err
     except Exception:   # a wrong mask, bad parameters: the same command with the fix must run again
         if not written:
-            _remove_own_output(args.out)
+            _remove_own_output(args.out, created)
         raise
     finally:
         if preview is not None:
@@ -292,7 +293,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         print(line)
     # Nothing processed (and not stopped by a signal): the empty bag is removed, so that the same
     # command with the fix does not stop at "output exists".
-    removed = summary.pairs == 0 and not summary.interrupted and _remove_own_output(args.out)
+    removed = summary.pairs == 0 and not summary.interrupted and _remove_own_output(args.out, created)
     if removed:
         kept = f"nothing was written ({args.out} removed)"
     else:
@@ -352,12 +353,17 @@ def _preview_writer(args: argparse.Namespace, config: Any, topics: StereoTopics 
                          config.min_depth, config.max_depth)
 
 
-def _remove_own_output(out: str) -> bool:
-    """Remove the output bag folder ``out`` this run created (``_new_output`` found nothing there);
+def _remove_own_output(out: str, created: list[os.stat_result]) -> bool:
+    """Remove the output bag folder ``out`` if it is still the folder this run created (``created``:
+    its lstat then; empty: the run failed before creating it, so a folder there now is another run's);
     True when it is gone. Never through a symbolic link: a link put in its place is left alone."""
     path = Path(out)
-    if path.is_symlink() or not path.is_dir():
-        return not os.path.lexists(path)
+    try:
+        now = path.lstat()
+    except FileNotFoundError:
+        return True
+    if not created or (now.st_dev, now.st_ino) != (created[0].st_dev, created[0].st_ino) or path.is_symlink():
+        return False
     try:
         shutil.rmtree(path)
     except OSError:

@@ -268,7 +268,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
                 progress: bool = True, strict: bool = False, stop: StopRequest | None = None,
                 window: TimeWindow | None = None, rigs: str | Sequence[str] | None = None,
                 rig_configs: Mapping[str, DepthNodeConfig] | None = None,
-                on_pair: Callable[[Any, Any], None] | None = None) -> ProcessSummary:
+                on_pair: Callable[[Any, Any], None] | None = None,
+                on_created: Callable[[Path], None] | None = None) -> ProcessSummary:
     """Run the node pipeline over ``bag_path`` and write the outputs to the new bag ``out_path``.
 
     topics: the stereo topics (default: detected). Output topics are ``<ns>/depth``,
@@ -289,7 +290,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
     with its own processor (``rig_configs[name]`` or ``config``) around one backend, its outputs under
     its namespace; ``summary.rigs`` then holds each rig's summary (the totals are their sums).
     on_pair: called with (StereoPair of Frames, DepthOutputs) after each pair's outputs are written, in
-    the order they are written (the --preview video).
+    the order they are written (the --preview video). on_created: called with ``out_path`` once this
+    run has created it (what a failed run may remove: a folder there before is another's).
     """
     if window is not None:
         refusal = split_refusal(config.values, bool(outputs.points))
@@ -351,6 +353,8 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
         bar = _Progress(total, progress)
         start = time.perf_counter()
         with BagWriter(out_path) as bag:
+            if on_created is not None:
+                on_created(Path(out_path))
             writer = _Output(bag, on_pair)
             for run in runs:
                 for name, msgtype in OUTPUT_TYPES.items():

@@ -95,8 +95,28 @@ def test_a_symbolic_link_as_the_output_is_not_followed_by_the_cleanup(tmp_path, 
     assert link.is_symlink() and (target / "keep.txt").read_text() == "mine"
     from ccnext_ros.bag import cli
 
-    assert cli._remove_own_output(str(link)) is False     # the cleanup itself never goes through it
+    assert cli._remove_own_output(str(link), [link.lstat()]) is False   # the cleanup never goes through it
     assert link.is_symlink() and (target / "keep.txt").read_text() == "mine"
+
+
+def test_a_run_failing_before_its_output_exists_never_removes_another_runs(tmp_path, capsys, monkeypatch):
+    """Two runs on one -o: the second passes the "exists" check, then the first creates the folder; the
+    second's failure ("output exists already" from its writer) must not remove the first's output."""
+    from ccnext_ros.bag import cli, process
+
+    out = tmp_path / "out"
+    real = process.process_bag
+
+    def first_run_meanwhile(bag, out_path, *args, **kwargs):
+        Path(out_path).mkdir()
+        (Path(out_path) / "theirs.mcap").write_bytes(b"x")
+        return real(bag, out_path, *args, **kwargs)
+
+    monkeypatch.setattr(process, "process_bag", first_run_meanwhile)
+    code = main(["process", str(SAMPLE), "-o", str(out), *PARAMS])
+    assert code != 0 and len(_errors(capsys.readouterr().err)) == 1
+    assert (out / "theirs.mcap").read_bytes() == b"x"
+    assert cli._remove_own_output(str(out), []) is False
 
 
 def _two_bare_bags(folder: Path) -> Path:
