@@ -25,6 +25,12 @@ def test_demo_writes_depth_png_bag_and_summary(tmp_path):
     png = cv2.imread(str(out / "depth_0010.png"))
     assert png is not None and png.shape[1] == 640 and png.shape[0] > 2 * 192
     assert (out / "depth_bag" / "metadata.yaml").exists()
+    # the video beside the picture: one frame per processed pair, the left image beside its depth
+    video = cv2.VideoCapture(str(out / "depth.mp4"))
+    assert video.isOpened()
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 20
+    assert int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 2 * 640
+    assert f"depth video: {out / 'depth.mp4'} (20 frames at 10 fps" in summary
 
 
 def _demo(tmp_path, *args):
@@ -50,3 +56,15 @@ def test_demo_on_the_bare_kitti_bag_needs_and_takes_approximate_sync(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "pairs processed: 8" in result.stdout and "no ground-truth depth topic" in result.stdout
     assert cv2.imread(str(tmp_path / "demo" / "depth_0000.png")) is not None
+
+
+def test_the_readme_lists_every_demo_option():
+    """--approximate-sync / --sync-slop, which the demo's own error asks for, were missing (issue 26)."""
+    from ccnext_ros.demo import build_parser
+
+    readme = (REPO / "README.md").read_text()
+    start = readme.index("`make demo` runs `python -m ccnext_ros.demo` (options:")
+    paragraph = readme[start:readme.index("\n\n", start)]
+    options = [o for action in build_parser()._actions for o in action.option_strings if o.startswith("--")]
+    missing = [o for o in options if o != "--help" and f"`{o}" not in paragraph]
+    assert not missing, f"README's demo options lack {missing}"
