@@ -39,7 +39,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from ccnext_core.cli import parse_sizes
+from ccnext_core.cli import parse_sizes, quiet_closed_pipe
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.model.config import CCNeXtConfig
 from ccnext_core.model.network import CCNeXt, fast_inference_copy
@@ -545,6 +545,7 @@ def attention_macs(channels: int, height: int, width: int, radius: int) -> tuple
             projections + 4 * height * keys * channels)
 
 
+@quiet_closed_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ccnext-bench", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)

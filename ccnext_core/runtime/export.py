@@ -34,6 +34,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ccnext_core.cli import quiet_closed_pipe
 from ccnext_core.errors import CCNeXtError
 from ccnext_core.model.attention import band_mask, tile_masks
 
@@ -158,6 +159,7 @@ def cached_onnx(model: nn.Module, width: int, height: int, directory: Path | Non
     return path
 
 
+@quiet_closed_pipe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ccnext-export", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)

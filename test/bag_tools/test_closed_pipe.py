@@ -38,7 +38,8 @@ def _csv(path: Path, offset: float) -> Path:
     return path
 
 
-@pytest.mark.parametrize("tool", ["info", "process", "reindex", "help", "eval-compare"])
+@pytest.mark.parametrize("tool", ["info", "process", "reindex", "help", "eval-compare", "bench",
+                                  "export-help"])
 def test_a_closed_pipe_ends_a_tool_quietly_with_its_own_exit_code(tmp_path, tool):
     commands = {
         "info": [str(BIN / "ccnext-bag"), "info", str(SAMPLE)],
@@ -47,6 +48,9 @@ def test_a_closed_pipe_ends_a_tool_quietly_with_its_own_exit_code(tmp_path, tool
                     "--outputs", "depth", "--quiet"],
         "reindex": [str(BIN / "ccnext-bag"), "reindex", str(tmp_path / "copy")],
         "help": [str(BIN / "ccnext-bag"), "process", "--help"],
+        "bench": [str(BIN / "ccnext-bench"), "model", "--sizes", "128x64", "--runs", "1", "--no-memory",
+                  "--no-runtimes"],
+        "export-help": [str(BIN / "ccnext-export"), "--help"],
         "eval-compare": [str(BIN / "ccnext-eval"), "--compare", str(_csv(tmp_path / "a.csv", 0.0)),
                          str(_csv(tmp_path / "b.csv", 0.05))],
     }
