@@ -32,7 +32,7 @@ from torch import nn
 
 from ccnext_core.errors import ModelInputError
 
-from .attention import CrossAttention, fused_stacked_attention
+from .attention import CrossAttention, banded_attention, fused_stacked_attention
 from .convnext import BottleneckStem, ConvNeXtBlock, Downsample
 from .decoder import DECODER_CHANNELS, SCALES, SKIP_LEVELS, DecoderBranch, ICEPDecoder, SkipBlock
 
@@ -239,14 +239,39 @@ class FusedStem(nn.Module):
 
 class FusedCrossAttention(nn.Module):
     """Eval-mode ``CrossAttention`` (banded kernel) with its folded projections computed once.
-    Only ``forward_stacked`` (the encoder's entry point): (2B, C, H, W) = cat[x1, x2] -> cat[z1, z2]."""
+    Only ``forward_stacked`` (the encoder's entry point): (2B, C, H, W) = cat[x1, x2] -> cat[z1, z2].
+
+    With oneDNN the projections are 1x1 convolutions: Q, K and V of both views in one (3C outputs),
+    the output projection with its bias and the residual add fused; each view's queries then meet the
+    other view's keys as strided channel slices, so nothing is concatenated or swapped. (torch.mm goes
+    to MKL, whose sgemm runs at 79 GMAC/s on an AMD EPYC where oneDNN's reaches 181: issue 24.)
+    Elsewhere ``attention.fused_stacked_attention`` computes the same."""
 
     def __init__(self, attention: CrossAttention) -> None:
         super().__init__()
         self.tile = attention.tile
         with torch.no_grad():
             weights = attention.fused_weights()
+            q_weight, q_bias, k_weight, v_weight, out_weight, out_bias = weights
+            c = q_weight.shape[0]
+            qkv_weight = torch.cat([q_weight, k_weight, v_weight]).reshape(3 * c, c, 1, 1)
+            qkv_bias = torch.cat([q_bias, torch.zeros(2 * c, dtype=q_bias.dtype)])
         self.weights = nn.ParameterList(_frozen(t, t.dtype) for t in weights)
+        self.qkv_weight, self.qkv_bias = _frozen(qkv_weight, q_weight.dtype), _frozen(qkv_bias, q_bias.dtype)
+        self.out_weight = _frozen(out_weight.reshape(c, c, 1, 1), out_weight.dtype)
+        self.out_bias = _frozen(out_bias, out_bias.dtype)
+
+    def _onednn_stacked(self, x: torch.Tensor, radius: int) -> torch.Tensor:
+        """(2B, C, H, W) fp32 -> (2B, C, H, W) channels_last, through oneDNN's 1x1 convolutions."""
+        b, c, h, w = x.shape
+        x = x.contiguous(memory_format=torch.channels_last)
+        rows = conv_pointwise(x, self.qkv_weight, self.qkv_bias).permute(0, 2, 3, 1).reshape(b * h, w, 3 * c)
+        q, k, v = rows[..., :c], rows[..., c:2 * c], rows[..., 2 * c:]
+        n = b // 2 * h   # rows of the first view
+        o = torch.cat([banded_attention(q[:n], k[n:], v[n:], radius, self.tile),
+                       banded_attention(q[n:], k[:n], v[:n], radius, self.tile)])
+        o = o.reshape(b, h, w, c).permute(0, 3, 1, 2)   # channels_last strides, no copy
+        return conv_pointwise(o, self.out_weight, self.out_bias, other=x)
 
     def forward_stacked(self, x: torch.Tensor, radius: int) -> torch.Tensor:
         if x.dim() != 4 or x.shape[0] % 2:
@@ -254,7 +279,11 @@ class FusedCrossAttention(nn.Module):
                                   f"got {tuple(x.shape)}")
         # fp32 whatever surrounds it (autocast too): unscaled dot products make the softmax sharp.
         with torch.autocast(x.device.type, enabled=False):
-            z = fused_stacked_attention(x.to(self.weights[0].dtype), tuple(self.weights), radius, self.tile)
+            x32 = x.to(self.weights[0].dtype)
+            if _onednn_ready(x32) and x32.dtype == torch.float32:
+                z = self._onednn_stacked(x32, radius)
+            else:
+                z = fused_stacked_attention(x32, tuple(self.weights), radius, self.tile)
         return z.to(x.dtype)
 
 

@@ -68,6 +68,22 @@ def test_fused_attention_folds_batch_norms(onednn):
     _close(fastpath.FusedCrossAttention(attention).forward_stacked(x, 4), attention.forward_stacked(x, 4))
 
 
+@torch.no_grad()
+def test_fused_attention_on_onednn_equals_the_faithful_one_across_tiles(monkeypatch):
+    """The oneDNN form (one QKV conv, views met through channel slices, output conv with the residual
+    fused) against the faithful module, rows wider than a tile so that every tile and edge is crossed."""
+    attention = _randomise(CrossAttention(16, banded=False)).eval()
+    fused = fastpath.FusedCrossAttention(attention)
+    x = torch.randn(4, 16, 3, 150).contiguous(memory_format=torch.channels_last)
+    called = []
+    original = fused._onednn_stacked
+    monkeypatch.setattr(fused, "_onednn_stacked", lambda *a: called.append(1) or original(*a))
+    got = fused.forward_stacked(x, 20)
+    assert called == ([1] if torch.backends.mkldnn.is_available() else [])
+    _close(got, attention.forward_stacked(x, 20))
+    assert got.is_contiguous(memory_format=torch.channels_last)
+
+
 @pytest.mark.parametrize("branches", [1, 2])
 @torch.no_grad()
 def test_fused_decoder_equals_original(onednn, branches):
