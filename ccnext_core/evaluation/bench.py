@@ -218,8 +218,13 @@ def _candidate_paths(faithful: CCNeXt, fast: CCNeXt, width: int, height: int, th
 
 def measure_peaks(size: int = PEAK_SIZE,
                   precisions: tuple[str, ...] = ("fp32", "bf16", "int8")) -> dict[str, Peak]:
-    """The matmul peaks (size x size products) at the current torch thread count, printed on one line."""
-    peaks = {p: matmul_peak(p, size) for p in precisions}
+    """The matmul peaks (size x size products) at the current torch thread count, printed on one line.
+    bf16 on a CPU without native bf16 is "unsupported" (torch would time an emulation)."""
+    from ccnext_core.runtime.hardware import cpu_info
+
+    missing = cpu_info().bf16_missing()
+    peaks = {p: Peak(p, None, size, missing) if p == "bf16" and missing else matmul_peak(p, size)
+             for p in precisions}
     print("  matmul peak: " + "; ".join(peak.describe() for peak in peaks.values()))
     return peaks
 
@@ -248,9 +253,10 @@ def interleaved_peaks(peaks: dict[str, Peak], fp32_product_s: list[float],
     by_median, by_min = dict(peaks), dict(peaks)
     if fp32_product_s:
         rate = size**3 / 1e9
-        by_median["fp32"] = Peak("fp32", rate / statistics.median(fp32_product_s), size)
+        engine = peaks["fp32"].engine
+        by_median["fp32"] = Peak("fp32", rate / statistics.median(fp32_product_s), size, engine=engine)
         best = max(rate / min(fp32_product_s), peaks["fp32"].gmacs or 0.0)
-        by_min["fp32"] = Peak("fp32", best, size)
+        by_min["fp32"] = Peak("fp32", best, size, engine=engine)
     return by_median, by_min
 
 
@@ -362,6 +368,11 @@ def print_breakdown(faithful: CCNeXt, paths: dict[str, CCNeXt], left: torch.Tens
     return medians
 
 
+def _progress(message: str) -> None:
+    """What the benchmark is doing now, on stderr (the tables stay on stdout), at once."""
+    print(f"... {message}", file=sys.stderr, flush=True)
+
+
 def _dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).replace("torch.", "").replace("bfloat16", "bf16").replace("float32", "fp32")
 
@@ -381,15 +392,20 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
           f"{'from ' + checkpoint if checkpoint else 'random'}; load average "
           f"{' '.join(f'{v:.1f}' for v in _load_average())} at start")
     records = []
-    for width, height in sizes:
+    for index, (width, height) in enumerate(sizes, start=1):
+        _progress(f"[{index}/{len(sizes)}] {width}x{height}, threads {threads}: matmul peaks, MACs and the "
+                  f"paths ({'with' if runtimes else 'without'} the exported runtimes)")
         left_np, right_np = stereo_pair(width, height)
         left, right = to_tensor(left_np), to_tensor(right_np)
         sgbm_name, sgbm_call = sgbm_timer(left_np, right_np, threads)
         macs = network_macs(faithful, width, height)
         peaks = measure_peaks(peak_size)
-        sgemm, sgemm_s = product_call("fp32", peak_size), []  # timed in every round, beside the rows
+        # The faster fp32 GEMM engine is timed in every round, beside the rows.
+        sgemm, sgemm_s = product_call("fp32", peak_size, peaks["fp32"].engine), []
         paths, notes, unsupported = _candidate_paths(faithful, fast, width, height, threads, runtimes)
         labels = list(paths)
+        _progress(f"[{index}/{len(sizes)}] {width}x{height}: {warmup} warm-up and {runs} timed rounds of "
+                  f"{len(labels)} paths, SGBM and the GEMM")
         with torch.inference_mode():
             for _ in range(warmup):
                 for call in paths.values():
@@ -406,7 +422,8 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         medians = {k: statistics.median(v) for k, v in times.items()}
         fast_label = labels[1]
         per_scale, tail = diffs[fast_label]
-        record = {"size": f"{width}x{height}", "runs": runs, "sigma_max_abs_diff": max(per_scale),
+        record = {"size": f"{width}x{height}", "threads": threads, "runs": runs,
+                  "sigma_max_abs_diff": max(per_scale),
                   "sigma_max_abs_diff_per_scale": per_scale, "sigma_p999_abs_diff_per_scale": tail,
                   "faithful_median_s": medians[labels[0]], "fast_median_s": medians[fast_label],
                   "sgbm_median_s": medians["sgbm"], "faithful_min_s": min(times[labels[0]]),
@@ -419,9 +436,10 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         record["gmac"] = macs / 1e9
         peaks, peaks_min = interleaved_peaks(peaks, sgemm_s, peak_size)
         record["peak_gmacs"] = {p: peak.gmacs for p, peak in peaks.items()}
-        print(f"\n{width}x{height}, {runs} interleaved runs (median / min ms; ratios of medians); network "
-              f"{macs / 1e9:.2f} GMAC per pair; share of peak by the median (by the min): fp32 sgemm "
-              f"timed in every round: median {peaks['fp32'].gmacs:.0f}, "
+        print(f"\n{width}x{height}, threads {threads}, {runs} interleaved runs (median / min ms; ratios of "
+              f"medians); network {macs / 1e9:.2f} GMAC per pair; share of peak by the median (by the min): "
+              f"fp32 GEMM ({peaks['fp32'].engine}) timed in every round: median "
+              f"{peaks['fp32'].gmacs:.0f}, "
               f"best {peaks_min['fp32'].gmacs:.0f} GMAC/s")
         print("| path | median ms | min ms | speed-up vs faithful | time vs SGBM "
               "| max abs sigma diff (scale 0) | GMAC/s | share of peak |")
@@ -447,6 +465,7 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
             print(f"  left out: {note}")
         print(f"  load average {' '.join(f'{v:.1f}' for v in _load_average())} after this size")
         if memory:
+            _progress(f"[{index}/{len(sizes)}] {width}x{height}: peak memory, one fresh process per path")
             for path in ("faithful", "fast"):
                 built, peak = peak_rss_mib(path, width, height, threads, checkpoint)
                 record[f"{path}_peak_rss_mib"] = peak
@@ -462,6 +481,33 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
         print_breakdown(faithful, {"faithful": faithful, f"fused {_dtype_name(fast_dtype)} (auto)": fast},
                         left, right, peak)
     return records
+
+
+def parse_thread_counts(text: str) -> list[int]:
+    """"1,2" -> [1, 2]; each count >= 1."""
+    try:
+        counts = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as err:
+        raise ValueError(f"--threads must be a list of whole numbers, got {text!r}") from err
+    if not counts or min(counts) < 1:
+        raise ValueError(f"--threads must be whole numbers >= 1, got {text!r}")
+    return counts
+
+
+def print_thread_summary(records: list[dict]) -> None:
+    """One table over the thread counts: each torch path's median ms and share of its peak."""
+    labels = [label for label in records[0]["paths"] if label.startswith("torch fused")]
+    print("\nby thread count (median ms, share of the peak of its precision by the median):")
+    print("| size | threads | fp32 GEMM peak GMAC/s | " + " | ".join(labels) + " |")
+    print("|---|---|---|" + "---|" * len(labels))
+    for r in records:
+        cells = []
+        for label in labels:
+            path = r["paths"].get(label)
+            share = path.get("share_of_peak") if path else None
+            cells.append("-" if path is None else f"{path['median_s'] * 1e3:.0f} ms"
+                         + ("" if share is None else f", {share:.0%}"))
+        print(f"| {r['size']} | {r['threads']} | {r['peak_gmacs']['fp32']:.0f} | " + " | ".join(cells) + " |")
 
 
 def _sigma_differences(want: dict, got: dict) -> tuple[list[float], list[float]]:
@@ -552,7 +598,8 @@ def main(argv: list[str] | None = None) -> int:
     model = sub.add_parser("model", help="faithful vs fast network, and StereoSGBM")
     model.add_argument("--sizes", default="640x192,1280x384", help="WIDTHxHEIGHT list (multiples of 32)")
     model.add_argument("--runs", type=int, default=10)
-    model.add_argument("--threads", type=int, default=2)
+    model.add_argument("--threads", default="2",
+                       help="intra-op threads; a list (1,2) runs every size at each, one after another")
     model.add_argument("--checkpoint", help="weights to time instead of random ones (load_model path)")
     model.add_argument("--no-memory", dest="memory", action="store_false", help="skip the peak-RSS children")
     model.add_argument("--profile", action="store_true", help="torch.profiler table of the fast path")
@@ -564,12 +611,19 @@ def main(argv: list[str] | None = None) -> int:
     attention.add_argument("--threads", type=int, default=2)
     attention.add_argument("--fraction", type=float, default=0.26)
     args = parser.parse_args(argv)
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)   # each table line as it comes, also through a pipe
     try:
         if args.runs < 1:
             raise ValueError("--runs must be >= 1")
         if args.command == "model":
-            bench_model(parse_sizes(args.sizes), args.runs, args.threads, args.checkpoint,
-                        memory=args.memory, profile=args.profile, runtimes=args.runtimes)
+            thread_counts = parse_thread_counts(args.threads)
+            records = []
+            for threads in thread_counts:
+                records += bench_model(parse_sizes(args.sizes), args.runs, threads, args.checkpoint,
+                                       memory=args.memory, profile=args.profile, runtimes=args.runtimes)
+            if len(thread_counts) > 1:
+                print_thread_summary(records)
         else:
             bench_attention([int(w) for w in args.widths.split(",")], args.runs, args.threads, args.fraction)
     except (CCNeXtError, ValueError) as err:

@@ -22,13 +22,17 @@ version: changed weights get a new export, the same weights reuse it. Needs ``on
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import sys
 import tempfile
 import types
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -57,6 +61,22 @@ class _ScaleZero(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         return self.model(left, right)[0]
+
+
+@contextlib.contextmanager
+def _quiet_exporter() -> Iterator[None]:
+    """torch.onnx's warnings and log lines off while it runs (they bury ``make bench``'s tables)."""
+    logger = logging.getLogger("torch.onnx")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            warnings.simplefilter("ignore", FutureWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            yield
+    finally:
+        logger.setLevel(level)
 
 
 def exportable_copy(model: nn.Module) -> nn.Module:
@@ -110,8 +130,10 @@ def export_onnx(model: nn.Module, width: int, height: int, path: str | os.PathLi
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        with torch.inference_mode(False), torch.no_grad():
-            program = torch.onnx.export(_ScaleZero(copy), example, input_names=list(INPUT_NAMES),
+        # The exporter's own chatter (torchvision ops it skips, pytree deprecations) says nothing about
+        # this model; errors still raise.
+        with torch.inference_mode(False), torch.no_grad(), _quiet_exporter():
+            program = torch.onnx.export(_ScaleZero(copy).eval(), example, input_names=list(INPUT_NAMES),
                                         output_names=[OUTPUT_NAME], opset_version=opset, dynamo=True,
                                         verbose=False)
     except Exception as err:  # the exporter raises many types; one clear error for the caller

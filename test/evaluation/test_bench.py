@@ -103,3 +103,26 @@ def test_interleaved_fp32_peak_follows_the_rounds():
     assert fields["share_of_peak"] == pytest.approx(0.5)  # 0.25 GMAC/s row against the 0.5 median
     assert fields["share_of_peak_min"] == pytest.approx(0.05)  # its best, 0.5, against the best 10
     assert share == "50% (5%) of fp32"
+
+
+def test_bf16_without_native_support_is_unsupported_not_a_slow_rate(monkeypatch):
+    from ccnext_core.runtime import hardware
+
+    class NoBf16:
+        def bf16_missing(self):
+            return "torch's oneDNN has no bf16 support on this CPU"
+
+    monkeypatch.setattr(hardware, "cpu_info", lambda *a, **k: NoBf16())
+    peaks = bench.measure_peaks(64, ("fp32", "bf16"))
+    assert peaks["bf16"].gmacs is None and "unsupported on this CPU" in peaks["bf16"].describe()
+    assert peaks["fp32"].gmacs > 0
+
+
+def test_thread_lists_are_parsed_and_bad_ones_refused(capsys):
+    assert bench.parse_thread_counts("1,2") == [1, 2] and bench.parse_thread_counts("4") == [4]
+    for bad in ("0", "1,x", ""):
+        with pytest.raises(ValueError, match="--threads"):
+            bench.parse_thread_counts(bad)
+    assert bench.main(["model", "--threads", "0,2"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --threads") and err.count("\n") == 1

@@ -59,3 +59,23 @@ def test_share_of_peak():
     peak = roofline.Peak("fp32", 50.0, 2048)
     assert roofline.share_of_peak(10_000_000_000, 0.25, peak) == pytest.approx(0.8)  # 40 of 50 GMAC/s
     assert roofline.share_of_peak(1, 1.0, roofline.Peak("bf16", None, 2048, "no kernel")) is None
+
+
+def test_the_fp32_peak_is_the_faster_of_torch_mm_and_onednn():
+    """torch.mm goes to MKL, which runs its AVX2 code on AMD CPUs (79 vs oneDNN's 181 GMAC/s measured on
+    an AMD EPYC, issue 24): the peak takes the faster engine and names the other."""
+    peak = roofline.matmul_peak("fp32", size=256, repeats=2)
+    assert peak.engine in roofline.ENGINES and peak.gmacs > 0
+    if torch.backends.mkldnn.is_available():
+        other = next(e for e in roofline.ENGINES if e != peak.engine)
+        assert other in peak.others and other in peak.describe()
+    with torch.inference_mode():
+        for engine in roofline.ENGINES if torch.backends.mkldnn.is_available() else ("torch.mm",):
+            assert roofline.product_call("fp32", 16, engine)().shape == (16, 16)
+    with pytest.raises(ValueError, match="engine"):
+        roofline.product_call("fp32", 16, "cuBLAS")
+
+
+def test_a_slow_rate_never_prints_as_zero():
+    assert "0.31 GMAC/s" in roofline.Peak("bf16", 0.31, 2048).describe()
+    assert "181 GMAC/s" in roofline.Peak("fp32", 181.2, 2048, engine="oneDNN").describe()

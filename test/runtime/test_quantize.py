@@ -78,3 +78,20 @@ def test_int8_export_runs_close_to_fp32(tmp_path):
     diff = np.abs(out["int8"] - out["fp32"])
     assert out["int8"].shape == (1, 1, H, W)
     assert diff.mean() < 5e-3 and diff.max() < 5e-2, (diff.mean(), diff.max())
+
+
+@pytest.mark.slow
+def test_the_onnx_export_says_nothing_about_itself(tmp_path, capfd):
+    """make bench's tables were buried in torch.onnx's warnings (a model exported in training mode,
+    torchvision ops skipped, pytree deprecations): issue 26. The export is quiet now."""
+    import warnings
+
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxscript")
+    model = randomise_parameters(CCNeXt(), seed=3).eval()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        export.export_onnx(model, W, H, tmp_path / "quiet.onnx")
+    assert not caught, [str(w.message)[:200] for w in caught]
+    err = capfd.readouterr().err
+    assert "training mode" not in err and "torchvision" not in err, err[-2000:]
