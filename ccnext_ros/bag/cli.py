@@ -68,6 +68,7 @@ def _positive(value: float | None, option: str) -> None:
         raise UsageError(f"{option} must be > 0, got {value:g}")
 
 
+_PLAY_RATE_MIN, _PLAY_RATE_MAX = 1e-4, 1e6   # play's speed factor: 10 Hz -> one message per 1000 s at most
 _SECONDS_MAX = 1e9   # 31 years: more than any bag lasts, and its nanoseconds fit an int64
 
 
@@ -393,6 +394,10 @@ def cmd_play(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from err
     _positive(args.rate, "--rate")
+    # A speed factor of 1e-300 spaced the messages 1e299 s apart: a play that never ends.
+    if not _PLAY_RATE_MIN <= args.rate <= _PLAY_RATE_MAX:
+        raise UsageError(f"--rate must be between {_PLAY_RATE_MIN:g} and {_PLAY_RATE_MAX:g} "
+                         f"(a speed factor), got {args.rate:g}")
     _seconds(args.start_offset, "--start-offset")
     _seconds(args.delay, "--delay")
     _seconds(args.wait_for_subscribers, "--wait-for-subscribers", forever=True)

@@ -273,3 +273,11 @@ def test_play_of_a_topic_ros_cannot_publish_is_one_error_line(tmp_path, bad):
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     assert lines[-1].startswith(f"error: {bag}: topic /cam\\x1b]0;owned") and "\x1b" not in result.stderr
     assert ("message type" if bad == "type" else "not a valid ROS 2 topic name") in lines[-1]
+
+
+@pytest.mark.parametrize("rate", ["1e-300", "1e300"])
+def test_play_refuses_a_speed_factor_that_never_ends_or_means_nothing(rate, capsys):
+    """--rate 1e-300 spaced the messages 1e299 s apart: a play that never ended (hostile pass, issue 23)."""
+    assert main(["play", str(REPO / "bags" / "synthetic_stereo"), "--rate", rate]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --rate must be between") and err.count("\n") == 1
