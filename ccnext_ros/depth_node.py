@@ -31,8 +31,9 @@ in-process backend is still inside a pair from before.
 
 Several cameras (parameter `rigs`, docs/DEPTH_NODE.md "Several cameras"): one rig per name (rig.py),
 each with its own topics under `<rig>/`, worker thread, warnings and /diagnostics entry, around one
-backend: ccnext passes of rigs ready together go through one batched forward
-(ccnext_core.runtime.batching), sgbm pairs run one at a time in the order they came (FairTurn).
+backend: ccnext passes of rigs ready together go through one batched forward of at most `max_batch`
+pairs, taken in the order they came (ccnext_core.runtime.batching), sgbm pairs run one at a time in
+the order they came (FairTurn).
 
 Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`.
 """
@@ -216,7 +217,8 @@ class DepthNode(Node):
         try:
             shared = backend
             if len(rigs) > 1 and not isinstance(backend, SgbmMatcher):
-                shared = BatchingBackend(backend)   # one forward for the rigs ready together
+                # one forward for the rigs ready together, at most max_batch pairs (fair turns)
+                shared = BatchingBackend(backend, cfg.max_batch)
             elif len(rigs) > 1:
                 self._serial_turn = FairTurn()
             for rig in rigs:

@@ -31,6 +31,10 @@ MIN_STATUS_PERIOD_S = 0.1   # a shorter period floods the log and takes a core (
 # A smaller weight would let a new frame in only after millions of frames; below ~1e-16, 1 - alpha is
 # 1.0 and the warm-up of a split run divided by log(1) = 0.
 MIN_TEMPORAL_ALPHA = 1e-3
+# Several rigs with ccnext: one pair per forward by default. Measured on a 2-core AMD EPYC, 3 rigs of
+# 640x192, fp32: peak RSS ... (docs/BENCHMARKS.md, "Several rigs").
+MAX_BATCH_DEFAULT = 1
+MAX_RIGS = 16   # rigs one node serves (parameter rigs)
 
 
 class ParameterError(ValueError):
@@ -89,6 +93,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=64, max=4096, multiple_of=32),
     ParamSpec("num_threads", 0, "CPU threads for torch / OpenCV; 0 leaves the library default",
               min=0, max=256),
+    ParamSpec("max_batch", MAX_BATCH_DEFAULT,
+              "several rigs (rigs) with ccnext: the most rigs' pairs in one forward of the shared network; "
+              "1: the rigs take turns, one pair per forward in the order the pairs came (a pair waits at "
+              "most one forward per other rig); a batch of B holds B pairs' activations at once; 0: every "
+              "rig ready (no cap)", min=0, max=MAX_RIGS),
     # pairing
     ParamSpec("approximate_sync", False, "pair left/right images by nearest stamp within sync_slop instead "
               "of exactly equal stamps"),
@@ -200,9 +209,8 @@ RIGS_DESCRIPTION = ("stereo rigs served by this node, one per name: inputs <rig>
                     "outputs <rig>/depth ...; <rig>.<parameter> overrides a per-camera parameter for one "
                     "rig; empty: one rig on the plain topics")
 NODE_WIDE = ("backend", "weights", "device", "precision", "runtime", "input_width", "input_height",
-             "backend_process", "num_threads", "status_period_s", "warning_throttle_s")
+             "backend_process", "num_threads", "max_batch", "status_period_s", "warning_throttle_s")
 PER_RIG = tuple(spec.name for spec in PARAMETERS if spec.name not in NODE_WIDE)
-MAX_RIGS = 16
 _RIG_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}\Z")
 # Names the ROS tooling itself puts into params files; accepted and ignored (qos_overrides.* too).
 _ROS_OWN = ("use_sim_time", "qos_overrides", "start_type_description_service")
@@ -245,6 +253,11 @@ class DepthNodeConfig:
     mask: Any = field(default=None, compare=False, repr=False)
 
     # Clouds, calibration health and robot mask (read from values: see the parameter table).
+    @property
+    def max_batch(self) -> int:
+        """Several rigs with ccnext: the most pairs in one forward (0: no cap)."""
+        return self.values.get("max_batch", MAX_BATCH_DEFAULT)
+
     @property
     def points_voxel_size(self) -> float:
         return self.values.get("points_voxel_size", 0.0)

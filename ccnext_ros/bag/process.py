@@ -10,8 +10,8 @@ read (`DepthProcessor.calibration_ready`), so the write order of the file loses 
 
 Several rigs (`--rigs auto|NAME,...`): every selected rig in one pass over the bag, each with its own
 processor around one backend and its outputs under its namespace. With ccnext the rigs' ready pairs are
-computed together, their network passes in one batched forward (as in the node); sgbm computes them one
-after another in the bag's order.
+computed together, their network passes in batched forwards of at most `max_batch` pairs (as in the
+node); sgbm, and ccnext with max_batch 1, compute them one after another in the bag's order.
 """
 
 from __future__ import annotations
@@ -303,11 +303,13 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             backend = backend if backend is not None else make_backend(config.backend)
         for rig in chosen:
             check_input_topics(reader, rig.topics)
-        # ccnext (a backend with compute_batch): the rigs' passes through one batched forward
-        # (a range of a split run: one after another, since its gates decide pair by pair)
-        together = len(chosen) > 1 and callable(getattr(backend, "compute_batch", None)) and window is None
+        # ccnext (a backend with compute_batch): the rigs' passes through one batched forward of at most
+        # max_batch pairs; max_batch 1 and a range of a split run (its gates decide pair by pair): one
+        # after another
+        together = (len(chosen) > 1 and callable(getattr(backend, "compute_batch", None)) and window is None
+                    and config.max_batch != 1)
         if together:
-            backend = BatchingBackend(backend)
+            backend = BatchingBackend(backend, config.max_batch)
         runs = []
         for rig in chosen:
             run_summary = summary if rigs is None else ProcessSummary()
