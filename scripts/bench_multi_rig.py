@@ -12,6 +12,7 @@ Issue 25's goals, measured from outside the nodes in one run on this machine:
 
     python scripts/bench_multi_rig.py --backend sgbm
     python scripts/bench_multi_rig.py --backend ccnext                 # random weights, fp32
+    python scripts/bench_multi_rig.py --backend ccnext --max-batch 1,2,3 --seconds 15   # one run per cap
     python scripts/bench_multi_rig.py --backend sgbm --size 160x64 --seconds 3 --warmup 2   # a quick try
 
 Each rig `rN` gets its own textured 640x192 pair (and calibration) at --rate Hz; the single-rig nodes run
@@ -76,7 +77,8 @@ def random_checkpoint(directory: str) -> str:
     return path
 
 
-def node_command(args: argparse.Namespace, weights: str, rigs: list[str], namespace: str = "") -> list[str]:
+def node_command(args: argparse.Namespace, weights: str, rigs: list[str], namespace: str = "",
+                 max_batch: int | None = None) -> list[str]:
     command = [sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args",
                "-p", f"backend:={args.backend}", "-p", f"input_width:={args.input_width}",
                "-p", f"input_height:={args.input_height}", "-p", "image_qos_reliability:=reliable",
@@ -85,6 +87,8 @@ def node_command(args: argparse.Namespace, weights: str, rigs: list[str], namesp
         command += ["-p", f"weights:={weights}", "-p", f"precision:={args.precision}"]
     if rigs:
         command += ["-p", f"rigs:=[{','.join(rigs)}]"]
+    if max_batch is not None:
+        command += ["-p", f"max_batch:={max_batch}"]
     if namespace:
         command += ["-r", f"__ns:={namespace}"]
     return command
@@ -198,7 +202,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=30.0, help="measured time after the warm-up")
     parser.add_argument("--warmup", type=float, default=10.0)
     parser.add_argument("--disparity-range", type=int, default=64, help="sgbm disparity_range")
+    parser.add_argument("--max-batch", default="", help="the one process's max_batch, one run per value "
+                        "(comma-separated, e.g. 1,3; default: the node's default)")
     args = parser.parse_args(argv)
+    caps = [int(v) for v in args.max_batch.split(",") if v.strip()] or [None]
     width, height = (int(v) for v in args.size.lower().split("x"))
     args.input_width, args.input_height = max(64, width // 32 * 32), max(64, height // 32 * 32)
     rigs = [f"r{i}" for i in range(args.rigs)]
@@ -208,27 +215,33 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.seconds:g} s measured after {args.warmup:g} s")
     with tempfile.TemporaryDirectory() as tmp:
         weights = args.weights or (random_checkpoint(tmp) if args.backend == "ccnext" else "")
-        one = run_setup(args, [node_command(args, weights, rigs)], rigs, scenes)
+        ones = {cap: run_setup(args, [node_command(args, weights, rigs, max_batch=cap)], rigs, scenes)
+                for cap in caps}
         separate = run_setup(args, [node_command(args, weights, [], f"/{rig}") for rig in rigs], rigs, scenes)
         difference = batched_difference(args, weights, scenes) if args.backend == "ccnext" else None
     print(f"load average after {os.getloadavg()[0]:.2f}")
-    total_one, total_separate = sum(one["rates"].values()), sum(separate["rates"].values())
-    print(f"memory: one process {one['rss'][0]:.0f} MiB peak; single-rig processes "
-          + ", ".join(f"{r:.0f}" for r in separate["rss"]) + f" MiB (sum {sum(separate['rss']):.0f}); "
-          f"ratio to one single-rig process {one['rss'][0] / max(separate['rss']):.2f}x (goal <= 1.3x)")
+    total_separate = sum(separate["rates"].values())
+    print("separate: single-rig processes " + ", ".join(f"{r:.0f}" for r in separate["rss"])
+          + f" MiB peak (sum {sum(separate['rss']):.0f}); {total_separate:.2f} depth/s")
     goal = 1.15 if args.backend == "ccnext" else 1.0
-    ratio = total_one / total_separate if total_separate else float("nan")
-    print(f"throughput: one process {total_one:.2f} depth/s, separate {total_separate:.2f} depth/s: "
-          f"{ratio:.2f}x (goal >= {goal:g}x)")
-    rates = one["rates"]
-    spread = (max(rates.values()) - min(rates.values())) / max(max(rates.values()), 1e-9)
-    print("fairness: " + ", ".join(f"{rig} {rate:.2f}/s" for rig, rate in rates.items())
-          + f"; spread {100 * spread:.0f} % (goal <= 20 %)")
-    if args.backend == "sgbm":
-        common = set(one["depth"]) & set(separate["depth"])
-        same = sum(one["depth"][key] == separate["depth"][key] for key in common)
-        print(f"outputs: {same} of {len(common)} depth images of the same rig and stamp bit-identical")
-    else:
+    for cap, one in ones.items():
+        named = "" if cap is None else f"max_batch {cap}: "
+        total_one = sum(one["rates"].values())
+        print(f"{named}memory: one process {one['rss'][0]:.0f} MiB peak; ratio to one single-rig process "
+              f"{one['rss'][0] / max(separate['rss']):.2f}x (goal <= 1.3x)")
+        ratio = total_one / total_separate if total_separate else float("nan")
+        print(f"{named}throughput: one process {total_one:.2f} depth/s, separate "
+              f"{total_separate:.2f} depth/s: {ratio:.2f}x (goal >= {goal:g}x)")
+        rates = one["rates"]
+        spread = (max(rates.values()) - min(rates.values())) / max(max(rates.values()), 1e-9)
+        print(f"{named}fairness: " + ", ".join(f"{rig} {rate:.2f}/s" for rig, rate in rates.items())
+              + f"; spread {100 * spread:.0f} % (goal <= 20 %)")
+        if args.backend == "sgbm":
+            common = set(one["depth"]) & set(separate["depth"])
+            same = sum(one["depth"][key] == separate["depth"][key] for key in common)
+            print(f"{named}outputs: {same} of {len(common)} depth images of the same rig and stamp "
+                  "bit-identical")
+    if difference is not None:
         print(f"outputs: batched fp32 disparity within {difference:.2e} px of unbatched (goal <= 1e-5)")
     return 0
 

@@ -135,7 +135,7 @@ def test_ccnext_rigs_go_through_batched_forwards_and_match_single_runs(tmp_path,
 
     bag = _write_bag(tmp_path / "in")
     config = build_config({"backend": "ccnext", "weights": str(random_checkpoint), "input_width": 96,
-                           "input_height": 64, "precision": "fp32", "device": "cpu"})
+                           "input_height": 64, "precision": "fp32", "device": "cpu", "max_batch": 0})
     backend = Counting(load_model(random_checkpoint), 96, 64, "cpu", "fp32")
     selection = OutputSelection(depth=False, disparity=True, points=False)
     summary = process_bag(bag, tmp_path / "both", config, outputs=selection, backend=backend, progress=False,
@@ -155,6 +155,62 @@ def test_ccnext_rigs_go_through_batched_forwards_and_match_single_runs(tmp_path,
             da, db = image_to_array(a.image), image_to_array(b.image)
             assert np.array_equal(np.isnan(da), np.isnan(db))
             assert np.nanmax(np.abs(da - db)) <= 1e-4
+
+
+def test_ccnext_rigs_with_max_batch_1_take_turns_and_equal_the_batched_run(tmp_path, random_checkpoint):
+    pytest.importorskip("torch")
+    from ccnext_core.model.checkpoint import load_model
+    from ccnext_core.runtime.backend import CCNeXtBackend
+    from ccnext_ros.bag.process import process_bag
+    from ccnext_ros.conversions import image_to_array
+    from ccnext_ros.params import build_config
+    from ccnext_ros.processor import OutputSelection
+
+    class Counting(CCNeXtBackend):
+        def compute_batch(self, lefts, rights):
+            self.batches.append(len(lefts))
+            return super().compute_batch(lefts, rights)
+
+    bag = _write_bag(tmp_path / "in")
+    selection = OutputSelection(depth=False, disparity=True, points=False)
+    disparities = {}
+    for max_batch in (0, 1, 2):
+        config = build_config({"backend": "ccnext", "weights": str(random_checkpoint), "input_width": 96,
+                               "input_height": 64, "precision": "fp32", "device": "cpu",
+                               "max_batch": max_batch})
+        backend = Counting(load_model(random_checkpoint), 96, 64, "cpu", "fp32")
+        backend.batches = []
+        summary = process_bag(bag, tmp_path / f"cap{max_batch}", config, outputs=selection, backend=backend,
+                              progress=False, rigs="auto")
+        assert {r: s.pairs for r, s in summary.rigs.items()} == {"front": FRAMES, "rear": FRAMES}
+        # 1: one pair per forward (the rigs one after another); 0 and 2: front and rear together
+        assert max(backend.batches, default=1) == (1 if max_batch == 1 else 2), (max_batch, backend.batches)
+        found = _messages(tmp_path / f"cap{max_batch}")
+        disparities[max_batch] = {rig: [(t, image_to_array(m.image)) for t, m in found[f"/{rig}/disparity"]]
+                                  for rig in RIGS}
+    for max_batch in (1, 2):
+        for rig in RIGS:
+            capped, uncapped = disparities[max_batch][rig], disparities[0][rig]
+            assert [t for t, _ in capped] == [t for t, _ in uncapped]
+            for (_, a), (_, b) in zip(capped, uncapped, strict=True):
+                assert np.array_equal(np.isnan(a), np.isnan(b))
+                assert np.nanmax(np.abs(a - b)) <= 1e-5
+
+
+def test_max_batch_from_the_command_line_and_refused_per_rig(tmp_path, capsys, random_checkpoint):
+    bag = _write_bag(tmp_path / "in")
+    ccnext = ["--backend", "ccnext", "--weights", str(random_checkpoint), "--param", "input_width=96",
+              "--param", "input_height=64", "--param", "precision=fp32", "--param", "device=cpu"]
+    assert main(["process", str(bag), "-o", str(tmp_path / "one"), "--rigs", "auto", "--quiet", *ccnext,
+                 "--param", "max_batch=1"]) == 0
+    assert "rig front: 5 pairs" in capsys.readouterr().out
+    params = tmp_path / "rigs.yaml"
+    params.write_text("depth_node:\n  ros__parameters:\n    rigs: [front, rear]\n"
+                      "    rear:\n      max_batch: 2\n")
+    assert main(["process", str(bag), "-o", str(tmp_path / "two"), "--rigs", "auto", "--quiet", *ccnext,
+                 "--params-file", str(params)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "rear.max_batch" in err[0], err
 
 
 @pytest.mark.timeout(180)

@@ -231,9 +231,10 @@ def test_a_live_change_reaches_one_rig_only(ros_context):
         node.destroy_node()
 
 
-@pytest.mark.parametrize("name", ["weights", "backend", "input_width", "status_period_s"])
+@pytest.mark.parametrize("name", ["weights", "backend", "input_width", "status_period_s", "max_batch"])
 def test_a_node_wide_parameter_set_for_one_rig_is_refused_with_one_line(ros_context, name):
-    value = {"weights": "/tmp/w.pt", "backend": "sgbm", "input_width": 320, "status_period_s": 1.0}[name]
+    value = {"weights": "/tmp/w.pt", "backend": "sgbm", "input_width": 320, "status_period_s": 1.0,
+             "max_batch": 2}[name]
     params = _rig_params(("front", "rear"), {"rear": {name: value}})
     with pytest.raises(ParameterError) as raised:
         DepthNode(context=ros_context, parameter_overrides=_overrides(params))
@@ -318,7 +319,7 @@ class _SlowBatchedSgbm:
 def test_rigs_ready_together_share_one_forward_and_none_starves(ros_context):
     backend = _SlowBatchedSgbm()
     node = DepthNode(context=ros_context, backend=backend,
-                     parameter_overrides=_overrides(_rig_params(RIGS, {})))
+                     parameter_overrides=_overrides(_rig_params(RIGS, {}, max_batch=0)))   # no cap
     cameras = Cameras(ros_context, RIGS, [node])
     try:
         assert cameras.connected(node, RIGS)
@@ -337,6 +338,46 @@ def test_rigs_ready_together_share_one_forward_and_none_starves(ros_context):
     finally:
         cameras.close()
         node.destroy_node()
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("lifecycle", [False, True])
+def test_max_batch_one_takes_the_rigs_in_turn_and_none_starves(ros_context, lifecycle):
+    from ccnext_ros.params import MAX_BATCH_DEFAULT
+
+    backend = _SlowBatchedSgbm(delay_s=0.15)
+    params = _overrides(_rig_params(RIGS, {}, max_batch=1))
+    if lifecycle:
+        node = DepthLifecycleNode(context=ros_context, backend=backend, parameter_overrides=params)
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+    else:
+        node = DepthNode(context=ros_context, backend=backend, parameter_overrides=params)
+    cameras = Cameras(ros_context, RIGS, [node])
+    try:
+        assert cameras.connected(node, RIGS)
+        shared = node.rigs["front"].processor.backend
+        assert shared.max_batch == 1 and all(rig.processor.backend is shared for rig in node.rigs.values())
+        for i in range(12):   # every rig at 5 Hz: one forward each (0.15 s) is slower than that
+            for rig in RIGS:
+                cameras.publish(rig, (20 + i) * SECOND // 5)
+            cameras.spin_until(lambda: False, 0.2)
+        assert cameras.spin_until(lambda: all(len(cameras.depth[rig]) >= 4 for rig in RIGS), 15.0), {
+            rig: len(messages) for rig, messages in cameras.depth.items()}
+        assert set(backend.batches) == {1}, backend.batches   # the rigs take turns, one pair each
+        tickets = [t for batch in shared.batch_tickets for t in batch]
+        assert tickets == sorted(tickets)   # in the order the pairs came: none overtaken
+        counts = [len(cameras.depth[rig]) for rig in RIGS]
+        assert max(counts) - min(counts) <= 2, counts   # no rig starves another
+    finally:
+        cameras.close()
+        node.destroy_node()
+    default = DepthNode(context=ros_context, backend=_SlowBatchedSgbm(),
+                        parameter_overrides=_overrides(_rig_params(RIGS, {})))
+    try:
+        assert default.rigs["rear"].processor.backend.max_batch == MAX_BATCH_DEFAULT
+    finally:
+        default.destroy_node()
 
 
 @pytest.mark.timeout(240)
