@@ -17,6 +17,7 @@
     input_width: 640        # network input size, multiples of 32
     input_height: 192
     num_threads: 0          # 0: library default
+    max_batch: 1            # several rigs with ccnext: pairs per forward (1: the rigs take turns; 0: no cap)
     # Pairing: exact stamps by default.
     approximate_sync: false
     sync_slop: 0.02         # seconds

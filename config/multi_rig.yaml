@@ -5,13 +5,14 @@
 # <rig>/depth, <rig>/depth/camera_info, <rig>/disparity, <rig>/points2, ... in that rig's left frame.
 # A nested block under a rig's name overrides a per-camera parameter for that rig only; the shared
 # model's parameters (backend, weights, device, precision, runtime, input_width, input_height,
-# backend_process, num_threads) and status_period_s, warning_throttle_s are node-wide: set per rig,
+# backend_process, num_threads, max_batch) and status_period_s, warning_throttle_s are node-wide: set per rig,
 # the node refuses to start, naming it.
 /**/depth_node:
   ros__parameters:
     rigs: [front, rear, left]
     backend: auto           # ccnext when weights is set (one network for all rigs), else sgbm
     weights: ""
+    max_batch: 1            # ccnext: one pair per forward, the rigs in turn (a batch of 3 costs memory, no speed)
     max_depth: 20.0         # every rig but front
     front:
       max_depth: 40.0       # the forward rig looks farther
