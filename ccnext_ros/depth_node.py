@@ -316,6 +316,8 @@ class DepthNode(Node):
             backend_line += f" ({cfg.backend.weights}, {size}, {detail})"
         if len(self._rigs) > 1:
             backend_line += f"; rigs {', '.join(rig.name for rig in self._rigs)}"
+            if isinstance(self.processor.backend, BatchingBackend):
+                backend_line += f" (max_batch {cfg.max_batch or 'no cap'})"
         inputs = ", ".join(f"{i.topic} ({i.reliability}{' auto' if i.auto else ''})"
                            for rig in self._rigs for i in rig.inputs.values())
         self.get_logger().info(f"{backend_line}; sync {'approximate' if cfg.approximate_sync else 'exact'}; "
