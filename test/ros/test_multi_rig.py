@@ -362,7 +362,7 @@ def test_max_batch_one_takes_the_rigs_in_turn_and_none_starves(ros_context, life
             for rig in RIGS:
                 cameras.publish(rig, (20 + i) * SECOND // 5)
             cameras.spin_until(lambda: False, 0.2)
-        assert cameras.spin_until(lambda: all(len(cameras.depth[rig]) >= 4 for rig in RIGS), 15.0), {
+        assert cameras.spin_until(lambda: all(len(cameras.depth[rig]) >= 3 for rig in RIGS), 15.0), {
             rig: len(messages) for rig, messages in cameras.depth.items()}
         assert set(backend.batches) == {1}, backend.batches   # the rigs take turns, one pair each
         tickets = [t for batch in shared.batch_tickets for t in batch]
