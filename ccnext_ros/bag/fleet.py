@@ -57,7 +57,9 @@ MANIFEST_NAME = "manifest.jsonl"
 PARTIAL_DIR = ".partial"
 BAG_SUFFIXES = (".mcap", ".db3")
 _GLOB_CHARS = "*?["
-_EXECUTION_ONLY = ("num_threads",)   # parameters that do not change what is computed
+# parameters that do not change what is computed (max_batch: batched ccnext within 1e-5 px of unbatched,
+# like num_threads a matter of float rounding; left out, a manifest written before max_batch still resumes)
+_EXECUTION_ONLY = ("num_threads", "max_batch")
 _STOP_WAIT_S = 30.0                  # how long a stop waits for in-flight tasks to close their outputs
 # Manifest bounds: an entry line is ~1 KB (two output files); these leave room for 10^5 inputs.
 MANIFEST_MAX_BYTES = 256 << 20

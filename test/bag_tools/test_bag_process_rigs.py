@@ -224,3 +224,16 @@ def test_rigs_split_into_ranges_equal_the_serial_run(tmp_path, capsys):
     with BagReader(serial) as a, BagReader(split) as b:   # declared in the same order
         assert [t.topic for t in a.topics] == [t.topic for t in b.topics]
     assert sum(len(m) for m in _messages(split).values()) == 2 * 4 * 35
+
+
+def test_max_batch_leaves_the_manifest_hash_unchanged():
+    from ccnext_ros.bag.fleet import FleetSettings
+    from ccnext_ros.params import default_values
+
+    values = default_values()
+    before = {k: v for k, v in values.items() if k != "max_batch"}   # the parameters before max_batch
+    # a manifest written before max_batch existed still resumes, and the cap (scheduling only: batched
+    # ccnext within 1e-5 px of unbatched) does not redo finished outputs
+    assert FleetSettings(values).params_hash() == FleetSettings(before).params_hash()
+    assert (FleetSettings({**values, "max_batch": 3}, rigs="auto").params_hash()
+            == FleetSettings(values, rigs="auto").params_hash())
