@@ -18,7 +18,9 @@ Memory: every forward runs in one long-lived thread of the BatchingBackend (the 
 it). Run by whichever rig's worker led, the forwards' activations came from up to one glibc malloc
 arena (and one OpenMP team) per worker thread, each keeping its freed blocks: measured with CCNeXt fp32
 at 640x192 on a 2-core AMD EPYC, batch-1 forwards from three threads in turn peaked at 759 MiB against
-617 MiB from one thread.
+617 MiB from one thread; three DepthProcessors around one BatchingBackend with max_batch 1 (the node's
+path without DDS), 936 MiB with the leading worker running the forward, 764 MiB with this thread (one
+rig alone: 729 MiB).
 """
 
 from __future__ import annotations
@@ -51,8 +53,8 @@ class BatchingBackend:
 
     max_batch: the most pairs in one forward (1: one pair at a time, the rigs take turns; 0: every
     call waiting). A batch-B forward holds B pairs' activations at once (memory), so the node caps it.
-    Every other attribute (`name`, `delta_d`, `describe`, `cancel`, `deadline`, `close`, ...) is the
-    wrapped backend's. Counters: `forwards` (calls of the wrapped backend's compute / compute_batch),
+    Every other attribute (`name`, `delta_d`, `describe`, `cancel`, `deadline`, ...) is the wrapped
+    backend's; `close()` ends the forward thread and closes the wrapped backend. Counters: `forwards` (calls of the wrapped backend's compute / compute_batch),
     `batch_sizes` (the size of each forward, the newest last; bounded), `batch_tickets` (the arrival
     numbers of each forward's calls, 0 for the first call; bounded).
     """
