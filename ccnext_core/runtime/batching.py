@@ -54,9 +54,10 @@ class BatchingBackend:
     max_batch: the most pairs in one forward (1: one pair at a time, the rigs take turns; 0: every
     call waiting). A batch-B forward holds B pairs' activations at once (memory), so the node caps it.
     Every other attribute (`name`, `delta_d`, `describe`, `cancel`, `deadline`, ...) is the wrapped
-    backend's; `close()` ends the forward thread and closes the wrapped backend. Counters: `forwards` (calls of the wrapped backend's compute / compute_batch),
-    `batch_sizes` (the size of each forward, the newest last; bounded), `batch_tickets` (the arrival
-    numbers of each forward's calls, 0 for the first call; bounded).
+    backend's; `close()` ends the forward thread and closes the wrapped backend. Counters: `forwards`
+    (calls of the wrapped backend's compute / compute_batch), `batch_sizes` (the size of each forward,
+    the newest last; bounded), `batch_tickets` (the arrival numbers of each forward's calls, 0 for the
+    first call; bounded).
     """
 
     def __init__(self, backend: Any, max_batch: int = 0) -> None:
