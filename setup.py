@@ -48,8 +48,8 @@ setup(
     ],
     entry_points={
         "console_scripts": [
-            "ccnext-depth-node = ccnext_ros.depth_node:main",
-            "ccnext-depth-lifecycle-node = ccnext_ros.depth_lifecycle_node:main",
+            "ccnext-depth-node = ccnext_ros.start:depth_node",
+            "ccnext-depth-lifecycle-node = ccnext_ros.start:depth_lifecycle_node",
             "ccnext-bag = ccnext_ros.bag.cli:main",
             "ccnext-train = ccnext_core.training.train:main",
             "ccnext-eval = ccnext_core.evaluation.evaluate:main",

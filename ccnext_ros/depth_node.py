@@ -40,6 +40,11 @@ Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`
 
 from __future__ import annotations
 
+if __name__ == "__main__":   # python -m: a Ctrl-C during the imports below ends quietly
+    from ccnext_ros.start import quiet_until_started
+
+    quiet_until_started()
+
 import collections
 import signal
 import sys
@@ -63,6 +68,7 @@ from ccnext_core.runtime.batching import BatchingBackend
 from ccnext_core.runtime.isolated import BackendStalledError, ChildProcessBackend, ComputeDeadline
 from ccnext_core.runtime.memory import release_freed_memory
 from ccnext_core.stereo.sgbm import SgbmMatcher
+from ccnext_ros.start import started
 
 from . import qos
 from .diagnostics import build_diagnostics, calibration_status
@@ -791,6 +797,7 @@ def run_node(node_class: type[DepthNode], args: list[str] | None = None) -> int:
 
 
 def _run(node_class: type[DepthNode], args: list[str] | None) -> int:
+    started()   # rclpy.init chains to the handler in force: Python's default from here on
     try:   # before rcl reads them: it blocks on a FIFO and ignores what it cannot parse
         params_files = check_params_files(sys.argv if args is None else args)
     except ParameterError as err:

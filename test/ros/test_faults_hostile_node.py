@@ -25,6 +25,9 @@ tests, each case failing on the code before its fix.
 - test_an_unknown_ros_argument_is_one_error_line: `--ros-args --params-file=PATH` (rcl wants the path
   as the next word) or any unknown word after --ros-args ended in an UnknownROSArgsError traceback; a
   `-p` value rcl cannot parse (a control character) reached the terminal raw in rcl's error.
+- test_ctrl_c_while_the_node_imports_ends_quietly: a Ctrl-C in the node's first second (the imports of
+  rclpy and torch) printed a KeyboardInterrupt traceback; it ends with status 0 and nothing said now,
+  for `python -m` and the console scripts of both nodes.
 """
 
 from __future__ import annotations
@@ -254,3 +257,24 @@ def test_an_unknown_ros_argument_is_one_error_line(module, tmp_path):
         assert len(errors) == 1 and "\x1b" not in result.stderr, result.stderr[-3000:]
         if wrong[0] != "-p":   # rcl cannot parse the value: its own message, escaped
             assert "unknown ROS arguments" in errors[0] and "--params-file PATH" in errors[0], errors[0]
+
+
+@pytest.mark.parametrize("command", [
+    [sys.executable, "-m", "ccnext_ros.depth_node"],
+    [sys.executable, "-m", "ccnext_ros.depth_lifecycle_node"],
+    [str(Path(sys.executable).parent / "ccnext-depth-node")],
+    [str(Path(sys.executable).parent / "ccnext-depth-lifecycle-node")],
+], ids=["depth_node -m", "lifecycle -m", "ccnext-depth-node", "ccnext-depth-lifecycle-node"])
+@pytest.mark.parametrize("library", ["_rclpy_pybind11", "_multiarray_umath"])
+def test_ctrl_c_while_the_node_imports_ends_quietly(command, library):
+    process = subprocess.Popen([*command, "--ros-args", "-p", "backend:=sgbm"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True,   # SIGINT as a terminal gives it
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # SIGINT once the imports have reached `library` (its shared object is mapped), whatever the load.
+    maps, deadline = Path(f"/proc/{process.pid}/maps"), time.monotonic() + 30
+    while library not in maps.read_text() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.005)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=30)
+    assert process.returncode == 0, stderr[-2000:]
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr[-2000:]
