@@ -391,7 +391,8 @@ class DepthProcessor:
             # A camera whose newest camera_infos all carry one calibration would only repeat it: its
             # late one is not waited for (measured: a late camera_info cost the node the whole
             # wait, 50 ms, on most pairs of a DDS link busy with points2; docs/BENCHMARKS.md).
-            if all(self._calibration_stable(side) for side, _ in stamps):
+            size = pair.left.rgb.shape[1::-1]
+            if all(self._calibration_stable(side, size) for side, _ in stamps):
                 wait_s = 0.0
             deadline = time.monotonic() + max(wait_s, 0.0)
             while True:
@@ -405,11 +406,15 @@ class DepthProcessor:
                 raise InputError(self.topics[f"{side}_info"], "no camera_info received yet", "calibration")
         return tuple(found)
 
-    def _calibration_stable(self, side: str) -> bool:
-        """The newest _STABLE_INFOS camera_infos of `side` carry one calibration. Call with
-        _info_changed held."""
-        keys = self._recent_keys[side]
-        return len(keys) == _STABLE_INFOS and all(key == keys[0] for key in keys)
+    def _calibration_stable(self, side: str, size: tuple[int, int]) -> bool:
+        """The newest _STABLE_INFOS camera_infos of `side` carry one calibration, of the images' `size`
+        (width, height): images of another size are a new camera mode whose camera_info is still to
+        come, not a repeat. Call with _info_changed held."""
+        keys, infos = self._recent_keys[side], self._infos[side]
+        if len(keys) < _STABLE_INFOS or any(key != keys[0] for key in keys) or not infos:
+            return False
+        _, newest = infos[next(reversed(infos))]
+        return (newest.width, newest.height) == tuple(size)
 
     def _stereo_camera(self, left: CameraInfoData, right: CameraInfoData) -> StereoCamera:
         """StereoCamera of two camera_infos (cached per calibration); raises InputError when degenerate."""

@@ -29,6 +29,7 @@ DDS stays on this machine (the variables of scripts/ros_env.sh are set when miss
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import shutil
@@ -352,8 +353,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: --rate / --threads: {err}", file=sys.stderr)
         return 2
-    if not rates or not thread_counts or min(rates) <= 0 or min(thread_counts) < 0:
-        print("error: --rate needs rates > 0 and --threads counts >= 0", file=sys.stderr)
+    # NaN passes "<= 0" and ended in a traceback once the node ran, as did inf (no pair sent)
+    if (not rates or not thread_counts or not all(0 < r < math.inf for r in rates)
+            or not all(0 <= t <= 256 for t in thread_counts)):
+        print("error: --rate needs finite rates > 0 and --threads counts from 0 to 256 (the node's "
+              "num_threads)", file=sys.stderr)
         return 2
     if args.py_spy and (shutil.which("py-spy") is None or len(rates) * len(thread_counts) > 1):
         print("error: --py-spy needs py-spy on PATH (pip install py-spy) and one --rate and --threads",

@@ -483,14 +483,17 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
     return records
 
 
+MAX_THREADS = 256   # the node's num_threads bound; torch.set_num_threads(100000) dies of SIGSEGV
+
+
 def parse_thread_counts(text: str) -> list[int]:
-    """"1,2" -> [1, 2]; each count >= 1."""
+    """"1,2" -> [1, 2]; each count from 1 to MAX_THREADS."""
     try:
         counts = [int(v) for v in text.split(",") if v.strip()]
     except ValueError as err:
         raise ValueError(f"--threads must be a list of whole numbers, got {text!r}") from err
-    if not counts or min(counts) < 1:
-        raise ValueError(f"--threads must be whole numbers >= 1, got {text!r}")
+    if not counts or min(counts) < 1 or max(counts) > MAX_THREADS:
+        raise ValueError(f"--threads must be whole numbers from 1 to {MAX_THREADS}, got {text!r}")
     return counts
 
 

@@ -5,11 +5,16 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
+
+from ccnext_core.cli import printable
+from ccnext_core.paths import kind_of
 
 IMAGE_COLUMN = "image"
 
@@ -17,10 +22,15 @@ IMAGE_COLUMN = "image"
 def read_results(path: str | Path) -> dict[str, dict[str, float]]:
     """Per-image metrics CSV (column ``image`` + numeric metric columns) -> {image: {metric: value}}."""
     try:
-        with open(path, newline="") as handle:
+        kind = os.stat(path).st_mode
+        if not stat.S_ISREG(kind):   # a FIFO would block, /dev/zero fill the memory
+            raise ValueError(f"results file {path} is {kind_of(kind)}, not a CSV file")
+        with open(path, newline="", encoding="utf-8") as handle:
             rows = list(csv.DictReader(handle))
     except OSError as err:
         raise ValueError(f"cannot read results file {path}: {err.strerror}") from err
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"results file {path} is not a UTF-8 CSV file: {err}") from err
     if not rows or IMAGE_COLUMN not in rows[0]:
         raise ValueError(f"{path} has no '{IMAGE_COLUMN}' column or no rows")
     results = {}
@@ -82,6 +92,10 @@ def compare(
         diff = pairs[:, 0] - pairs[:, 1]
         p = float(stats.wilcoxon(pairs[:, 0], pairs[:, 1]).pvalue) if np.any(diff != 0) else 1.0
         rows.append((metric, pairs, p))
+    if not rows:   # an empty table with exit 0 read as "no difference"
+        asked = printable(", ".join(metrics)) if metrics else "no column in common"
+        raise ValueError(f"no metric has finite values in both result files on at least 2 of their "
+                         f"{len(images)} shared images ({asked})")
     comparisons = []
     for metric, pairs, p in rows:
         corrected = min(1.0, p * len(rows))

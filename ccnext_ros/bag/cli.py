@@ -268,9 +268,9 @@ def cmd_process(args: argparse.Namespace) -> int:
     created: list[os.stat_result] = []   # the output folder as this run created it
 
     def on_pair(pair: Any, out: Any) -> None:
-        written.append(None)
-        if preview is not None:
+        if preview is not None:   # first: a video OpenCV cannot open fails the run with no pair counted
             preview.add(pair, out)
+        written.append(None)
 
     try:
         summary = process_bag(args.bag, args.out, config, topics, outputs, include_input=args.include_input,
@@ -300,10 +300,16 @@ def cmd_process(args: argparse.Namespace) -> int:
         every = list(summary.rigs.values()) or [summary]
         topic_list = ", ".join(printable(part.output_topics[n]) for part in every for n in OUTPUT_TYPES
                                if output_selected(n, outputs))
-        print(f"output: {args.out} ({topic_list})")
+        print(f"output: {printable(args.out)} ({topic_list})")
         kept = f"{args.out} holds the {summary.pairs} intact pairs"
     if preview is not None and preview.frames:
-        print(f"preview: {args.preview} ({preview.frames} frames at {preview.fps:.3g} fps)")
+        readable = preview.readable_frames()
+        if readable != preview.frames:   # a write failed (full disk): the file is of no use, and in the way
+            Path(args.preview).unlink(missing_ok=True)
+            return _error(f"--preview {args.preview}: the video could not be written whole "
+                          f"({readable} of {preview.frames} frames readable; is the disk full?), removed; "
+                          f"{kept}")
+        print(f"preview: {printable(args.preview)} ({preview.frames} frames at {preview.fps:.3g} fps)")
     if summary.interrupted:
         return 0  # main reports the interruption
     if summary.skipped:
@@ -340,6 +346,10 @@ def _check_preview(args: argparse.Namespace, fleet: bool, outputs: set[str]) -> 
         check_preview_path(args.preview)
     except PreviewError as err:
         raise UsageError(str(err)) from err
+    video, out = (os.path.abspath(p) for p in (args.preview, args.out))
+    if video == out or video.startswith(out.rstrip(os.sep) + os.sep):
+        raise UsageError(f"--preview {args.preview}: the output bag's path; write the video "
+                         "beside it")
 
 
 def _preview_writer(args: argparse.Namespace, config: Any, topics: StereoTopics | None) -> Any:

@@ -6,7 +6,8 @@ grey, the matcher's unsearched margin hatched), the colour bar in metres and the
 left image's stamp in its title. The colour scale is fixed at the first pair's `depth_limits` (within
 min/max_depth), so that a colour means the same depth in every frame. OpenCV's VideoWriter writes it
 (MPEG-4 part 2, fourcc ``mp4v``); the frame rate is the bag's pair rate (`pair_rate`).
-Frame size: 2 W x (H + the title strip, colour bar and legend), H and W of the left image.
+Frame size: 2 W x (H + the title strip, colour bar and legend), H and W of the left image, scaled down
+to MAX_SIDE px per side where larger (the codec's limit).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from ccnext_core.stereo.image_encoding import decode_image_message
 FOURCC = "mp4v"
 DEFAULT_FPS = 10.0           # a bag with one left image (no rate to measure)
 FPS_RANGE = (1.0, 120.0)     # a rate outside it (a bag of sparse stamps) is clipped into it
+MAX_SIDE = 8190              # FFmpeg's MPEG-4 part 2 refuses a side over 8191 px; frames are scaled to fit
 
 
 class PreviewError(CCNeXtError):
@@ -40,6 +42,11 @@ def check_preview_path(path: str | os.PathLike) -> Path:
     FIFO, a device and a symbolic link (dangling too) are refused without being opened."""
     p = Path(path)
     shown = shown_path(p)
+    try:   # OpenCV's VideoWriter takes a str and crashed (SIGSEGV) on undecodable bytes in it
+        str(p).encode("utf-8")
+    except UnicodeEncodeError as err:
+        raise PreviewError(f"--preview {shown}: the name is not valid UTF-8, which OpenCV cannot open; "
+                           "rename it") from err
     if p.suffix.lower() != ".mp4":
         raise PreviewError(f"--preview {shown}: the video is MPEG-4 ({FOURCC}); name it FILE.mp4")
     try:
@@ -94,6 +101,7 @@ class PreviewWriter:
         self._scale: tuple[float, float] | None = None
         self._lines = 0
         self._first_stamp: int | None = None
+        self._drawn_size: tuple[int, int] | None = None   # (width, height) before the even-height pad
 
     def add(self, pair: Any, outputs: Any) -> None:
         """One processed pair: ``pair`` a StereoPair of Frames, ``outputs`` its DepthOutputs (with depth)."""
@@ -112,6 +120,8 @@ class PreviewWriter:
         depth_title = f"depth{', ' + self.backend if self.backend else ''}, frame {self.frames}"
         frame = pictures.side_by_side_frame(left, depth, near, far, left_title, depth_title, self._lines)
         width, height = self.size
+        if frame.shape[1::-1] != self._drawn_size:   # over MAX_SIDE: scaled down to the codec's limit
+            frame = cv2.resize(frame, self._drawn_size, interpolation=cv2.INTER_AREA)
         if frame.shape[:2] != (height, width):   # odd heights padded: MPEG-4 codecs want even sizes
             frame = np.vstack([frame, np.zeros((height - frame.shape[0], width, 3), np.uint8)])
         self._writer.write(frame)
@@ -123,7 +133,10 @@ class PreviewWriter:
         self._first_stamp = stamp
         height = (pictures.TITLE_HEIGHT + depth.shape[0] + pictures.COLOUR_BAR_HEIGHT
                   + self._lines * pictures.LEGEND_LINE_HEIGHT)
-        self.size = (2 * depth.shape[1], height + height % 2)
+        width = 2 * depth.shape[1]
+        scale = min(1.0, MAX_SIDE / max(width, height))
+        self._drawn_size = (max(2, round(width * scale) // 2 * 2), max(1, round(height * scale)))
+        self.size = (self._drawn_size[0], self._drawn_size[1] + self._drawn_size[1] % 2)
         writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*FOURCC), self.fps, self.size)
         if not writer.isOpened():
             raise PreviewError(f"--preview {shown_path(self.path)}: OpenCV cannot write an {FOURCC} video "
@@ -136,5 +149,15 @@ class PreviewWriter:
             self._writer.release()
             self._writer = None
 
+    def readable_frames(self) -> int:
+        """Frames OpenCV reads back from the closed file: ``frames`` when it is whole, fewer (0) when a
+        write failed, e.g. on a full disk (VideoWriter.write reports nothing; the file lacks its index)."""
+        capture = cv2.VideoCapture(str(self.path))
+        try:
+            return int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) if capture.isOpened() else 0
+        finally:
+            capture.release()
 
-__all__ = ["FOURCC", "PreviewError", "PreviewWriter", "check_preview_path", "depth_metres", "pair_rate"]
+
+__all__ = ["FOURCC", "MAX_SIDE", "PreviewError", "PreviewWriter", "check_preview_path", "depth_metres",
+           "pair_rate"]
