@@ -24,7 +24,11 @@ its fix:
 - test_bench_threads_over_the_nodes_bound_is_refused: ``--threads 99999999`` died of SIGSEGV in
   torch.set_num_threads.
 - test_bench_depth_node_refuses_rates_that_are_not_finite: ``--rate nan`` / ``inf`` passed the check
-  and ended in a traceback once the node was running.
+  and ended in a traceback once the node was running; ``--threads 300`` started a node the node's
+  own bound (256) refuses.
+
+Cases that held before and stay as guards: a preview inside the output folder, --compare on a
+folder, --rate -1.
 """
 
 from __future__ import annotations
