@@ -26,7 +26,8 @@ selected or `min_confidence` > 0, which invalidates depth, disparity and points 
 camera_info by stamp: each image is paired with the camera_info of the same stamp. A camera_info
 may arrive after its image (bag write order, a separate driver thread); `process` waits up to
 `info_wait_s` for it (the live node's worker thread) unless each camera's newest three camera_infos
-carry one calibration (then the newest is used at once: the late one would repeat it), and
+carry one calibration of the images' size (then the newest is used at once: the late one almost always
+repeats it; the one pair at a change of calibration takes the previous one), and
 `ccnext-bag process` holds a pair back until `calibration_ready`. When an image's camera_info
 cannot come any more (a newer one arrived, or the wait ran out), or a driver stamps its
 camera_infos differently from its images (detected, said once), the newest camera_info is used.
@@ -388,9 +389,10 @@ class DepthProcessor:
         """((left msg, data), (right msg, data)) of `pair`, waiting up to `wait_s` for late ones."""
         stamps = (("left", pair.left_stamp), ("right", pair.right_stamp))
         with self._info_changed:
-            # A camera whose newest camera_infos all carry one calibration would only repeat it: its
-            # late one is not waited for (measured: a late camera_info cost the node the whole
-            # wait, 50 ms, on most pairs of a DDS link busy with points2; docs/BENCHMARKS.md).
+            # A camera whose newest camera_infos all carry one calibration almost always repeats it: its
+            # late one is not waited for (the one pair at a change takes the previous calibration).
+            # Measured: a late camera_info cost the node the whole wait, 50 ms, on most pairs of a DDS
+            # link busy with points2 (docs/BENCHMARKS.md).
             size = pair.left.rgb.shape[1::-1]
             if all(self._calibration_stable(side, size) for side, _ in stamps):
                 wait_s = 0.0
