@@ -292,9 +292,9 @@ def cmd_process(args: argparse.Namespace) -> int:
               f"unpaired, {part.input_errors} unusable messages")
     for line in summary.lines():
         print(line)
-    # Nothing processed (and not stopped by a signal): the empty bag is removed, so that the same
-    # command with the fix does not stop at "output exists".
-    removed = summary.pairs == 0 and not summary.interrupted and _remove_own_output(args.out, created)
+    # Nothing processed (also when stopped by a signal before the first pair): the empty bag is removed,
+    # so that the same command (with the fix) does not stop at "output exists".
+    removed = summary.pairs == 0 and _remove_own_output(args.out, created)
     if removed:
         kept = f"nothing was written ({args.out} removed)"
     else:

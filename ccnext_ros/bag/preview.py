@@ -89,11 +89,16 @@ def depth_metres(msg: Any) -> np.ndarray:
 
 class PreviewWriter:
     """Frames into ``path`` as pairs come (`add`); the file is created at the first frame, so a run
-    that processes no pair leaves none. ``frames``: how many were written; ``fps``: the rate."""
+    that processes no pair leaves none. ``frames``: how many were written; ``fps``: the rate.
+
+    The frames go to a hidden ``.<name>.partial.mp4`` beside ``path``, renamed to ``path`` when `close`
+    has written the index: a run killed mid-video (SIGKILL) leaves no unreadable ``path`` that would
+    stop the next run at "exists already"."""
 
     def __init__(self, path: str | os.PathLike, fps: float, backend: str = "",
                  min_depth: float | None = None, max_depth: float | None = None) -> None:
         self.path, self.fps, self.backend = Path(path), float(fps), backend
+        self.partial = self.path.with_name(f".{self.path.stem}.partial{self.path.suffix}")
         self.min_depth, self.max_depth = min_depth, max_depth
         self.frames = 0
         self.size: tuple[int, int] | None = None       # (width, height) of every frame
@@ -137,17 +142,23 @@ class PreviewWriter:
         scale = min(1.0, MAX_SIDE / max(width, height))
         self._drawn_size = (max(2, round(width * scale) // 2 * 2), max(1, round(height * scale)))
         self.size = (self._drawn_size[0], self._drawn_size[1] + self._drawn_size[1] % 2)
-        writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*FOURCC), self.fps, self.size)
+        if os.path.lexists(self.partial):   # a killed run's: ours by name; a link is removed, not followed
+            if self.partial.is_dir() and not self.partial.is_symlink():
+                raise PreviewError(f"--preview {shown_path(self.path)}: {shown_path(self.partial)} is a "
+                                   "folder in the way of the video being written; remove it")
+            self.partial.unlink()
+        writer = cv2.VideoWriter(str(self.partial), cv2.VideoWriter_fourcc(*FOURCC), self.fps, self.size)
         if not writer.isOpened():
             raise PreviewError(f"--preview {shown_path(self.path)}: OpenCV cannot write an {FOURCC} video "
                                "there")
         self._writer = writer
 
     def close(self) -> None:
-        """Finish the file (its index is written here); nothing when no frame came."""
+        """Finish the file (its index is written here) and give it its name; nothing when no frame came."""
         if self._writer is not None:
             self._writer.release()
             self._writer = None
+            os.replace(self.partial, self.path)
 
     def readable_frames(self) -> int:
         """Frames OpenCV reads back from the closed file: ``frames`` when it is whole, fewer (0) when a

@@ -27,6 +27,12 @@ its fix:
   and ended in a traceback once the node was running; ``--threads 300`` started a node the node's
   own bound (256) refuses.
 
+- test_a_preview_killed_mid_video_leaves_nothing_in_the_way: SIGKILL mid-video left an unreadable
+  FILE.mp4 (no index) that stopped the next run at "exists already"; frames now go to a hidden
+  .FILE.partial.mp4, renamed when the index is written.
+- test_a_run_stopped_before_its_first_pair_removes_its_output: SIGINT before the first pair kept the
+  empty output bag, so the same command stopped at "output exists".
+
 Cases that held before and stay as guards: a preview inside the output folder, --compare on a
 folder, --rate -1.
 """
@@ -220,3 +226,44 @@ def test_bench_depth_node_refuses_rates_that_are_not_finite(capsys, args):
     assert _bench_depth_node().main(args) == 2     # before any node is started
     errors = _errors(capsys.readouterr().err)
     assert len(errors) == 1 and "--rate" in errors[0]
+
+
+def test_a_preview_killed_mid_video_leaves_nothing_in_the_way(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    video = tmp_path / "depth.mp4"
+    partial = tmp_path / ".depth.partial.mp4"
+    tool = str(Path(sys.executable).parent / "ccnext-bag")
+    process = subprocess.Popen([tool, "process", str(SAMPLE), "-o", str(tmp_path / "killed"), "--preview",
+                                str(video), *PARAMS], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not (partial.exists() and partial.stat().st_size > 0) and time.monotonic() < deadline:
+        assert process.poll() is None, "the run ended before its video was started"
+        time.sleep(0.005)
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=30)
+    assert not video.exists()   # only the hidden partial file is left
+    again = ["process", str(SAMPLE), "-o", str(tmp_path / "again"), "--preview", str(video), *PARAMS]
+    assert main(again) == 0
+    assert _frame_count(video) == 20 and not partial.exists()
+
+
+def test_a_run_stopped_before_its_first_pair_removes_its_output(tmp_path, monkeypatch):
+    import signal
+
+    from ccnext_ros.bag import signals
+
+    install = signals.StopRequest.install
+
+    def stopped_at_once(self):   # a SIGINT that came before the first message was read
+        install(self)
+        self.signum = signal.SIGINT
+        return self
+
+    monkeypatch.setattr(signals.StopRequest, "install", stopped_at_once)
+    out = tmp_path / "out"
+    assert main(["process", str(SAMPLE), "-o", str(out), *PARAMS]) == 130
+    assert not out.exists()
