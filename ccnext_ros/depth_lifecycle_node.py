@@ -34,7 +34,7 @@ Run: `ros2 run ccnext_ros depth_lifecycle_node --ros-args --params-file config/k
 from __future__ import annotations
 
 if __name__ == "__main__":   # python -m: a Ctrl-C during the imports below ends quietly
-    from ccnext_ros.start import quiet_until_started
+    from ccnext_ros.interrupt import quiet_until_started
 
     quiet_until_started()
 

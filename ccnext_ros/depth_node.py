@@ -41,7 +41,7 @@ Run: `ros2 run ccnext_ros depth_node --ros-args --params-file config/kitti.yaml`
 from __future__ import annotations
 
 if __name__ == "__main__":   # python -m: a Ctrl-C during the imports below ends quietly
-    from ccnext_ros.start import quiet_until_started
+    from ccnext_ros.interrupt import quiet_until_started
 
     quiet_until_started()
 
@@ -68,7 +68,7 @@ from ccnext_core.runtime.batching import BatchingBackend
 from ccnext_core.runtime.isolated import BackendStalledError, ChildProcessBackend, ComputeDeadline
 from ccnext_core.runtime.memory import release_freed_memory
 from ccnext_core.stereo.sgbm import SgbmMatcher
-from ccnext_ros.start import started
+from ccnext_ros.interrupt import started
 
 from . import qos
 from .diagnostics import build_diagnostics, calibration_status

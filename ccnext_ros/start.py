@@ -1,34 +1,9 @@
-"""A Ctrl-C while a node is still importing ends it quietly.
-
-Importing a node takes a second or more (rclpy, the message packages, torch), and a SIGINT in that time
-raised KeyboardInterrupt deep inside an import: a traceback for a user who only changed their mind. The
-console scripts start through `depth_node` / `depth_lifecycle_node` here, and `python -m` starts install
-the same handler first (`quiet_until_started`). `started()` puts Python's default handler back before
-rclpy.init, which chains to it: from then on Ctrl-C is the node's clean shutdown.
-"""
+"""Console entry points of the two nodes (`ccnext-depth-node`, `ccnext-depth-lifecycle-node`): a Ctrl-C
+while the node still imports ends it quietly (ccnext_ros.interrupt), then the node's own main runs."""
 
 from __future__ import annotations
 
-import os
-import signal
-from typing import Any
-
-
-def _exit_quietly(signum: int, frame: Any) -> None:
-    os._exit(0)   # nothing is open yet: no node, no DDS participant, no file
-
-
-def quiet_until_started() -> None:
-    """SIGINT ends the process at once, with status 0 and nothing printed, until `started()`; a SIGINT
-    the parent had ignored (a job started with `&`) stays ignored."""
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        signal.signal(signal.SIGINT, _exit_quietly)
-
-
-def started() -> None:
-    """SIGINT raises KeyboardInterrupt again (Python's default), which the node's shutdown expects."""
-    if signal.getsignal(signal.SIGINT) is _exit_quietly:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+from ccnext_ros.interrupt import quiet_until_started
 
 
 def depth_node() -> int:
