@@ -67,6 +67,7 @@ from ccnext_core.runtime.backend import close_backend, make_backend
 from ccnext_core.runtime.batching import BatchingBackend
 from ccnext_core.runtime.isolated import BackendStalledError, ChildProcessBackend, ComputeDeadline
 from ccnext_core.runtime.memory import release_freed_memory
+from ccnext_core.runtime.threadbound import ThreadBoundBackend
 from ccnext_core.stereo.sgbm import SgbmMatcher
 from ccnext_ros.interrupt import started
 
@@ -291,6 +292,8 @@ class DepthNode(Node):
             process = "child" if self._backend_in_child_by_default else "inline"
         if cfg.backend.name == "ccnext" and process == "child":
             return ChildProcessBackend(cfg.backend)
+        if cfg.backend.name == "ccnext":   # built and run in one thread: one OpenMP team (threadbound.py)
+            return ThreadBoundBackend(lambda: make_backend(cfg.backend))
         return make_backend(cfg.backend)
 
     def _close_backends(self) -> None:

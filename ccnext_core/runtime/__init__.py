@@ -7,7 +7,9 @@ Holds: ``backend`` (``CCNeXtBackend``: images in, disparity px at image resoluti
 ``time_runners``), ``quantize`` (int8 static quantization calibrated on a bag), ``memory``
 (``release_freed_memory``: freed memory back to the system after a lifecycle cleanup),
 ``isolated`` (``ChildProcessBackend``: a backend in a child process, whose memory a close gives back,
-killed and replaced when it stalls past its ``ComputeDeadline``: ``BackendStalledError``).
+killed and replaced when it stalls past its ``ComputeDeadline``: ``BackendStalledError``),
+``threadbound`` (``ThreadBoundBackend``: a backend built and run in one thread of its own, so that
+torch's OpenMP keeps one thread team).
 
 May import: ``model``, ``stereo`` and ``bags`` (int8 calibration reads its pairs from a recorded bag;
 ``bags`` itself sits below and imports only ``stereo``), and ``ccnext_core.errors``.

@@ -43,6 +43,7 @@ from ccnext_core.cli import printable
 from ccnext_core.errors import BagError
 from ccnext_core.runtime.backend import make_backend
 from ccnext_core.runtime.batching import BatchingBackend
+from ccnext_core.runtime.threadbound import ThreadBoundBackend
 from ccnext_core.stereo.sgbm import SgbmMatcher
 from ccnext_ros.params import DepthNodeConfig
 from ccnext_ros.processor import ALL_OUTPUTS, DepthProcessor, InputError, OutputSelection
@@ -306,7 +307,9 @@ def process_bag(bag_path: str | Path, out_path: str | Path, config: DepthNodeCon
             chosen = [BagRig("", topics, config, ns)]
         else:
             chosen = bag_rigs(reader, rigs, config, rig_configs, output_ns)
-            backend = backend if backend is not None else make_backend(config.backend)
+            if backend is None:   # ccnext: built where its batched forwards run (one OpenMP team)
+                backend = (ThreadBoundBackend(lambda: make_backend(config.backend))
+                           if config.backend.name == "ccnext" else make_backend(config.backend))
         for rig in chosen:
             check_input_topics(reader, rig.topics)
         # ccnext (a backend with compute_batch): the rigs' passes through one batched forward of at most

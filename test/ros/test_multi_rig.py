@@ -412,6 +412,7 @@ def test_the_lifecycle_node_keeps_one_child_backend_for_three_rigs(ros_context, 
 def test_three_rigs_share_one_inline_ccnext_network(ros_context, random_checkpoint):
     from ccnext_core.runtime.backend import CCNeXtBackend
     from ccnext_core.runtime.batching import BatchingBackend
+    from ccnext_core.runtime.threadbound import ThreadBoundBackend
 
     params = {**_rig_params(RIGS, {}), "backend": "ccnext", "weights": str(random_checkpoint),
               "device": "cpu", "input_width": 128, "input_height": 64, "precision": "fp32"}
@@ -419,7 +420,9 @@ def test_three_rigs_share_one_inline_ccnext_network(ros_context, random_checkpoi
     cameras = Cameras(ros_context, RIGS, [node])
     try:
         shared = node.rigs["front"].processor.backend
-        assert isinstance(shared, BatchingBackend) and isinstance(shared.backend, CCNeXtBackend)
+        # one network, built and run in one thread of its own (one OpenMP team, threadbound.py)
+        assert isinstance(shared, BatchingBackend) and isinstance(shared.backend, ThreadBoundBackend)
+        assert isinstance(shared.backend.backend, CCNeXtBackend)
         assert all(rig.processor.backend is shared for rig in node.rigs.values())
         assert cameras.connected(node, RIGS)
         for i in range(6):   # all rigs at once, several times: passes that meet share a forward
