@@ -362,7 +362,7 @@ class DepthProcessor:
         exact = infos.get(stamp)
         if exact is not None:
             self._stamps_matched[side], self._stamps_differ[side] = True, False  # late ones are waited for
-            self._undecided[side], self._late_said[side] = None, False
+            self._undecided[side] = None   # late stays said: a stable camera is not waited for (issue 24)
             return exact
         if not infos:
             return None

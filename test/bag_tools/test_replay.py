@@ -144,13 +144,18 @@ def test_play_node_record_matches_ground_truth_and_offline_process(tmp_path, ros
         assert np.allclose(depth, processed[stamp], rtol=0, atol=1e-6, equal_nan=True)
 
 
+RATE = 10   # fast playback: the bag's 10 pairs/s played 10x
+
+
 def test_fast_playback_drops_pairs_and_memory_stays_flat(tmp_path, ros_context):
     recorded = tmp_path / "recorded"
     node, recorder = _node_and_recorder(tmp_path, recorded, "-p", "status_period_s:=1.0")
     play = None
     try:
         _wait_for_graph(ros_context, node)
-        play = _start(tmp_path, "play", "-m", "ccnext_ros.bag.cli", "play", str(SAMPLE), "--rate", "5",
+        # 10x the bag's 10 Hz: more pairs than the node computes (it kept up with 5x once it no longer
+        # waited for late camera_infos, issue 24), so newest-pair-only must drop
+        play = _start(tmp_path, "play", "-m", "ccnext_ros.bag.cli", "play", str(SAMPLE), "--rate", str(RATE),
                       "--loop", "--topics", *INPUTS)
         samples = []
         start = time.monotonic()
@@ -176,8 +181,8 @@ def test_fast_playback_drops_pairs_and_memory_stays_flat(tmp_path, ros_context):
     with BagReader(recorded) as reader:
         assert reader.damage is None
         count = {t.topic: t.count for t in reader.topics}["/stereo/depth"]
-    offered = 9.0 * 5 * 10  # seconds x rate x 10 pairs/s in the bag
-    print(f"rate 5: {count} depth images recorded for {offered:.0f} pairs offered; node reported up to "
+    offered = 9.0 * RATE * 10  # seconds x rate x 10 pairs/s in the bag
+    print(f"rate {RATE}: {count} depth images recorded for {offered:.0f} pairs offered; node reported up to "
           f"{max(dropped)} dropped pairs")
     assert 5 <= count < 0.9 * offered
 

@@ -52,9 +52,10 @@ def test_a_build_that_fails_raises_in_the_caller_and_leaves_no_thread():
     def broken():
         raise OSError("weights unreadable")
 
+    before = set(threading.enumerate())
     with pytest.raises(OSError, match="weights unreadable"):
         ThreadBoundBackend(broken)
-    assert not [t for t in threading.enumerate() if t.name == "ccnext-compute"]
+    assert not [t for t in set(threading.enumerate()) - before if t.name == "ccnext-compute"]
 
 
 def test_a_batching_backend_around_it_still_batches():
