@@ -54,6 +54,8 @@ sys.path.insert(0, str(REPO))  # the checkout, whether or not the package is pip
 
 import numpy as np  # noqa: E402
 
+from ccnext_core.cli import parse_sizes  # noqa: E402
+
 
 def _scene(width: int, height: int, disparity: int) -> tuple[np.ndarray, np.ndarray]:
     import cv2
@@ -363,8 +365,16 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --py-spy needs py-spy on PATH (pip install py-spy) and one --rate and --threads",
               file=sys.stderr)
         return 2
-    width, height = (int(v) for v in args.size.lower().split("x"))
-    net_w, net_h = (int(v) for v in args.input_size.lower().split("x"))
+    if not (0 < args.seconds < math.inf and 0 <= args.warmup < math.inf):
+        print("error: --seconds must be finite and > 0, --warmup finite and >= 0", file=sys.stderr)
+        return 2
+    try:
+        (width, height), (net_w, net_h) = parse_sizes(args.size)[0], parse_sizes(args.input_size)[0]
+        if min(width, height, net_w, net_h) < 1:
+            raise ValueError("sizes must be positive")
+    except ValueError as err:
+        print(f"error: --size / --input-size: {err}", file=sys.stderr)
+        return 2
     from ccnext_core.runtime.hardware import read_cpuinfo
 
     network = f" net {net_w}x{net_h} {args.precision} {args.runtime}"

@@ -27,6 +27,8 @@ its fix:
   and ended in a traceback once the node was running; ``--threads 300`` started a node the node's
   own bound (256) refuses.
 
+- test_bench_depth_node_refuses_durations_and_sizes_with_one_line: `--seconds -1` and `--size 640`
+  ended in tracebacks.
 - test_a_preview_killed_mid_video_leaves_nothing_in_the_way: SIGKILL mid-video left an unreadable
   FILE.mp4 (no index) that stopped the next run at "exists already"; frames now go to a hidden
   .FILE.partial.mp4, renamed when the index is written.
@@ -226,6 +228,16 @@ def test_bench_depth_node_refuses_rates_that_are_not_finite(capsys, args):
     assert _bench_depth_node().main(args) == 2     # before any node is started
     errors = _errors(capsys.readouterr().err)
     assert len(errors) == 1 and "--rate" in errors[0]
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--seconds", "-1"], "--seconds"), (["--warmup", "inf"], "--warmup"), (["--size", "640"], "--size"),
+    (["--input-size", "0x192"], "--size")])
+def test_bench_depth_node_refuses_durations_and_sizes_with_one_line(capsys, args, named):
+    """`--seconds -1` and `--size 640` ended in tracebacks (hostile pass of issue 26)."""
+    assert _bench_depth_node().main(args) == 2     # before any node is started
+    errors = _errors(capsys.readouterr().err)
+    assert len(errors) == 1 and named in errors[0]
 
 
 def test_a_preview_killed_mid_video_leaves_nothing_in_the_way(tmp_path):
