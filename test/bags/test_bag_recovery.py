@@ -6,6 +6,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -203,6 +204,10 @@ def test_chunk_interval_flushes_while_recording(tmp_path):
     messages = frame_messages(3)
     writer = BagWriter(tmp_path / "rec", chunk_interval_s=1e-6)
     for topic, log_time, data, msgtype in messages[:5]:
+        # Each message more than the interval after the last flush, which is what flushes it: written
+        # back to back, a fast CPU wrote the fifth within the microsecond (it failed 2 of 3 full runs on
+        # a quiet AMD EPYC).
+        time.sleep(0.002)
         writer.write(topic, log_time, data, msgtype)
     crashed = tmp_path / "crashed"
     shutil.copytree(tmp_path / "rec", crashed)  # what a SIGKILL now would leave
