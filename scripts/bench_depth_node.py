@@ -174,7 +174,8 @@ def _measure(args: argparse.Namespace, threads: int, rate: float, weights: str, 
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-    from ccnext_ros.conversions import array_to_image, ns_to_stamp, stamp_to_ns
+    from ccnext_core.stereo.geometry import StereoCamera
+    from ccnext_ros.conversions import array_to_image, camera_info_data_to_msg, ns_to_stamp, stamp_to_ns
 
     backend = _bare_backend(args, threads, weights, net_w, net_h)
     scene = _scene(width, height, min(24, width // 8))
@@ -217,14 +218,9 @@ def _measure(args: argparse.Namespace, threads: int, rate: float, weights: str, 
         if not args.no_points:
             node.create_subscription(PointCloud2, "points2", lambda msg: None, 5)
         left, right = scene
-        fx, baseline = 0.58 * width, 0.54
-        infos = []
-        for tx in (0.0, -fx * baseline):
-            info = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
-            info.k = [fx, 0.0, width / 2, 0.0, fx, height / 2, 0.0, 0.0, 1.0]
-            info.p = [fx, 0.0, width / 2, tx, 0.0, fx, height / 2, 0.0, 0.0, 0.0, 1.0, 0.0]
-            info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-            infos.append(info)
+        camera = StereoCamera(fx=0.58 * width, fy=0.58 * width, cx=width / 2, cy=height / 2, baseline=0.54,
+                              doffs=0.0, width=width, height=height)
+        infos = [camera_info_data_to_msg(camera.left_info()), camera_info_data_to_msg(camera.right_info())]
         images = [array_to_image(left, "rgb8"), array_to_image(right, "rgb8")]
 
         deadline = time.monotonic() + 60

@@ -104,7 +104,8 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo, Image
 
-    from ccnext_ros.conversions import array_to_image, ns_to_stamp, stamp_to_ns
+    from ccnext_core.stereo.geometry import StereoCamera
+    from ccnext_ros.conversions import array_to_image, camera_info_data_to_msg, ns_to_stamp, stamp_to_ns
 
     processes = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO)
                  for c in commands]
@@ -121,13 +122,9 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
         for rig in rigs:
             left, right, fx, baseline = scenes[rig]
             height, width = left.shape[:2]
-            infos = []
-            for tx in (0.0, -fx * baseline):
-                info = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
-                info.k = [fx, 0.0, width / 2, 0.0, fx, height / 2, 0.0, 0.0, 1.0]
-                info.p = [fx, 0.0, width / 2, tx, 0.0, fx, height / 2, 0.0, 0.0, 0.0, 1.0, 0.0]
-                info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-                infos.append(info)
+            camera = StereoCamera(fx=fx, fy=fx, cx=width / 2, cy=height / 2, baseline=baseline, doffs=0.0,
+                                  width=width, height=height)
+            infos = [camera_info_data_to_msg(info) for info in (camera.left_info(), camera.right_info())]
             messages[rig] = (*infos, array_to_image(left, "rgb8"), array_to_image(right, "rgb8"))
             pubs[rig] = [node.create_publisher(t, f"/{rig}/{name}", qos) for name, t in (
                 ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo),
