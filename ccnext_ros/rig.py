@@ -185,6 +185,7 @@ class Rig:
         self.stamps_warned = False
         self.publishers_offer: str | None = None
         self.image_bytes = 0
+        self.info_pixels = 0
         self.hardware_id = ""
         self.pairs_total = 0
         self.published = 0
@@ -235,6 +236,7 @@ class Rig:
 
     # inputs (executor thread) ----------------------------------------------------------------
     def on_info(self, side: str, msg: CameraInfo) -> None:
+        self.info_pixels = int(msg.width) * int(msg.height)
         try:
             self.processor.add_info(side, msg)
         except InputError as err:
@@ -377,6 +379,7 @@ class Rig:
         context = InputContext(
             subscription_reliability=qos.RELIABLE if reliabilities == {qos.RELIABLE} else qos.BEST_EFFORT,
             publishers_offer=self.publishers_offer, image_bytes=self.image_bytes,
+            info_pixels=self.info_pixels,
             approximate_sync=cfg.approximate_sync, sync_slop_s=cfg.sync_slop)
         topics = f"{self.processor.topics['left']} + {self.processor.topics['right']}"
         for diagnosis in self.monitor.diagnose(context):

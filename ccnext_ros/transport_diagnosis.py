@@ -70,6 +70,9 @@ class InputContext:
     subscription_reliability: str = "best_effort"   # of the image subscriptions now
     publishers_offer: str | None = None             # "reliable" / "best_effort" / None (unknown)
     image_bytes: int = 0                            # size of the last image message
+    # width * height of the last camera_info: a lower bound on an image's size (1 byte per pixel)
+    # while no image has arrived yet (the middleware's lost-sample events can come first)
+    info_pixels: int = 0
     approximate_sync: bool = False
     sync_slop_s: float = 0.02
 
@@ -230,8 +233,15 @@ def _transport_message(sides: dict[str, SideEvidence], context: InputContext) ->
         fixes.append("a publisher is best effort, so nothing repairs a loss: make the camera driver "
                      "publish reliable if it can")
     # A stereo driver writes both images of a pair into its one segment, back to back.
-    if 2 * context.image_bytes > FASTDDS_DEFAULT_SHM_SEGMENT:
-        fixes.append(f"a stereo pair of {2 * context.image_bytes / 2**20:.1f} MiB exceeds Fast DDS's default "
+    if context.image_bytes:
+        pair = f"a stereo pair of {2 * context.image_bytes / 2**20:.1f} MiB"
+        pair_bytes = 2 * context.image_bytes
+    else:
+        pair = (f"a stereo pair of at least {2 * context.info_pixels / 2**20:.1f} MiB (camera_info's size "
+                "at 1 byte per pixel; no image arrived yet)")
+        pair_bytes = 2 * context.info_pixels
+    if pair_bytes > FASTDDS_DEFAULT_SHM_SEGMENT:
+        fixes.append(f"{pair} exceeds Fast DDS's default "
                      "512 KiB shared-memory segment: start the camera driver and this node with "
                      "FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA, or give both a Fast DDS profile with a "
                      "larger SHM <segment_size>")

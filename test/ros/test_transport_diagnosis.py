@@ -69,6 +69,21 @@ def test_middleware_lost_events_alone_are_a_diagnosis():
     assert monitor.evidence("left").lost_events == 0   # counted per diagnosis
 
 
+def test_losses_before_the_first_image_size_the_pair_from_camera_info():
+    # Measured in CI: a best-effort 1242x375 camera on 512 KiB segments; the middleware reported
+    # lost samples before any image reached the node, and the advice left out the segment size.
+    monitor = InputMonitor()
+    monitor.lost("left", 3)
+    monitor.lost("right", 3)
+    context = InputContext(publishers_offer="best_effort", info_pixels=1242 * 375)
+    (diagnosis,) = monitor.diagnose(context)
+    assert "a stereo pair of at least 0.9 MiB (camera_info's size" in diagnosis.message
+    assert "FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA" in diagnosis.message
+    monitor.lost("left", 3)
+    (small,) = monitor.diagnose(InputContext(publishers_offer="best_effort", info_pixels=320 * 240))
+    assert "LARGE_DATA" not in small.message   # 150 KiB a pair: the segment is not the cause
+
+
 @pytest.mark.parametrize("approximate, slop, fix", [
     (False, 0.02, "set approximate_sync true and sync_slop >= 0.023"),
     (True, 0.005, "sync_slop 0.005 s is smaller than that; set sync_slop >= 0.023"),
