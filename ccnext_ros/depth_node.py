@@ -755,9 +755,13 @@ class DepthNode(Node):
         """One line with the totals since start (the node logs it when it stops); None unconfigured."""
         if self.processor is None:
             return None
-        return (f"totals: {self.pairs_total} pairs received, {self.published} published, "
+        line = (f"totals: {self.pairs_total} pairs received, {self.published} published, "
                 f"{sum(rig.mailbox.dropped for rig in self._rigs)} dropped (newer arrived), "
                 f"{sum(rig.processor.dropped_unpaired for rig in self._rigs)} unpaired images")
+        if len(self._rigs) > 1:   # the share each rig got (the fairness rule, docs/DEPTH_NODE.md)
+            line += "; per rig: " + ", ".join(f"{rig.name} {rig.published} of {rig.pairs_total}"
+                                              for rig in self._rigs)
+        return line
 
     def destroy_node(self) -> None:
         self._closing = True

@@ -47,11 +47,21 @@ from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
 
 
 def peak_rss_mib(pid: int) -> float:
-    """VmHWM (peak resident set) of a running process, MiB."""
+    """VmHWM (peak resident set) of a running process and its children (a backend_process child), MiB."""
+    total = 0.0
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmHWM for pid {pid}")
+            total = int(line.split()[1]) / 1024
+            break
+    else:
+        raise RuntimeError(f"no VmHWM for pid {pid}")
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            try:
+                total += peak_rss_mib(int(child))
+            except (OSError, RuntimeError):   # ended meanwhile
+                pass
+    return total
 
 
 def rig_scene(index: int, width: int, height: int) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -78,7 +88,7 @@ def random_checkpoint(directory: str) -> str:
 
 
 def node_command(args: argparse.Namespace, weights: str, rigs: list[str], namespace: str = "",
-                 max_batch: int | None = None) -> list[str]:
+                 max_batch: int | None = None, backend_process: str | None = None) -> list[str]:
     command = [sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args",
                "-p", f"backend:={args.backend}", "-p", f"input_width:={args.input_width}",
                "-p", f"input_height:={args.input_height}", "-p", "image_qos_reliability:=reliable",
@@ -89,13 +99,15 @@ def node_command(args: argparse.Namespace, weights: str, rigs: list[str], namesp
         command += ["-p", f"rigs:=[{','.join(rigs)}]"]
     if max_batch is not None:
         command += ["-p", f"max_batch:={max_batch}"]
+    if backend_process is not None:
+        command += ["-p", f"backend_process:={backend_process}"]
     if namespace:
         command += ["-r", f"__ns:={namespace}"]
     return command
 
 
 def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[str],
-              scenes: dict[str, tuple]) -> dict:
+              scenes: dict[str, tuple], env: dict[str, str] | None = None) -> dict:
     """Start the node processes, feed every rig at args.rate for warm-up + measured time, and return
     {"rates": {rig: outputs/s}, "rss": [peak MiB per process], "depth": {(rig, stamp): bytes}}."""
     import rclpy
@@ -107,8 +119,10 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
     from ccnext_core.stereo.geometry import StereoCamera
     from ccnext_ros.conversions import array_to_image, camera_info_data_to_msg, ns_to_stamp, stamp_to_ns
 
-    processes = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO)
-                 for c in commands]
+    # stderr into files, not pipes: a pipe nobody reads fills (64 KiB) and then blocks the node's logging
+    logs = [tempfile.TemporaryFile("w+") for _ in commands]
+    processes = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=log, text=True, cwd=REPO, env=env)
+                 for c, log in zip(commands, logs, strict=True)]
     context = rclpy.context.Context()
     rclpy.init(context=context)
     node = Node("bench_multi_rig_driver", context=context)
@@ -117,6 +131,7 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
     qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
     received: dict[str, list[int]] = {rig: [] for rig in rigs}
     depth: dict[tuple[str, int], bytes] = {}
+    drivers: list[tuple] = []   # (context, node) of each rig's camera driver
     try:
         pubs, messages = {}, {}
         for rig in rigs:
@@ -126,7 +141,13 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
                                   width=width, height=height)
             infos = [camera_info_data_to_msg(info) for info in (camera.left_info(), camera.right_info())]
             messages[rig] = (*infos, array_to_image(left, "rgb8"), array_to_image(right, "rgb8"))
-            pubs[rig] = [node.create_publisher(t, f"/{rig}/{name}", qos) for name, t in (
+            driver = node
+            if not args.one_driver:   # each rig's camera its own driver: its own DDS participant
+                driver_context = rclpy.context.Context()
+                rclpy.init(context=driver_context)
+                driver = Node(f"bench_camera_{rig}", context=driver_context)
+                drivers.append((driver_context, driver))
+            pubs[rig] = [driver.create_publisher(t, f"/{rig}/{name}", qos) for name, t in (
                 ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo),
                 ("left/image_rect", Image), ("right/image_rect", Image))]
 
@@ -140,7 +161,7 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
         while any(p[2].get_subscription_count() == 0 for p in pubs.values()) and time.monotonic() < deadline:
             for process in processes:
                 if process.poll() is not None:
-                    raise RuntimeError(f"a depth_node exited: {process.stderr.read().strip()}")
+                    raise RuntimeError(f"a depth_node exited: {_log_text(logs[processes.index(process)])}")
             executor.spin_once(timeout_sec=0.1)
         period_ns = int(1e9 / args.rate)
         start = time.monotonic_ns()
@@ -170,9 +191,19 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+        for driver_context, driver in drivers:
+            driver.destroy_node()
+            rclpy.try_shutdown(context=driver_context)
     rates = {rig: sum(measured_from <= t < end for t in times) / args.seconds
              for rig, times in received.items()}
-    return {"rates": rates, "rss": rss, "depth": depth}
+    totals = [line.split("totals: ", 1)[1] for log in logs for line in _log_text(log).splitlines()
+              if "totals: " in line]
+    return {"rates": rates, "rss": rss, "depth": depth, "totals": totals}
+
+
+def _log_text(log) -> str:
+    log.seek(0)
+    return log.read().strip()
 
 
 def batched_difference(args: argparse.Namespace, weights: str, scenes: dict[str, tuple]) -> float:
@@ -192,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backend", choices=("sgbm", "ccnext"), default="sgbm")
     parser.add_argument("--weights", default="", help="ccnext checkpoint (default: random, untrained)")
-    parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"))
+    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
+                        help="the nodes' precision (default: the node's auto); the outputs check is fp32")
     parser.add_argument("--rigs", type=int, default=3)
     parser.add_argument("--size", default="640x192", help="image size WxH (the network input too)")
     parser.add_argument("--rate", type=float, default=5.0, help="pairs per second per rig")
@@ -201,28 +233,51 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--disparity-range", type=int, default=64, help="sgbm disparity_range")
     parser.add_argument("--max-batch", default="", help="the one process's max_batch, one run per value "
                         "(comma-separated, e.g. 1,3; default: the node's default)")
+    parser.add_argument("--one-driver", action="store_true", help="publish every rig's images from one DDS "
+                        "participant (one driver for all cameras) instead of one per rig")
+    parser.add_argument("--separate-env", action="append", default=[], metavar="NAME=VALUE",
+                        help="an environment variable of the single-rig processes only (e.g. "
+                        "OMP_WAIT_POLICY=PASSIVE); repeatable")
+    parser.add_argument("--backend-process", default="", help="the one process's backend_process, one run "
+                        "per value (comma-separated, e.g. inline,child; default: the node's default); the "
+                        "single-rig processes keep the default")
     args = parser.parse_args(argv)
-    caps = [int(v) for v in args.max_batch.split(",") if v.strip()] or [None]
+    try:
+        caps = [int(v) for v in args.max_batch.split(",") if v.strip()] or [None]
+    except ValueError:
+        parser.error(f"--max-batch takes integers, got {args.max_batch!r}")
+    if any("=" not in item for item in args.separate_env):
+        parser.error(f"--separate-env takes NAME=VALUE, got {args.separate_env!r}")
+    separate_env = dict(os.environ, **dict(item.split("=", 1) for item in args.separate_env))
+    places = [v.strip() for v in args.backend_process.split(",") if v.strip()] or [None]
+    if not set(places) <= {None, "auto", "inline", "child"}:
+        parser.error(f"--backend-process takes auto, inline or child, got {args.backend_process!r}")
     width, height = (int(v) for v in args.size.lower().split("x"))
     args.input_width, args.input_height = max(64, width // 32 * 32), max(64, height // 32 * 32)
     rigs = [f"r{i}" for i in range(args.rigs)]
     scenes = {rig: rig_scene(i, width, height) for i, rig in enumerate(rigs)}
     print(f"cpu: {read_cpuinfo()[0]} ({os.cpu_count()} cores); load average before {os.getloadavg()[0]:.2f}")
-    print(f"{args.backend}, {args.rigs} rigs of {width}x{height} at {args.rate:g} Hz each, "
-          f"{args.seconds:g} s measured after {args.warmup:g} s")
+    print(f"{args.backend} ({args.precision}), {args.rigs} rigs of {width}x{height} at {args.rate:g} Hz each, "
+          f"{args.seconds:g} s measured after {args.warmup:g} s; cameras published from "
+          + ("one DDS participant" if args.one_driver else "one DDS participant per rig")
+          + (f"; single-rig processes with {' '.join(args.separate_env)}" if args.separate_env else ""))
     with tempfile.TemporaryDirectory() as tmp:
         weights = args.weights or (random_checkpoint(tmp) if args.backend == "ccnext" else "")
-        ones = {cap: run_setup(args, [node_command(args, weights, rigs, max_batch=cap)], rigs, scenes)
-                for cap in caps}
-        separate = run_setup(args, [node_command(args, weights, [], f"/{rig}") for rig in rigs], rigs, scenes)
+        ones = {(cap, place): run_setup(args, [node_command(args, weights, rigs, max_batch=cap,
+                                                            backend_process=place)], rigs, scenes)
+                for cap in caps for place in places}
+        separate = run_setup(args, [node_command(args, weights, [], f"/{rig}") for rig in rigs], rigs, scenes,
+                             separate_env)
         difference = batched_difference(args, weights, scenes) if args.backend == "ccnext" else None
     print(f"load average after {os.getloadavg()[0]:.2f}")
     total_separate = sum(separate["rates"].values())
     print("separate: single-rig processes " + ", ".join(f"{r:.0f}" for r in separate["rss"])
           + f" MiB peak (sum {sum(separate['rss']):.0f}); {total_separate:.2f} depth/s")
+    print("separate: " + ", ".join(f"{rig} {rate:.2f}/s" for rig, rate in separate["rates"].items()))
     goal = 1.15 if args.backend == "ccnext" else 1.0
-    for cap, one in ones.items():
-        named = "" if cap is None else f"max_batch {cap}: "
+    for (cap, place), one in ones.items():
+        named = "".join(f"{name} {value}: " for name, value in (("max_batch", cap), ("backend_process", place))
+                        if value is not None)
         total_one = sum(one["rates"].values())
         print(f"{named}memory: one process {one['rss'][0]:.0f} MiB peak; ratio to one single-rig process "
               f"{one['rss'][0] / max(separate['rss']):.2f}x (goal <= 1.3x)")
@@ -233,6 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         spread = (max(rates.values()) - min(rates.values())) / max(max(rates.values()), 1e-9)
         print(f"{named}fairness: " + ", ".join(f"{rig} {rate:.2f}/s" for rig, rate in rates.items())
               + f"; spread {100 * spread:.0f} % (goal <= 20 %)")
+        print(f"{named}the node's totals (warm-up included): " + " | ".join(one["totals"]))
         if args.backend == "sgbm":
             common = set(one["depth"]) & set(separate["depth"])
             same = sum(one["depth"][key] == separate["depth"][key] for key in common)

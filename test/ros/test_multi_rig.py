@@ -196,6 +196,10 @@ def test_a_silent_rig_and_a_broken_calibration_leave_the_others_publishing(ros_c
         assert silent.level == DiagnosticStatus.WARN and silent.message.startswith("no input for"), silent
         assert any(s.level == DiagnosticStatus.WARN and "/broken/left/camera_info" in s.message
                    for s in broken_status), [s.message for s in broken_status]
+        # The totals line the node logs when it stops gives each rig's share (published of pairs)
+        totals = node.totals_line()
+        share = f"front {node.rigs['front'].published} of {node.rigs['front'].pairs_total}"
+        assert totals.endswith(f"; per rig: {share}, silent 0 of 0, broken 0 of 20"), totals
     finally:
         cameras.close()
         node.destroy_node()
