@@ -198,7 +198,8 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
              for rig, times in received.items()}
     totals = [line.split("totals: ", 1)[1] for log in logs for line in _log_text(log).splitlines()
               if "totals: " in line]
-    return {"rates": rates, "rss": rss, "depth": depth, "totals": totals}
+    lost = sum(line.count("images lost in transport") for log in logs for line in _log_text(log).splitlines())
+    return {"rates": rates, "rss": rss, "depth": depth, "totals": totals, "lost_warnings": lost}
 
 
 def _log_text(log) -> str:
@@ -288,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
         spread = (max(rates.values()) - min(rates.values())) / max(max(rates.values()), 1e-9)
         print(f"{named}fairness: " + ", ".join(f"{rig} {rate:.2f}/s" for rig, rate in rates.items())
               + f"; spread {100 * spread:.0f} % (goal <= 20 %)")
-        print(f"{named}the node's totals (warm-up included): " + " | ".join(one["totals"]))
+        print(f"{named}the node's totals (warm-up included): " + " | ".join(one["totals"])
+              + f"; 'images lost in transport' warnings: {one['lost_warnings']}")
         if args.backend == "sgbm":
             common = set(one["depth"]) & set(separate["depth"])
             same = sum(one["depth"][key] == separate["depth"][key] for key in common)

@@ -1,0 +1,52 @@
+"""scripts/bench_multi_rig.py: a user's bad option is one error line before anything starts; the
+peak RSS it reports counts a backend_process child."""
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "bench_multi_rig.py"
+
+
+def _script():
+    saved = dict(os.environ)   # the script fills in DDS variables for its own run: not for this process
+    spec = importlib.util.spec_from_file_location("bench_multi_rig", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+    return module
+
+
+@pytest.mark.parametrize("args, said", [
+    (["--separate-env", "OMP_WAIT_POLICY"], "--separate-env takes NAME=VALUE"),
+    (["--max-batch", "one"], "--max-batch takes integers"),
+    (["--backend-process", "inline,elsewhere"], "--backend-process takes auto, inline or child"),
+])
+def test_bad_options_are_one_error_line(args, said):
+    done = subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and said in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_peak_rss_counts_the_children():
+    bench = _script()
+    # A child that touches 64 MiB and waits: its parent (this test process) must be counted with it.
+    child = subprocess.Popen([sys.executable, "-c", "import sys, time; b = bytearray(64 << 20); "
+                              "print('ready', flush=True); time.sleep(30)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        alone = bench.peak_rss_mib(child.pid)
+        with_child = bench.peak_rss_mib(os.getpid())
+        assert alone >= 64
+        mine = next(int(line.split()[1]) / 1024 for line in Path("/proc/self/status").read_text().splitlines()
+                    if line.startswith("VmHWM:"))
+        assert with_child >= mine + alone - 1   # allow for rounding; ours may have grown meanwhile
+    finally:
+        child.kill()
+        child.wait()
