@@ -30,6 +30,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -202,7 +203,7 @@ def run_setup(args: argparse.Namespace, commands: list[list[str]], rigs: list[st
     return {"rates": rates, "rss": rss, "depth": depth, "totals": totals, "lost_warnings": lost}
 
 
-def _log_text(log) -> str:
+def _log_text(log: Any) -> str:
     log.seek(0)
     return log.read().strip()
 
@@ -258,8 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     rigs = [f"r{i}" for i in range(args.rigs)]
     scenes = {rig: rig_scene(i, width, height) for i, rig in enumerate(rigs)}
     print(f"cpu: {read_cpuinfo()[0]} ({os.cpu_count()} cores); load average before {os.getloadavg()[0]:.2f}")
-    print(f"{args.backend} ({args.precision}), {args.rigs} rigs of {width}x{height} at {args.rate:g} Hz each, "
-          f"{args.seconds:g} s measured after {args.warmup:g} s; cameras published from "
+    print(f"{args.backend} ({args.precision}), {args.rigs} rigs of {width}x{height} at {args.rate:g} Hz "
+          f"each, {args.seconds:g} s measured after {args.warmup:g} s; cameras published from "
           + ("one DDS participant" if args.one_driver else "one DDS participant per rig")
           + (f"; single-rig processes with {' '.join(args.separate_env)}" if args.separate_env else ""))
     with tempfile.TemporaryDirectory() as tmp:
@@ -277,8 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     print("separate: " + ", ".join(f"{rig} {rate:.2f}/s" for rig, rate in separate["rates"].items()))
     goal = 1.15 if args.backend == "ccnext" else 1.0
     for (cap, place), one in ones.items():
-        named = "".join(f"{name} {value}: " for name, value in (("max_batch", cap), ("backend_process", place))
-                        if value is not None)
+        settings = (("max_batch", cap), ("backend_process", place))
+        named = "".join(f"{name} {value}: " for name, value in settings if value is not None)
         total_one = sum(one["rates"].values())
         print(f"{named}memory: one process {one['rss'][0]:.0f} MiB peak; ratio to one single-rig process "
               f"{one['rss'][0] / max(separate['rss']):.2f}x (goal <= 1.3x)")

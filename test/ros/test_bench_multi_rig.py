@@ -37,8 +37,8 @@ def test_bad_options_are_one_error_line(args, said):
 def test_peak_rss_counts_the_children():
     bench = _script()
     # A child that touches 64 MiB and waits: its parent (this test process) must be counted with it.
-    child = subprocess.Popen([sys.executable, "-c", "import sys, time; b = bytearray(64 << 20); "
-                              "print('ready', flush=True); time.sleep(30)"], stdout=subprocess.PIPE, text=True)
+    code = "import time; b = bytearray(64 << 20); print('ready', flush=True); time.sleep(30)"
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout.readline().strip() == "ready"
         alone = bench.peak_rss_mib(child.pid)
