@@ -12,6 +12,12 @@ pixel count must read the size exactly as that decoder will, and refuse what it 
   too). A height of 0 (to be set by a DNL marker later) is refused: libjpeg cannot decode it.
 - PNG: the IHDR chunk, which must come first (libpng refuses anything else).
 - Any other format is refused, naming it.
+
+``file_image_size`` also reads the image files a dataset folder may hold (``ccnext-bag convert``):
+binary and ASCII PNM (P1-P6: width and height are the first two numbers after the magic, ``#``
+comments to the end of a line), BMP (the DIB header's width and |height|; a negative height is
+top-down) and classic TIFF (ImageWidth and ImageLength of the first directory, the page OpenCV
+decodes); BigTIFF and any other format are refused.
 """
 
 from __future__ import annotations
@@ -122,4 +128,73 @@ def compressed_size(data: bytes) -> tuple[int, int]:
     raise ImageEncodingError(f"compressed image data is {kind}, not jpeg or png; refused without decoding")
 
 
-__all__ = ["JPEG_SIGNATURE", "PNG_SIGNATURE", "compressed_size", "image_format"]
+def _pnm_size(data: bytes) -> tuple[int, int]:
+    numbers: list[int] = []
+    i, n = 2, min(len(data), 4096)   # a PNM header is a few dozen bytes; comments may lengthen it
+    while len(numbers) < 2 and i < n:
+        c = data[i:i + 1]
+        if c == b"#":
+            while i < n and data[i:i + 1] not in (b"\n", b"\r"):
+                i += 1
+        elif c.isspace():
+            i += 1
+        elif c.isdigit():
+            start = i
+            while i < n and data[i:i + 1].isdigit():
+                i += 1
+            numbers.append(int(data[start:i]))
+        else:
+            raise ImageEncodingError(f"PNM header has {c!r} where its size should be")
+    if len(numbers) < 2 or not all(0 < v < 1 << 31 for v in numbers):
+        raise ImageEncodingError("PNM header gives no valid size")
+    return numbers[0], numbers[1]
+
+
+def _bmp_size(data: bytes) -> tuple[int, int]:
+    if len(data) < 26:
+        raise ImageEncodingError(f"BMP header truncated ({len(data)} bytes)")
+    header = int.from_bytes(data[14:18], "little")
+    if header == 12:   # OS/2 BITMAPCOREHEADER: 16-bit unsigned sizes
+        width, height = int.from_bytes(data[18:20], "little"), int.from_bytes(data[20:22], "little")
+    else:
+        width = int.from_bytes(data[18:22], "little", signed=True)
+        height = abs(int.from_bytes(data[22:26], "little", signed=True))
+    if width <= 0 or height <= 0:
+        raise ImageEncodingError(f"BMP header gives an invalid size {width}x{height}")
+    return width, height
+
+
+def _tiff_size(data: bytes) -> tuple[int, int]:
+    order = "little" if data[:2] == b"II" else "big"   # image_format saw the magic with version 42
+    ifd = int.from_bytes(data[4:8], order)
+    if ifd + 2 > len(data):
+        raise ImageEncodingError("TIFF's first directory lies past the end of the data")
+    count = int.from_bytes(data[ifd:ifd + 2], order)
+    found: dict[int, int] = {}
+    for k in range(count):
+        entry = data[ifd + 2 + 12 * k: ifd + 14 + 12 * k]
+        if len(entry) < 12:
+            break
+        tag, kind = int.from_bytes(entry[0:2], order), int.from_bytes(entry[2:4], order)
+        if tag in (256, 257) and kind in (3, 4):   # SHORT / LONG, the value in the entry itself
+            found[tag] = int.from_bytes(entry[8:10] if kind == 3 else entry[8:12], order)
+    if 256 not in found or 257 not in found or not (found[256] > 0 and found[257] > 0):
+        raise ImageEncodingError("TIFF's first directory gives no valid ImageWidth / ImageLength")
+    return found[256], found[257]
+
+
+def file_image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) of an image file's bytes, from its header: jpeg, png, PNM, BMP or TIFF.
+
+    Raises ImageEncodingError for a header it cannot read and for any other format."""
+    kind = image_format(data)
+    if kind in ("jpeg", "png"):
+        return compressed_size(data)
+    readers = {"PNM": _pnm_size, "BMP": _bmp_size, "TIFF": _tiff_size}
+    if kind not in readers:
+        raise ImageEncodingError(f"image data is {kind}, not jpeg, png, PNM, BMP or TIFF; refused without "
+                                 "decoding")
+    return readers[kind](data)
+
+
+__all__ = ["JPEG_SIGNATURE", "PNG_SIGNATURE", "compressed_size", "file_image_size", "image_format"]

@@ -34,7 +34,7 @@ from ccnext_core.paths import check_directory, check_regular_file, read_regular_
 from ccnext_core.stereo.calibration import read_kitti_cam_to_cam
 from ccnext_core.stereo.geometry import CameraInfoData
 from ccnext_core.stereo.image_encoding import DEFAULT_MAX_PIXELS
-from ccnext_core.stereo.image_header import compressed_size, image_format
+from ccnext_core.stereo.image_header import file_image_size
 
 from .signals import StopRequest
 
@@ -68,17 +68,17 @@ def parse_kitti_timestamp(text: str) -> int:
 def _read_image(path: Path, colour: bool) -> np.ndarray:
     # read through paths.read_regular_file: cv2.imread would block on a FIFO named like an image
     data = read_regular_file(path, "image", DatasetError, _IMAGE_MAX_BYTES)
-    if image_format(data) in ("jpeg", "png"):
-        # OpenCV allocates what the header announces: a 1 MB png of 20000x20000 zeros took 8 GB
-        try:
-            width, height = compressed_size(data)
-        except ImageEncodingError as err:
-            raise DatasetError(f"{path}: cannot read image ({err})") from err
-        if width * height > DEFAULT_MAX_PIXELS:
-            raise DatasetError(f"{path}: a {width}x{height} image ({width * height / 1e6:.1f} MP), over "
-                               f"the {DEFAULT_MAX_PIXELS / 1e6:.1f} MP a depth node takes "
-                               "(max_image_pixels), "
-                               "refused without decoding")
+    # OpenCV allocates what the header announces: a 1 MB png of 20000x20000 zeros took 8 GB, and a
+    # deflate-compressed TIFF or an RLE BMP can announce as much
+    try:
+        width, height = file_image_size(data)
+    except ImageEncodingError as err:
+        raise DatasetError(f"{path}: cannot read image ({err})") from err
+    if width * height > DEFAULT_MAX_PIXELS:
+        raise DatasetError(f"{path}: a {width}x{height} image ({width * height / 1e6:.1f} MP), over "
+                           f"the {DEFAULT_MAX_PIXELS / 1e6:.1f} MP a depth node takes "
+                           "(max_image_pixels), "
+                           "refused without decoding")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise DatasetError(f"{path}: cannot read image")

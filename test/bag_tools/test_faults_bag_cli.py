@@ -11,6 +11,10 @@ Which issue item each test covers:
 - bounded chunk decompression, peak RSS of a whole tool run:
   test_decompression_bombs_stay_bounded_in_memory (the 33 KB zstd file with an honest 1 GiB chunk,
   the 4.3 MB lz4 chunk bomb announcing 1 GiB or lying about it, one announcing exactly the limit)
+- images whose headers announce more than a depth node takes, in every format convert reads (png, jpeg,
+  PNM, BMP, TIFF: only png/jpeg were checked, hostile pass of issue 26), and formats whose size cannot be
+  read: test_convert_refuses_images_announcing_a_huge_size_without_decoding,
+  test_convert_refuses_an_image_format_whose_size_it_cannot_read
 - clear, text from a file escaped: test_info_escapes_topic_names_and_types_from_the_file,
   test_error_line_escapes_topic_names_from_the_file
 - clear, every error about a file names the file: asserted in each test above, and
@@ -281,3 +285,45 @@ def test_play_refuses_a_speed_factor_that_never_ends_or_means_nothing(rate, caps
     assert main(["play", str(REPO / "bags" / "synthetic_stereo"), "--rate", rate]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: --rate must be between") and err.count("\n") == 1
+
+
+def _announcing(kind: str, width: int, height: int) -> bytes:
+    """A small file of `kind` whose header announces width x height (the data is far too short)."""
+    if kind == "ppm":
+        return f"P6\n# a comment\n{width} {height}\n255\n".encode() + bytes(64)
+    if kind == "bmp":
+        ok, data = cv2.imencode(".bmp", np.zeros((4, 4, 3), np.uint8))
+        data = bytearray(data.tobytes())
+        data[18:22], data[22:26] = width.to_bytes(4, "little"), (-height).to_bytes(4, "little", signed=True)
+        return bytes(data)
+    # tiff, little-endian, deflate: ImageWidth, ImageLength (LONG), BitsPerSample, Compression 8
+    entries = [(256, 4, width), (257, 4, height), (258, 3, 8), (259, 3, 8), (262, 3, 1), (273, 4, 200),
+               (277, 3, 1), (278, 4, height), (279, 4, 16)]
+    ifd = len(entries).to_bytes(2, "little") + b"".join(
+        tag.to_bytes(2, "little") + kind_.to_bytes(2, "little") + (1).to_bytes(4, "little")
+        + value.to_bytes(4, "little") for tag, kind_, value in entries) + bytes(4)
+    return b"II*\x00" + (8).to_bytes(4, "little") + ifd + bytes(64)
+
+
+@pytest.mark.parametrize("kind", ["ppm", "bmp", "tif"])
+def test_convert_refuses_images_announcing_a_huge_size_without_decoding(tmp_path, capsys, kind):
+    """Hostile pass of issue 26: only png/jpeg headers were checked, so a 150-byte TIFF, BMP or PPM
+    announcing 20000x20000 went to cv2.imdecode, which allocates what the header says (1.2 GB a view)."""
+    folder, calib = _pairs_folder(tmp_path)
+    for side in ("left", "right"):
+        (folder / f"000_{side}.png").unlink()
+        (folder / f"000_{side}.{kind}").write_bytes(_announcing(kind, 20000, 20000))
+    assert main(["convert", "pairs", str(folder), "--calib", str(calib), "-o", str(tmp_path / "out")]) == 1
+    line = _error_line(capsys)
+    assert f"000_left.{kind}" in line and "20000x20000" in line and "refused without decoding" in line, line
+    assert not (tmp_path / "out").exists()
+
+
+def test_convert_refuses_an_image_format_whose_size_it_cannot_read(tmp_path, capsys):
+    folder, calib = _pairs_folder(tmp_path)
+    ok, webp = cv2.imencode(".webp", np.zeros((48, 64, 3), np.uint8))
+    for side in ("left", "right"):
+        (folder / f"000_{side}.png").write_bytes(webp.tobytes())   # named .png, a WebP inside
+    assert main(["convert", "pairs", str(folder), "--calib", str(calib), "-o", str(tmp_path / "out")]) == 1
+    line = _error_line(capsys)
+    assert "000_left.png" in line and "WebP" in line and "refused without decoding" in line, line

@@ -1,4 +1,7 @@
-"""The compressed-image size guard: headers read as libjpeg / libpng read them, refused when unreadable."""
+"""The compressed-image size guard: headers read as libjpeg / libpng read them, refused when unreadable;
+the image files of a dataset folder (PNM, BMP, TIFF) sized from their headers too."""
+
+import re
 
 import crafted_images as crafted
 import cv2
@@ -7,7 +10,7 @@ import pytest
 
 from ccnext_core.errors import ImageEncodingError
 from ccnext_core.stereo.image_encoding import ImageTooLargeError, decode_compressed
-from ccnext_core.stereo.image_header import compressed_size, image_format
+from ccnext_core.stereo.image_header import compressed_size, file_image_size, image_format
 
 SIZE = (crafted.WIDTH, crafted.HEIGHT)
 
@@ -114,3 +117,24 @@ def test_a_header_that_lies_about_the_decoded_size_is_refused(monkeypatch):
     monkeypatch.setattr(cv2, "imdecode", lambda buf, flags: real(buf, flags)[:10])
     with pytest.raises(ImageEncodingError, match="decoded to 40x10, its header says 40x24"):
         decode_compressed("jpeg", data)
+
+
+@pytest.mark.parametrize("ext, grey", [(".bmp", False), (".ppm", False), (".pgm", True), (".pbm", True),
+                                       (".tif", False), (".tif", True), (".png", False), (".jpg", False)])
+def test_file_image_size_reads_what_opencv_wrote(ext, grey):
+    image = np.random.default_rng(3).integers(0, 255, (37, 53) if grey else (37, 53, 3), dtype=np.uint8)
+    ok, data = cv2.imencode(ext, image)
+    assert ok and file_image_size(data.tobytes()) == (53, 37)
+
+
+@pytest.mark.parametrize("data, said", [
+    (b"P6\n# only a comment\n", "PNM header gives no valid size"),
+    (b"P6 12 x", "PNM header has b'x'"),
+    (b"BM" + bytes(10), "BMP header truncated"),
+    (b"II+\x00" + bytes(12), "image data is unknown (first bytes 49 49 2b 00"),   # BigTIFF
+    (b"II*\x00\xff\xff\x00\x00", "first directory lies past the end"),
+    (b"RIFF\x00\x00\x00\x00WEBP", "image data is WebP (RIFF), not jpeg, png, PNM, BMP or TIFF"),
+])
+def test_file_image_size_refuses_what_it_cannot_read(data, said):
+    with pytest.raises(ImageEncodingError, match=re.escape(said)):
+        file_image_size(data)
