@@ -134,7 +134,10 @@ def check_address(address: str | None) -> None:
     """Refuse what cannot be a Ray address (typically an input that followed a bare --ray)."""
     if address in (None, "auto", "local"):
         return
-    if "://" in address or (":" in address and address.rsplit(":", 1)[1].isdigit()):
+    target = address_host_port(address)
+    if target is not None and not 0 < target[1] < 65536:   # else "Connection refused" after a probe
+        raise FleetError(f"--ray {address}: port {target[1]} is not a TCP port (1-65535)")
+    if "://" in address or target is not None:
         return
     raise FleetError(f"--ray {address}: not a Ray address (auto, ray://HOST:10001 or HOST:PORT); put the "
                      "inputs before a bare --ray, or write --ray=ADDRESS")

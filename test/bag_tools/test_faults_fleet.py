@@ -12,7 +12,8 @@ Which issue item each test covers:
   test_split_with_state_carried_from_pair_to_pair_is_refused (also the bounded item's tiny
   temporal_alpha, whose lead-in would be the whole bag), test_a_range_run_refuses_the_temporal_filter
 - item 9, Ray errors end: test_an_unreachable_ray_address_ends_within_30_s_with_one_line,
-  test_ray_connection_has_a_deadline_and_loopback_stays_loopback
+  test_ray_connection_has_a_deadline_and_loopback_stays_loopback,
+  test_a_ray_port_out_of_range_is_one_usage_line (issue 26's hostile pass: "Connection refused" before)
 - (bounded) split length: test_split_seconds_out_of_range_is_one_line,
   test_split_seconds_1e_9_is_refused_in_bounded_memory, test_split_windows_refuse_too_many_ranges,
   test_a_lead_in_many_times_the_range_is_refused (a lead-in reading the bag again for every range)
@@ -248,6 +249,18 @@ def test_ray_connection_has_a_deadline_and_loopback_stays_loopback():
     assert address_host_port("127.0.0.1:1") == ("127.0.0.1", 1) and address_host_port("auto") is None
     assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
     assert not is_loopback("10.0.0.2") and not is_loopback("example.org")
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:99999", "ray://10.0.0.2:0", "HOST:65536"])
+def test_a_ray_port_out_of_range_is_one_usage_line(tmp_path, long_bag, capsys, address):
+    """Hostile pass of issue 26: --ray=HOST:99999 probed and failed with "Connection refused", which
+    sends the user looking for a server instead of at the typo."""
+    code = main(["process", str(long_bag), "-o", str(tmp_path / "out"), *SGBM_PARAMS, "--backend", "sgbm",
+                 "--quiet", f"--ray={address}"])
+    errors = _errors(capsys.readouterr().err)
+    port = address.rsplit(":", 1)[1]
+    assert code == 2 and errors == [f"error: --ray {address}: port {port} is not a TCP port (1-65535)"], errors
+    assert not (tmp_path / "out").exists()
 
 
 # --- bounded: --split-seconds, --jobs, the manifest ------------------------------------------------------
