@@ -258,8 +258,8 @@ def test_a_ray_port_out_of_range_is_one_usage_line(tmp_path, long_bag, capsys, a
     code = main(["process", str(long_bag), "-o", str(tmp_path / "out"), *SGBM_PARAMS, "--backend", "sgbm",
                  "--quiet", f"--ray={address}"])
     errors = _errors(capsys.readouterr().err)
-    port = address.rsplit(":", 1)[1]
-    assert code == 2 and errors == [f"error: --ray {address}: port {port} is not a TCP port (1-65535)"], errors
+    said = f"error: --ray {address}: port {address.rsplit(':', 1)[1]} is not a TCP port (1-65535)"
+    assert code == 2 and errors == [said], errors
     assert not (tmp_path / "out").exists()
 
 
