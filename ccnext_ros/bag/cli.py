@@ -59,8 +59,18 @@ def _error(message: object, code: int = EXIT_FAILED) -> int:
 
 
 def _new_output(path: str) -> None:
-    if Path(path).exists():
-        raise UsageError(f"{path}: output exists already, not overwriting")
+    out = Path(path)
+    if not out.exists():
+        return
+    hint = ""
+    try:   # a bag folder without metadata.yaml: what a run killed mid-way (SIGKILL, power) leaves
+        if out.is_dir() and not out.is_symlink() and not (out / "metadata.yaml").exists() and any(
+                p.suffix == ".mcap" for p in out.iterdir()):
+            hint = (" (a bag without metadata.yaml, as a run killed before it closed the bag leaves: "
+                    f"`ccnext-bag reindex {path}` recovers what it holds, or remove it to start again)")
+    except OSError:   # unreadable: the plain line
+        pass
+    raise UsageError(f"{path}: output exists already, not overwriting{hint}")
 
 
 def _positive(value: float | None, option: str) -> None:

@@ -35,6 +35,9 @@ its fix:
 - test_a_run_stopped_before_its_first_pair_removes_its_output: SIGINT before the first pair kept the
   empty output bag, so the same command stopped at "output exists".
 
+- test_an_output_a_killed_run_left_is_named_with_the_way_out: after a SIGKILL mid-run the bare
+  "output exists already" gave no way out; the line now names the killed bag and `ccnext-bag reindex`.
+
 Cases that held before and stay as guards: a preview inside the output folder, --compare on a
 folder, --rate -1.
 """
@@ -279,3 +282,21 @@ def test_a_run_stopped_before_its_first_pair_removes_its_output(tmp_path, monkey
     out = tmp_path / "out"
     assert main(["process", str(SAMPLE), "-o", str(out), *PARAMS]) == 130
     assert not out.exists()
+
+
+def test_an_output_a_killed_run_left_is_named_with_the_way_out(tmp_path, capsys):
+    """Hostile pass of issue 26: after a SIGKILL mid-run the output bag (no metadata.yaml, no summary)
+    stopped the same command at a bare "output exists already"; the line now says what it is and
+    how to recover or restart, and the command it names works."""
+    killed = write_mcap_bag(tmp_path / "out", frames=4)
+    (killed / "metadata.yaml").unlink()
+    mcap = next(killed.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[:-200])   # summary and footer gone, as a killed writer leaves it
+    assert main(["process", str(SAMPLE), "-o", str(killed), *PARAMS]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith(f"error: {killed}: output exists already, not overwriting (a bag without "
+                           "metadata.yaml") and f"`ccnext-bag reindex {killed}` recovers" in line, line
+    assert main(["reindex", str(killed)]) == 0 and (killed / "metadata.yaml").exists()
+    capsys.readouterr()
+    assert main(["process", str(SAMPLE), "-o", str(killed), *PARAMS]) == 2   # a whole bag: the plain line
+    assert capsys.readouterr().err.strip().endswith("output exists already, not overwriting")
