@@ -73,7 +73,10 @@ _SHAPES_PER_WEIGHT = 4
 def _packed_weight(weight: torch.Tensor, x: torch.Tensor, padding: list[int], stride: list[int],
                    groups: int) -> torch.Tensor:
     version = -1 if weight.is_inference() else weight._version  # inference tensors have no counter
-    key = (tuple(x.shape), x.dtype, weight.dtype, weight.data_ptr(), version)
+    # The thread count is part of the key: oneDNN may pick another kernel (and weight layout) for another
+    # count, and a weight packed for the first then costs a reorder in every call (a 1280x384 forward with
+    # row bands took 0.85x the time of whole maps at 2 threads after one at 1 thread, 1.14x before).
+    key = (tuple(x.shape), x.dtype, weight.dtype, weight.data_ptr(), version, torch.get_num_threads())
     cached = _PACKED.get(id(weight))
     if cached is None:
         cached = _PACKED[id(weight)] = {}
@@ -110,18 +113,39 @@ def conv_pointwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
     return {"gelu": F.gelu, "relu": F.relu, "sigmoid": torch.sigmoid}[unary](y)
 
 
-CHUNK_PIXELS = 10240  # pixels per band of the row-chunked stem MLP (best of 2.5k-25k, measured)
+# Bytes of the 4C-channel hidden map per band of the row-chunked MLPs (stem and ConvNeXt blocks): about
+# the L2 cache of a core. Measured fp32 on a 2-core AMD EPYC (1 MiB L2 a core), bands of 320-10240 px:
+# best at 1920 px for C = 64 (2 MB hidden), 960-1920 for C = 128, 480 for C = 256; a stage-0 block at
+# 1280x384 took 61 ms on the whole map and 26 ms in 1920-px bands (2 threads).
+CHUNK_HIDDEN_BYTES = 2 << 20
 
 
 def _row_chunks(x: torch.Tensor, weight: torch.Tensor) -> list[tuple] | None:
-    """Index tuples of bands of about CHUNK_PIXELS pixels, (1, C, rows, W) each (contiguous in
-    channels_last), where chunking pays: oneDNN, fp32 weights, maps of >= 2 bands per image. Else None."""
+    """Index tuples of bands of rows, (1, C, rows, W) each (contiguous in channels_last), whose hidden
+    map (``weight``'s output channels, fp32) takes about CHUNK_HIDDEN_BYTES, where chunking pays: oneDNN,
+    fp32 weights, maps of >= 2 bands per image. Else None."""
     b, _, h, w = x.shape
-    if not (_onednn_ready(x) and weight.dtype == torch.float32 and h * w >= 2 * CHUNK_PIXELS
+    if not (_onednn_ready(x) and weight.dtype == torch.float32
             and x.is_contiguous(memory_format=torch.channels_last)):
         return None
-    rows = max(1, CHUNK_PIXELS // w)
+    rows = max(1, CHUNK_HIDDEN_BYTES // (weight.shape[0] * weight.element_size() * w))
+    if h < 2 * rows:
+        return None
     return [(slice(i, i + 1), slice(None), slice(r, r + rows)) for i in range(b) for r in range(0, h, rows)]
+
+
+def _banded_mlp(y: torch.Tensor, bands: list[tuple], channels: int, eps: float, expand: tuple,
+                project: tuple, out: torch.Tensor) -> torch.Tensor:
+    """``out += project(GELU(expand(LN_plain(y))))``, one band of rows at a time (in place): the hidden
+    map of a band stays in cache instead of a whole-map round trip through memory. expand / project:
+    (weight, bias) fp32; out: channels_last, the shape of y."""
+    for band in bands:
+        h = _layer_norm_plain(y[band], channels, eps)
+        h = conv_pointwise(h, *expand, unary="gelu")
+        weight = _packed_weight(project[0], h, [0, 0], [1, 1], 1)
+        torch.ops.mkldnn._convolution_pointwise_.binary(
+            out[band], h, weight, project[1], [0, 0], [1, 1], [1, 1], 1, "add", None, None, [], None)
+    return out
 
 
 def _frozen(tensor: torch.Tensor | None, dtype: torch.dtype) -> nn.Parameter | None:
@@ -174,6 +198,10 @@ class FusedConvNeXtBlock(nn.Module):
         x = x.float()
         y = conv_pointwise(x.to(self.dw_weight.dtype), self.dw_weight, self.dw_bias, padding=3,
                            groups=self.channels)
+        bands = _row_chunks(y, self.fc1_weight)
+        if bands is not None:   # the residual first, each band's MLP added to it in place
+            return _banded_mlp(y, bands, self.channels, self.eps, (self.fc1_weight, self.fc1_bias),
+                               (self.fc2_weight, self.fc2_bias), x.clone(memory_format=torch.channels_last))
         y = _layer_norm_plain(y, self.channels, self.eps).to(self.fc1_weight.dtype)
         y = conv_pointwise(y, self.fc1_weight, self.fc1_bias, unary="gelu")
         if self.fc2_weight.dtype == torch.float32:
@@ -214,27 +242,16 @@ class FusedStem(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = x.to(self.conv_weight.dtype)
         y = conv_pointwise(x, self.conv_weight, self.conv_bias, padding=3, stride=2)
-        if _row_chunks(y, self.expand_weight) is not None:
-            feature = self._mlp_by_rows(y)
+        bands = _row_chunks(y, self.expand_weight)
+        if bands is not None:   # the stem's H/2 maps were memory-bound: 1.75x faster at 640x192, 1 thread
+            feature = _banded_mlp(y, bands, self.channels, self.eps, (self.expand_weight, self.expand_bias),
+                                  (self.project_weight, self.project_bias),
+                                  torch.zeros_like(y, memory_format=torch.channels_last))
         else:
             y = _layer_norm_plain(y, self.channels, self.eps).to(self.expand_weight.dtype)
             y = conv_pointwise(y, self.expand_weight, self.expand_bias, unary="gelu")
             feature = conv_pointwise(y, self.project_weight, self.project_bias)
         return feature, self.pool(feature)
-
-    def _mlp_by_rows(self, y: torch.Tensor) -> torch.Tensor:
-        """LN, expand+GELU, project one band of rows at a time: the 4C-channel hidden map of a band
-        stays in cache instead of a full-resolution round trip through memory (the stem's H/2 maps
-        were memory-bound: 1.75x faster at 640x192, fp32, measured with 1 thread)."""
-        out = torch.zeros_like(y, memory_format=torch.channels_last)
-        for band in _row_chunks(y, self.expand_weight):
-            h = _layer_norm_plain(y[band], self.channels, self.eps)
-            h = conv_pointwise(h, self.expand_weight, self.expand_bias, unary="gelu")
-            weight = _packed_weight(self.project_weight, h, [0, 0], [1, 1], 1)
-            torch.ops.mkldnn._convolution_pointwise_.binary(
-                out[band], h, weight, self.project_bias, [0, 0], [1, 1], [1, 1], 1, "add", None, None, [],
-                None)
-        return out
 
 
 class FusedCrossAttention(nn.Module):

@@ -157,11 +157,30 @@ def test_row_chunked_stem_equals_whole_map(monkeypatch):
     stem = _randomise(BottleneckStem(16)).eval()
     fused = fastpath.FusedStem(stem, F32)
     image = torch.randn(2, 3, 32, 48)
-    monkeypatch.setattr(fastpath, "CHUNK_PIXELS", 40)  # 24x16 map: bands of 1 row, 32 bands
+    # 24x16 map, 64 hidden channels: one row's hidden map is 24 px * 64 * 4 B, so bands of 1 row, 32 bands
+    monkeypatch.setattr(fastpath, "CHUNK_HIDDEN_BYTES", 24 * 64 * 4)
     y = fastpath.conv_pointwise(image, fused.conv_weight, fused.conv_bias, padding=3, stride=2)
     assert len(fastpath._row_chunks(y, fused.expand_weight)) == 32
     for got, want in zip(fused(image), stem(image), strict=True):
         _close(got, want)
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("band_rows, bands", [(1, 22), (3, 8), (5, 6)])
+def test_row_chunked_convnext_block_equals_the_reference(monkeypatch, band_rows, bands):
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("oneDNN not built in")
+    block = _randomise(ConvNeXtBlock(16)).eval()
+    fused = fastpath.FusedConvNeXtBlock(block, F32)
+    x = torch.randn(2, 16, 11, 13).contiguous(memory_format=torch.channels_last)   # rows not a multiple
+    monkeypatch.setattr(fastpath, "CHUNK_HIDDEN_BYTES", band_rows * 13 * 64 * 4)
+    y = fastpath.conv_pointwise(x, fused.dw_weight, fused.dw_bias, padding=3, groups=16)
+    assert len(fastpath._row_chunks(y, fused.fc1_weight)) == bands
+    before = x.clone()
+    _close(fused(x), block(x))
+    assert torch.equal(x, before)   # the residual is added to a copy, never to the caller's tensor
+    monkeypatch.setattr(fastpath, "CHUNK_HIDDEN_BYTES", 6 * 13 * 64 * 4)   # < 2 bands per image: whole map
+    assert fastpath._row_chunks(y, fused.fc1_weight) is None
 
 
 @pytest.mark.parametrize("mode", ["reflect", "replicate"])
