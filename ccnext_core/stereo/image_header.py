@@ -17,7 +17,9 @@ pixel count must read the size exactly as that decoder will, and refuse what it 
 binary and ASCII PNM (P1-P6: width and height are the first two numbers after the magic, ``#``
 comments to the end of a line), BMP (the DIB header's width and |height|; a negative height is
 top-down) and classic TIFF (ImageWidth and ImageLength of the first directory, the page OpenCV
-decodes); BigTIFF and any other format are refused.
+decodes: each once, as one SHORT or LONG, since libtiff takes the first of two entries and more types;
+tiles larger than the image are refused, since the decoder allocates a whole one); BigTIFF and any
+other format are refused.
 """
 
 from __future__ import annotations
@@ -164,6 +166,11 @@ def _bmp_size(data: bytes) -> tuple[int, int]:
     return width, height
 
 
+# TIFF tags read: ImageWidth, ImageLength, TileWidth, TileLength
+_TIFF_TAGS = {256: "ImageWidth", 257: "ImageLength", 322: "TileWidth", 323: "TileLength"}
+_TIFF_MIN_TILE_PIXELS = 1 << 16   # a 256x256 tile: what GDAL and libvips write even for a small image
+
+
 def _tiff_size(data: bytes) -> tuple[int, int]:
     order = "little" if data[:2] == b"II" else "big"   # image_format saw the magic with version 42
     ifd = int.from_bytes(data[4:8], order)
@@ -176,11 +183,27 @@ def _tiff_size(data: bytes) -> tuple[int, int]:
         if len(entry) < 12:
             break
         tag, kind = int.from_bytes(entry[0:2], order), int.from_bytes(entry[2:4], order)
-        if tag in (256, 257) and kind in (3, 4):   # SHORT / LONG, the value in the entry itself
-            found[tag] = int.from_bytes(entry[8:10] if kind == 3 else entry[8:12], order)
+        if tag not in _TIFF_TAGS:
+            continue
+        # libtiff uses the first of two entries of a tag (and takes BYTE or signed types too): a directory
+        # giving ImageWidth 20000, then 64, decoded 20000x20000 while a last-wins reader saw 64
+        if tag in found:
+            raise ImageEncodingError(f"TIFF's first directory gives {_TIFF_TAGS[tag]} twice; refused")
+        if kind not in (3, 4) or int.from_bytes(entry[4:8], order) != 1:
+            raise ImageEncodingError(f"TIFF's {_TIFF_TAGS[tag]} is not one SHORT or LONG (type {kind}, "
+                                     f"count {int.from_bytes(entry[4:8], order)}); "
+                                     "refused")
+        found[tag] = int.from_bytes(entry[8:10] if kind == 3 else entry[8:12], order)
     if 256 not in found or 257 not in found or not (found[256] > 0 and found[257] > 0):
         raise ImageEncodingError("TIFF's first directory gives no valid ImageWidth / ImageLength")
-    return found[256], found[257]
+    width, height = found[256], found[257]
+    # OpenCV allocates one whole tile however small the image: 8192x8192 tiles on a 64x48 image took
+    # 600 MB. Tiles up to the image's area (or 256x256) keep that within the pixel limit on the image.
+    tile_w, tile_h = found.get(322, 0), found.get(323, 0)
+    if tile_w * tile_h > max(width * height, _TIFF_MIN_TILE_PIXELS):
+        raise ImageEncodingError(f"TIFF tiles of {tile_w}x{tile_h} are larger than its {width}x{height} "
+                                 "image; refused")
+    return width, height
 
 
 def file_image_size(data: bytes) -> tuple[int, int]:

@@ -27,6 +27,7 @@ import argparse
 import math
 import os
 import shutil
+import stat
 import sys
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ from typing import Any
 from ccnext_core.bags.io import BagReader, StereoTopics, stereo_rigs
 from ccnext_core.cli import printable, quiet_closed_pipe
 from ccnext_core.errors import CCNeXtError
+from ccnext_core.paths import shown_path
 from ccnext_core.runtime.hardware import UnsupportedPrecisionError
 
 from .signals import StopRequest
@@ -63,14 +65,15 @@ def _new_output(path: str) -> None:
     if not out.exists():
         return
     hint = ""
+    shown = shown_path(path)   # escaped here: the error line is cut at a newline in the name
     try:   # a bag folder without metadata.yaml: what a run killed mid-way (SIGKILL, power) leaves
         if out.is_dir() and not out.is_symlink() and not (out / "metadata.yaml").exists() and any(
-                p.suffix == ".mcap" for p in out.iterdir()):
+                p.suffix == ".mcap" and stat.S_ISREG(p.lstat().st_mode) for p in out.iterdir()):
             hint = (" (a bag without metadata.yaml, as a run killed before it closed the bag leaves: "
-                    f"`ccnext-bag reindex {path}` recovers what it holds, or remove it to start again)")
+                    f"`ccnext-bag reindex {shown}` recovers what it holds, or remove it to start again)")
     except OSError:   # unreadable: the plain line
         pass
-    raise UsageError(f"{path}: output exists already, not overwriting{hint}")
+    raise UsageError(f"{shown}: output exists already, not overwriting{hint}")
 
 
 def _positive(value: float | None, option: str) -> None:

@@ -14,7 +14,13 @@ Which issue item each test covers:
 - images whose headers announce more than a depth node takes, in every format convert reads (png, jpeg,
   PNM, BMP, TIFF: only png/jpeg were checked, hostile pass of issue 26), and formats whose size cannot be
   read: test_convert_refuses_images_announcing_a_huge_size_without_decoding,
-  test_convert_refuses_an_image_format_whose_size_it_cannot_read
+  test_convert_refuses_an_image_format_whose_size_it_cannot_read; TIFFs whose decoder allocates more than
+  the header reader said (ImageWidth given twice, libtiff using the first: 8.1 GB from 389 KB; a 64x48
+  image in one 8192x8192 tile: 600 MB), hostile pass of issue 29:
+  test_convert_refuses_a_tiff_whose_decoder_allocates_more_than_its_size_says
+- `process -o OUT` when OUT exists (hostile pass of issue 29): the name escaped in one line (a newline
+  in it cut the line to `error: out`), test_output_exists_line_escapes_the_name_and_stays_one_line; no
+  reindex hint for a FIFO named x.mcap, test_output_exists_hint_is_not_given_for_a_fifo_named_like_a_bag_file
 - clear, text from a file escaped: test_info_escapes_topic_names_and_types_from_the_file,
   test_error_line_escapes_topic_names_from_the_file
 - clear, every error about a file names the file: asserted in each test above, and
@@ -40,6 +46,7 @@ from small_bags import read_all, write_mcap_bag
 
 from ccnext_core.bags.mcap_reader import MAX_CHUNK_BYTES, McapFile
 from ccnext_core.bags.mcap_writer import McapWriter
+from ccnext_core.cli import printable
 from ccnext_ros.bag.cli import main
 
 REPO = Path(__file__).resolve().parents[2]
@@ -327,3 +334,65 @@ def test_convert_refuses_an_image_format_whose_size_it_cannot_read(tmp_path, cap
     assert main(["convert", "pairs", str(folder), "--calib", str(calib), "-o", str(tmp_path / "out")]) == 1
     line = _error_line(capsys)
     assert "000_left.png" in line and "WebP" in line and "refused without decoding" in line, line
+
+
+def _tiff(entries: list[tuple[int, int, int]], strip: bytes) -> bytes:
+    """A little-endian classic TIFF of one directory of (tag, type, value) entries, count 1 each, then
+    `strip` (StripOffsets / TileOffsets point at it)."""
+    offset = 8 + 2 + 12 * len(entries) + 4
+    ifd = len(entries).to_bytes(2, "little") + b"".join(
+        tag.to_bytes(2, "little") + kind.to_bytes(2, "little") + (1).to_bytes(4, "little")
+        + (offset if value is None else value).to_bytes(4, "little") for tag, kind, value in entries)
+    return b"II*\x00" + (8).to_bytes(4, "little") + ifd + bytes(4) + strip
+
+
+# A 389 KB TIFF giving ImageWidth / ImageLength twice, 20000 first: libtiff uses the first, the reader
+# took the last (64x48), and the CLI decoded 20000x20000 at 8.1 GB peak RSS.
+_TWICE = [(256, 4, 20000), (256, 4, 64), (257, 4, 20000), (257, 4, 48), (258, 3, 8), (259, 3, 8),
+          (262, 3, 1), (273, 4, None), (277, 3, 1), (278, 4, 20000), (279, 4, 1000)]
+# A 522 KB TIFF of a 64x48 image in one 8192x8192 tile of 4 16-bit samples: OpenCV allocates and
+# decodes the whole tile, 600 MB peak RSS for 3072 pixels.
+_BIG_TILE = [(256, 4, 64), (257, 4, 48), (258, 3, 16), (259, 3, 8), (262, 3, 2), (277, 3, 4),
+             (322, 4, 8192), (323, 4, 8192), (324, 4, None), (325, 4, 1000), (338, 3, 2)]
+
+
+@pytest.mark.parametrize("entries, said", [(_TWICE, "ImageWidth twice"),
+                                           (_BIG_TILE, "tiles of 8192x8192 are larger than its 64x48")])
+def test_convert_refuses_a_tiff_whose_decoder_allocates_more_than_its_size_says(tmp_path, capsys, entries,
+                                                                                said):
+    """Hostile pass of issue 29: the TIFF header reader took the last of two ImageWidth entries (libtiff
+    the first) and ignored tiles, which OpenCV allocates whole."""
+    folder, calib = _pairs_folder(tmp_path)
+    for side in ("left", "right"):
+        (folder / f"000_{side}.png").unlink()
+        (folder / f"000_{side}.tif").write_bytes(_tiff(entries, bytes(1000)))
+    assert main(["convert", "pairs", str(folder), "--calib", str(calib), "-o", str(tmp_path / "out")]) == 1
+    line = _error_line(capsys)
+    assert "000_left.tif" in line and said in line and "refused" in line, line
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("name", ["out\nerror: fake", "out\x1b[31m", "out\u2028x"])
+def test_output_exists_line_escapes_the_name_and_stays_one_line(tmp_path, capsys, name):
+    """Hostile pass of issue 29: the 'output exists' line quoted -o unescaped, and the error line is
+    cut at the first line break, so `-o $'out\\nerror: fake'` printed `error: out` and nothing else."""
+    out = tmp_path / name
+    out.mkdir()
+    (out / "x_0.mcap").write_bytes(b"")   # a killed run's bag: the hint quotes the name a second time
+    code = main(["process", str(REPO / "bags" / "synthetic_stereo"), "-o", str(out), "--backend", "sgbm",
+                 "--quiet"])
+    err = capsys.readouterr().err
+    shown = printable(str(out))
+    assert code == 2 and err.count("\n") == 1 and err.startswith(f"error: {shown}: output exists"), err
+    assert f"`ccnext-bag reindex {shown}` recovers" in err, err
+
+
+def test_output_exists_hint_is_not_given_for_a_fifo_named_like_a_bag_file(tmp_path, capsys):
+    """Hostile pass of issue 29: a FIFO x.mcap in the folder got the 'ccnext-bag reindex' hint, and
+    reindex then refuses the FIFO: the hint only names folders holding a regular .mcap file."""
+    out = tmp_path / "out"
+    out.mkdir()
+    os.mkfifo(out / "x.mcap")
+    assert main(["process", str(REPO / "bags" / "synthetic_stereo"), "-o", str(out), "--backend", "sgbm",
+                 "--quiet"]) == 2
+    assert _error_line(capsys) == f"error: {out}: output exists already, not overwriting"

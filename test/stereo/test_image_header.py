@@ -138,3 +138,29 @@ def test_file_image_size_reads_what_opencv_wrote(ext, grey):
 def test_file_image_size_refuses_what_it_cannot_read(data, said):
     with pytest.raises(ImageEncodingError, match=re.escape(said)):
         file_image_size(data)
+
+
+def _tiff_directory(entries: list[tuple[int, int, int]]) -> bytes:
+    ifd = len(entries).to_bytes(2, "little") + b"".join(
+        tag.to_bytes(2, "little") + kind.to_bytes(2, "little") + count.to_bytes(4, "little")
+        + value.to_bytes(4, "little") for tag, kind, count, value in entries)
+    return b"II*\x00" + (8).to_bytes(4, "little") + ifd + bytes(4)
+
+
+@pytest.mark.parametrize("entries, size", [
+    ([(256, 4, 1, 64), (257, 3, 1, 48), (322, 3, 1, 256), (323, 3, 1, 256)], (64, 48)),   # GDAL's tiles
+    ([(256, 4, 1, 4096), (257, 4, 1, 4096), (322, 4, 1, 4096), (323, 4, 1, 4096)], (4096, 4096)),
+])
+def test_tiff_tiles_up_to_the_image_or_256_squared_are_read(entries, size):
+    assert file_image_size(_tiff_directory(entries)) == size
+
+
+@pytest.mark.parametrize("entries, said", [
+    ([(256, 4, 1, 20000), (256, 4, 1, 64), (257, 4, 1, 48)], "ImageWidth twice"),
+    ([(256, 9, 1, 20000), (256, 4, 1, 64), (257, 4, 1, 48)], "ImageWidth is not one SHORT or LONG"),  # SLONG
+    ([(256, 4, 2, 8), (257, 4, 1, 48)], "count 2"),   # the value would be an offset
+    ([(256, 4, 1, 64), (257, 4, 1, 48), (322, 4, 1, 8192), (323, 4, 1, 8192)], "tiles of 8192x8192"),
+])
+def test_tiff_entries_a_decoder_may_read_otherwise_are_refused(entries, said):
+    with pytest.raises(ImageEncodingError, match=said):
+        file_image_size(_tiff_directory(entries))
