@@ -62,9 +62,11 @@ def address_host_port(address: str) -> tuple[str, int] | None:
     """(host, port) of ``HOST:PORT`` or ``ray://HOST:PORT``; None for auto / local / other forms."""
     text = address.split("://", 1)[1] if "://" in address else address
     host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not host:
+    # ASCII digits only: str.isdigit takes '٣' (int: 3) and '²' (int: ValueError); at most 6 kept, so a
+    # 5000-digit port is out of range rather than past int()'s digit limit
+    if not sep or not (port.isascii() and port.isdigit()) or not host:
         return None
-    return host.strip("[]"), int(port)
+    return host.strip("[]"), int(port.lstrip("0")[:6] or "0")
 
 
 def is_loopback(host: str) -> bool:
@@ -136,8 +138,11 @@ def check_address(address: str | None) -> None:
         return
     target = address_host_port(address)
     if target is not None and not 0 < target[1] < 65536:   # else "Connection refused" after a probe
-        raise FleetError(f"--ray {address}: port {target[1]} is not a TCP port (1-65535)")
-    if "://" in address or target is not None:
+        raise FleetError(f"--ray {address}: port {address.rpartition(':')[2]} is not a TCP port (1-65535)")
+    rest = address.split("://", 1)[1] if "://" in address else None
+    # ray://HOST (the client's default port) or ray://HOST:PORT; 'ray://h:abc' and 'ray://:6379' went to
+    # ray.init and failed after the connect deadline
+    if target is not None or (rest and not rest.startswith(":") and (":" not in rest or rest.endswith("]"))):
         return
     raise FleetError(f"--ray {address}: not a Ray address (auto, ray://HOST:10001 or HOST:PORT); put the "
                      "inputs before a bare --ray, or write --ray=ADDRESS")

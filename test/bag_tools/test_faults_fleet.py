@@ -13,7 +13,10 @@ Which issue item each test covers:
   temporal_alpha, whose lead-in would be the whole bag), test_a_range_run_refuses_the_temporal_filter
 - item 9, Ray errors end: test_an_unreachable_ray_address_ends_within_30_s_with_one_line,
   test_ray_connection_has_a_deadline_and_loopback_stays_loopback,
-  test_a_ray_port_out_of_range_is_one_usage_line (issue 26's hostile pass: "Connection refused" before)
+  test_a_ray_port_out_of_range_is_one_usage_line (issue 26's hostile pass: "Connection refused" before),
+  test_a_ray_port_that_is_no_ascii_number_is_one_usage_line,
+  test_a_ray_port_of_thousands_of_digits_is_out_of_range (issue 29's hostile pass: an Arabic-Indic
+  digit taken as port 3, a superscript 2 or 5000 digits an int() ValueError, ray://HOST:abc sent to ray)
 - (bounded) split length: test_split_seconds_out_of_range_is_one_line,
   test_split_seconds_1e_9_is_refused_in_bounded_memory, test_split_windows_refuse_too_many_ranges,
   test_a_lead_in_many_times_the_range_is_refused (a lead-in reading the bag again for every range)
@@ -39,7 +42,8 @@ from pathlib import Path
 import pytest
 from fleet_bags import SGBM_PARAMS, bag_messages, write_long_bag
 
-from ccnext_ros.bag.fleet import Manifest, ManifestEntry, ProcessPool
+from ccnext_ros.bag.fleet import FleetError, Manifest, ManifestEntry, ProcessPool
+from ccnext_ros.bag.ray_runner import check_address
 
 pytest.importorskip("rclpy")
 
@@ -261,6 +265,26 @@ def test_a_ray_port_out_of_range_is_one_usage_line(tmp_path, long_bag, capsys, a
     said = f"error: --ray {address}: port {address.rsplit(':', 1)[1]} is not a TCP port (1-65535)"
     assert code == 2 and errors == [said], errors
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:\u0663", "127.0.0.1:\uff16\uff13\uff17\uff19",
+                                     "127.0.0.1:\u00b2", "ray://10.0.0.2:abc", "ray://:6379"])
+def test_a_ray_port_that_is_no_ascii_number_is_one_usage_line(tmp_path, long_bag, capsys, address):
+    """Hostile pass of issue 29: str.isdigit is true for '\u0663' (Arabic-Indic 3) and full-width digits,
+    so 127.0.0.1:\u0663 was taken as port 3 and handed to ray; '\u00b2' was a ValueError line naming int();
+    ray://HOST:abc and ray://:6379 went to ray.init."""
+    code = main(["process", str(long_bag), "-o", str(tmp_path / "out"), *SGBM_PARAMS, "--backend", "sgbm",
+                 "--quiet", f"--ray={address}"])
+    errors = _errors(capsys.readouterr().err)
+    assert code == 2 and len(errors) == 1 and "not a Ray address" in errors[0], errors
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_ray_port_of_thousands_of_digits_is_out_of_range():
+    """Hostile pass of issue 29: a 5000-digit port passed int()'s digit limit (a ValueError line)."""
+    with pytest.raises(FleetError, match=r"is not a TCP port \(1-65535\)"):
+        check_address("127.0.0.1:" + "9" * 5000)
+    check_address("ray://[::1]")   # the client's default port; IPv6 brackets are no port
 
 
 # --- bounded: --split-seconds, --jobs, the manifest ------------------------------------------------------
