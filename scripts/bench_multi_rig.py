@@ -24,7 +24,9 @@ variables of scripts/ros_env.sh are set when missing).
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -45,6 +47,10 @@ sys.path.insert(0, str(REPO))  # the checkout, whether or not the package is pip
 import numpy as np  # noqa: E402
 
 from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
+
+MAX_BATCH_MAX = 16        # the node's max_batch range is 0-16
+MAX_IMAGE_PIXELS = 16_777_216   # the node's default max_image_pixels
+RIGS_MAX = 32             # each rig is a node process of the separate set-up
 
 
 def peak_rss_mib(pid: int) -> float:
@@ -244,17 +250,36 @@ def main(argv: list[str] | None = None) -> int:
                         "per value (comma-separated, e.g. inline,child; default: the node's default); the "
                         "single-rig processes keep the default")
     args = parser.parse_args(argv)
+    # every option checked before anything starts: --size 640, --rate 0 or nan were tracebacks, --rigs 0
+    # and --seconds -1 ran nodes that never ended, --max-batch 99 failed in a started node
     try:
         caps = [int(v) for v in args.max_batch.split(",") if v.strip()] or [None]
     except ValueError:
         parser.error(f"--max-batch takes integers, got {args.max_batch!r}")
-    if any("=" not in item for item in args.separate_env):
+    if not all(cap is None or 0 <= cap <= MAX_BATCH_MAX for cap in caps):
+        parser.error(f"--max-batch takes integers from 0 to {MAX_BATCH_MAX}, got {args.max_batch!r}")
+    if any(not item.split("=", 1)[0] for item in args.separate_env) or any(
+            "=" not in item for item in args.separate_env):
         parser.error(f"--separate-env takes NAME=VALUE, got {args.separate_env!r}")
+    size = re.fullmatch(r"(\d{1,5})x(\d{1,5})", args.size.strip().lower())
+    if not size or not (64 <= int(size[1]) and 64 <= int(size[2])
+                        and int(size[1]) * int(size[2]) <= MAX_IMAGE_PIXELS):
+        parser.error(f"--size takes WIDTHxHEIGHT, each at least 64, at most {MAX_IMAGE_PIXELS} pixels "
+                     f"(max_image_pixels), got {args.size!r}")
+    if not 1 <= args.rigs <= RIGS_MAX:
+        parser.error(f"--rigs takes 1 to {RIGS_MAX}, got {args.rigs}")
+    for option, value, least in (("--rate", args.rate, 0.0), ("--seconds", args.seconds, 0.0),
+                                 ("--warmup", args.warmup, None)):
+        if not (math.isfinite(value) and (value > least if least is not None else value >= 0)):
+            parser.error(f"{option} takes a finite number {'> 0' if least is not None else '>= 0'}, "
+                         f"got {value:g}")
+    if not (16 <= args.disparity_range <= 2048 and args.disparity_range % 16 == 0):
+        parser.error(f"--disparity-range takes a multiple of 16 from 16 to 2048, got {args.disparity_range}")
     separate_env = dict(os.environ, **dict(item.split("=", 1) for item in args.separate_env))
     places = [v.strip() for v in args.backend_process.split(",") if v.strip()] or [None]
     if not set(places) <= {None, "auto", "inline", "child"}:
         parser.error(f"--backend-process takes auto, inline or child, got {args.backend_process!r}")
-    width, height = (int(v) for v in args.size.lower().split("x"))
+    width, height = int(size[1]), int(size[2])
     args.input_width, args.input_height = max(64, width // 32 * 32), max(64, height // 32 * 32)
     rigs = [f"r{i}" for i in range(args.rigs)]
     scenes = {rig: rig_scene(i, width, height) for i, rig in enumerate(rigs)}

@@ -1,5 +1,11 @@
 """scripts/bench_multi_rig.py: a user's bad option is one error line before anything starts; the
-peak RSS it reports counts a backend_process child."""
+peak RSS it reports counts a backend_process child.
+
+Faults (each test failed on the code before its fix): --separate-env without '=', --max-batch one,
+--backend-process elsewhere (issue 25); hostile pass of issue 29: --size 640 / 0x0 / 100000x100000,
+--rate 0 / nan (tracebacks), --rigs 0, --seconds -1 (nodes started that never ended), --warmup inf,
+--max-batch 17, --separate-env =VALUE, --disparity-range 20 (a started node's parameter error or a
+Popen error): test_bad_options_are_one_error_line."""
 
 import importlib.util
 import os
@@ -28,10 +34,25 @@ def _script():
     (["--separate-env", "OMP_WAIT_POLICY"], "--separate-env takes NAME=VALUE"),
     (["--max-batch", "one"], "--max-batch takes integers"),
     (["--backend-process", "inline,elsewhere"], "--backend-process takes auto, inline or child"),
+    # hostile pass of issue 29: tracebacks (ValueError, ZeroDivisionError, numpy's MemoryError), nodes
+    # started that never ended (--rigs 0, --seconds -1), or a node's parameter error after the start
+    (["--size", "640"], "--size takes WIDTHxHEIGHT"),
+    (["--size", "0x0"], "--size takes WIDTHxHEIGHT"),
+    (["--size", "100000x100000"], "--size takes WIDTHxHEIGHT"),
+    (["--rigs", "0"], "--rigs takes 1 to"),
+    (["--rate", "0"], "--rate takes a finite number > 0"),
+    (["--rate", "nan"], "--rate takes a finite number > 0"),
+    (["--seconds", "-1"], "--seconds takes a finite number > 0"),
+    (["--warmup", "inf"], "--warmup takes a finite number >= 0"),
+    (["--max-batch", "1,17"], "--max-batch takes integers from 0 to 16"),
+    (["--separate-env", "=PASSIVE"], "--separate-env takes NAME=VALUE"),
+    (["--disparity-range", "20"], "--disparity-range takes a multiple of 16"),
 ])
 def test_bad_options_are_one_error_line(args, said):
     done = subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and said in done.stderr and "Traceback" not in done.stderr, done.stderr
+    errors = [line for line in done.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and done.stdout == "", (done.stdout, done.stderr)   # nothing started
 
 
 def test_peak_rss_counts_the_children():
