@@ -94,9 +94,19 @@ def random_checkpoint(directory: str) -> str:
     return path
 
 
+# Each node asks the kernel for a SIGTERM when this benchmark dies (PR_SET_PDEATHSIG, Linux), then runs
+# depth_node in the same process: a benchmark killed mid-run (SIGKILL, a closed terminal) left its nodes
+# running for good. A parent already gone before the request (ppid changed) ends the node at once.
+_ENDS_WITH_PARENT = ("import ctypes, os, signal, sys; parent = int(sys.argv.pop(1)); "
+                     "ctypes.CDLL(None).prctl(1, signal.SIGTERM) if sys.platform == 'linux' else None; "
+                     "os.getppid() == parent or sys.exit(0); "
+                     "os.execv(sys.executable, "
+                     "[sys.executable, '-m', 'ccnext_ros.depth_node', *sys.argv[1:]])")
+
+
 def node_command(args: argparse.Namespace, weights: str, rigs: list[str], namespace: str = "",
                  max_batch: int | None = None, backend_process: str | None = None) -> list[str]:
-    command = [sys.executable, "-m", "ccnext_ros.depth_node", "--ros-args",
+    command = [sys.executable, "-c", _ENDS_WITH_PARENT, str(os.getpid()), "--ros-args",
                "-p", f"backend:={args.backend}", "-p", f"input_width:={args.input_width}",
                "-p", f"input_height:={args.input_height}", "-p", "image_qos_reliability:=reliable",
                "-p", f"disparity_range:={args.disparity_range}", "-p", "status_period_s:=0.0"]

@@ -5,12 +5,14 @@ Faults (each test failed on the code before its fix): --separate-env without '='
 --backend-process elsewhere (issue 25); hostile pass of issue 29: --size 640 / 0x0 / 100000x100000,
 --rate 0 / nan (tracebacks), --rigs 0, --seconds -1 (nodes started that never ended), --warmup inf,
 --max-batch 17, --separate-env =VALUE, --disparity-range 20 (a started node's parameter error or a
-Popen error): test_bad_options_are_one_error_line."""
+Popen error): test_bad_options_are_one_error_line. The same pass: a benchmark killed mid-run left its
+depth_node processes running for good: test_nodes_end_when_the_benchmark_is_killed."""
 
 import importlib.util
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -71,3 +73,50 @@ def test_peak_rss_counts_the_children():
     finally:
         child.kill()
         child.wait()
+
+
+def _node_children(pid: int) -> list[int]:
+    children = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        children += [int(c) for c in (task / "children").read_text().split()]
+    return [c for c in children
+            if b"ccnext_ros.depth_node" in Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ")]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(120)
+def test_nodes_end_when_the_benchmark_is_killed():
+    pytest.importorskip("rclpy")
+    command = [sys.executable, str(SCRIPT), "--backend", "sgbm", "--size", "160x64", "--seconds", "60",
+               "--warmup", "1"]
+    bench = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        nodes: list[int] = []
+        while time.monotonic() < deadline and not nodes:   # the one process with three rigs, started
+            assert bench.poll() is None, "the benchmark ended early"
+            try:
+                nodes = _node_children(bench.pid)
+            except OSError:   # a child that ended between the listing and its cmdline
+                nodes = []
+            time.sleep(0.2)
+        assert nodes, "no depth_node started within 60 s"
+        time.sleep(1.0)   # past the kernel request at the node's start
+    finally:
+        bench.kill()
+        bench.wait(30)
+    deadline = time.monotonic() + 20
+    while any(_alive(n) for n in nodes) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [n for n in nodes if _alive(n)]
+    for n in left:
+        os.kill(n, 9)
+    assert not left, f"depth_node {left} still running 20 s after the benchmark was killed"
