@@ -383,13 +383,18 @@ def bench_model(sizes: list[tuple[int, int]], runs: int, threads: int, checkpoin
     """Print one table per size (every path interleaved with SGBM) and return one record per size
     (latencies in seconds, memory in MiB). ``fast`` = the path precision auto picks on this CPU.
     Each size also measures the matmul peaks (``peak_size`` square) and counts the network's MACs,
-    for every row's GMAC/s and share of the peak of its precision."""
+    for every row's GMAC/s and share of the peak of its precision. The C heap keeps freed blocks, as
+    in every CPU backend (``runtime.memory.retain_freed_memory``), so every path is timed as it runs there."""
+    from ccnext_core.runtime.memory import retain_freed_memory
+
+    retained = retain_freed_memory()
     torch.set_num_threads(threads)
     faithful, fast = build_paths(checkpoint)
     fast_dtype, cpu = auto_dtype()
     print(cpu)
     print(f"precision auto -> torch fused {_dtype_name(fast_dtype)}; threads {threads}, batch 1, weights "
-          f"{'from ' + checkpoint if checkpoint else 'random'}; load average "
+          f"{'from ' + checkpoint if checkpoint else 'random'}; freed blocks "
+          f"{'retained' if retained else 'given back (not glibc)'}; load average "
           f"{' '.join(f'{v:.1f}' for v in _load_average())} at start")
     records = []
     for index, (width, height) in enumerate(sizes, start=1):

@@ -25,6 +25,8 @@ from ccnext_core.errors import CCNeXtError, ModelInputError
 from ccnext_core.stereo.images import resize_rgb
 from ccnext_core.stereo.sgbm import SgbmConfig, SgbmMatcher
 
+from .memory import retain_freed_memory
+
 BACKENDS = ("ccnext", "sgbm")
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
@@ -126,6 +128,8 @@ class CCNeXtBackend:
         if runtime in ("torch", "auto"):  # an exported runtime refuses bf16 itself (it computes fp32)
             ensure_runs(self.choice, self.cpu)
         self.precision = self.choice.precision
+        if self.device == "cpu":  # each forward's large buffers reused, not faulted in afresh (memory.py)
+            retain_freed_memory()
         self.model = model.to(self.device).eval()
         # On the CPU the fused copy beats autocast (weights cast and packed once, attention in fp32).
         self._fused = self.choice.fused
