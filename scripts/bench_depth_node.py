@@ -90,18 +90,23 @@ def _bare_backend(args: argparse.Namespace, threads: int, weights: str, net_w: i
 
 
 def _time_backend(backend: object, runs: int, left: np.ndarray, right: np.ndarray,
-                  warmups: int = 3) -> list[float]:
+                  warmups: int = 3, period: float = 0.0) -> list[float]:
     """Seconds per backend.compute after `warmups` untimed calls (oneDNN creates and packs its
-    primitives over the first calls), or [] without a backend."""
+    primitives over the first calls), or [] without a backend. With `period` s, each timed call starts
+    that long after the one before (the first one period after this call), as the node's pairs come:
+    a forward after 0.8 s of idle took 15-38 ms more than one straight after another (fp32 and bf16,
+    640x192, 2 threads, AMD EPYC), so an unpaced bare figure would charge that to the node."""
     if backend is None:
         return []
     for _ in range(warmups):
         backend.compute(left, right)
-    times = []
+    times, took = [], 0.0
     for _ in range(runs):
+        time.sleep(max(0.0, period - took))
         start = time.perf_counter()
         backend.compute(left, right)
-        times.append(time.perf_counter() - start)
+        took = time.perf_counter() - start
+        times.append(took)
     return times
 
 
@@ -269,7 +274,7 @@ def _measure(args: argparse.Namespace, threads: int, rate: float, weights: str, 
             send_for(args.seconds / rounds)
             windows.append((window_start, time.monotonic_ns()))
             windows_wall.append((wall_start, time.time()))
-            model_s += _time_backend(backend, args.model_runs, *scene, warmups=0)
+            model_s += _time_backend(backend, args.model_runs, *scene, warmups=0, period=1.0 / rate)
         window_sent = [t for t in sent_at if any(a <= t < b for a, b in windows)]
         measured = [lat for received, lat in latencies
                     if any(a <= received - lat * 1e9 < b for a, b in windows)]
@@ -308,7 +313,7 @@ def _report(r: dict, seconds: float) -> list[str]:
     if r["model_s"]:
         bare = np.percentile(r["model_s"], [50, 90, 100])
         lines.append(f"  bare backend in this process (compute() on the same pair, {len(r['model_s'])} runs "
-                     f"between the node's windows): median {1e3 * bare[0]:.0f} ms, p90 {1e3 * bare[1]:.0f} "
+                     f"between the node's windows, paced at the input rate): median {1e3 * bare[0]:.0f} ms, p90 {1e3 * bare[1]:.0f} "
                      f"ms, max {1e3 * bare[2]:.0f} ms; node median minus bare median: "
                      f"{1e3 * (q[0] - bare[0]):+.0f} ms")
         if r["node_side"] is not None:

@@ -19,10 +19,15 @@ import ctypes.util
 import gc
 
 # mallopt parameters of glibc's malloc.h
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 # Blocks up to this size stay in the heap when freed (mallopt takes an int: at most 2 GiB - 1). The
 # faithful network's largest map at 1280x384 is 240 MiB; the fused path's are 32 MiB and less.
 RETAINED_BLOCK_BYTES = 1 << 30
+# A thread's arena (the node computes in a thread of its own) is made of heaps of at most 64 MiB, and glibc
+# unmaps a heap that becomes wholly free unless the top pad exceeds what that gives back, whatever the trim
+# threshold: a node forward at 640x192 faulted 7 700-17 900 pages that way. Twice the heap size keeps them.
+# The pad is address space reserved on growth, not memory: pages count only when touched.
+_TOP_PAD_BYTES = 128 << 20
 
 
 def _glibc_function(name: str) -> ctypes._CFuncPtr | None:
@@ -40,15 +45,16 @@ def _glibc_function(name: str) -> ctypes._CFuncPtr | None:
 
 
 def retain_freed_memory(block_bytes: int = RETAINED_BLOCK_BYTES) -> bool:
-    """Keep freed blocks of up to ``block_bytes`` in this process's heap for reuse instead of giving
-    them back to the kernel (glibc's mmap and trim thresholds, process-wide). True when glibc took
-    both settings; False elsewhere (nothing changed)."""
+    """Keep freed blocks of up to ``block_bytes`` in this process's heaps for reuse instead of giving
+    them back to the kernel (glibc's mmap and trim thresholds and its top pad, process-wide, for every
+    thread's arena). True when glibc took the settings; False elsewhere (nothing changed)."""
     mallopt = _glibc_function("mallopt")
     if mallopt is None:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     value = max(1, min(int(block_bytes), 2**31 - 1))
-    return bool(mallopt(_M_MMAP_THRESHOLD, value)) & bool(mallopt(_M_TRIM_THRESHOLD, value))
+    return all([mallopt(_M_MMAP_THRESHOLD, value), mallopt(_M_TRIM_THRESHOLD, value),
+                mallopt(_M_TOP_PAD, _TOP_PAD_BYTES)])
 
 
 def release_freed_memory() -> bool:

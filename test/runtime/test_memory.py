@@ -35,10 +35,20 @@ _PROBE = textwrap.dedent("""
         ctypes.memset(block, 1, size)
         return block
     faults = []
-    for _ in range(6):
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        libc.free(touched(40 << 20))
-        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    def rounds():
+        held = touched(30 << 20)   # in use throughout, as the network's weights are: a thread's 40 MiB
+        for _ in range(6):         # block then takes a second 64 MiB heap of its arena
+            before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            libc.free(touched(40 << 20))
+            faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+        libc.free(held)
+    if {thread}:   # a thread's own arena, as the node's compute thread has
+        import threading
+        worker = threading.Thread(target=rounds)
+        worker.start()
+        worker.join()
+    else:
+        rounds()
     def rss_mib():
         with open("/proc/self/status") as status:
             return next(int(l.split()[1]) for l in status if l.startswith("VmRSS")) / 1024
@@ -49,8 +59,8 @@ _PROBE = textwrap.dedent("""
 """)
 
 
-def _probe(retain: bool) -> dict:
-    run = subprocess.run([sys.executable, "-c", _PROBE.format(root=str(ROOT), retain=retain)],
+def _probe(retain: bool, thread: bool = False) -> dict:
+    run = subprocess.run([sys.executable, "-c", _PROBE.format(root=str(ROOT), retain=retain, thread=thread)],
                          capture_output=True, text=True, timeout=120, check=True)
     return json.loads(run.stdout)
 
@@ -63,8 +73,11 @@ def test_glibc_gives_large_freed_blocks_back_by_default_so_each_one_faults_again
 
 
 @needs_glibc
-def test_retained_blocks_are_reused_without_page_faults():
-    result = _probe(True)
+@pytest.mark.parametrize("thread", [False, True], ids=["main thread", "own thread"])
+def test_retained_blocks_are_reused_without_page_faults(thread):
+    # In a thread, glibc unmapped each wholly freed 64 MiB heap with the thresholds alone (10 240 faults a
+    # round): the top pad keeps it.
+    result = _probe(True, thread)
     assert result["retained"] is True
     assert max(result["faults"][1:]) < 100, result["faults"]
 
