@@ -94,8 +94,8 @@ def _time_backend(backend: object, runs: int, left: np.ndarray, right: np.ndarra
     """Seconds per backend.compute after `warmups` untimed calls (oneDNN creates and packs its
     primitives over the first calls), or [] without a backend. With `period` s, each timed call starts
     that long after the one before (the first one period after this call), as the node's pairs come:
-    a forward after 0.8 s of idle took 15-38 ms more than one straight after another (fp32 and bf16,
-    640x192, 2 threads, AMD EPYC), so an unpaced bare figure would charge that to the node."""
+    a forward after 0.8 s of idle took 15-38 ms more than one straight after another (faithful fp32, fused
+    bf16, 640x192, 2 threads, AMD EPYC), so an unpaced bare figure would charge that to the node."""
     if backend is None:
         return []
     for _ in range(warmups):
@@ -313,7 +313,8 @@ def _report(r: dict, seconds: float) -> list[str]:
     if r["model_s"]:
         bare = np.percentile(r["model_s"], [50, 90, 100])
         lines.append(f"  bare backend in this process (compute() on the same pair, {len(r['model_s'])} runs "
-                     f"between the node's windows, paced at the input rate): median {1e3 * bare[0]:.0f} ms, p90 {1e3 * bare[1]:.0f} "
+                     f"between the node's windows, paced at the input rate): "
+                     f"median {1e3 * bare[0]:.0f} ms, p90 {1e3 * bare[1]:.0f} "
                      f"ms, max {1e3 * bare[2]:.0f} ms; node median minus bare median: "
                      f"{1e3 * (q[0] - bare[0]):+.0f} ms")
         if r["node_side"] is not None:

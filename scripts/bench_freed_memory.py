@@ -17,6 +17,7 @@ import resource
 import statistics
 import sys
 import time
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -27,7 +28,7 @@ from ccnext_core.runtime.hardware import read_cpuinfo  # noqa: E402
 PATHS = ("fp32", "bf16", "faithful")
 
 
-def _worker(connection, retain: bool, path: str, threads: int) -> None:
+def _worker(connection: Connection, retain: bool, path: str, threads: int) -> None:
     """Build the network, then answer ("forward", width, height) with (seconds, minor faults, sigma_0 sum)
     until ("stop",)."""
     from ccnext_core.runtime.memory import retain_freed_memory
@@ -59,7 +60,8 @@ def _worker(connection, retain: bool, path: str, threads: int) -> None:
 
 def _start(retain: bool, path: str, threads: int):
     parent, child = multiprocessing.get_context("spawn").Pipe()
-    process = multiprocessing.get_context("spawn").Process(target=_worker, args=(child, retain, path, threads))
+    process = multiprocessing.get_context("spawn").Process(target=_worker,
+                                                           args=(child, retain, path, threads))
     process.start()
     return process, parent, parent.recv()
 
@@ -82,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--paths: unknown {', '.join(bad)} (known: {', '.join(PATHS)})")
     if args.runs < 1 or args.warmup < 0 or any(t < 1 for t in threads):
         parser.error("--runs and --threads must be >= 1, --warmup >= 0")
-    print(f"CPU {read_cpuinfo()[0]!r}, {os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} at start")
+    print(f"CPU {read_cpuinfo()[0]!r}, {os.cpu_count()} cores; "
+          f"load average {os.getloadavg()[0]:.2f} at start")
     print("| path | size | threads | glibc as it starts | retained | ratio (by round) | faults per forward "
           "(as it starts / retained) | same disparity |")
     print("|---|---|---|---|---|---|---|---|")
@@ -110,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
                 same = results[0][-1][2] == results[1][-1][2]
                 print(f"| {path} | {width}x{height} | {count} | {1e3 * statistics.median(start):.0f} ms | "
                       f"{1e3 * statistics.median(kept):.0f} ms | "
-                      f"{statistics.median(start) / statistics.median(kept):.2f}x ({ratios[0]:.2f}-{ratios[-1]:.2f}) "
+                      f"{statistics.median(start) / statistics.median(kept):.2f}x "
+                      f"({ratios[0]:.2f}-{ratios[-1]:.2f}) "
                       f"| {faults[0]:.0f} / {faults[1]:.0f} | {'yes' if same else 'NO'} |", flush=True)
             for process, connection, _ in workers:
                 connection.send(("stop",))

@@ -5,7 +5,8 @@ Holds: ``backend`` (``CCNeXtBackend``: images in, disparity px at image resoluti
 (``ccnext-export``: ``export_onnx``, ``cached_onnx``, the cache folder ``cache_dir``), ``exported``
 (ONNX Runtime / OpenVINO runners with the torch model's call contract: ``build_exported``,
 ``time_runners``), ``quantize`` (int8 static quantization calibrated on a bag), ``memory``
-(``release_freed_memory``: freed memory back to the system after a lifecycle cleanup),
+(``retain_freed_memory``: a forward's freed blocks kept for the next one, set by every CPU backend;
+``release_freed_memory``: freed memory back to the system after a lifecycle cleanup),
 ``isolated`` (``ChildProcessBackend``: a backend in a child process, whose memory a close gives back,
 killed and replaced when it stalls past its ``ComputeDeadline``: ``BackendStalledError``),
 ``threadbound`` (``ThreadBoundBackend``: a backend built and run in one thread of its own, so that
