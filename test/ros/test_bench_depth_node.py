@@ -1,4 +1,4 @@
-"""scripts/bench_depth_node.py's py-spy breakdown: stages found in collapsed stacks, ms per output."""
+"""scripts/bench_depth_node.py: the py-spy breakdown (stages, ms per output) and the bare runs' pacing."""
 
 import importlib.util
 from pathlib import Path
@@ -34,3 +34,28 @@ def test_py_spy_breakdown_names_stages_per_thread(tmp_path):
     assert any(line.startswith("executor: image callback (decode, pairing) 6.7 %") for line in lines)
     assert lines.index(next(x for x in lines if "backend compute" in x)) < lines.index(
         next(x for x in lines if "points2 message" in x))  # largest first within a thread
+
+
+class _Clock:
+    """A backend that records when each compute starts and takes ``seconds``."""
+
+    def __init__(self, seconds):
+        import time
+
+        self.seconds, self.starts, self._time = seconds, [], time
+
+    def compute(self, left, right):
+        self.starts.append(self._time.perf_counter())
+        self._time.sleep(self.seconds)
+
+
+def test_bare_runs_are_paced_at_the_input_rate_as_the_node_pairs_come():
+    # A forward after idle is slower on these VMs; back-to-back bare runs charged that to the node at 1 Hz.
+    bench = _script()
+    backend = _Clock(0.02)
+    times = bench._time_backend(backend, 4, None, None, warmups=0, period=0.1)
+    gaps = [b - a for a, b in zip(backend.starts, backend.starts[1:], strict=False)]
+    assert len(times) == 4 and all(0.095 <= g < 0.2 for g in gaps), gaps
+    slow = _Clock(0.05)   # a forward longer than the period: runs back to back, no sleep
+    bench._time_backend(slow, 3, None, None, warmups=0, period=0.02)
+    assert all(b - a < 0.09 for a, b in zip(slow.starts, slow.starts[1:], strict=False)), slow.starts
