@@ -77,6 +77,10 @@ def _random_checkpoint(directory: str) -> str:
     return path
 
 
+# The longest wait between paced bare runs: past the 0.8 s idle that already cost a forward 15-38 ms.
+PACE_CAP_S = 2.0
+
+
 def _bare_backend(args: argparse.Namespace, threads: int, weights: str, net_w: int, net_h: int) -> object:
     """The node's ccnext backend built in this process (warmed up by _time_backend), or None."""
     if args.backend != "ccnext" or args.model_runs <= 0:
@@ -95,14 +99,15 @@ def _time_backend(backend: object, runs: int, left: np.ndarray, right: np.ndarra
     primitives over the first calls), or [] without a backend. With `period` s, each timed call starts
     that long after the one before (the first one period after this call), as the node's pairs come:
     a forward after 0.8 s of idle took 15-38 ms more than one straight after another (fp32 and bf16,
-    640x192, 2 threads, AMD EPYC), so an unpaced bare figure would charge that to the node."""
+    640x192, 2 threads, AMD EPYC), so an unpaced bare figure would charge that to the node. The pace is at
+    most PACE_CAP_S: --rate 0.01 slept 100 s before every bare run."""
     if backend is None:
         return []
     for _ in range(warmups):
         backend.compute(left, right)
     times, took = [], 0.0
     for _ in range(runs):
-        time.sleep(max(0.0, period - took))
+        time.sleep(max(0.0, min(period, PACE_CAP_S) - took))
         start = time.perf_counter()
         backend.compute(left, right)
         took = time.perf_counter() - start
@@ -313,8 +318,10 @@ def _report(r: dict, seconds: float) -> list[str]:
     if r["model_s"]:
         bare = np.percentile(r["model_s"], [50, 90, 100])
         lines.append(f"  bare backend in this process (compute() on the same pair, {len(r['model_s'])} runs "
-                     f"between the node's windows, paced at the input rate): median {1e3 * bare[0]:.0f} ms, p90 {1e3 * bare[1]:.0f} "
-                     f"ms, max {1e3 * bare[2]:.0f} ms; node median minus bare median: "
+                     f"between the node's windows, paced at the input rate, at most {PACE_CAP_S:g} s apart): "
+                     f"median {1e3 * bare[0]:.0f} ms, p90 {1e3 * bare[1]:.0f} ms, "
+                     f"max {1e3 * bare[2]:.0f} ms; "
+                     "node median minus bare median: "
                      f"{1e3 * (q[0] - bare[0]):+.0f} ms")
         if r["node_side"] is not None:
             latency, queued, inside = r["node_side"]

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import ctypes.util
 import json
+import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -143,3 +145,125 @@ def test_a_cpu_backend_is_built_where_the_c_library_lookup_raises(monkeypatch, r
     monkeypatch.setattr(ctypes.util, "find_library", _raises)
     backend = CCNeXtBackend(load_model(random_checkpoint), 64, 64, "cpu", "fp32")
     assert backend.device == "cpu"
+
+
+BENCH = ROOT / "scripts" / "bench_freed_memory.py"
+
+
+def _children(pid: int) -> list[int]:
+    """Live processes whose parent is `pid` (from /proc)."""
+    found = []
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(line.split(":\t", 1) for line in status.read_text().splitlines() if ":\t" in line)
+        except OSError:   # ended meanwhile
+            continue
+        if fields.get("PPid", "").strip() == str(pid) and not fields.get("State", "").startswith("Z"):
+            found.append(int(status.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return not Path(f"/proc/{pid}/status").read_text().split("State:\t")[1].startswith("Z")
+    except (OSError, IndexError):
+        return False
+
+
+class _Bench:
+    """bench_freed_memory.py in a session of its own (a hang is ended with its whole group)."""
+
+    def __init__(self, *args: str) -> None:
+        self.process = subprocess.Popen([sys.executable, str(BENCH), *args], stdout=subprocess.PIPE,
+                                        stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+    def wait_for_row(self) -> list[int]:
+        """Wait for the table's first row (both workers built and answering), then return their pids."""
+        lines = []
+        while (line := self.process.stdout.readline()) and not line.startswith("| fp32 |"):
+            lines.append(line)
+        assert line.startswith("| fp32 |"), lines
+        return [pid for pid in _children(self.process.pid)
+                if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
+                and "pipe_handle" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")]
+
+    def finish(self, seconds: float = 60) -> tuple[int, str]:
+        try:
+            _, err = self.process.communicate(timeout=seconds)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.communicate()
+            pytest.fail(f"bench_freed_memory.py still running {seconds:.0f} s on (it hung)")
+        return self.process.returncode, err
+
+    def __del__(self) -> None:
+        if self.process.returncode is None:
+            os.killpg(self.process.pid, signal.SIGKILL)
+
+
+def _one_error_line(err: str, text: str) -> None:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in err, err
+    assert lines[-1].startswith(("error:", "bench_freed_memory.py: error:")) and text in lines[-1], err
+
+
+@pytest.mark.parametrize("size", ["0x0", "100x64", "32x32"])
+def test_bench_a_size_the_network_refuses_is_one_error_at_once(size):
+    bench = _Bench("--sizes", size, "--threads", "1", "--runs", "1", "--warmup", "0")
+    code, err = bench.finish(120)   # before the fix: a worker's traceback, then a hang
+    assert code == 2
+    _one_error_line(err, "multiples of 32")
+
+
+@needs_glibc
+@pytest.mark.slow
+def test_bench_a_worker_killed_mid_run_is_one_error_and_ends_the_other():
+    bench = _Bench("--sizes", ",".join(["64x64"] * 500), "--threads", "1", "--runs", "2", "--warmup", "0")
+    workers = bench.wait_for_row()
+    assert len(workers) == 2, workers
+    os.kill(workers[0], signal.SIGKILL)
+    code, err = bench.finish()
+    assert code == 1
+    _one_error_line(err, "ended (exit code -9)")
+    assert not any(_alive(pid) for pid in workers), workers
+
+
+@needs_glibc
+@pytest.mark.slow
+def test_bench_ctrl_c_is_one_error_and_ends_the_workers():
+    bench = _Bench("--sizes", ",".join(["64x64"] * 500), "--threads", "1", "--runs", "2", "--warmup", "0")
+    workers = bench.wait_for_row()
+    os.killpg(bench.process.pid, signal.SIGINT)   # as a terminal sends it: to the whole group
+    code, err = bench.finish()
+    assert code == 130
+    _one_error_line(err, "interrupted")
+    assert not any(_alive(pid) for pid in workers), workers
+
+
+def _bench_depth_node(monkeypatch):
+    import importlib.util
+
+    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTDDS_DEFAULT_PROFILES_FILE", "RMW_IMPLEMENTATION",
+                 "ROS_DOMAIN_ID", "AMENT_PREFIX_PATH"):   # the script sets these at import: kept to this test
+        monkeypatch.setenv(name, os.environ.get(name, ""))
+    script = ROOT / "scripts" / "bench_depth_node.py"
+    spec = importlib.util.spec_from_file_location("bench_depth_node", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_depth_node_paces_bare_runs_at_most_2_s_apart(monkeypatch):
+    bench = _bench_depth_node(monkeypatch)
+
+    class Backend:
+        def compute(self, left, right):
+            return None
+
+    for rate in (0.01, 0.5, 1000.0):
+        slept: list[float] = []
+        monkeypatch.setattr(bench.time, "sleep", slept.append)
+        times = bench._time_backend(Backend(), 3, None, None, warmups=0, period=1.0 / rate)
+        assert len(times) == 3 and len(slept) == 3
+        assert max(slept) <= 2.0, (rate, slept)   # --rate 0.01: 100 s before every bare run
+        assert min(slept) >= min(1.0 / rate, 2.0) - 0.01, (rate, slept)   # still paced
