@@ -15,6 +15,8 @@
   (glibc's default pad and trim threshold; the next CPU backend retains again) and frees a block in the
   calling thread's arena and in a few short-lived threads' (the arenas of threads that ended): with the
   retention's 128 MiB pad a thread's freed 160 MiB kept 48 MiB resident after a release.
+  ``release_this_threads_arena`` does the same for a thread about to end (``ThreadBoundBackend``'s at its
+  close), whose arena a release running while it lives cannot reach.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ _TRIGGER_BYTES = 96 << 10
 # live thread holds (the one a thread that ended left) before it makes a new one.
 _TRIM_THREADS = 4
 _lock = threading.Lock()
+_retained_bytes: int | None = None   # what retain_freed_memory set, until a release ends it
 
 
 @functools.lru_cache(maxsize=1)
@@ -92,8 +95,10 @@ def retain_freed_memory(block_bytes: int = RETAINED_BLOCK_BYTES) -> bool:
     mallopt = _mallopt()
     if mallopt is None:
         return False
+    global _retained_bytes
     value = min(block_bytes, 2**31 - 1)   # mallopt takes an int
     with _lock:   # not interleaved with a release's reset
+        _retained_bytes = value
         return all([mallopt(_M_MMAP_THRESHOLD, value), mallopt(_M_TRIM_THRESHOLD, value),
                     mallopt(_M_TOP_PAD, _TOP_PAD_BYTES)])
 
@@ -143,11 +148,31 @@ def release_freed_memory() -> bool:
     if trim is None:
         return False
     trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    global _retained_bytes
     mallopt = _mallopt()
     if mallopt is not None:
         with _lock:
+            _retained_bytes = None
             mallopt(_M_TOP_PAD, _GLIBC_DEFAULT_BYTES)
             mallopt(_M_TRIM_THRESHOLD, _GLIBC_DEFAULT_BYTES)
         _trim_thread_arenas()
     trim(0)
     return True
+
+
+def release_this_threads_arena() -> None:
+    """Give back the free top of the calling thread's arena, for a thread about to end (a backend's compute
+    thread at its close): a release that runs while the thread still lives cannot reach that arena, and once
+    it has ended nothing frees in it. The retention, where on, is set again at once (process-wide)."""
+    mallopt = _mallopt()
+    if mallopt is None:
+        return
+    with _lock:
+        mallopt(_M_TOP_PAD, _GLIBC_DEFAULT_BYTES)
+        mallopt(_M_TRIM_THRESHOLD, _GLIBC_DEFAULT_BYTES)
+        try:
+            _free_a_block()
+        finally:
+            if _retained_bytes is not None:
+                mallopt(_M_TRIM_THRESHOLD, _retained_bytes)
+                mallopt(_M_TOP_PAD, _TOP_PAD_BYTES)

@@ -20,6 +20,8 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from .memory import release_this_threads_arena
+
 
 class _Call:
     """One call for the thread: fn(*args) in, its result or exception out."""
@@ -85,6 +87,9 @@ class ThreadBoundBackend:
         while True:
             call = self._calls.get()
             if call is None:
+                # this thread's arena holds the network's freed buffers; a cleanup's release running
+                # meanwhile cannot reach it (memory.py)
+                release_this_threads_arena()
                 return
             try:
                 call.result = call.fn(*call.args)

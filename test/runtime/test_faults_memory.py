@@ -1,7 +1,8 @@
 """Fault catalogue: what the hostile pass over issue 24's retained freed memory (runtime/memory.py,
 scripts/bench_freed_memory.py, the paced bare backend of scripts/bench_depth_node.py) found.
 
-* A release after retention left a thread's arena resident: glibc's ``malloc_trim`` does not return the
+* A release after retention left a thread's arena resident (also while the compute thread of a
+  ``ThreadBoundBackend`` still lived, as at a node cleanup): glibc's ``malloc_trim`` does not return the
   free top of a thread's arena, and the retention's 128 MiB top pad kept ``free`` from doing it (48 of
   160 MiB a thread freed stayed resident; the node computes in a thread of its own).
 * ``retain_freed_memory(block_bytes)``: 0 or a negative set glibc's mmap threshold to 1 byte (every block
@@ -80,6 +81,55 @@ def test_a_release_gives_back_the_free_top_of_an_ended_threads_arena():
     result = json.loads(run.stdout)
     assert result["retained"] is True and result["released"] is True
     assert result["kept"] - result["base"] > 150, result   # retained while the thread ran
+    assert result["after"] - result["base"] < 16, result   # 48 MiB stayed before the fix
+
+
+# A ThreadBoundBackend (the node's compute thread) whose forward fills and frees 160 MiB in its thread, then
+# is still busy for a second when a cleanup closes it and releases (close never waits for a forward).
+_THREAD_BOUND = textwrap.dedent("""
+    import ctypes, json, sys, threading, time
+    sys.path.insert(0, {root!r})
+    from ccnext_core.runtime import memory
+    from ccnext_core.runtime.threadbound import ThreadBoundBackend
+    retained = memory.retain_freed_memory()
+    libc = ctypes.CDLL("libc.so.6")
+    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+    libc.free.argtypes = [ctypes.c_void_p]
+    def rss_mib():
+        with open("/proc/self/status") as status:
+            return next(int(l.split()[1]) for l in status if l.startswith("VmRSS")) / 1024
+    class Backend:
+        def compute(self, left, right):
+            blocks = []
+            for _ in range(20):
+                blocks.append(libc.malloc(8 << 20))
+                ctypes.memset(blocks[-1], 1, 8 << 20)
+            for block in blocks:
+                libc.free(block)
+            freed.set()
+            time.sleep(1)
+    freed = threading.Event()
+    base = rss_mib()
+    backend = ThreadBoundBackend(Backend)
+    caller = threading.Thread(target=backend.compute, args=(None, None))
+    caller.start()
+    freed.wait()
+    kept = rss_mib()
+    backend.close()
+    memory.release_freed_memory()
+    backend.thread.join(10)
+    caller.join(10)
+    print(json.dumps(dict(retained=retained, base=base, kept=kept, after=rss_mib())))
+""")
+
+
+@needs_glibc
+def test_a_cleanup_gives_back_a_compute_thread_arena_while_the_thread_still_lives():
+    run = subprocess.run([sys.executable, "-c", _THREAD_BOUND.format(root=str(ROOT))], capture_output=True,
+                         text=True, timeout=120, check=True)
+    result = json.loads(run.stdout)
+    assert result["retained"] is True
+    assert result["kept"] - result["base"] > 150, result
     assert result["after"] - result["base"] < 16, result   # 48 MiB stayed before the fix
 
 
