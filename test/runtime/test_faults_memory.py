@@ -44,26 +44,31 @@ def _fresh_lookup():
     clear()
 
 
+# Both probes: retention on; ``work()`` fills and frees 160 MiB in 8 MiB blocks in the thread that calls it.
+_PRELUDE = """
+import ctypes, json, sys, threading, time
+sys.path.insert(0, {root!r})
+from ccnext_core.runtime import memory
+retained = memory.retain_freed_memory()
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+def rss_mib():
+    with open("/proc/self/status") as status:
+        return next(int(l.split()[1]) for l in status if l.startswith("VmRSS")) / 1024
+def work():
+    blocks = []
+    for _ in range(20):
+        blocks.append(libc.malloc(8 << 20))
+        ctypes.memset(blocks[-1], 1, 8 << 20)
+    for block in blocks:
+        libc.free(block)
+"""
+
+
 # A thread fills and frees 160 MiB in 8 MiB blocks (its arena grows to three 64 MiB heaps), then ends, as
 # a backend's compute thread does at a cleanup; the main thread then releases.
-_THREAD_ARENA = textwrap.dedent("""
-    import ctypes, json, sys, threading
-    sys.path.insert(0, {root!r})
-    from ccnext_core.runtime import memory
-    retained = memory.retain_freed_memory()
-    libc = ctypes.CDLL("libc.so.6")
-    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
-    libc.free.argtypes = [ctypes.c_void_p]
-    def rss_mib():
-        with open("/proc/self/status") as status:
-            return next(int(l.split()[1]) for l in status if l.startswith("VmRSS")) / 1024
-    def work():
-        blocks = []
-        for _ in range(20):
-            blocks.append(libc.malloc(8 << 20))
-            ctypes.memset(blocks[-1], 1, 8 << 20)
-        for block in blocks:
-            libc.free(block)
+_THREAD_ARENA = _PRELUDE + textwrap.dedent("""
     base = rss_mib()
     worker = threading.Thread(target=work)
     worker.start()
@@ -86,26 +91,11 @@ def test_a_release_gives_back_the_free_top_of_an_ended_threads_arena():
 
 # A ThreadBoundBackend (the node's compute thread) whose forward fills and frees 160 MiB in its thread, then
 # is still busy for a second when a cleanup closes it and releases (close never waits for a forward).
-_THREAD_BOUND = textwrap.dedent("""
-    import ctypes, json, sys, threading, time
-    sys.path.insert(0, {root!r})
-    from ccnext_core.runtime import memory
+_THREAD_BOUND = _PRELUDE + textwrap.dedent("""
     from ccnext_core.runtime.threadbound import ThreadBoundBackend
-    retained = memory.retain_freed_memory()
-    libc = ctypes.CDLL("libc.so.6")
-    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
-    libc.free.argtypes = [ctypes.c_void_p]
-    def rss_mib():
-        with open("/proc/self/status") as status:
-            return next(int(l.split()[1]) for l in status if l.startswith("VmRSS")) / 1024
     class Backend:
         def compute(self, left, right):
-            blocks = []
-            for _ in range(20):
-                blocks.append(libc.malloc(8 << 20))
-                ctypes.memset(blocks[-1], 1, 8 << 20)
-            for block in blocks:
-                libc.free(block)
+            work()
             freed.set()
             time.sleep(1)
     freed = threading.Event()
