@@ -2,8 +2,9 @@
 
 * ``retain_freed_memory``: a forward at 1280x384 frees dozens of buffers of 4-32 MiB. glibc gives such
   blocks back to the kernel (mmap'd, or the heap's top trimmed), so the next forward takes them again
-  as fresh pages the kernel must zero and fault in one by one: 65 000 minor faults and about a fifth of
-  the fused fp32 forward (853 against 674 ms, 2 threads, AMD EPYC; docs/BENCHMARKS.md). Raising
+  as fresh pages the kernel must zero and fault in one by one: 65 000 minor faults, and the fused fp32
+  forward took 642 ms against 541 retained (2 threads, AMD EPYC; docs/BENCHMARKS.md). Inside the node,
+  which computes in a thread of its own, 30 000-43 000 faults per 640x192 forward. Raising
   glibc's mmap and trim thresholds keeps them in the heap for the next forward. The resident size
   then stays at the forward's peak between forwards, which it reaches every pair anyway.
 * ``release_freed_memory``: dropping the last reference to a network frees its tensors inside the
